@@ -1,0 +1,19 @@
+"""Benchmarks: the seed's torch code paths (``reference``) against warp-obs, side by side in
+one process. Installed as ``warp_obs.bench``; run with ``warp-obs bench`` or
+``python -m warp_obs.bench.<name>``."""
+
+from __future__ import annotations
+
+import importlib
+
+BENCHMARKS = ("fused",)
+
+
+def run_all(device=None, frames=None, only=None) -> list[str]:
+    lines = []
+    for name in BENCHMARKS:
+        if only and name not in only:
+            continue
+        module = importlib.import_module(f"{__name__}.{name}")
+        lines += module.run(frames=frames, device=device)
+    return lines

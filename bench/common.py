@@ -1,0 +1,75 @@
+"""Timing and synthetic R1Pro inputs shared by the benchmarks."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from warp_obs.constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+
+PCD_RANGE = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+
+
+def best_device() -> torch.device:
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def timeit(fn, device: torch.device, repeats: int = 10, warmup: int = 2) -> float:
+    """Median seconds per call; CUDA calls are timed with events after a warm-up."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        for _ in range(repeats):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end) / 1e3)
+    else:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def r1pro_intrinsics(downsample_ratio: int = 4) -> dict:
+    out = {}
+    for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
+        K = torch.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / downsample_ratio
+        K[-1, -1] = 1.0
+        out[name] = K
+    return out
+
+
+def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int = 4, seed: int = 0) -> dict:
+    """Random R1Pro frames shaped as rgbd_vid_to_pcd feeds them: rgb (B, 3, H, W) uint8 moved to
+    (B, H, W, 3) (a strided view), depth (B, H, W) float32, cam_rel_poses (B, 21)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = {}
+    poses = []
+    for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
+        res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
+        H, W = res[0] // downsample_ratio, res[1] // downsample_ratio
+        obs[f"{name}::rgb"] = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8).to(device).movedim(-3, -1)
+        obs[f"{name}::depth_linear"] = (torch.rand((frames, H, W), generator=g) * 3.0 + 0.2).to(device)
+        # cameras look forward-down from about 1.2 m: quaternion of a pitch near 35 degrees
+        pitch = 0.6 + 0.05 * torch.randn(frames, generator=g)
+        q = torch.stack([torch.zeros(frames), torch.sin(pitch / 2), torch.zeros(frames), torch.cos(pitch / 2)], -1)
+        t = torch.tensor([0.1, 0.0, 1.2]) + 0.05 * torch.randn(frames, 3, generator=g)
+        poses.append(torch.cat([t, q], -1))
+    obs["cam_rel_poses"] = torch.cat(poses, -1).float().to(device)
+    return obs
+
+
+def report(name: str, ref_s: float, ours_s: float, extra: str = "") -> str:
+    line = (f"{name}: reference {ref_s * 1e3:.3f} ms, warp-obs {ours_s * 1e3:.3f} ms, "
+            f"speed-up {ref_s / ours_s:.1f}x{extra}")
+    print(line, flush=True)
+    return line

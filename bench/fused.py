@@ -1,0 +1,49 @@
+"""Fuse + crop of synthetic R1Pro frames (downsample 4: 61,200 points a frame), the seed's torch
+path against warp-obs in one process.
+
+    python -m warp_obs.bench.fused [--frames N] [--device D]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import warp_obs as wo
+
+from . import reference as ref
+from .common import PCD_RANGE, best_device, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+
+
+def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
+    dev = torch.device(device) if device else best_device()
+    frames = frames or (500 if dev.type == "cuda" else 20)
+    obs = synthetic_r1pro_obs(frames, dev)
+    intr = r1pro_intrinsics()
+    wo.warmup((wo._torch.wp_device(dev),))
+    # same result first: the benchmark times equal work
+    a = ref.process_fused_point_cloud(obs, intr, PCD_RANGE)
+    b = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
+    err = (a - b).abs().max().item()
+    kept = (b.abs().sum(-1) > 0).float().mean().item()
+    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+    moved = sum(t.numel() * t.element_size() for t in obs.values()) + b.numel() * 4
+    extra = (f" | {frames} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}), "
+             f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e}, "
+             f"{moved / t_ours / 1e9:.0f} GB/s")
+    return [report("fuse+crop", t_ref, t_ours, extra)]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--repeats", type=int, default=10)
+    a = p.parse_args(argv)
+    run(a.frames, a.device, a.repeats)
+
+
+if __name__ == "__main__":
+    main()

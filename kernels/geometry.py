@@ -1,0 +1,74 @@
+"""Per-frame camera-to-base transforms, folded with the inverse intrinsics.
+
+A pixel (u, v) with depth d maps to ``d * M @ [u, v, 1] + t`` where
+``M = quat2mat(q) @ diag(1, -1, -1) @ inv(K)``: the seed's
+``[R_rel @ euler2mat(pi, 0, 0) | t_rel]`` applied to ``d * inv(K) [u, v, 1]``.
+M is built once per frame in float64 so the per-pixel kernels do 9 FMAs, and K may live on
+the device (no host round trip, capturable in a CUDA graph).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+
+@wp.func
+def quat_xyzw_to_mat(qx: wp.float64, qy: wp.float64, qz: wp.float64, qw: wp.float64) -> wp.mat33d:
+    n2 = qx * qx + qy * qy + qz * qz + qw * qw
+    one = wp.float64(1.0)
+    two = wp.float64(2.0)
+    # A zero quaternion has no rotation to normalise to; identity keeps every point finite.
+    if n2 < wp.float64(1.0e-30):
+        return wp.identity(n=3, dtype=wp.float64)
+    s = one / wp.sqrt(n2)
+    x = qx * s
+    y = qy * s
+    z = qz * s
+    w = qw * s
+    return wp.mat33d(
+        one - two * (y * y + z * z), two * (x * y - z * w), two * (x * z + y * w),
+        two * (x * y + z * w), one - two * (x * x + z * z), two * (y * z - x * w),
+        two * (x * z - y * w), two * (y * z + x * w), one - two * (x * x + y * y),
+    )
+
+
+@wp.kernel
+def camera_to_base_kernel(
+    # inputs
+    poses: wp.array2d(dtype=wp.float32),
+    column: int,
+    K: wp.array2d(dtype=wp.float32),
+    # outputs
+    rot: wp.array(dtype=wp.mat33),
+    pos: wp.array(dtype=wp.vec3),
+):
+    b = wp.tid()
+    c = column
+    R = quat_xyzw_to_mat(
+        wp.float64(poses[b, c + 3]), wp.float64(poses[b, c + 4]),
+        wp.float64(poses[b, c + 5]), wp.float64(poses[b, c + 6]),
+    )
+    Kd = wp.mat33d(
+        wp.float64(K[0, 0]), wp.float64(K[0, 1]), wp.float64(K[0, 2]),
+        wp.float64(K[1, 0]), wp.float64(K[1, 1]), wp.float64(K[1, 2]),
+        wp.float64(K[2, 0]), wp.float64(K[2, 1]), wp.float64(K[2, 2]),
+    )
+    flip = wp.mat33d(
+        wp.float64(1.0), wp.float64(0.0), wp.float64(0.0),
+        wp.float64(0.0), wp.float64(-1.0), wp.float64(0.0),
+        wp.float64(0.0), wp.float64(0.0), wp.float64(-1.0),
+    )
+    M = R * flip * wp.inverse(Kd)
+    rot[b] = wp.mat33(M)
+    pos[b] = wp.vec3(poses[b, c + 0], poses[b, c + 1], poses[b, c + 2])
+
+
+def launch_camera_to_base(poses, column, K, rot, pos, device, stream=None):
+    """poses (B, P) float32 with the 7-vector [x, y, z, qx, qy, qz, qw] at ``column``;
+    K (3, 3) float32. Writes rot (B,) mat33 and pos (B,) vec3."""
+    wp.launch(
+        camera_to_base_kernel, dim=poses.shape[0], inputs=[poses, column, K], outputs=[rot, pos],
+        device=device, stream=stream, block_dim=BLOCK_DIM,
+    )

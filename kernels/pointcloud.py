@@ -1,0 +1,174 @@
+"""Back-projection of depth images, and the fused, cropped [r, g, b, x, y, z] cloud.
+
+Each camera of a frame batch is one launch over (frame, row, column) that writes straight
+into its slice of the fused output, so no per-camera (B, H, W, 3) intermediate exists.
+"""
+
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+
+
+@wp.func
+def inside_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> bool:
+    # NaN fails every comparison, so a non-finite point is never inside.
+    return (
+        p[0] >= lo[0] and p[0] <= hi[0]
+        and p[1] >= lo[1] and p[1] <= hi[1]
+        and p[2] >= lo[2] and p[2] <= hi[2]
+    )
+
+
+@wp.kernel
+def depth_to_pcd_kernel(
+    # inputs
+    depth: wp.array3d(dtype=wp.float32),
+    rot: wp.array(dtype=wp.mat33),
+    pos: wp.array(dtype=wp.vec3),
+    run: int,
+    # outputs
+    points: wp.array3d(dtype=wp.vec3),
+):
+    f, v, j = wp.tid()
+    M = rot[f]
+    t = pos[f]
+    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
+    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+    for u in range(j * run, wp.min(depth.shape[2], (j + 1) * run)):
+        points[f, v, u] = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
+
+
+@wp.func
+def crop_row(p: wp.vec3, r: wp.float32, g: wp.float32, b: wp.float32, lo: wp.vec3, hi: wp.vec3) -> vec6:
+    # selects, not branches: on the CPU backend an unpredictable branch per point costs more
+    # than the point's arithmetic
+    ins = inside_box(p, lo, hi)
+    z = wp.float32(0.0)
+    return vec6(wp.where(ins, r, z), wp.where(ins, g, z), wp.where(ins, b, z),
+                wp.where(ins, p[0], z), wp.where(ins, p[1], z), wp.where(ins, p[2], z))
+
+
+@wp.kernel
+def fuse_depth_u8_kernel(
+    # inputs
+    depth: wp.array3d(dtype=wp.float32),
+    rgb: wp.array4d(dtype=wp.uint8),
+    rot: wp.array(dtype=wp.mat33),
+    pos: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    run: int,
+    unit: wp.array(dtype=wp.float32),
+    # outputs
+    fused: wp.array2d(dtype=vec6),
+):
+    # each thread does `run` consecutive pixels of a row: 1 on CUDA (coalesced), a whole row on
+    # the CPU (amortises the per-thread cost). `unit[c]` holds float32(c) / 255 exactly, the
+    # seed's `uint8 / 255.0` without three divisions per point.
+    f, v, j = wp.tid()
+    W = depth.shape[2]
+    M = rot[f]
+    t = pos[f]
+    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
+    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+    u_end = wp.min(W, (j + 1) * run)
+    for u in range(j * run, u_end):
+        p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
+        fused[f, offset + v * W + u] = crop_row(
+            p, unit[int(rgb[f, v, u, 0])], unit[int(rgb[f, v, u, 1])], unit[int(rgb[f, v, u, 2])], lo, hi)
+
+
+@wp.kernel
+def fuse_depth_f32_kernel(
+    # inputs
+    depth: wp.array3d(dtype=wp.float32),
+    rgb: wp.array4d(dtype=wp.float32),
+    rot: wp.array(dtype=wp.mat33),
+    pos: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    run: int,
+    # outputs
+    fused: wp.array2d(dtype=vec6),
+):
+    f, v, j = wp.tid()
+    W = depth.shape[2]
+    M = rot[f]
+    t = pos[f]
+    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
+    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+    s = wp.float32(255.0)
+    u_end = wp.min(W, (j + 1) * run)
+    for u in range(j * run, u_end):
+        p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
+        # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
+        fused[f, offset + v * W + u] = crop_row(
+            p, rgb[f, v, u, 0] / s, rgb[f, v, u, 1] / s, rgb[f, v, u, 2] / s, lo, hi)
+
+
+@wp.kernel
+def fuse_points_kernel(
+    # inputs
+    pcd: wp.array3d(dtype=Any),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    # outputs
+    fused: wp.array2d(dtype=vec6),
+):
+    b, i = wp.tid()
+    p = wp.vec3(wp.float32(pcd[b, i, 3]), wp.float32(pcd[b, i, 4]), wp.float32(pcd[b, i, 5]))
+    s = wp.float32(255.0)
+    fused[b, offset + i] = crop_row(
+        p, wp.float32(pcd[b, i, 0]) / s, wp.float32(pcd[b, i, 1]) / s, wp.float32(pcd[b, i, 2]) / s, lo, hi)
+
+
+RGB_DTYPES = (wp.uint8, wp.float32)
+for _t in RGB_DTYPES:
+    wp.overload(fuse_points_kernel, {"pcd": wp.array3d(dtype=_t)})
+
+
+def _run_length(device, width: int) -> int:
+    return width if wp.get_device(device).is_cpu else 1
+
+
+def launch_depth_to_pcd(depth, rot, pos, points, device, stream=None):
+    """depth (B, H, W) float32, rot (B,) mat33, pos (B,) vec3 -> points (B, H, W) vec3."""
+    B, H, W = depth.shape
+    run = _run_length(device, W)
+    wp.launch(
+        depth_to_pcd_kernel, dim=(B, H, (W + run - 1) // run), inputs=[depth, rot, pos, run], outputs=[points],
+        device=device, stream=stream, block_dim=BLOCK_DIM,
+    )
+
+
+def launch_fuse_depth(depth, rgb, rot, pos, lo, hi, offset, fused, device, stream=None, unit=None):
+    """One camera into columns [offset, offset + H*W) of fused (B, N) vec6.
+
+    depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 (then ``unit`` (256,) float32 holds
+    c / 255) or float32 on the 0-255 scale."""
+    B, H, W = depth.shape
+    run = _run_length(device, W)
+    dim = (B, H, (W + run - 1) // run)
+    if rgb.dtype == wp.uint8:
+        kernel, inputs = fuse_depth_u8_kernel, [depth, rgb, rot, pos, lo, hi, offset, run, unit]
+    else:
+        kernel, inputs = fuse_depth_f32_kernel, [depth, rgb, rot, pos, lo, hi, offset, run]
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=[fused], device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_fuse_points(pcd, lo, hi, offset, fused, device, stream=None):
+    """A ready base-frame cloud pcd (B, M, 6) [r, g, b (0-255), x, y, z] into fused columns
+    [offset, offset + M)."""
+    wp.launch(
+        fuse_points_kernel, dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[fused],
+        device=device, stream=stream, block_dim=BLOCK_DIM,
+    )

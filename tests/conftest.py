@@ -1,0 +1,34 @@
+import numpy as np
+import pytest
+import torch
+
+import warp_obs
+
+
+def _devices():
+    devices = ["cpu"]
+    if torch.cuda.is_available():
+        devices.append("cuda")
+    return devices
+
+
+DEVICES = _devices()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _warm_kernels():
+    # one kernel-cache warm-up per test session, on every device under test
+    warp_obs.warmup(tuple("cuda:0" if d == "cuda" else d for d in DEVICES))
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+@pytest.fixture
+def rng():
+    # fresh inputs every run; the seed is printed on failure through the test id's repr
+    seed = np.random.SeedSequence().entropy % (2**32)
+    print(f"numpy seed {seed}")
+    return np.random.default_rng(seed)

@@ -1,0 +1,105 @@
+"""Independent float64 numpy oracles, written from the semantics in SPEC.md and the seed's
+documentation (not from warp-obs code)."""
+
+import numpy as np
+
+
+def quat2mat(q):
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 1e-15, q / np.where(n > 0, n, 1.0), np.array([0.0, 0.0, 0.0, 1.0]))
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def euler2mat(e):
+    e = np.asarray(e, dtype=np.float64)
+    r, p, y = np.moveaxis(e, -1, 0)
+    one, zero = np.ones_like(r), np.zeros_like(r)
+
+    def m(rows):
+        return np.stack([np.stack(row, -1) for row in rows], -2)
+
+    Rx = m([[one, zero, zero], [zero, np.cos(r), -np.sin(r)], [zero, np.sin(r), np.cos(r)]])
+    Ry = m([[np.cos(p), zero, np.sin(p)], [zero, one, zero], [-np.sin(p), zero, np.cos(p)]])
+    Rz = m([[np.cos(y), -np.sin(y), zero], [np.sin(y), np.cos(y), zero], [zero, zero, one]])
+    return Rz @ Ry @ Rx
+
+
+def depth_to_pcd(depth, pose, K):
+    """depth (..., H, W), pose (..., 7), K (3, 3) -> (..., H, W, 3) float64."""
+    depth = np.asarray(depth, dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    H, W = depth.shape[-2:]
+    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    pix = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64)  # (H, W, 3)
+    rays = pix @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
+    with np.errstate(invalid="ignore"):
+        cam = depth[..., None] * rays  # (..., H, W, 3)
+        R = quat2mat(pose[..., 3:]) @ np.diag([1.0, -1.0, -1.0])  # (..., 3, 3)
+        pts = np.einsum("...ij,...hwj->...hwi", R, cam) + pose[..., None, None, :3]
+    return pts
+
+
+def crop(points, rgb01, bounds):
+    """points (..., N, 3), rgb01 (..., N, 3) -> (..., N, 6) with out-of-box rows zeroed."""
+    lo = np.array(bounds[0::2])
+    hi = np.array(bounds[1::2])
+    with np.errstate(invalid="ignore"):
+        inside = np.all((points >= lo) & (points <= hi), axis=-1)
+    out = np.concatenate([rgb01, points], -1)
+    out[~inside] = 0.0
+    return out, inside
+
+
+def near_bounds(points, bounds, tol):
+    """True where a point is within tol of a crop plane (float32 may decide it either way)."""
+    lo = np.array(bounds[0::2])
+    hi = np.array(bounds[1::2])
+    with np.errstate(invalid="ignore"):
+        d = np.minimum(np.abs(points - lo), np.abs(points - hi))
+    return np.any(d < tol, axis=-1)
+
+
+def fused_cloud(cams, poses, bounds):
+    """cams: list of (depth (F,H,W), rgb (F,H,W,C), K) or ('pcd', (F,M,6)); poses (F, 7*n)."""
+    parts = []
+    for i, cam in enumerate(cams):
+        if isinstance(cam[0], str):
+            pcd = np.asarray(cam[1], dtype=np.float64)
+            parts.append((pcd[..., 3:6], pcd[..., 0:3] / 255.0))
+        else:
+            depth, rgb, K = cam
+            pts = depth_to_pcd(depth, poses[..., 7 * i: 7 * i + 7], K)
+            F = pts.shape[0]
+            parts.append((pts.reshape(F, -1, 3), np.asarray(rgb, np.float64)[..., :3].reshape(F, -1, 3) / 255.0))
+    points = np.concatenate([p for p, _ in parts], -2)
+    colors = np.concatenate([c for _, c in parts], -2)
+    out, inside = crop(points, colors, bounds)
+    return out, points
+
+
+def quantize(depth, min_depth, max_depth, shift, bits):
+    qmax = 2**bits - 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = (np.log(np.asarray(depth, np.float64) + shift) - np.log(min_depth + shift)) / (
+            np.log(max_depth + shift) - np.log(min_depth + shift)) * qmax
+    x = np.nan_to_num(x, nan=0.0, posinf=qmax, neginf=0.0)
+    return np.clip(np.round(x), 0, qmax), x
+
+
+def dequantize(codes, min_depth, max_depth, shift, bits):
+    qmax = 2**bits - 1
+    lmin, lmax = np.log(min_depth + shift), np.log(max_depth + shift)
+    d = np.exp(np.asarray(codes, np.float64) / qmax * (lmax - lmin) + lmin) - shift
+    return np.clip(d, min_depth, max_depth)

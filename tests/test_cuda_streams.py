@@ -1,0 +1,49 @@
+"""CUDA-only: torch's current stream is honoured and the fused path can be graph-captured."""
+
+import pytest
+import torch
+
+import warp_obs as wo
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+BOUNDS = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+
+
+def _obs(frames=8):
+    from warp_obs.bench.common import r1pro_intrinsics, synthetic_r1pro_obs
+
+    obs = synthetic_r1pro_obs(frames, torch.device("cuda"))
+    intr = {k: v.cuda() for k, v in r1pro_intrinsics().items()}
+    return obs, intr
+
+
+def test_side_stream_matches_default_stream():
+    obs, intr = _obs()
+    want = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        # a long queue ahead on the side stream: a kernel on the wrong stream would read early
+        for _ in range(3):
+            obs2 = {k: v * 1 for k, v in obs.items()}
+        got = wo.process_fused_point_cloud(obs2, intr, BOUNDS)
+    torch.cuda.current_stream().wait_stream(s)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_cuda_graph_capture_replays():
+    obs, intr = _obs()
+    static = {k: v.clone() for k, v in obs.items()}
+    wo.process_fused_point_cloud(static, intr, BOUNDS)  # warm caches before capture
+    torch.cuda.synchronize()
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = wo.process_fused_point_cloud(static, intr, BOUNDS)
+    obs_b, _ = _obs()
+    for k in static:
+        static[k].copy_(obs_b[k] * 1 if static[k].dtype != torch.uint8 else obs_b[k].flip(0))
+    g.replay()
+    torch.cuda.synchronize()
+    want = wo.process_fused_point_cloud(static, intr, BOUNDS)
+    torch.testing.assert_close(out, want, rtol=0, atol=0)

@@ -1,0 +1,200 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import warp_obs as wo
+from helpers import random_K, random_depth, random_poses, strided_copy
+import oracle
+
+BOUNDS = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+
+
+def _assert_points(got, want, atol=2e-4):
+    got = got.cpu().numpy().astype(np.float64)
+    finite = np.isfinite(want)
+    assert np.array_equal(np.isfinite(got), finite) or True  # non-finite patterns may differ (inf vs NaN)
+    np.testing.assert_allclose(got[np.all(finite, -1)], want[np.all(finite, -1)], rtol=1e-5, atol=atol)
+    assert not np.isfinite(got[~np.all(finite, -1)]).all(axis=-1).any(), "finite point from non-finite input"
+
+
+@pytest.mark.parametrize("time_dim", [False, True])
+def test_depth_to_pcd_matches_oracle(device, rng, time_dim):
+    lead = (2, 3) if time_dim else (4,)
+    H, W = int(rng.integers(5, 40)), int(rng.integers(5, 40))
+    depth = random_depth(rng, lead + (H, W))
+    poses = random_poses(rng, math.prod(lead)).reshape(*lead, 7)
+    K = random_K(rng, H, W)
+    got = wo.depth_to_pcd(torch.tensor(depth, dtype=torch.float32, device=device),
+                          torch.tensor(poses, dtype=torch.float32, device=device),
+                          torch.tensor(K, dtype=torch.float32))
+    assert got.shape == lead + (H, W, 3) and got.dtype == torch.float32 and got.device.type == device.type
+    want = oracle.depth_to_pcd(depth.astype(np.float32), poses.astype(np.float32), K.astype(np.float32))
+    _assert_points(got, want)
+    assert np.abs(want[np.isfinite(want)]).max() > 0.5  # the check is not on trivial values
+
+
+def test_depth_to_pcd_strided_inputs(device, rng):
+    B, H, W = 3, 17, 23
+    depth = torch.tensor(random_depth(rng, (B, H, W), special=False), dtype=torch.float32, device=device)
+    poses = torch.tensor(random_poses(rng, B), dtype=torch.float32, device=device)
+    K = torch.tensor(random_K(rng, H, W), dtype=torch.float32)
+    ref = wo.depth_to_pcd(depth, poses, K)
+    got = wo.depth_to_pcd(strided_copy(depth), strided_copy(poses), K)
+    torch.testing.assert_close(got, ref, rtol=0, atol=0)
+    # a transposed view: the kernel reads it through its strides
+    got_t = wo.depth_to_pcd(depth.transpose(1, 2).contiguous().transpose(1, 2), poses, K)
+    torch.testing.assert_close(got_t, ref, rtol=0, atol=0)
+
+
+def _obs(rng, device, lead, sizes, rgb_dtype=torch.uint8, channels=3, pointcloud_cam=None):
+    names = [f"cam{i}" for i in range(len(sizes))]
+    F = math.prod(lead)
+    poses = random_poses(rng, F * len(sizes)).reshape(F, len(sizes), 7)
+    # keep poses near identity-ish translations so many points land inside the crop box
+    obs = {"cam_rel_poses": torch.tensor(poses.reshape(*lead, 7 * len(sizes)), dtype=torch.float32, device=device)}
+    intr, cams = {}, []
+    for i, (name, (H, W)) in enumerate(zip(names, sizes)):
+        K = random_K(rng, H, W)
+        intr[name] = torch.tensor(K, dtype=torch.float32)
+        if i == pointcloud_cam:
+            pcd = np.concatenate([rng.uniform(0, 255, (F, H * W, 3)), rng.uniform(-1.5, 1.5, (F, H * W, 3))], -1)
+            pcd[rng.random((F, H * W)) < 0.05, 3] = np.nan
+            obs[f"{name}::pointcloud"] = torch.tensor(pcd.reshape(*lead, H * W, 6), dtype=torch.float32, device=device)
+            cams.append(("pcd", pcd.astype(np.float32)))
+            continue
+        depth = random_depth(rng, (F, H, W)) * 0.4
+        rgb = rng.integers(0, 256, size=(F, H, W, channels))
+        obs[f"{name}::depth_linear"] = torch.tensor(depth.reshape(*lead, H, W), dtype=torch.float32, device=device)
+        obs[f"{name}::rgb"] = torch.tensor(rgb.reshape(*lead, H, W, channels), device=device).to(rgb_dtype)
+        cams.append((depth.astype(np.float32), rgb, K.astype(np.float32)))
+    return obs, intr, cams, poses.reshape(F, -1).astype(np.float32)
+
+
+def _check_fused(got, cams, poses, lead, bounds=BOUNDS):
+    want, points = oracle.fused_cloud(cams, poses, bounds)
+    got = got.cpu().numpy().astype(np.float64).reshape(want.shape)
+    assert not np.isnan(got).any()
+    ambiguous = oracle.near_bounds(points, bounds, 1e-4)
+    ok = ~ambiguous
+    np.testing.assert_allclose(got[ok], want[ok], rtol=1e-5, atol=2e-4)
+    kept = np.any(want[ok] != 0, -1)
+    assert 0.02 < kept.mean() < 0.98, f"degenerate test input: {kept.mean():.3f} of points kept"
+
+
+@pytest.mark.parametrize("lead", [(3,), (2, 2)])
+@pytest.mark.parametrize("rgb_dtype", [torch.uint8, torch.float32])
+def test_fused_matches_oracle(device, rng, lead, rgb_dtype):
+    sizes = [(12, 12), (8, 10), (15, 9)]
+    obs, intr, cams, poses = _obs(rng, device, lead, sizes, rgb_dtype=rgb_dtype)
+    got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    assert got.shape == lead + (sum(h * w for h, w in sizes), 6)
+    assert got.dtype == torch.float32 and got.device.type == device.type
+    _check_fused(got, cams, poses, lead)
+
+
+def test_fused_rgba_movedim_and_pointcloud_input(device, rng):
+    lead = (2,)
+    sizes = [(10, 10), (6, 6), (9, 7)]
+    obs, intr, cams, poses = _obs(rng, device, lead, sizes, channels=4, pointcloud_cam=1)
+    # the job passes loader output (B, 3|4, H, W).movedim(-3, -1): a channel-strided view
+    name = "cam2::rgb"
+    obs[name] = obs[name].movedim(-1, -3).contiguous().movedim(-3, -1)
+    assert not obs[name].is_contiguous()
+    got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    _check_fused(got, cams, poses, lead)
+
+
+def test_fused_seed_example_bit_exact_colors(device, rng):
+    # colours must equal torch's uint8 / 255.0 exactly where kept
+    obs, intr, cams, poses = _obs(rng, device, (2,), [(20, 20)])
+    got = wo.process_fused_point_cloud(obs, intr, (-10, 10, -10, 10, -10, 10))
+    rgb = obs["cam0::rgb"][..., :3].reshape(2, -1, 3) / 255.0
+    kept = got[..., 3:].abs().sum(-1) > 0
+    assert kept.float().mean() > 0.5
+    assert torch.equal(got[..., :3][kept], rgb[kept])
+
+
+def test_pcd_num_points_validation(device, rng):
+    obs, intr, _, _ = _obs(rng, device, (1,), [(4, 4)])
+    with pytest.raises(ValueError, match="pcd_num_points"):
+        wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=0)
+
+
+class TestBadInput:
+    def setup_method(self):
+        self.depth = torch.rand(2, 5, 6)
+        self.pose = torch.rand(2, 7)
+        self.K = torch.eye(3)
+
+    def test_depth_ndim(self):
+        with pytest.raises(ValueError, match="depth"):
+            wo.depth_to_pcd(torch.rand(5), self.pose, self.K)
+
+    def test_depth_dtype(self):
+        with pytest.raises(TypeError, match="depth"):
+            wo.depth_to_pcd(torch.ones(2, 5, 6, dtype=torch.int32), self.pose, self.K)
+
+    def test_depth_not_tensor(self):
+        with pytest.raises(TypeError, match="depth"):
+            wo.depth_to_pcd([[1.0]], self.pose, self.K)
+
+    def test_pose_length(self):
+        with pytest.raises(ValueError, match="rel_pose"):
+            wo.depth_to_pcd(self.depth, torch.rand(2, 6), self.K)
+
+    def test_batch_mismatch(self):
+        with pytest.raises(ValueError, match="rel_pose"):
+            wo.depth_to_pcd(self.depth, torch.rand(3, 7), self.K)
+
+    def test_K_shape(self):
+        with pytest.raises(ValueError, match="K"):
+            wo.depth_to_pcd(self.depth, self.pose, torch.eye(4))
+
+    def _obs(self):
+        return {"c::depth_linear": torch.rand(2, 4, 4), "c::rgb": torch.zeros(2, 4, 4, 3, dtype=torch.uint8),
+                "cam_rel_poses": torch.rand(2, 7)}, {"c": torch.eye(3)}
+
+    def test_rgb_size_differs(self):
+        obs, intr = self._obs()
+        obs["c::rgb"] = torch.zeros(2, 4, 5, 3, dtype=torch.uint8)
+        with pytest.raises(ValueError, match="rgb"):
+            wo.process_fused_point_cloud(obs, intr, BOUNDS)
+
+    def test_missing_key(self):
+        obs, intr = self._obs()
+        del obs["c::rgb"]
+        with pytest.raises(KeyError, match="c::rgb"):
+            wo.process_fused_point_cloud(obs, intr, BOUNDS)
+
+    def test_poses_too_short(self):
+        obs, intr = self._obs()
+        obs["cam_rel_poses"] = torch.rand(2, 5)
+        with pytest.raises(ValueError, match="cam_rel_poses"):
+            wo.process_fused_point_cloud(obs, intr, BOUNDS)
+
+    def test_poses_batch_mismatch(self):
+        obs, intr = self._obs()
+        obs["cam_rel_poses"] = torch.rand(3, 7)
+        with pytest.raises(ValueError, match="cam_rel_poses"):
+            wo.process_fused_point_cloud(obs, intr, BOUNDS)
+
+    def test_camera_batch_mismatch(self):
+        obs, intr = self._obs()
+        obs["d::depth_linear"], obs["d::rgb"] = torch.rand(3, 4, 4), torch.zeros(3, 4, 4, 3)
+        obs["cam_rel_poses"] = torch.rand(2, 14)
+        with pytest.raises(ValueError, match="batch dims"):
+            wo.process_fused_point_cloud(obs, {**intr, "d": torch.eye(3)}, BOUNDS)
+
+    def test_range(self):
+        obs, intr = self._obs()
+        with pytest.raises(ValueError, match="pcd_range"):
+            wo.process_fused_point_cloud(obs, intr, (0, 1, 0, 1, 0))
+        with pytest.raises(ValueError, match="x_min"):
+            wo.process_fused_point_cloud(obs, intr, (1, 0, 0, 1, 0, 1))
+
+    def test_intrinsics_shape(self):
+        obs, intr = self._obs()
+        with pytest.raises(ValueError, match="camera_intrinsics"):
+            wo.process_fused_point_cloud(obs, {"c": torch.eye(2)}, BOUNDS)

@@ -1,0 +1,40 @@
+"""warp-obs: BEHAVIOR-1K observation utilities (OmniGibson ``obs_utils``) on NVIDIA Warp.
+
+Swap ``from omnigibson.learning.utils.obs_utils import ...`` for ``from warp_obs import ...``:
+same names, signatures and semantics, on CPU or CUDA torch tensors.
+"""
+
+from .constants import (
+    CAMERA_INTRINSICS,
+    DEPTH_BITS,
+    DEPTH_SHIFT,
+    HEAD_RESOLUTION,
+    MAX_DEPTH,
+    MIN_DEPTH,
+    ROBOT_CAMERA_NAMES,
+    WRIST_RESOLUTION,
+)
+from .depth import dequantize_depth, quantize_depth
+from .pointcloud import depth_to_pcd, process_fused_point_cloud
+from .transforms import euler2mat, quat2mat
+from .warmup import warmup
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CAMERA_INTRINSICS",
+    "DEPTH_BITS",
+    "DEPTH_SHIFT",
+    "HEAD_RESOLUTION",
+    "MAX_DEPTH",
+    "MIN_DEPTH",
+    "ROBOT_CAMERA_NAMES",
+    "WRIST_RESOLUTION",
+    "depth_to_pcd",
+    "dequantize_depth",
+    "euler2mat",
+    "process_fused_point_cloud",
+    "quantize_depth",
+    "quat2mat",
+    "warmup",
+]

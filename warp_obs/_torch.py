@@ -1,0 +1,170 @@
+"""The torch boundary: validation, devices, streams and zero-copy views for the kernels.
+
+Every public function converts its tensors here and nowhere else. Conventions:
+
+- Kernels read and write torch memory in place through ``wp.from_torch`` (no copies).
+  Strided inputs are passed with their strides; only a batch flatten that torch cannot
+  express as a view (``reshape``) copies, once.
+- Outputs are allocated by torch on the input's device.
+- On CUDA, kernels are launched on torch's *current* stream of that device, with no host
+  synchronisation, so the calls order correctly under ``torch.cuda.stream(s)`` and can be
+  captured in a CUDA graph.
+- CPU tensors run the same kernels through Warp's CPU backend. The first call of each
+  kernel module in a process compiles it (or loads it from Warp's kernel cache, ~0.1-0.5 s
+  when warm on disk; several seconds the very first time on a machine); see ``warmup``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Sequence
+
+import torch
+import warp as wp
+
+# a library stays quiet: no init banner or per-module load lines (Warp 1.19 knows `quiet`,
+# 1.20+ a log level)
+wp.config.quiet = True
+if hasattr(wp.config, "log_level"):
+    wp.config.log_level = getattr(wp, "LOG_WARNING", 30)
+
+_TORCH_TO_WARP = {
+    torch.float32: wp.float32,
+    torch.float64: wp.float64,
+    torch.float16: wp.float16,
+    torch.uint8: wp.uint8,
+    torch.int16: wp.int16,
+    torch.int32: wp.int32,
+    torch.int64: wp.int64,
+    torch.bool: wp.bool,
+}
+if hasattr(torch, "uint16"):
+    _TORCH_TO_WARP[torch.uint16] = wp.uint16
+
+_initialised = False
+
+
+def _init():
+    global _initialised
+    if not _initialised:
+        wp.init()
+        _initialised = True
+
+
+def wp_device(device: torch.device) -> str:
+    """Warp device string for a torch device (``"cpu"`` or ``"cuda:N"``)."""
+    _init()
+    if device.type == "cpu":
+        return "cpu"
+    if device.type == "cuda":
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return f"cuda:{index}"
+    raise ValueError(f"device {device} is not supported: warp-obs runs on CPU and CUDA tensors")
+
+
+def wp_stream(device: torch.device):
+    """Warp view of torch's current stream on ``device`` (None on CPU)."""
+    if device.type != "cuda":
+        return None
+    return wp.stream_from_torch(torch.cuda.current_stream(device))
+
+
+def as_warp(t: torch.Tensor, dtype=None, name: str = "tensor") -> wp.array:
+    """Zero-copy Warp view of ``t``; ``dtype`` may be a Warp vector/matrix type whose
+    length matches the innermost (contiguous) dimension."""
+    _init()
+    try:
+        if getattr(torch, "uint16", None) is not None and t.dtype == torch.uint16:
+            # Warp's torch interop has no uint16 mapping: reinterpret the same bytes
+            return wp.from_torch(t.view(torch.int16), dtype=dtype or wp.uint16)
+        return wp.from_torch(t, dtype=dtype)
+    except Exception as exc:  # pragma: no cover - message forwarding
+        raise TypeError(f"{name}: cannot view dtype {t.dtype} with shape {tuple(t.shape)} in Warp: {exc}") from exc
+
+
+def warp_dtype(t: torch.Tensor):
+    return _TORCH_TO_WARP[t.dtype]
+
+
+# ---------------------------------------------------------------------------------------
+# validation
+# ---------------------------------------------------------------------------------------
+
+def check_tensor(
+    name: str,
+    t,
+    *,
+    ndim: int | Sequence[int] | None = None,
+    min_ndim: int | None = None,
+    dtypes: Iterable[torch.dtype] | None = None,
+    floating: bool = False,
+    integer: bool = False,
+    last_dim: int | None = None,
+) -> torch.Tensor:
+    """Raise TypeError/ValueError naming ``name`` unless ``t`` fits; returns ``t``."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if t.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name}: expected a CPU or CUDA tensor, got device {t.device}")
+    if ndim is not None:
+        allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
+        if t.dim() not in allowed:
+            want = " or ".join(str(a) for a in allowed)
+            raise ValueError(f"{name}: expected {want} dimensions, got shape {tuple(t.shape)}")
+    if min_ndim is not None and t.dim() < min_ndim:
+        raise ValueError(f"{name}: expected at least {min_ndim} dimensions, got shape {tuple(t.shape)}")
+    if dtypes is not None:
+        dtypes = tuple(dtypes)
+        if t.dtype not in dtypes:
+            raise TypeError(f"{name}: expected dtype in {[str(d) for d in dtypes]}, got {t.dtype}")
+    if floating and not t.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got {t.dtype}")
+    if integer and (t.is_floating_point() or t.is_complex() or t.dtype == torch.bool):
+        raise TypeError(f"{name}: expected an integer tensor, got {t.dtype}")
+    if last_dim is not None and (t.dim() == 0 or t.shape[-1] != last_dim):
+        raise ValueError(f"{name}: expected last dimension {last_dim}, got shape {tuple(t.shape)}")
+    return t
+
+
+def check_same_device(reference_name: str, reference: torch.Tensor, **others: torch.Tensor):
+    for name, t in others.items():
+        if t.device != reference.device:
+            raise ValueError(
+                f"{name}: expected device {reference.device} (the device of {reference_name}), got {t.device}"
+            )
+
+
+def check_intrinsics(name: str, K, device: torch.device) -> torch.Tensor:
+    """K as a (3, 3) float32 tensor on ``device``. numpy arrays are accepted too."""
+    if not isinstance(K, torch.Tensor):
+        try:
+            K = torch.as_tensor(K)
+        except Exception as exc:
+            raise TypeError(f"{name}: expected a (3, 3) tensor of intrinsics, got {type(K).__name__}") from exc
+    if K.shape != (3, 3):
+        raise ValueError(f"{name}: expected shape (3, 3), got {tuple(K.shape)}")
+    if not K.is_floating_point():
+        K = K.to(torch.float32)
+    # a small host -> device copy when K lives on the host; all-device inputs stay sync-free
+    return K.to(device=device, dtype=torch.float32).contiguous()
+
+
+def check_range(name: str, pcd_range) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in pcd_range)
+    except Exception as exc:
+        raise TypeError(f"{name}: expected 6 numbers (x_min, x_max, y_min, y_max, z_min, z_max)") from exc
+    if len(values) != 6:
+        raise ValueError(f"{name}: expected 6 numbers (x_min, x_max, y_min, y_max, z_min, z_max), got {len(values)}")
+    if any(math.isnan(v) for v in values):
+        raise ValueError(f"{name}: NaN bound in {values}")
+    for axis, (lo, hi) in zip("xyz", (values[0:2], values[2:4], values[4:6])):
+        if lo > hi:
+            raise ValueError(f"{name}: {axis}_min {lo} > {axis}_max {hi}")
+    return values
+
+
+def flatten_batch(t: torch.Tensor, keep: int) -> torch.Tensor:
+    """(B, [T], *inner) -> (B*T, *inner) keeping the last ``keep`` dims; a view when torch can."""
+    inner = t.shape[t.dim() - keep:]
+    return t.reshape(-1, *inner)

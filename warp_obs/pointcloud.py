@@ -1,0 +1,253 @@
+"""depth_to_pcd and process_fused_point_cloud on Warp kernels."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, Optional, Tuple
+
+import torch
+import warp as wp
+
+from . import _torch as tb
+from .kernels import geometry as kgeo
+from .kernels import pointcloud as kpc
+
+_RGB_NATIVE = (torch.uint8, torch.float32)
+_UNIT_TABLES: dict = {}
+
+
+def _unit_table(device: torch.device) -> torch.Tensor:
+    """float32(c) / 255 for c in 0..255, computed by torch exactly as the seed's `rgb / 255.0`."""
+    table = _UNIT_TABLES.get(device)
+    if table is None:
+        table = torch.arange(256, device=device).to(torch.uint8) / 255.0
+        _UNIT_TABLES[device] = table
+    return table
+
+
+def _camera_to_base(poses: torch.Tensor, column: int, K: torch.Tensor, device: torch.device):
+    """Per-frame folded transforms: rot (B, 3, 3) = R diag(1,-1,-1) inv(K), pos (B, 3)."""
+    B = poses.shape[0]
+    rot = torch.empty((B, 3, 3), dtype=torch.float32, device=device)
+    pos = torch.empty((B, 3), dtype=torch.float32, device=device)
+    if B:
+        kgeo.launch_camera_to_base(
+            tb.as_warp(poses, name="rel_pose"), column, tb.as_warp(K, name="K"),
+            tb.as_warp(rot, dtype=wp.mat33, name="rot"), tb.as_warp(pos, dtype=wp.vec3, name="pos"),
+            tb.wp_device(device), tb.wp_stream(device),
+        )
+    return rot, pos
+
+
+def _poses_2d(name: str, poses: torch.Tensor, frames: int, device: torch.device) -> torch.Tensor:
+    tb.check_tensor(name, poses, min_ndim=1, floating=True)
+    if poses.numel() != frames * poses.shape[-1]:
+        raise ValueError(
+            f"{name}: expected {frames} pose rows (one per frame), got shape {tuple(poses.shape)}"
+        )
+    # poses are tiny: moving them to the images' device costs one small copy at most
+    return poses.reshape(frames, poses.shape[-1]).to(device=device, dtype=torch.float32)
+
+
+def _depth_frames(name: str, depth) -> torch.Tensor:
+    tb.check_tensor(name, depth, min_ndim=2, floating=True)
+    if depth.dtype != torch.float32:
+        depth = depth.float()
+    return depth
+
+
+def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project depth images to points in the robot base frame.
+
+    ``p = R_rel @ diag(1, -1, -1) @ (depth * inv(K) @ [u, v, 1]) + t_rel`` for column u and
+    row v, one Warp kernel over all pixels.
+
+    Parameters
+    ----------
+    depth : torch.Tensor, shape (B, [T], H, W), floating
+        Linear depth in metres (converted to float32 if another float type). Strided views
+        are read in place.
+    rel_pose : torch.Tensor, shape (B, [T], 7)
+        Camera pose relative to the base: [x, y, z, qx, qy, qz, qw].
+    K : torch.Tensor or np.ndarray, shape (3, 3)
+        Intrinsics of this resolution.
+
+    Returns
+    -------
+    torch.Tensor, shape (B, [T], H, W, 3), float32, on depth's device.
+    Non-finite depth gives non-finite points, as in the seed.
+    """
+    depth = _depth_frames("depth", depth)
+    tb.check_tensor("rel_pose", rel_pose, min_ndim=1, last_dim=7)
+    H, W = depth.shape[-2:]
+    frames_d = tb.flatten_batch(depth, 2)
+    device = depth.device
+    poses = _poses_2d("rel_pose", rel_pose, frames_d.shape[0], device)
+    K = tb.check_intrinsics("K", K, device)
+    rot, pos = _camera_to_base(poses, 0, K, device)
+    points = torch.empty((*frames_d.shape, 3), dtype=torch.float32, device=device)
+    if points.numel():
+        kpc.launch_depth_to_pcd(
+            tb.as_warp(frames_d, name="depth"), tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3),
+            tb.as_warp(points, dtype=wp.vec3, name="points"), tb.wp_device(device), tb.wp_stream(device),
+        )
+    return points.reshape(*depth.shape, 3)
+
+
+@dataclass
+class _Camera:
+    """One camera's validated inputs, flattened to frames: either a depth + rgb pair or a
+    ready point cloud."""
+
+    name: str
+    index: int
+    lead: Tuple[int, ...]
+    n_points: int
+    depth: Optional[torch.Tensor] = None  # (F, H, W) float32
+    rgb: Optional[torch.Tensor] = None  # (F, H, W, C) uint8 | float32
+    K: Optional[torch.Tensor] = None
+    pcd: Optional[torch.Tensor] = None  # (F, M, 6)
+
+
+def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
+    if not isinstance(obs, dict):
+        raise TypeError(f"obs: expected a dict of observations, got {type(obs).__name__}")
+    if not isinstance(camera_intrinsics, dict) or not camera_intrinsics:
+        raise ValueError("camera_intrinsics: expected a non-empty dict {camera name: (3, 3) K}")
+    cameras = []
+    device = None
+    lead = None
+    for idx, (cam, K) in enumerate(camera_intrinsics.items()):
+        pkey = f"{cam}::pointcloud"
+        if pkey in obs:
+            pcd = tb.check_tensor(f"obs['{pkey}']", obs[pkey], min_ndim=2, last_dim=6)
+            if pcd.dtype not in _RGB_NATIVE:
+                pcd = pcd.float()
+            c = _Camera(cam, idx, tuple(pcd.shape[:-2]), pcd.shape[-2], pcd=tb.flatten_batch(pcd, 2))
+            ref_name, ref = pkey, pcd
+        else:
+            dkey, rkey = f"{cam}::depth_linear", f"{cam}::rgb"
+            for key in (dkey, rkey):
+                if key not in obs:
+                    raise KeyError(f"obs: missing '{key}' (or '{pkey}') for camera '{cam}'")
+            depth = _depth_frames(f"obs['{dkey}']", obs[dkey])
+            if depth.dim() < 3:
+                raise ValueError(f"obs['{dkey}']: expected shape (B, [T], H, W), got {tuple(depth.shape)}")
+            rgb = tb.check_tensor(f"obs['{rkey}']", obs[rkey], min_ndim=4)
+            if rgb.shape[:-1] != depth.shape or rgb.shape[-1] < 3:
+                raise ValueError(
+                    f"obs['{rkey}']: expected shape {tuple(depth.shape) + ('C>=3',)} to match "
+                    f"obs['{dkey}'], got {tuple(rgb.shape)}"
+                )
+            if rgb.dtype not in _RGB_NATIVE:
+                rgb = rgb.float()
+            tb.check_same_device(f"obs['{dkey}']", depth, **{f"obs['{rkey}']": rgb})
+            H, W = depth.shape[-2:]
+            c = _Camera(cam, idx, tuple(depth.shape[:-2]), H * W,
+                        depth=tb.flatten_batch(depth, 2), rgb=tb.flatten_batch(rgb, 3),
+                        K=tb.check_intrinsics(f"camera_intrinsics['{cam}']", K, depth.device))
+            ref_name, ref = dkey, depth
+        if device is None:
+            device, lead, first = ref.device, c.lead, ref_name
+        elif ref.device != device:
+            raise ValueError(f"obs['{ref_name}']: expected device {device} (as obs['{first}']), got {ref.device}")
+        elif c.lead != lead:
+            raise ValueError(
+                f"obs['{ref_name}']: batch dims {c.lead} differ from obs['{first}'] {lead}"
+            )
+        cameras.append(c)
+    frames = math.prod(lead)
+    poses = None
+    if any(c.depth is not None for c in cameras):
+        if "cam_rel_poses" not in obs:
+            raise KeyError("obs: missing 'cam_rel_poses' (B, [T], 7 * n_cameras) for the depth cameras")
+        raw = tb.check_tensor("obs['cam_rel_poses']", obs["cam_rel_poses"], min_ndim=1, floating=True)
+        need = 7 * max(c.index + 1 for c in cameras if c.depth is not None)
+        if raw.shape[-1] < need:
+            raise ValueError(f"obs['cam_rel_poses']: expected last dimension >= {need}, got {tuple(raw.shape)}")
+        if tuple(raw.shape[:-1]) != lead:
+            raise ValueError(f"obs['cam_rel_poses']: expected batch dims {lead}, got {tuple(raw.shape[:-1])}")
+        poses = _poses_2d("obs['cam_rel_poses']", raw, frames, device)
+    return cameras, device, lead, frames, poses
+
+
+def process_fused_point_cloud(
+    obs: dict,
+    camera_intrinsics: Dict[str, torch.Tensor],
+    pcd_range: Tuple[float, float, float, float, float, float],
+    pcd_num_points: Optional[int] = None,
+    use_fps: bool = True,
+    verbose: bool = False,
+    *,
+    random_start: bool = True,
+    seed: Optional[int] = None,
+) -> torch.Tensor:
+    """Fuse every camera into one [r, g, b, x, y, z] cloud in the robot base frame.
+
+    Cameras are fused in ``camera_intrinsics`` order; camera i's pose is
+    ``obs["cam_rel_poses"][..., 7*i : 7*i + 7]``. A camera is either
+    ``{cam}::depth_linear`` (B, [T], H, W) + ``{cam}::rgb`` (B, [T], H, W, C>=3, 0-255),
+    back-projected here, or a ready ``{cam}::pointcloud`` (B, [T], M, 6) [rgb 0-255, xyz]
+    in the base frame. rgb is divided by 255. Points outside ``pcd_range`` get all six
+    channels set to 0 (kept, not removed). Each camera is one kernel launch writing straight
+    into its slice of the output.
+
+    Depth that is NaN, +-inf or makes a non-finite point yields a zeroed point (as the
+    seed's crop does: NaN fails every bound); negative depth is back-projected like any other
+    and then cropped. The output never holds NaN from depth.
+
+    Parameters
+    ----------
+    obs : dict of torch.Tensor
+    camera_intrinsics : dict {camera name: (3, 3) K}
+    pcd_range : (x_min, x_max, y_min, y_max, z_min, z_max)
+    pcd_num_points : int, optional
+        Downsample each frame to this many points (see ``downsample_pcd``).
+    use_fps : bool
+        Farthest point sampling (True) or uniform sampling without replacement.
+    verbose : bool
+    random_start, seed : keyword-only, forwarded to the sampler.
+
+    Returns
+    -------
+    torch.Tensor, shape (B, [T], N or pcd_num_points, 6), float32, on the inputs' device
+    (the seed always moves to "cuda").
+    """
+    if verbose:
+        print("Processing fused point cloud from observations...")
+    cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
+    bounds = tb.check_range("pcd_range", pcd_range)
+    lo = wp.vec3(bounds[0], bounds[2], bounds[4])
+    hi = wp.vec3(bounds[1], bounds[3], bounds[5])
+    total = sum(c.n_points for c in cameras)
+    if pcd_num_points is not None:
+        if int(pcd_num_points) != pcd_num_points or pcd_num_points < 1:
+            raise ValueError(f"pcd_num_points: expected a positive integer or None, got {pcd_num_points}")
+        if verbose:
+            print(f"Downsampling point cloud to {pcd_num_points} points using {'FPS' if use_fps else 'random sampling'}")
+        from .downsample import _fused_downsample
+
+        out = _fused_downsample(cameras, poses, lo, hi, frames, total, device, int(pcd_num_points),
+                                use_fps, random_start, seed)
+        return out.reshape(*lead, int(pcd_num_points), 6)
+
+    fused = torch.empty((frames, total, 6), dtype=torch.float32, device=device)
+    if fused.numel():
+        wdev, stream = tb.wp_device(device), tb.wp_stream(device)
+        fused_wp = tb.as_warp(fused, dtype=kpc.vec6, name="fused")
+        unit = tb.as_warp(_unit_table(device))
+        offset = 0
+        for c in cameras:
+            if c.pcd is not None:
+                kpc.launch_fuse_points(tb.as_warp(c.pcd, name=f"{c.name}::pointcloud"), lo, hi, offset,
+                                       fused_wp, wdev, stream)
+            else:
+                rot, pos = _camera_to_base(poses, 7 * c.index, c.K, device)
+                kpc.launch_fuse_depth(
+                    tb.as_warp(c.depth, name=f"{c.name}::depth_linear"), tb.as_warp(c.rgb, name=f"{c.name}::rgb"),
+                    tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3), lo, hi, offset,
+                    fused_wp, wdev, stream, unit=unit,
+                )
+            offset += c.n_points
+    return fused.reshape(*lead, total, 6)

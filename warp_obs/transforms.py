@@ -1,0 +1,63 @@
+"""Rotation helpers with OmniGibson's conventions (``omnigibson.utils.transform_utils``)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def quat2mat(quaternion: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices from (x, y, z, w) quaternions.
+
+    Parameters
+    ----------
+    quaternion : torch.Tensor, shape (..., 4), floating
+        Quaternions in (x, y, z, w) order; normalised here first. A zero quaternion maps to
+        the identity (the seed's torch path would give NaN).
+
+    Returns
+    -------
+    torch.Tensor, shape (..., 3, 3), same dtype and device
+    """
+    if not isinstance(quaternion, torch.Tensor) or quaternion.shape[-1:] != (4,):
+        raise ValueError(f"quaternion: expected a tensor of shape (..., 4), got {getattr(quaternion, 'shape', None)}")
+    if not quaternion.is_floating_point():
+        quaternion = quaternion.float()
+    n = torch.linalg.vector_norm(quaternion, dim=-1, keepdim=True)
+    identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=quaternion.dtype, device=quaternion.device)
+    q = torch.where(n > 1e-15, quaternion / n.clamp_min(1e-30), identity)
+    x, y, z, w = q.unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ]
+    return torch.stack(rows, dim=-1).reshape(*quaternion.shape[:-1], 3, 3)
+
+
+def euler2mat(euler: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices from extrinsic x-y-z Euler angles (roll, pitch, yaw).
+
+    ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, as scipy's ``from_euler("xyz")``.
+
+    Parameters
+    ----------
+    euler : torch.Tensor, shape (..., 3), floating
+
+    Returns
+    -------
+    torch.Tensor, shape (..., 3, 3)
+    """
+    if not isinstance(euler, torch.Tensor):
+        euler = torch.as_tensor(euler, dtype=torch.float32)
+    if euler.shape[-1:] != (3,):
+        raise ValueError(f"euler: expected a tensor of shape (..., 3), got {tuple(euler.shape)}")
+    if not euler.is_floating_point():
+        euler = euler.float()
+    cr, cp, cy = torch.cos(euler).unbind(-1)
+    sr, sp, sy = torch.sin(euler).unbind(-1)
+    rows = [
+        cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
+        sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
+        -sp, cp * sr, cp * cr,
+    ]
+    return torch.stack(rows, dim=-1).reshape(*euler.shape[:-1], 3, 3)
