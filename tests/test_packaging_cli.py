@@ -1,4 +1,3 @@
-import importlib.util
 import subprocess
 import sys
 import zipfile
@@ -9,11 +8,14 @@ import torch
 import warp_obs
 
 
-def test_no_top_level_kernels_package():
-    assert importlib.util.find_spec("kernels") is None
-    import warp_obs.kernels.pointcloud as kpc  # noqa: F401
-
-    assert "warp_obs.kernels" in sys.modules
+def test_no_top_level_kernels_package(tmp_path):
+    # outside the checkout (whose root may be on sys.path here), as a user's process sees it
+    code = ("import importlib.util, warp_obs.kernels.pointcloud as k; "
+            "assert importlib.util.find_spec('kernels') is None, 'top-level kernels importable'; "
+            "print(k.__name__)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "warp_obs.kernels.pointcloud"
 
 
 def test_wheel_layout(tmp_path):

@@ -4,7 +4,16 @@ Swap ``from omnigibson.learning.utils.obs_utils import ...`` for ``from warp_obs
 same names, signatures and semantics, on CPU or CUDA torch tensors.
 """
 
-from .constants import (
+import os as _os
+
+# A checkout keeps kernels/ and bench/ beside warp_obs/; they install as warp_obs.kernels and
+# warp_obs.bench. When the package is imported straight from a checkout (the repository root on
+# sys.path, as `python -m pytest` there does), let those subpackages resolve beside it.
+_root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+if _os.path.isfile(_os.path.join(_root, "kernels", "__init__.py")) and _root not in __path__:
+    __path__.append(_root)
+
+from .constants import (  # noqa: E402
     CAMERA_INTRINSICS,
     DEPTH_BITS,
     DEPTH_SHIFT,
