@@ -100,3 +100,27 @@ def process_fused_point_cloud(obs, camera_intrinsics, pcd_range, pcd_num_points=
             return flat[th.arange(flat.shape[0], device=flat.device).unsqueeze(1), idx].float()
         return downsample_pcd_random(fused, pcd_num_points)[0].float()
     return fused.float()
+
+
+def instance_to_bbox(obs, instance_mapping, unique_ins_ids):
+    """The seed's per-id, per-frame loops."""
+    if len(obs.shape) == 2:
+        obs = obs.unsqueeze(0)
+    N = obs.shape[0]
+    bboxes = [[] for _ in range(N)]
+    for instance_id in [i for i in instance_mapping if i in unique_ins_ids]:
+        mask = obs == instance_id
+        for n in range(N):
+            frame_mask = mask[n]
+            if not frame_mask.any():
+                continue
+            y, x = th.where(frame_mask)
+            if len(y) == 0:
+                continue
+            bboxes[n].append((x.min().item(), y.min().item(), x.max().item(), y.max().item(), instance_id))
+    return bboxes
+
+
+def lookup_semantic(obs, lookup):
+    """The seed's final step of instance_to_semantic: a long-tensor lookup indexed by the ids."""
+    return lookup[obs]

@@ -103,3 +103,70 @@ def dequantize(codes, min_depth, max_depth, shift, bits):
     lmin, lmax = np.log(min_depth + shift), np.log(max_depth + shift)
     d = np.exp(np.asarray(codes, np.float64) / qmax * (lmax - lmin) + lmin) - shift
     return np.clip(d, min_depth, max_depth)
+
+
+# ---- segmentation -----------------------------------------------------------------------
+
+def md5_class_id(name):
+    import hashlib
+
+    return int(hashlib.md5(name.encode()).hexdigest(), 16) % 2**31
+
+
+def yuv_palette(n):
+    """The seed's nested loops, literally as documented."""
+    k = int(np.ceil(n ** (1 / 3)))
+    out = []
+    for y in np.linspace(16, 235, k):
+        for u in np.linspace(16, 240, k):
+            for v in np.linspace(16, 240, k):
+                out.append([y, u, v])
+                if len(out) >= n:
+                    return np.array(out, dtype=np.uint8)
+    return np.array(out[:n], dtype=np.uint8)
+
+
+def instance_seg(obs, mapping, unique):
+    """Merged instance ids, objects numbered 2.. in sorted object-name order."""
+    unique = set(unique)
+    names = {k: v.split("/")[3] for k, v in mapping.items() if k in unique and k not in (0, 1)}
+    order = sorted(set(names.values()))
+    number = {n: i + 2 for i, n in enumerate(order)}
+    out = np.full(obs.shape, -1, dtype=np.int64)
+    for i in unique:
+        out[obs == i] = 0 if i == 0 else 1 if i == 1 else number[names[i]]
+    return out, {0: "background", 1: "unlabelled", **{v: k for k, v in number.items()}}
+
+
+def semantic_seg(obs, mapping, unique, is_instance_id=True):
+    unique = set(unique)
+    out = np.full(obs.shape, -1, dtype=np.int64)
+    for k, v in mapping.items():
+        if k not in unique or k in (0, 1):
+            continue
+        name = v.split("/")[3] if is_instance_id else v
+        # category_model_id -> category (drop the last two "_" fields)
+        parts = name.split("_")
+        cls = "agent" if "robot" in name else "_".join(parts[:max(1, len(parts) - 2)])
+        out[obs == k] = md5_class_id(cls)
+    return out
+
+
+def bboxes(obs, mapping, unique):
+    unique = set(unique)
+    res = []
+    for frame in obs:
+        boxes = []
+        for k in mapping:
+            if k not in unique:
+                continue
+            ys, xs = np.nonzero(frame == k)
+            if len(ys):
+                boxes.append((xs.min(), ys.min(), xs.max(), ys.max(), k))
+        res.append(boxes)
+    return res
+
+
+def nearest_palette(rgb, palette, ids):
+    d = ((rgb[..., None, :3].astype(np.int64) - palette.astype(np.int64)) ** 2).sum(-1)
+    return np.asarray(ids)[d.argmin(-1)]

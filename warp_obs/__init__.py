@@ -25,12 +25,28 @@ from .constants import (  # noqa: E402
 )
 from .depth import dequantize_depth, quantize_depth
 from .pointcloud import depth_to_pcd, process_fused_point_cloud
+from .segmentation import (
+    BBoxes,
+    generate_yuv_palette,
+    instance_id_to_instance,
+    instance_to_bbox,
+    instance_to_bbox_tensor,
+    instance_to_semantic,
+    palette_to_ids,
+)
+from .semantics import (
+    register_semantic_class_names,
+    semantic_class_id_to_name,
+    semantic_class_name_to_id,
+)
+from .viz import find_non_overlapping_text_position, get_consistent_color, overlay_bboxes_with_names
 from .transforms import euler2mat, quat2mat
 from .warmup import warmup
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BBoxes",
     "CAMERA_INTRINSICS",
     "DEPTH_BITS",
     "DEPTH_SHIFT",
@@ -42,8 +58,20 @@ __all__ = [
     "depth_to_pcd",
     "dequantize_depth",
     "euler2mat",
+    "find_non_overlapping_text_position",
+    "generate_yuv_palette",
+    "get_consistent_color",
+    "instance_id_to_instance",
+    "instance_to_bbox",
+    "instance_to_bbox_tensor",
+    "instance_to_semantic",
+    "overlay_bboxes_with_names",
+    "palette_to_ids",
     "process_fused_point_cloud",
     "quantize_depth",
     "quat2mat",
+    "register_semantic_class_names",
+    "semantic_class_id_to_name",
+    "semantic_class_name_to_id",
     "warmup",
 ]

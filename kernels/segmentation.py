@@ -1,0 +1,117 @@
+"""Segmentation kernels: id -> id table lookups, per-(frame, id) bounding boxes, and decoding
+palette colours back to ids."""
+
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+# boxes start "empty": x_min/y_min above any pixel index, x_max/y_max below
+EMPTY_MIN = wp.constant(2147483647)
+EMPTY_MAX = wp.constant(-1)
+
+
+@wp.kernel
+def lookup_ids_kernel(
+    # inputs
+    ids: wp.array(dtype=Any),
+    table: wp.array(dtype=wp.int64),
+    # outputs
+    out: wp.array(dtype=wp.int64),
+):
+    i = wp.tid()
+    x = wp.int64(ids[i])
+    r = wp.int64(-1)
+    # ids outside the table (negative ones too) have no entry: -1, like ids the table lacks
+    if x >= wp.int64(0) and x < wp.int64(table.shape[0]):
+        r = table[int(x)]
+    out[i] = r
+
+
+@wp.kernel
+def bbox_kernel(
+    # inputs
+    ids: wp.array3d(dtype=Any),
+    slot: wp.array(dtype=wp.int32),
+    run: int,
+    # outputs
+    boxes: wp.array3d(dtype=wp.int32),
+):
+    # one thread scans `run` pixels of a row and issues one atomic set per run of equal ids,
+    # so uniform regions cost a few atomics per row instead of four per pixel
+    f, y, j = wp.tid()
+    W = ids.shape[2]
+    n = slot.shape[0]
+    u0 = j * run
+    u1 = wp.min(W, u0 + run)
+    u = u0
+    while u < u1:
+        x = wp.int64(ids[f, y, u])
+        start = u
+        u += 1
+        while u < u1 and wp.int64(ids[f, y, u]) == x:
+            u += 1
+        if x >= wp.int64(0) and x < wp.int64(n):
+            k = slot[int(x)]
+            if k >= 0:
+                wp.atomic_min(boxes, f, k, 0, start)
+                wp.atomic_min(boxes, f, k, 1, y)
+                wp.atomic_max(boxes, f, k, 2, u - 1)
+                wp.atomic_max(boxes, f, k, 3, y)
+
+
+@wp.kernel
+def nearest_palette_kernel(
+    # inputs
+    rgb: wp.array4d(dtype=wp.uint8),
+    palette: wp.array2d(dtype=wp.int32),
+    id_list: wp.array(dtype=wp.int64),
+    # outputs
+    ids: wp.array3d(dtype=wp.int64),
+):
+    # exact integer squared distance; ties go to the lowest palette index (torch argmin's rule)
+    f, y, x = wp.tid()
+    r = wp.int32(rgb[f, y, x, 0])
+    g = wp.int32(rgb[f, y, x, 1])
+    b = wp.int32(rgb[f, y, x, 2])
+    best = int(2147483647)
+    arg = int(0)
+    for k in range(palette.shape[0]):
+        dr = r - palette[k, 0]
+        dg = g - palette[k, 1]
+        db = b - palette[k, 2]
+        d = dr * dr + dg * dg + db * db
+        if d < best:
+            best = d
+            arg = k
+    ids[f, y, x] = id_list[arg]
+
+
+ID_DTYPES = (wp.uint8, wp.int16, wp.int32, wp.int64)
+for _t in ID_DTYPES:
+    wp.overload(lookup_ids_kernel, {"ids": wp.array(dtype=_t)})
+    wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=_t)})
+
+
+def launch_lookup_ids(ids, table, out, device, stream=None):
+    """out[i] = table[ids[i]], or -1 where ids[i] is outside the table. ids (N,) integer."""
+    wp.launch(lookup_ids_kernel, dim=ids.shape[0], inputs=[ids, table], outputs=[out],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_bbox(ids, slot, boxes, device, stream=None):
+    """ids (N, H, W) integer; slot (M,) int32 maps an id to its box column or -1;
+    boxes (N, K, 4) int32, pre-filled with (EMPTY_MIN, EMPTY_MIN, EMPTY_MAX, EMPTY_MAX)."""
+    N, H, W = ids.shape
+    run = W if wp.get_device(device).is_cpu else 32
+    wp.launch(bbox_kernel, dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_nearest_palette(rgb, palette, id_list, ids, device, stream=None):
+    """rgb (N, H, W, C>=3) uint8 -> ids (N, H, W) int64 = id_list[nearest palette row]."""
+    wp.launch(nearest_palette_kernel, dim=ids.shape, inputs=[rgb, palette, id_list], outputs=[ids],
+              device=device, stream=stream, block_dim=BLOCK_DIM)

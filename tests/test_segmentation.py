@@ -1,0 +1,174 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import warp_obs as wo
+import oracle
+
+CATEGORIES = ["apple", "coffee_table", "wine_bottle", "paper_towel_roll", "floors", "zz_unknown_thing"]
+
+
+def random_scene(rng, n_objects=12, meshes=(1, 4)):
+    """ins_id_mapping with several visual meshes per object, a robot, and unknown categories."""
+    mapping = {0: "/World/scene_0/background", 1: "/World/scene_0/unlabelled"}
+    next_id = int(rng.integers(2, 9))
+    for j in range(n_objects):
+        cat = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
+        obj = f"{cat}_{''.join(rng.choice(list('abcdefgh'), 6))}_{j}"
+        for m in range(int(rng.integers(*meshes))):
+            mapping[next_id] = f"/World/scene_0/{obj}/visual_mesh_{m}"
+            next_id += int(rng.integers(1, 4))
+    for m in range(3):
+        mapping[next_id] = f"/World/scene_0/robot_r1/left_arm_link{m}/visual"
+        next_id += 1
+    return mapping
+
+
+def random_ids(rng, ids, shape):
+    """Blocky id images (runs of equal ids, like real segmentation) with stray pixels."""
+    N, H, W = shape
+    coarse = rng.choice(ids, size=(N, H // 4 + 1, W // 4 + 1))
+    img = np.repeat(np.repeat(coarse, 4, 1), 4, 2)[:, :H, :W].copy()
+    noise = rng.random(shape) < 0.02
+    img[noise] = rng.choice(ids, size=int(noise.sum()))
+    return img
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64])
+def test_instance_id_to_instance(device, rng, dtype):
+    mapping = random_scene(rng)
+    all_ids = list(mapping)
+    unique = [i for i in all_ids if i in (0, 1) or rng.random() < 0.8]
+    # pixels also hold ids the camera list lacks (-> -1) and ids beyond the table (-> -1)
+    pool = all_ids + [max(all_ids) + 5]
+    obs = random_ids(rng, pool, (3, 23, 31))
+    got, got_map = wo.instance_id_to_instance(torch.tensor(obs, device=device).to(dtype), mapping, unique)
+    want, want_map = oracle.instance_seg(obs, mapping, unique)
+    assert got.dtype == torch.int64 and got.device.type == device.type
+    assert got_map == want_map
+    np.testing.assert_array_equal(got.cpu().numpy(), want)
+    assert (want >= 2).any() and (want == -1).any()
+
+
+def test_instance_numbering_is_deterministic_across_processes():
+    code = ("import torch, warp_obs as wo; m = {0:'/W/s/background', 1:'/W/s/u', 5:'/W/s/pear_a_0/m', "
+            "6:'/W/s/apple_b_1/m', 7:'/W/s/fig_c_2/m', 9:'/W/s/apple_b_1/m2'}; "
+            "print(wo.instance_id_to_instance(torch.zeros(1, 1, 1, dtype=torch.int64), m, [0, 1, 5, 6, 7, 9])[1])")
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env={"PYTHONHASHSEED": str(s), "PATH": ""}).stdout for s in (1, 2, 3)}
+    assert len(outs) == 1 and "apple_b_1" in outs.pop()
+
+
+@pytest.mark.parametrize("is_instance_id", [True, False])
+def test_instance_to_semantic(device, rng, is_instance_id):
+    mapping = random_scene(rng)
+    if not is_instance_id:
+        mapping = {k: v.split("/")[3] for k, v in mapping.items()}
+    unique = [i for i in mapping if rng.random() < 0.85] + [0, 1]
+    obs = random_ids(rng, list(mapping) + [max(mapping) + 3], (4, 17, 19))
+    got = wo.instance_to_semantic(torch.tensor(obs, device=device), mapping, unique, is_instance_id=is_instance_id)
+    want = oracle.semantic_seg(obs, mapping, unique, is_instance_id)
+    np.testing.assert_array_equal(got.cpu().numpy(), want)
+    assert (want == oracle.md5_class_id("agent")).any() or "robot" not in str(mapping)
+    assert len(np.unique(want)) > 3
+
+
+def test_semantic_class_ids_any_name():
+    ids = wo.semantic_class_name_to_id()
+    for name in ["apple", "never_seen_category_xyz", "agent", "background"]:
+        assert ids[name] == oracle.md5_class_id(name)
+        assert name in ids
+    back = wo.semantic_class_id_to_name(["registered_name_abc"])
+    assert back[oracle.md5_class_id("never_seen_category_xyz")] == "never_seen_category_xyz"
+    assert back[oracle.md5_class_id("registered_name_abc")] == "registered_name_abc"
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64])
+def test_instance_to_bbox_matches_oracle(device, rng, dtype):
+    mapping = {int(i): f"obj{i}" for i in rng.choice(60, size=25, replace=False)}
+    unique = [k for k in mapping if rng.random() < 0.8] + [61]
+    obs = random_ids(rng, np.arange(64), (5, 37, 45))
+    obs[1] = 61  # a frame that only holds an id without a mapping entry
+    got = wo.instance_to_bbox(torch.tensor(obs, device=device).to(dtype), mapping, unique)
+    want = oracle.bboxes(obs, mapping, unique)
+    assert got == [[tuple(int(v) for v in b) for b in frame] for frame in want]
+    assert got[1] == [] and sum(map(len, got)) > 20
+    t = wo.instance_to_bbox_tensor(torch.tensor(obs, device=device).to(dtype), mapping, unique)
+    assert t.boxes.shape == (5, len([k for k in mapping if k in unique]), 4) and t.boxes.dtype == torch.int32
+    assert t.boxes.device.type == device.type and t.valid.dtype == torch.bool
+
+
+def test_instance_to_bbox_single_frame(device):
+    obs = torch.zeros(6, 8, dtype=torch.int64, device=device)
+    obs[2:4, 3:7] = 9
+    assert wo.instance_to_bbox(obs, {9: "x", 4: "y"}, [9, 4]) == [[(3, 2, 6, 3, 9)]]
+
+
+def test_generate_yuv_palette_is_seed_palette():
+    for n in [1, 2, 7, 8, 9, 27, 64, 65, 120, 1000]:
+        got = wo.generate_yuv_palette(n)
+        assert got.dtype == np.uint8 and got.shape == (n, 3)
+        np.testing.assert_array_equal(got, oracle.yuv_palette(n))
+
+
+def test_palette_to_ids(device, rng):
+    ids = rng.choice(5000, size=120, replace=False)
+    pal = wo.generate_yuv_palette(120)
+    truth = rng.integers(0, 120, size=(3, 20, 24))
+    rgb = pal[truth].astype(np.int64) + rng.integers(-9, 10, size=(3, 20, 24, 3))  # lossy-video noise
+    rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    t = torch.tensor(rgb, device=device).movedim(-1, 1).contiguous().movedim(1, -1)
+    got = wo.palette_to_ids(t, torch.tensor(ids))
+    np.testing.assert_array_equal(got.cpu().numpy(), oracle.nearest_palette(rgb, pal, ids))
+    assert (got.cpu().numpy() == ids[truth]).mean() > 0.5
+
+
+def test_find_non_overlapping_text_position():
+    f = wo.find_non_overlapping_text_position
+    # room above: above
+    assert f(50, 50, 90, 90, (20, 10), [], 200, 200) == (50, 35, (45, 20, 75, 40))
+    # top edge: below
+    assert f(50, 5, 90, 40, (20, 10), [], 200, 200)[:2] == (50, 55)
+    # above taken by an occupied rect: below
+    assert f(50, 50, 90, 90, (20, 10), [(40, 15, 80, 45)], 200, 200)[:2] == (50, 105)
+    # nothing fits: the first candidate anyway
+    assert f(0, 0, 10, 10, (500, 500), [], 20, 20)[:2] == (0, -505)
+
+
+def test_get_consistent_color_stable_across_processes():
+    code = "import warp_obs as wo; print([wo.get_consistent_color(i) for i in (3, 17, 'x')])"
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env={"PYTHONHASHSEED": str(s), "PATH": ""}).stdout for s in (0, 1, 2)}
+    assert len(outs) == 1
+    colors = [wo.get_consistent_color(i) for i in range(200)]
+    assert len(set(colors)) > 50 and all(0 <= c <= 255 for rgb in colors for c in rgb)
+
+
+def test_overlay_bboxes_with_names():
+    pytest.importorskip("cv2")
+    img = np.full((120, 160, 3), 30, dtype=np.uint8)
+    out = wo.overlay_bboxes_with_names(img, [(20, 40, 60, 90, 5), (80, 10, 150, 50, 6)],
+                                       {5: "apple", 6: "table"}, ["apple"])
+    assert out.shape == img.shape and (img == 30).all(), "input must not be modified"
+    color = wo.get_consistent_color(5)
+    assert tuple(out[65, 20]) == color and tuple(out[40, 40]) == color  # left and top edges
+    assert (out[30, 100] == 30).all(), "a box not task-relevant is not drawn"
+    assert (out[20:40, 20:60] == 255).any(), "white label text above the box"
+
+
+def test_bad_inputs():
+    with pytest.raises(TypeError, match="obs"):
+        wo.instance_to_semantic(torch.rand(2, 3, 3), {}, [0])
+    with pytest.raises(ValueError, match="unique_ins_ids"):
+        wo.instance_to_semantic(torch.zeros(2, 3, 3, dtype=torch.int64), {}, [])
+    with pytest.raises(KeyError, match="instance id 7"):
+        wo.instance_id_to_instance(torch.zeros(1, 2, 2, dtype=torch.int64), {0: "/a/b/c"}, [0, 7])
+    with pytest.raises(ValueError, match="prim path"):
+        wo.instance_id_to_instance(torch.zeros(1, 2, 2, dtype=torch.int64), {5: "apple"}, [5])
+    with pytest.raises(ValueError, match="obs"):
+        wo.instance_to_bbox(torch.zeros(2, 2, 2, 2, dtype=torch.int64), {1: "a"}, [1])
+    with pytest.raises(TypeError, match="rgb"):
+        wo.palette_to_ids(torch.zeros(1, 2, 2, 3), [1])
