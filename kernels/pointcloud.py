@@ -54,11 +54,33 @@ def crop_row(p: wp.vec3, r: wp.float32, g: wp.float32, b: wp.float32, lo: wp.vec
                 wp.where(ins, p[0], z), wp.where(ins, p[1], z), wp.where(ins, p[2], z))
 
 
+@wp.func
+def unit_color(c: wp.uint8, unit: wp.array(dtype=wp.float32)) -> wp.float32:
+    # unit[c] holds float32(c) / 255 exactly: the seed's `uint8 / 255.0` without a division
+    return unit[int(c)]
+
+
+@wp.func
+def unit_color(c: wp.float32, unit: wp.array(dtype=wp.float32)) -> wp.float32:
+    # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
+    return c / wp.float32(255.0)
+
+
+@wp.func
+def row_ray(M: wp.mat33, v: int) -> wp.vec3:
+    return M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+
+
+@wp.func
+def column(M: wp.mat33) -> wp.vec3:
+    return wp.vec3(M[0, 0], M[1, 0], M[2, 0])
+
+
 @wp.kernel
-def fuse_depth_u8_kernel(
+def fuse_depth_kernel(
     # inputs
     depth: wp.array3d(dtype=wp.float32),
-    rgb: wp.array4d(dtype=wp.uint8),
+    rgb: wp.array4d(dtype=Any),
     rot: wp.array(dtype=wp.mat33),
     pos: wp.array(dtype=wp.vec3),
     lo: wp.vec3,
@@ -70,26 +92,24 @@ def fuse_depth_u8_kernel(
     fused: wp.array2d(dtype=vec6),
 ):
     # each thread does `run` consecutive pixels of a row: 1 on CUDA (coalesced), a whole row on
-    # the CPU (amortises the per-thread cost). `unit[c]` holds float32(c) / 255 exactly, the
-    # seed's `uint8 / 255.0` without three divisions per point.
+    # the CPU (amortises the per-thread cost)
     f, v, j = wp.tid()
     W = depth.shape[2]
     M = rot[f]
     t = pos[f]
-    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
-    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
-    u_end = wp.min(W, (j + 1) * run)
-    for u in range(j * run, u_end):
+    col0 = column(M)
+    ray0 = row_ray(M, v)
+    for u in range(j * run, wp.min(W, (j + 1) * run)):
         p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
         fused[f, offset + v * W + u] = crop_row(
-            p, unit[int(rgb[f, v, u, 0])], unit[int(rgb[f, v, u, 1])], unit[int(rgb[f, v, u, 2])], lo, hi)
+            p, unit_color(rgb[f, v, u, 0], unit), unit_color(rgb[f, v, u, 1], unit),
+            unit_color(rgb[f, v, u, 2], unit), lo, hi)
 
 
 @wp.kernel
-def fuse_depth_f32_kernel(
+def crop_xyz_depth_kernel(
     # inputs
     depth: wp.array3d(dtype=wp.float32),
-    rgb: wp.array4d(dtype=wp.float32),
     rot: wp.array(dtype=wp.mat33),
     pos: wp.array(dtype=wp.vec3),
     lo: wp.vec3,
@@ -97,21 +117,46 @@ def fuse_depth_f32_kernel(
     offset: int,
     run: int,
     # outputs
-    fused: wp.array2d(dtype=vec6),
+    xyz: wp.array2d(dtype=wp.vec3),
 ):
+    # the fused cloud's xyz channels alone (what FPS reads), zero outside the box
     f, v, j = wp.tid()
     W = depth.shape[2]
     M = rot[f]
     t = pos[f]
-    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
-    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
-    s = wp.float32(255.0)
-    u_end = wp.min(W, (j + 1) * run)
-    for u in range(j * run, u_end):
+    col0 = column(M)
+    ray0 = row_ray(M, v)
+    for u in range(j * run, wp.min(W, (j + 1) * run)):
         p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
-        # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
-        fused[f, offset + v * W + u] = crop_row(
-            p, rgb[f, v, u, 0] / s, rgb[f, v, u, 1] / s, rgb[f, v, u, 2] / s, lo, hi)
+        xyz[f, offset + v * W + u] = wp.where(inside_box(p, lo, hi), p, wp.vec3(0.0))
+
+
+@wp.kernel
+def gather_depth_kernel(
+    # inputs
+    idx: wp.array2d(dtype=wp.int64),
+    depth: wp.array3d(dtype=wp.float32),
+    rgb: wp.array4d(dtype=Any),
+    rot: wp.array(dtype=wp.mat33),
+    pos: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    unit: wp.array(dtype=wp.float32),
+    # outputs
+    out: wp.array2d(dtype=vec6),
+):
+    # back-project only the sampled pixels that belong to this camera
+    f, i = wp.tid()
+    W = depth.shape[2]
+    g = int(idx[f, i]) - offset
+    if g >= 0 and g < depth.shape[1] * W:
+        v = g // W
+        u = g - v * W
+        M = rot[f]
+        p = depth[f, v, u] * (row_ray(M, v) + wp.float32(u) * column(M)) + pos[f]
+        out[f, i] = crop_row(p, unit_color(rgb[f, v, u, 0], unit), unit_color(rgb[f, v, u, 1], unit),
+                             unit_color(rgb[f, v, u, 2], unit), lo, hi)
 
 
 @wp.kernel
@@ -131,9 +176,48 @@ def fuse_points_kernel(
         p, wp.float32(pcd[b, i, 0]) / s, wp.float32(pcd[b, i, 1]) / s, wp.float32(pcd[b, i, 2]) / s, lo, hi)
 
 
+@wp.kernel
+def crop_xyz_points_kernel(
+    # inputs
+    pcd: wp.array3d(dtype=Any),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    # outputs
+    xyz: wp.array2d(dtype=wp.vec3),
+):
+    b, i = wp.tid()
+    p = wp.vec3(wp.float32(pcd[b, i, 3]), wp.float32(pcd[b, i, 4]), wp.float32(pcd[b, i, 5]))
+    xyz[b, offset + i] = wp.where(inside_box(p, lo, hi), p, wp.vec3(0.0))
+
+
+@wp.kernel
+def gather_points_kernel(
+    # inputs
+    idx: wp.array2d(dtype=wp.int64),
+    pcd: wp.array3d(dtype=Any),
+    lo: wp.vec3,
+    hi: wp.vec3,
+    offset: int,
+    # outputs
+    out: wp.array2d(dtype=vec6),
+):
+    f, i = wp.tid()
+    g = int(idx[f, i]) - offset
+    if g >= 0 and g < pcd.shape[1]:
+        p = wp.vec3(wp.float32(pcd[f, g, 3]), wp.float32(pcd[f, g, 4]), wp.float32(pcd[f, g, 5]))
+        s = wp.float32(255.0)
+        out[f, i] = crop_row(p, wp.float32(pcd[f, g, 0]) / s, wp.float32(pcd[f, g, 1]) / s,
+                             wp.float32(pcd[f, g, 2]) / s, lo, hi)
+
+
 RGB_DTYPES = (wp.uint8, wp.float32)
 for _t in RGB_DTYPES:
+    wp.overload(fuse_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
+    wp.overload(gather_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
     wp.overload(fuse_points_kernel, {"pcd": wp.array3d(dtype=_t)})
+    wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dtype=_t)})
+    wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=_t)})
 
 
 def _run_length(device, width: int) -> int:
@@ -150,19 +234,42 @@ def launch_depth_to_pcd(depth, rot, pos, points, device, stream=None):
     )
 
 
-def launch_fuse_depth(depth, rgb, rot, pos, lo, hi, offset, fused, device, stream=None, unit=None):
+def launch_fuse_depth(depth, rgb, rot, pos, lo, hi, offset, unit, fused, device, stream=None):
     """One camera into columns [offset, offset + H*W) of fused (B, N) vec6.
 
-    depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 (then ``unit`` (256,) float32 holds
-    c / 255) or float32 on the 0-255 scale."""
+    depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 or float32 on the 0-255 scale;
+    unit (256,) float32 holds c / 255 (read for uint8 colours)."""
     B, H, W = depth.shape
     run = _run_length(device, W)
-    dim = (B, H, (W + run - 1) // run)
-    if rgb.dtype == wp.uint8:
-        kernel, inputs = fuse_depth_u8_kernel, [depth, rgb, rot, pos, lo, hi, offset, run, unit]
-    else:
-        kernel, inputs = fuse_depth_f32_kernel, [depth, rgb, rot, pos, lo, hi, offset, run]
-    wp.launch(kernel, dim=dim, inputs=inputs, outputs=[fused], device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(fuse_depth_kernel, dim=(B, H, (W + run - 1) // run),
+              inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_crop_xyz_depth(depth, rot, pos, lo, hi, offset, xyz, device, stream=None):
+    """One camera's cropped xyz into columns [offset, offset + H*W) of xyz (B, N) vec3."""
+    B, H, W = depth.shape
+    run = _run_length(device, W)
+    wp.launch(crop_xyz_depth_kernel, dim=(B, H, (W + run - 1) // run),
+              inputs=[depth, rot, pos, lo, hi, offset, run], outputs=[xyz],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_gather_depth(idx, depth, rgb, rot, pos, lo, hi, offset, unit, out, device, stream=None):
+    """out[f, i] = the fused point idx[f, i] where it lies in this camera's columns
+    [offset, offset + H*W); idx (B, M) int64, out (B, M) vec6."""
+    wp.launch(gather_depth_kernel, dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
+              outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_crop_xyz_points(pcd, lo, hi, offset, xyz, device, stream=None):
+    wp.launch(crop_xyz_points_kernel, dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_gather_points(idx, pcd, lo, hi, offset, out, device, stream=None):
+    wp.launch(gather_points_kernel, dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_fuse_points(pcd, lo, hi, offset, fused, device, stream=None):

@@ -170,3 +170,29 @@ def bboxes(obs, mapping, unique):
 def nearest_palette(rgb, palette, ids):
     d = ((rgb[..., None, :3].astype(np.int64) - palette.astype(np.int64)) ** 2).sum(-1)
     return np.asarray(ids)[d.argmin(-1)]
+
+
+# ---- farthest point sampling --------------------------------------------------------------
+
+def fps_check(xyz, idx, rtol=1e-6):
+    """Walk the plain greedy FPS in float64 along ``idx``: every pick must be (to rtol) a point
+    of largest distance to those chosen before it, never an already chosen one while unchosen
+    remain. Returns (number of steps where idx took exactly the float64 argmax (lowest index on
+    ties), the chosen points' min-distance sequence)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    N = len(xyz)
+    d = np.full(N, np.inf)
+    chosen = np.zeros(N, dtype=bool)
+    exact = 0
+    seq = []
+    for step, j in enumerate(np.asarray(idx)):
+        cand = np.where(chosen, -1.0, d)
+        best = cand.max()
+        if step > 0:
+            assert not chosen[j] or best < 0, f"step {step}: index {j} chosen twice"
+            assert cand[j] >= best * (1 - rtol) - 1e-12, f"step {step}: pick {j} at {cand[j]} < max {best}"
+        exact += int(j == int(np.argmax(cand)))
+        seq.append(cand[j])
+        chosen[j] = True
+        d = np.minimum(d, ((xyz - xyz[j]) ** 2).sum(-1))
+    return exact, np.array(seq)

@@ -198,3 +198,24 @@ class TestBadInput:
         obs, intr = self._obs()
         with pytest.raises(ValueError, match="camera_intrinsics"):
             wo.process_fused_point_cloud(obs, {"c": torch.eye(2)}, BOUNDS)
+
+
+@pytest.mark.parametrize("use_fps", [True, False])
+@pytest.mark.parametrize("n", [50, 2000])
+def test_fused_downsample_equals_downsample_of_full_cloud(device, rng, use_fps, n):
+    # sampling first and back-projecting only the chosen pixels gives exactly what the seed's
+    # order (fuse everything, then downsample_pcd) gives for the same draws
+    lead = (2, 2)
+    obs, intr, cams, poses = _obs(rng, device, lead, [(20, 20), (12, 14), (10, 10)], pointcloud_cam=2)
+    full = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    got = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=n, use_fps=use_fps, seed=4)
+    want = wo.downsample_pcd(full, n, use_fps=use_fps, seed=4)[0]
+    assert got.shape == lead + (n, 6)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    if n > full.shape[-2]:
+        return
+    if use_fps:
+        xyz = full.reshape(4, -1, 6)[..., 3:].cpu().numpy()
+        for f in range(4):
+            sel = np.flatnonzero((full.reshape(4, -1, 6)[f].cpu().numpy()[None] == got.reshape(4, n, 6)[f, :, None].cpu().numpy()).all(-1).any(0))
+            assert len(sel) >= n * 0.5  # chosen rows are rows of the full cloud

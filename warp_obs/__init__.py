@@ -24,6 +24,7 @@ from .constants import (  # noqa: E402
     WRIST_RESOLUTION,
 )
 from .depth import dequantize_depth, quantize_depth
+from .downsample import downsample_pcd, farthest_point_sampling
 from .pointcloud import depth_to_pcd, process_fused_point_cloud
 from .segmentation import (
     BBoxes,
@@ -56,6 +57,8 @@ __all__ = [
     "ROBOT_CAMERA_NAMES",
     "WRIST_RESOLUTION",
     "depth_to_pcd",
+    "downsample_pcd",
+    "farthest_point_sampling",
     "dequantize_depth",
     "euler2mat",
     "find_non_overlapping_text_position",

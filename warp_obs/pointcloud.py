@@ -222,32 +222,81 @@ def process_fused_point_cloud(
     hi = wp.vec3(bounds[1], bounds[3], bounds[5])
     total = sum(c.n_points for c in cameras)
     if pcd_num_points is not None:
-        if int(pcd_num_points) != pcd_num_points or pcd_num_points < 1:
-            raise ValueError(f"pcd_num_points: expected a positive integer or None, got {pcd_num_points}")
-        if verbose:
-            print(f"Downsampling point cloud to {pcd_num_points} points using {'FPS' if use_fps else 'random sampling'}")
-        from .downsample import _fused_downsample
+        from .downsample import _num_points
 
-        out = _fused_downsample(cameras, poses, lo, hi, frames, total, device, int(pcd_num_points),
-                                use_fps, random_start, seed)
-        return out.reshape(*lead, int(pcd_num_points), 6)
+        n = _num_points(pcd_num_points, "pcd_num_points")
+        if verbose:
+            print(f"Downsampling point cloud to {n} points using {'FPS' if use_fps else 'random sampling'}")
+        out = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed)
+        return out.reshape(*lead, n, 6)
 
     fused = torch.empty((frames, total, 6), dtype=torch.float32, device=device)
     if fused.numel():
-        wdev, stream = tb.wp_device(device), tb.wp_stream(device)
         fused_wp = tb.as_warp(fused, dtype=kpc.vec6, name="fused")
-        unit = tb.as_warp(_unit_table(device))
-        offset = 0
-        for c in cameras:
+        for c, offset, ctx in _launch_plan(cameras, poses, device):
             if c.pcd is not None:
-                kpc.launch_fuse_points(tb.as_warp(c.pcd, name=f"{c.name}::pointcloud"), lo, hi, offset,
-                                       fused_wp, wdev, stream)
+                kpc.launch_fuse_points(ctx.src, lo, hi, offset, fused_wp, ctx.wdev, ctx.stream)
             else:
-                rot, pos = _camera_to_base(poses, 7 * c.index, c.K, device)
-                kpc.launch_fuse_depth(
-                    tb.as_warp(c.depth, name=f"{c.name}::depth_linear"), tb.as_warp(c.rgb, name=f"{c.name}::rgb"),
-                    tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3), lo, hi, offset,
-                    fused_wp, wdev, stream, unit=unit,
-                )
-            offset += c.n_points
+                kpc.launch_fuse_depth(ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit, fused_wp,
+                                      ctx.wdev, ctx.stream)
     return fused.reshape(*lead, total, 6)
+
+
+@dataclass
+class _Launch:
+    """Warp views of one camera's inputs, ready to launch."""
+
+    wdev: str
+    stream: object
+    src: object  # rgb (F, H, W, C) or the ready cloud (F, M, 6)
+    depth: object = None
+    rot: object = None
+    pos: object = None
+    unit: object = None
+
+
+def _launch_plan(cameras, poses, device):
+    """(camera, column offset in the fused cloud, warp views) in fusion order."""
+    wdev, stream = tb.wp_device(device), tb.wp_stream(device)
+    unit = tb.as_warp(_unit_table(device))
+    offset = 0
+    for c in cameras:
+        if c.pcd is not None:
+            ctx = _Launch(wdev, stream, tb.as_warp(c.pcd, name=f"{c.name}::pointcloud"))
+        else:
+            rot, pos = _camera_to_base(poses, 7 * c.index, c.K, device)
+            ctx = _Launch(wdev, stream, tb.as_warp(c.rgb, name=f"{c.name}::rgb"),
+                          tb.as_warp(c.depth, name=f"{c.name}::depth_linear"),
+                          tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3), unit)
+        yield c, offset, ctx
+        offset += c.n_points
+
+
+def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed):
+    """Sample indices into the fused cloud first, then back-project only those pixels: the
+    (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3)."""
+    from . import downsample as ds
+
+    s = ds._seed(seed)
+    plan = list(_launch_plan(cameras, poses, device))
+    if total > n and use_fps:
+        xyz = torch.empty((frames, total, 3), dtype=torch.float32, device=device)
+        xyz_wp = tb.as_warp(xyz, dtype=wp.vec3)
+        for c, offset, ctx in plan:
+            if c.pcd is not None:
+                kpc.launch_crop_xyz_points(ctx.src, lo, hi, offset, xyz_wp, ctx.wdev, ctx.stream)
+            else:
+                kpc.launch_crop_xyz_depth(ctx.depth, ctx.rot, ctx.pos, lo, hi, offset, xyz_wp, ctx.wdev, ctx.stream)
+        idx = ds._fps(xyz, n, ds._starts(frames, total, random_start, s, device))[0]
+    else:
+        idx = ds._sample_indices(frames, total, n, s, device)
+    out = torch.empty((frames, n, 6), dtype=torch.float32, device=device)
+    if out.numel():
+        idx_wp, out_wp = tb.as_warp(idx), tb.as_warp(out, dtype=kpc.vec6)
+        for c, offset, ctx in plan:
+            if c.pcd is not None:
+                kpc.launch_gather_points(idx_wp, ctx.src, lo, hi, offset, out_wp, ctx.wdev, ctx.stream)
+            else:
+                kpc.launch_gather_depth(idx_wp, ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit,
+                                        out_wp, ctx.wdev, ctx.stream)
+    return out

@@ -1,0 +1,262 @@
+"""Exact greedy farthest point sampling with bucket pruning (in the spirit of QuickFPS).
+
+Each cloud's points are sorted along a Morton curve and cut into buckets of ``BUCKET``
+consecutive points with tight bounding boxes. Every step of the greedy loop:
+
+- visits the buckets; a bucket whose box is farther from the newly chosen point than the
+  bucket's largest running distance cannot change and is skipped (later steps touch only the
+  few buckets near the new point);
+- recomputes the visited buckets' running distances and their (max distance, argmax);
+- reduces the bucket maxima to the next point: largest distance, ties to the lowest original
+  index, so CPU and CUDA agree exactly.
+
+One block per cloud (``launch_tiled``); a block's threads own fixed buckets, so the only
+cross-thread traffic is the per-step block reduction. On the CPU backend a block is one lane,
+which makes the same code the sequential pruned algorithm.
+
+Chosen points get running distance -1 and are never chosen again while unchosen points
+remain, so indices are distinct whenever N >= num_points even with duplicated points.
+Points with non-finite coordinates have distance 0: they come last, in index order.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+BUCKET = 64
+MORTON_BITS = 10
+
+INF = wp.constant(3.0e38)
+BIG_INDEX = wp.constant(wp.int64(9223372036854775807))
+
+
+@wp.func
+def spread_bits(x: wp.int32) -> wp.int32:
+    # 10 bits -> every third bit of 30
+    x = (x | (x << 16)) & 0x030000FF
+    x = (x | (x << 8)) & 0x0300F00F
+    x = (x | (x << 4)) & 0x030C30C3
+    x = (x | (x << 2)) & 0x09249249
+    return x
+
+
+@wp.func
+def finite3(p: wp.vec3) -> bool:
+    return wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])
+
+
+@wp.kernel
+def morton_kernel(
+    # inputs
+    xyz: wp.array2d(dtype=wp.vec3),
+    lo: wp.array(dtype=wp.vec3),
+    hi: wp.array(dtype=wp.vec3),
+    # outputs
+    codes: wp.array2d(dtype=wp.int32),
+):
+    b, i = wp.tid()
+    p = xyz[b, i]
+    code = int(0)
+    if finite3(p):
+        ext = hi[b] - lo[b]
+        q = int(0)
+        for a in range(3):
+            scale = wp.float32(0.0)
+            if ext[a] > wp.float32(0.0):
+                scale = wp.float32(1023.0) / ext[a]
+            q = wp.clamp(int((p[a] - lo[b][a]) * scale), 0, 1023)
+            code = code | (spread_bits(q) << a)
+    else:
+        code = 1 << 30  # after every finite point
+    codes[b, i] = code
+
+
+@wp.kernel
+def group_bounds_kernel(
+    # inputs
+    box_lo: wp.array2d(dtype=wp.vec3),
+    box_hi: wp.array2d(dtype=wp.vec3),
+    group: int,
+    # outputs
+    sbox_lo: wp.array2d(dtype=wp.vec3),
+    sbox_hi: wp.array2d(dtype=wp.vec3),
+):
+    b, g = wp.tid()
+    lo = wp.vec3(INF)
+    hi = wp.vec3(-INF)
+    for k in range(g * group, wp.min(box_lo.shape[1], (g + 1) * group)):
+        lo = wp.min(lo, box_lo[b, k])
+        hi = wp.max(hi, box_hi[b, k])
+    sbox_lo[b, g] = lo
+    sbox_hi[b, g] = hi
+
+
+@wp.kernel
+def bucket_bounds_kernel(
+    # inputs
+    pts: wp.array2d(dtype=wp.vec3),
+    bucket: int,
+    # outputs
+    box_lo: wp.array2d(dtype=wp.vec3),
+    box_hi: wp.array2d(dtype=wp.vec3),
+):
+    b, k = wp.tid()
+    n = pts.shape[1]
+    lo = wp.vec3(INF)
+    hi = wp.vec3(-INF)
+    for j in range(k * bucket, wp.min(n, (k + 1) * bucket)):
+        p = pts[b, j]
+        if finite3(p):
+            lo = wp.min(lo, p)
+            hi = wp.max(hi, p)
+    box_lo[b, k] = lo
+    box_hi[b, k] = hi
+
+
+@wp.func
+def box_dist2(c: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.float32:
+    d = wp.max(wp.max(lo - c, c - hi), wp.vec3(0.0))
+    return wp.dot(d, d)
+
+
+@wp.func
+def refresh_bucket(
+    b: int, k: int, bucket: int, cur: int, c: wp.vec3, c_ok: bool,
+    pts: wp.array2d(dtype=wp.vec3), orig: wp.array2d(dtype=wp.int32), dist: wp.array2d(dtype=wp.float32),
+    bmax: wp.array2d(dtype=wp.float32), bkey: wp.array2d(dtype=wp.int64),
+):
+    n = pts.shape[1]
+    nm = wp.float32(-1.0)
+    nk = BIG_INDEX
+    for j in range(k * bucket, wp.min(n, (k + 1) * bucket)):
+        d = dist[b, j]
+        if j == cur:
+            d = wp.float32(-1.0)
+        elif d >= wp.float32(0.0):
+            p = pts[b, j]
+            if not finite3(p):
+                d = wp.float32(0.0)
+            elif c_ok:
+                d = wp.min(d, wp.length_sq(p - c))
+        dist[b, j] = d
+        if d >= nm:
+            # key: original index (ties -> lowest) above the sorted position
+            key = wp.int64(orig[b, j]) * wp.int64(4294967296) + wp.int64(j)
+            if d > nm or key < nk:
+                nm = d
+                nk = key
+    bmax[b, k] = nm
+    bkey[b, k] = nk
+
+
+@wp.kernel
+def fps_kernel(
+    # inputs
+    pts: wp.array2d(dtype=wp.vec3),
+    orig: wp.array2d(dtype=wp.int32),
+    box_lo: wp.array2d(dtype=wp.vec3),
+    box_hi: wp.array2d(dtype=wp.vec3),
+    sbox_lo: wp.array2d(dtype=wp.vec3),
+    sbox_hi: wp.array2d(dtype=wp.vec3),
+    start: wp.array(dtype=wp.int32),
+    num_points: int,
+    bucket: int,
+    group: int,
+    # state
+    dist: wp.array2d(dtype=wp.float32),
+    bmax: wp.array2d(dtype=wp.float32),
+    bkey: wp.array2d(dtype=wp.int64),
+    smax: wp.array2d(dtype=wp.float32),
+    skey: wp.array2d(dtype=wp.int64),
+    # outputs
+    out_idx: wp.array2d(dtype=wp.int64),
+    out_dist: wp.array2d(dtype=wp.float32),
+):
+    # two levels: `group` buckets form a super-bucket with its own box and (max, key), so a
+    # step skips far regions a group at a time; lanes own fixed super-buckets
+    b, lane = wp.tid()
+    nb = box_lo.shape[1]
+    ns = sbox_lo.shape[1]
+    width = wp.block_dim()
+    cur = start[b]
+    chosen_dist = INF
+    for i in range(num_points):
+        if lane == 0:
+            out_idx[b, i] = wp.int64(orig[b, cur])
+            out_dist[b, i] = chosen_dist
+        c = pts[b, cur]
+        c_ok = finite3(c)
+        cur_bucket = cur // bucket
+        cur_group = cur_bucket // group
+        best_d = wp.float32(-2.0)
+        best_key = BIG_INDEX
+        for g in range(lane, ns, width):
+            m = smax[b, g]
+            visit = i == 0 or g == cur_group
+            if not visit and c_ok:
+                visit = box_dist2(c, sbox_lo[b, g], sbox_hi[b, g]) < m
+            if visit:
+                gm = wp.float32(-1.0)
+                gk = BIG_INDEX
+                for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                    refresh = i == 0 or k == cur_bucket
+                    if not refresh and c_ok:
+                        refresh = box_dist2(c, box_lo[b, k], box_hi[b, k]) < bmax[b, k]
+                    if refresh:
+                        refresh_bucket(b, k, bucket, cur, c, c_ok, pts, orig, dist, bmax, bkey)
+                    bm = bmax[b, k]
+                    if bm >= gm:
+                        bk = bkey[b, k]
+                        if bm > gm or bk < gk:
+                            gm = bm
+                            gk = bk
+                smax[b, g] = gm
+                skey[b, g] = gk
+                m = gm
+            if m >= best_d:
+                key = skey[b, g]
+                if m > best_d or key < best_key:
+                    best_d = m
+                    best_key = key
+        top = wp.tile_extract(wp.tile_max(wp.tile(best_d)), 0)
+        mine = BIG_INDEX
+        if best_d == top and top >= wp.float32(0.0):
+            mine = best_key
+        key = wp.tile_extract(wp.tile_min(wp.tile(mine)), 0)
+        chosen_dist = top
+        if key != BIG_INDEX:
+            cur = int(key % wp.int64(4294967296))
+
+
+def launch_morton(xyz, lo, hi, codes, device, stream=None):
+    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, lo, hi], outputs=[codes],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_bucket_bounds(pts, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
+    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pts, BUCKET], outputs=[box_lo, box_hi],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group_size(device)],
+              outputs=[sbox_lo, sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def group_size(device) -> int:
+    """Buckets per super-bucket: wide on the CPU (one lane walks them all), narrow on CUDA so a
+    block's lanes each own about one super-bucket."""
+    return 16 if wp.get_device(device).is_cpu else 4
+
+
+def launch_fps(pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, dist, bmax, bkey, smax, skey,
+               out_idx, out_dist, device, stream=None):
+    """pts (B, N) vec3 Morton-sorted, orig (B, N) int32 their original indices, bucket boxes
+    (B, nb), super-bucket boxes (B, ns), start (B,) int32 sorted position of each cloud's first
+    point; dist (B, N) float32 filled with INF; bmax/bkey (B, nb), smax/skey (B, ns) scratch.
+    Writes out_idx (B, M) int64 original indices and out_dist (B, M) float32, the running
+    distance of each chosen point (INF for the first)."""
+    wp.launch_tiled(
+        fps_kernel, dim=[pts.shape[0]],
+        inputs=[pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, BUCKET, group_size(device)],
+        outputs=[dist, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
+        block_dim=BLOCK_DIM,
+    )

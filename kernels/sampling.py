@@ -1,0 +1,185 @@
+"""Random draws for downsampling: FPS start points, padding with replacement, and uniform
+sampling without replacement. Every draw is a counter-based hash of (seed, cloud, counter),
+so results depend only on the seed, never on the device or the launch configuration."""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+
+# odd 32-bit multipliers, as typed constants (a bare literal above 2**31 would be an int32)
+M1 = wp.constant(wp.uint32(0x7FEB352D))
+M2 = wp.constant(wp.uint32(0x846CA68B))
+GOLDEN = wp.constant(wp.uint32(0x9E3779B9))
+M3 = wp.constant(wp.uint32(0x85EBCA6B))
+
+
+@wp.func
+def mix32(x: wp.uint32) -> wp.uint32:
+    # lowbias32 (Chris Wellons): a strong 32-bit integer finaliser
+    x = x ^ (x >> wp.uint32(16))
+    x = x * M1
+    x = x ^ (x >> wp.uint32(15))
+    x = x * M2
+    x = x ^ (x >> wp.uint32(16))
+    return x
+
+
+@wp.func
+def draw(seed: wp.uint32, stream: wp.uint32, cloud: int, counter: int) -> wp.uint32:
+    h = mix32(seed ^ mix32(stream + GOLDEN * wp.uint32(cloud + 1)))
+    return mix32(h + wp.uint32(counter) * M3)
+
+
+@wp.func
+def below(r: wp.uint32, n: int) -> int:
+    # r * n / 2**32: unbiased enough for n << 2**32 (bias < n / 2**32)
+    return int((wp.uint64(r) * wp.uint64(n)) >> wp.uint64(32))
+
+
+@wp.kernel
+def random_start_kernel(
+    # inputs
+    seed: wp.uint32,
+    n: int,
+    # outputs
+    start: wp.array(dtype=wp.int64),
+):
+    b = wp.tid()
+    start[b] = wp.int64(below(draw(seed, wp.uint32(1), b, 0), n))
+
+
+@wp.kernel
+def pad_indices_kernel(
+    # inputs
+    seed: wp.uint32,
+    n: int,
+    # outputs
+    idx: wp.array2d(dtype=wp.int64),
+):
+    # the seed's N <= num_points rule: all points in order, then uniform draws with replacement
+    b, i = wp.tid()
+    v = i
+    if i >= n:
+        v = below(draw(seed, wp.uint32(2), b, i), n)
+    idx[b, i] = wp.int64(v)
+
+
+def launch_random_start(seed, n, start, device, stream=None):
+    wp.launch(random_start_kernel, dim=start.shape[0], inputs=[wp.uint32(seed), n], outputs=[start],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_pad_indices(seed, n, idx, device, stream=None):
+    wp.launch(pad_indices_kernel, dim=idx.shape, inputs=[wp.uint32(seed), n], outputs=[idx],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+# ---- uniform sampling without replacement ------------------------------------------------
+#
+# Every point j of cloud b gets a 31-bit random key r_j = draw(seed, 3, b, j) >> 1. The sample
+# is the num_points smallest keys (ties to the lower index), in key order: a uniformly random
+# ordered subset, the distribution of the seed's randperm(N)[:num_points]. Instead of sorting
+# all N keys, a first pass keeps the points whose key is below a threshold chosen so that
+# comfortably more than num_points (and at most CAP) survive; the survivors are sorted in
+# shared memory. The threshold is re-chosen in the kernel until the count fits, so the result
+# is exact for every seed.
+
+CAP = wp.constant(8192)
+MAX_SAMPLE = 7168  # largest num_points for which CAP leaves a safe margin
+KEY_SHIFT = wp.constant(wp.int64(4294967296))
+EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
+
+
+@wp.kernel
+def sample_candidates_kernel(
+    # inputs
+    seed: wp.uint32,
+    n: int,
+    k: int,
+    # outputs
+    keys: wp.array(dtype=wp.int64),  # (B * CAP,)
+):
+    b, lane = wp.tid()
+    width = wp.block_dim()
+    full = wp.float64(2147483648.0)
+    # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
+    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
+    t = wp.min(full, wp.ceil(target / wp.float64(n) * full))
+    lo = wp.float64(0.0)
+    hi = full
+    hi_set = int(0)
+    mine = int(0)
+    total = int(0)
+    for attempt in range(64):
+        limit = wp.uint32(wp.int64(t))
+        mine = int(0)
+        for j in range(lane, n, width):
+            if (draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)) < limit:
+                mine += 1
+        total = wp.tile_extract(wp.tile_sum(wp.tile(mine)), 0)
+        if total >= k and total <= CAP:
+            break
+        if total < k:
+            lo = t
+            if hi_set == 1:
+                t = wp.floor((lo + hi) * wp.float64(0.5))
+            else:
+                t = wp.min(full, t * wp.float64(2.0))
+        else:
+            hi = t
+            hi_set = 1
+            t = wp.floor((lo + hi) * wp.float64(0.5))
+    offset = wp.tile_extract(wp.tile_scan_exclusive(wp.tile(mine)), lane)
+    limit = wp.uint32(wp.int64(t))
+    base = b * CAP
+    for j in range(lane, n, width):
+        r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+        if r < limit:
+            keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+            offset += 1
+    for s in range(total + lane, CAP, width):
+        keys[base + s] = EMPTY_KEY
+
+
+@wp.kernel
+def sort_candidates_kernel(
+    # inputs / outputs
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int32),
+):
+    b, lane = wp.tid()
+    kt = wp.tile_load(keys, shape=CAP, offset=b * CAP, storage="shared")
+    vt = wp.tile_load(order, shape=CAP, offset=b * CAP, storage="shared")
+    wp.tile_sort(kt, vt)
+    wp.tile_store(keys, kt, offset=b * CAP)
+
+
+def launch_sample_without_replacement(seed, n, k, keys, order, device, stream=None):
+    """keys (B * CAP,) int64 and order (B * CAP,) int32 scratch. Afterwards the first k keys of
+    each cloud's CAP-slot row, low 32 bits, are its sample in order."""
+    B = keys.shape[0] // CAP
+    wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys],
+                    device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
+                    block_dim=BLOCK_DIM)
+
+
+@wp.kernel
+def point_keys_kernel(
+    # inputs
+    seed: wp.uint32,
+    # outputs
+    keys: wp.array2d(dtype=wp.int64),
+):
+    b, j = wp.tid()
+    r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+    keys[b, j] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+
+
+def launch_point_keys(seed, keys, device, stream=None):
+    """keys (B, N) int64: every point's sampling key (the same keys the candidate pass uses)."""
+    wp.launch(point_keys_kernel, dim=keys.shape, inputs=[wp.uint32(seed)], outputs=[keys],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
