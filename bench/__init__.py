@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("fused", "segmentation")
+BENCHMARKS = ("fused", "segmentation", "downsample")
 
 
 def run_all(device=None, frames=None, only=None) -> list[str]:

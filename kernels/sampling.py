@@ -157,12 +157,18 @@ def sort_candidates_kernel(
     wp.tile_store(keys, kt, offset=b * CAP)
 
 
-def launch_sample_without_replacement(seed, n, k, keys, order, device, stream=None):
-    """keys (B * CAP,) int64 and order (B * CAP,) int32 scratch. Afterwards the first k keys of
-    each cloud's CAP-slot row, low 32 bits, are its sample in order."""
+def launch_sample_candidates(seed, n, k, keys, device, stream=None):
+    """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
+    k <= count <= CAP of them, then EMPTY_KEY padding."""
     B = keys.shape[0] // CAP
     wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys],
                     device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_sort_candidates(keys, order, device, stream=None):
+    """Sorts each CAP-slot row of keys in shared memory (order (B * CAP,) int32 is scratch).
+    Afterwards the first k keys of a row, low 32 bits, are that cloud's sample in order."""
+    B = keys.shape[0] // CAP
     wp.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
                     block_dim=BLOCK_DIM)
 

@@ -138,3 +138,11 @@ def test_downsample_bad_inputs():
         wo.farthest_point_sampling(torch.zeros(10, 3), 3)
     with pytest.raises(ValueError, match="num_points"):
         wo.farthest_point_sampling(torch.zeros(1, 10, 3), 11)
+
+
+def test_shared_memory_sort_and_torch_sort_agree(device):
+    from warp_obs.downsample import _sample_without_replacement
+
+    a = _sample_without_replacement(3, 20000, 1500, 77, device, sort="tile")
+    b = _sample_without_replacement(3, 20000, 1500, 77, device, sort="torch")
+    assert torch.equal(a, b) and len(a[0].unique()) == 1500

@@ -153,15 +153,25 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch
     return idx
 
 
-def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, device) -> torch.Tensor:
-    """(B, num_points) int64: per cloud, the num_points smallest random keys in key order."""
+def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, device,
+                                sort: str = "auto") -> torch.Tensor:
+    """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
+
+    The survivors of the candidate pass are sorted in shared memory on CUDA ("tile"); on the
+    CPU, where a block is one lane, torch's sort of the (B, CAP) rows is faster ("torch")."""
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
         keys = torch.empty(B * cap, dtype=torch.int64, device=device)
-        order = torch.empty(B * cap, dtype=torch.int32, device=device)
+        if sort == "auto":
+            sort = "torch" if device.type == "cpu" else "tile"
         if B:
-            ksamp.launch_sample_without_replacement(seed, N, num_points, tb.as_warp(keys), tb.as_warp(order),
-                                                    tb.wp_device(device), tb.wp_stream(device))
+            wdev, stream = tb.wp_device(device), tb.wp_stream(device)
+            ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream)
+            if sort == "tile":
+                order = torch.empty(B * cap, dtype=torch.int32, device=device)
+                ksamp.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
+            else:
+                keys = torch.sort(keys.view(B, cap), dim=1).values
         return keys.view(B, cap)[:, :num_points] & 0xFFFFFFFF
     # very large samples: the same keys for every point, sorted whole
     keys = torch.empty((B, N), dtype=torch.int64, device=device)

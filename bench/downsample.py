@@ -1,0 +1,106 @@
+"""Farthest point sampling and random sampling, warp-obs against the references in one run:
+the seed's randperm loop, a plain batched torch FPS, torch_cluster.fps and fpsample when
+importable (neither is a dependency).
+
+    python -m warp_obs.bench.downsample [--device D] [--clouds B]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+import warp_obs as wo
+from warp_obs.downsample import _sample_without_replacement
+
+from . import reference as ref
+from .common import PCD_RANGE, best_device, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+
+
+def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
+    """A table-top-like cloud: two planes, a sphere, clutter, and 10% cropped points at 0."""
+    g = np.random.default_rng(seed)
+    k = n // 4
+    table = np.c_[g.uniform(0, 1, k), g.uniform(-0.5, 0.5, k), np.full(k, 0.7)]
+    wall = np.c_[np.full(k, 1.0), g.uniform(-1, 1, k), g.uniform(-0.2, 1.5, k)]
+    v = g.normal(size=(k, 3))
+    ball = 0.1 * v / np.linalg.norm(v, axis=1, keepdims=True) + [0.5, 0.1, 0.8]
+    rest = g.uniform([-0.2, -1, -0.2], [1, 1, 1.5], (n - 3 * k, 3))
+    pts = np.concatenate([table, wall, ball, rest])
+    pts[g.choice(n, n // 10, replace=False)] = 0.0
+    return pts[g.permutation(n)].astype(np.float32)
+
+
+def _fpsample():
+    try:
+        import fpsample
+
+        return fpsample
+    except ImportError:
+        return None
+
+
+def _torch_cluster_fps():
+    try:
+        from torch_cluster import fps
+
+        return fps
+    except ImportError:
+        return None
+
+
+def run(frames: int | None = None, device: str | None = None, repeats: int = 5) -> list[str]:
+    dev = torch.device(device) if device else best_device()
+    wo.warmup((wo._torch.wp_device(dev),))
+    lines = []
+    M = 4096
+    B = frames or (500 if dev.type == "cuda" else 1)
+    N = 61200
+    clouds = {"surface cloud": torch.tensor(np.stack([surface_cloud(N, s) for s in range(B)]), device=dev)}
+    obs = synthetic_r1pro_obs(B, dev)
+    clouds["fused synthetic R1Pro frame"] = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)[..., 3:].contiguous()
+    for name, xyz in clouds.items():
+        ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
+        # plain batched torch FPS: one full pass per step (slow: timed once)
+        t_ref = timeit(lambda: ref.fps_torch(xyz, M), dev, repeats=1, warmup=0)
+        a = wo.farthest_point_sampling(xyz, M, random_start=False)
+        b = ref.fps_torch(xyz, M)
+        agree = (a == b).float().mean().item()
+        extra = f" | {B} x {N} -> {M} on {dev}, indices equal to torch FPS {agree:.1%}"
+        tc = _torch_cluster_fps()
+        if tc is not None and dev.type == "cuda":
+            flat = xyz.reshape(-1, 3)
+            batch = torch.arange(B, device=dev).repeat_interleave(N)
+            t_tc = timeit(lambda: tc(flat, batch, ratio=M / N, random_start=False), dev, repeats, warmup=1)
+            extra += f"; torch_cluster.fps {t_tc * 1e3:.1f} ms ({t_tc / ours:.1f}x slower than warp-obs)"
+        fs = _fpsample()
+        if fs is not None and dev.type == "cpu" and B == 1:
+            pts = xyz[0].cpu().numpy()
+            t_fs = timeit(lambda: fs.bucket_fps_kdline_sampling(pts, M, h=7), dev, repeats, warmup=1)
+            extra += f"; fpsample bucket_fps_kdline {t_fs * 1e3:.1f} ms (warp-obs / fpsample = {ours / t_fs:.2f})"
+        lines.append(report(f"FPS ({name})", t_ref, ours, extra))
+    # random sampling without replacement
+    pcd = torch.zeros(B if dev.type == "cuda" else 20, N, 6, device=dev)
+    t_ref = timeit(lambda: ref.downsample_pcd_random(pcd, M), dev, repeats)
+    ours = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
+    idx_only = timeit(lambda: _sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
+    extra = f" | indices alone {idx_only * 1e3:.3f} ms"
+    if dev.type == "cuda":
+        torch_sort = timeit(lambda: _sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort="torch"), dev, repeats)
+        extra += f" (with torch's sort of the survivors instead of the shared-memory sort: {torch_sort * 1e3:.3f} ms)"
+    lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra + f", on {dev}"))
+    return lines
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--device", default=None)
+    p.add_argument("--clouds", type=int, default=None)
+    a = p.parse_args(argv)
+    run(a.clouds, a.device)
+
+
+if __name__ == "__main__":
+    main()
