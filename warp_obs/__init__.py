@@ -40,6 +40,16 @@ from .semantics import (
     semantic_class_id_to_name,
     semantic_class_name_to_id,
 )
+from .offline import rgbd_vid_to_pcd
+from .video import (
+    OBS_LOADER_MAP,
+    DepthVideoLoader,
+    RGBVideoLoader,
+    SegVideoLoader,
+    VideoLoader,
+    create_video_writer,
+    write_video,
+)
 from .viz import find_non_overlapping_text_position, get_consistent_color, overlay_bboxes_with_names
 from .transforms import euler2mat, quat2mat
 from .warmup import warmup
@@ -48,6 +58,14 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BBoxes",
+    "DepthVideoLoader",
+    "OBS_LOADER_MAP",
+    "RGBVideoLoader",
+    "SegVideoLoader",
+    "VideoLoader",
+    "create_video_writer",
+    "rgbd_vid_to_pcd",
+    "write_video",
     "CAMERA_INTRINSICS",
     "DEPTH_BITS",
     "DEPTH_SHIFT",

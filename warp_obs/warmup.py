@@ -9,7 +9,7 @@ import warp as wp
 
 from . import _torch as tb
 
-KERNEL_MODULES = ("geometry", "pointcloud", "depth", "segmentation", "fps", "sampling")
+KERNEL_MODULES = ("geometry", "pointcloud", "depth", "segmentation", "fps", "sampling", "render")
 
 
 def warmup(devices=("cpu",)) -> float:

@@ -1,0 +1,128 @@
+"""A small ray caster for synthetic BEHAVIOR episodes: a floor plane, axis-aligned boxes and
+spheres, Lambert shading. Writes linear depth (distance along the optical axis, what
+``depth_linear`` holds), rgb and the instance id of every pixel of a pinhole camera."""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+FAR = wp.constant(1.0e9)
+
+
+@wp.func
+def hit_box(o: wp.vec3, d: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.vec4:
+    # slab test; returns (t, nx, ny, nz), t = FAR when missed
+    t0 = wp.float32(-FAR)
+    t1 = wp.float32(FAR)
+    n = wp.vec3(0.0)
+    for a in range(3):
+        if wp.abs(d[a]) < wp.float32(1.0e-12):
+            if o[a] < lo[a] or o[a] > hi[a]:
+                t0 = wp.float32(FAR)
+        else:
+            ta = (lo[a] - o[a]) / d[a]
+            tb = (hi[a] - o[a]) / d[a]
+            s = wp.float32(-1.0)
+            if ta > tb:
+                tmp = ta
+                ta = tb
+                tb = tmp
+                s = wp.float32(1.0)
+            if ta > t0:
+                t0 = ta
+                n = wp.vec3(0.0)
+                n[a] = s
+            t1 = wp.min(t1, tb)
+    if t0 > t1 or t1 <= wp.float32(1.0e-6) or t0 <= wp.float32(1.0e-6):
+        return wp.vec4(FAR, 0.0, 0.0, 0.0)
+    return wp.vec4(t0, n[0], n[1], n[2])
+
+
+@wp.func
+def hit_sphere(o: wp.vec3, d: wp.vec3, c: wp.vec3, r: wp.float32) -> wp.vec4:
+    oc = o - c
+    a = wp.dot(d, d)
+    b = wp.dot(oc, d)
+    cc = wp.dot(oc, oc) - r * r
+    disc = b * b - a * cc
+    if disc < wp.float32(0.0):
+        return wp.vec4(FAR, 0.0, 0.0, 0.0)
+    t = (-b - wp.sqrt(disc)) / a
+    if t <= wp.float32(1.0e-6):
+        return wp.vec4(FAR, 0.0, 0.0, 0.0)
+    n = wp.normalize(o + t * d - c)
+    return wp.vec4(t, n[0], n[1], n[2])
+
+
+@wp.kernel
+def render_kernel(
+    # inputs
+    rot: wp.array(dtype=wp.mat33),  # per frame: base-from-optical rotation times inv(K)
+    pos: wp.array(dtype=wp.vec3),
+    box_lo: wp.array(dtype=wp.vec3),
+    box_hi: wp.array(dtype=wp.vec3),
+    box_color: wp.array(dtype=wp.vec3),
+    box_id: wp.array(dtype=wp.int32),
+    sph_center: wp.array(dtype=wp.vec3),
+    sph_radius: wp.array(dtype=wp.float32),
+    sph_color: wp.array(dtype=wp.vec3),
+    sph_id: wp.array(dtype=wp.int32),
+    floor_id: int,
+    far_depth: wp.float32,
+    # outputs
+    depth: wp.array3d(dtype=wp.float32),
+    rgb: wp.array4d(dtype=wp.uint8),
+    ids: wp.array3d(dtype=wp.int32),
+):
+    f, v, u = wp.tid()
+    o = pos[f]
+    # the ray's optical-axis component is 1, so the hit parameter t is the linear depth
+    d = rot[f] @ wp.vec3(wp.float32(u), wp.float32(v), wp.float32(1.0))
+    best = wp.vec4(FAR, 0.0, 0.0, 0.0)
+    color = wp.vec3(0.0)
+    hit_id = int(0)
+    # floor z = 0 with a checker texture
+    if d[2] < wp.float32(0.0) and o[2] > wp.float32(0.0):
+        t = -o[2] / d[2]
+        if t < best[0]:
+            p = o + t * d
+            best = wp.vec4(t, 0.0, 0.0, 1.0)
+            check = (int(wp.floor(p[0] * wp.float32(4.0))) + int(wp.floor(p[1] * wp.float32(4.0)))) % 2
+            color = wp.where(check == 0, wp.vec3(0.55, 0.5, 0.45), wp.vec3(0.35, 0.32, 0.3))
+            hit_id = floor_id
+    for k in range(box_lo.shape[0]):
+        h = hit_box(o, d, box_lo[k], box_hi[k])
+        if h[0] < best[0]:
+            best = h
+            color = box_color[k]
+            hit_id = box_id[k]
+    for k in range(sph_center.shape[0]):
+        h = hit_sphere(o, d, sph_center[k], sph_radius[k])
+        if h[0] < best[0]:
+            best = h
+            color = sph_color[k]
+            hit_id = sph_id[k]
+    if best[0] >= FAR:
+        depth[f, v, u] = far_depth
+        ids[f, v, u] = 0
+        for c in range(3):
+            rgb[f, v, u, c] = wp.uint8(200)
+        return
+    n = wp.vec3(best[1], best[2], best[3])
+    light = wp.normalize(wp.vec3(0.3, 0.2, 1.0))
+    shade = wp.float32(0.35) + wp.float32(0.65) * wp.abs(wp.dot(n, light))
+    depth[f, v, u] = best[0]
+    ids[f, v, u] = hit_id
+    for c in range(3):
+        rgb[f, v, u, c] = wp.uint8(wp.clamp(int(color[c] * shade * wp.float32(255.0)), 0, 255))
+
+
+def launch_render(rot, pos, boxes, spheres, floor_id, far_depth, depth, rgb, ids, device, stream=None):
+    """rot (F,) mat33 = R_base_optical @ inv(K), pos (F,) vec3; boxes = (lo, hi, color, id) and
+    spheres = (center, radius, color, id) arrays; outputs depth (F, H, W) float32, rgb
+    (F, H, W, 3) uint8, ids (F, H, W) int32."""
+    wp.launch(render_kernel, dim=depth.shape,
+              inputs=[rot, pos, *boxes, *spheres, int(floor_id), float(far_depth)], outputs=[depth, rgb, ids],
+              device=device, stream=stream, block_dim=BLOCK_DIM)

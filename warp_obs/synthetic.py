@@ -1,0 +1,241 @@
+"""A synthetic BEHAVIOR episode in the real 2025-challenge layout: a table-top scene seen by
+the three R1Pro cameras from plausible poses with slow motion, ray-cast (kernels/render.py),
+encoded as BEHAVIOR encodes, with parquet, meta/episodes json, info.json, episodes.jsonl and
+tasks.jsonl. Its geometry is known, so a fused cloud can be checked against it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+import numpy as np
+import pandas as pd
+import torch
+import warp as wp
+
+from . import _torch as tb
+from .constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, MAX_DEPTH, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+from .kernels import render as krender
+from .video import create_video_writer, write_video
+
+TABLE_TOP_Z = 0.70
+TABLE = (np.array([0.35, -0.45, 0.66]), np.array([0.95, 0.45, TABLE_TOP_Z]))  # top slab, inside the crop box
+
+# instance id -> (prim path, kind, geometry, rgb 0-1); ids are sparse like real episodes
+SCENE = {
+    5: ("/World/scene_0/floors_kqmcpx_0/visual_mesh_0", None, None, None),  # the plane z = 0
+    7: ("/World/scene_0/coffee_table_fqluyq_0/visual_mesh_0", "box", TABLE, (0.55, 0.35, 0.2)),
+    8: ("/World/scene_0/coffee_table_fqluyq_0/visual_mesh_1", "box",
+        (np.array([0.40, -0.40, 0.0]), np.array([0.45, -0.35, 0.66])), (0.45, 0.3, 0.15)),
+    9: ("/World/scene_0/coffee_table_fqluyq_0/visual_mesh_2", "box",
+        (np.array([0.85, 0.35, 0.0]), np.array([0.90, 0.40, 0.66])), (0.45, 0.3, 0.15)),
+    11: ("/World/scene_0/apple_agveuv_0/visual_mesh_0", "sphere", (np.array([0.55, 0.12, TABLE_TOP_Z + 0.05]), 0.05),
+         (0.8, 0.1, 0.1)),
+    12: ("/World/scene_0/bowl_xplzbo_1/visual_mesh_0", "box",
+         (np.array([0.60, -0.25, TABLE_TOP_Z]), np.array([0.72, -0.13, TABLE_TOP_Z + 0.06])), (0.2, 0.4, 0.8)),
+    14: ("/World/scene_0/wine_bottle_hlzfxw_0/visual_mesh_0", "box",
+         (np.array([0.75, 0.05, TABLE_TOP_Z]), np.array([0.80, 0.10, TABLE_TOP_Z + 0.22])), (0.1, 0.5, 0.2)),
+    15: ("/World/scene_0/wine_bottle_hlzfxw_0/visual_mesh_1", "box",
+         (np.array([0.765, 0.065, TABLE_TOP_Z + 0.22]), np.array([0.785, 0.085, TABLE_TOP_Z + 0.30])),
+         (0.9, 0.8, 0.2)),
+    20: ("/World/scene_0/robot_r1/left_gripper_link/visual", "sphere", (np.array([0.30, 0.30, 0.95]), 0.03),
+         (0.2, 0.2, 0.2)),
+}
+FLOOR_ID = 5
+TASK_INDEX = 0
+TASK_NAME = "picking_up_trash"
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OmniGibson camera orientation in the base frame: the camera looks along its -Z, +Y up."""
+    f = np.asarray(target, float) - np.asarray(eye, float)
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    return np.stack([r, u, -f], axis=1)
+
+
+def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    tr = np.trace(R)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
+        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def camera_poses(frames: int) -> Dict[str, np.ndarray]:
+    """(frames, 7) [x, y, z, qx, qy, qz, qw] per camera id, relative to the base, slowly moving."""
+    t = np.arange(frames) / 30.0
+    out = {}
+    for cam, eye0, target0 in (
+        ("left_wrist", (0.30, 0.28, 1.05), (0.62, 0.05, TABLE_TOP_Z)),
+        ("right_wrist", (0.30, -0.28, 1.05), (0.62, -0.08, TABLE_TOP_Z)),
+        ("head", (0.05, 0.0, 1.60), (0.65, 0.0, TABLE_TOP_Z)),
+    ):
+        rows = []
+        for ti in t:
+            wob = 0.03 * np.sin(2 * np.pi * ti / 8.0)
+            eye = np.array(eye0) + [0.5 * wob, wob, 0.3 * wob]
+            target = np.array(target0) + [0.0, 1.5 * wob, 0.0]
+            R = look_at(eye, target)
+            rows.append(np.r_[eye, mat_to_quat_xyzw(R)])
+        out[cam] = np.asarray(rows, dtype=np.float32)
+    return out
+
+
+def _scene_arrays(device):
+    boxes = [(g[0], g[1], c, i) for i, (_, kind, g, c) in SCENE.items() if kind == "box"]
+    spheres = [(g[0], g[1], c, i) for i, (_, kind, g, c) in SCENE.items() if kind == "sphere"]
+
+    def arr(values, dtype):
+        return wp.array(np.asarray(values), dtype=dtype, device=device)
+
+    return (
+        (arr([b[0] for b in boxes], wp.vec3), arr([b[1] for b in boxes], wp.vec3),
+         arr([b[2] for b in boxes], wp.vec3), arr([b[3] for b in boxes], wp.int32)),
+        (arr([s[0] for s in spheres], wp.vec3), arr([s[1] for s in spheres], wp.float32),
+         arr([s[2] for s in spheres], wp.vec3), arr([s[3] for s in spheres], wp.int32)),
+    )
+
+
+def render(poses: np.ndarray, K: np.ndarray, resolution, device: str = "cpu"):
+    """Ray-cast frames: poses (F, 7), K (3, 3) -> depth (F, H, W) float32 m, rgb (F, H, W, 3)
+    uint8, ids (F, H, W) int32."""
+    tb._init()
+    from .transforms import quat2mat
+
+    F = len(poses)
+    H, W = resolution
+    R = quat2mat(torch.tensor(poses[:, 3:], dtype=torch.float64)).numpy() @ np.diag([1.0, -1.0, -1.0])
+    M = (R @ np.linalg.inv(np.asarray(K, np.float64))).astype(np.float32)
+    boxes, spheres = _scene_arrays(device)
+    depth = wp.empty((F, H, W), dtype=wp.float32, device=device)
+    rgb = wp.empty((F, H, W, 3), dtype=wp.uint8, device=device)
+    ids = wp.empty((F, H, W), dtype=wp.int32, device=device)
+    krender.launch_render(wp.array(M, dtype=wp.mat33, device=device), wp.array(poses[:, :3], dtype=wp.vec3, device=device),
+                          boxes, spheres, FLOOR_ID, MAX_DEPTH, depth, rgb, ids, device)
+    return depth.numpy(), rgb.numpy(), ids.numpy()
+
+
+@dataclass
+class Episode:
+    root: str  # .../2025-challenge-demos
+    task_id: int
+    episode_id: int
+    frames: int
+    paths: Dict[str, str] = field(default_factory=dict)
+
+
+RGB_OPTIONS = {"x265-params": "log-level=none"}
+DEPTH_OPTIONS = {"x265-params": "lossless=1:log-level=none"}
+
+
+def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX, episode_id: Optional[int] = None,
+                  device: str = "cpu", preset: Optional[str] = "ultrafast", chunk: int = 30) -> Episode:
+    """Write a complete synthetic episode under ``data_folder/2025-challenge-demos``.
+
+    Videos use BEHAVIOR's codecs and pixel formats (SPEC.md); ``preset`` (x265 speed preset,
+    "ultrafast" by default so generation is quick on small machines; None for x265's default)
+    only changes compression, not what a decoder returns for depth (lossless) or the layout.
+    Returns the Episode with every written path.
+    """
+    if frames < 1:
+        raise ValueError(f"frames: expected at least 1, got {frames}")
+    episode_id = task_id * 10000 + 10 if episode_id is None else int(episode_id)
+    root = os.path.join(os.fspath(data_folder), "2025-challenge-demos")
+    ep = Episode(root, task_id, episode_id, frames)
+    name = f"episode_{episode_id:08d}"
+    poses = camera_poses(frames)
+    seen: Dict[str, set] = {}
+    # first pass: which ids each camera sees (palettes are per camera, in unique_ins_ids order)
+    cams = ROBOT_CAMERA_NAMES["R1Pro"]
+    res = {c: HEAD_RESOLUTION if c == "head" else WRIST_RESOLUTION for c in cams}
+    rendered = {}
+    for cam in cams:
+        seen[cam] = set()
+        for i in range(0, frames, chunk):
+            _, _, ids = render(poses[cam][i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], res[cam], device)
+            seen[cam] |= set(np.unique(ids).tolist())
+        rendered[cam] = None
+    unique = {cam: sorted(seen[cam] | {0, 1}) for cam in cams}
+    for cam in cams:
+        H, W = res[cam]
+        writers = {}
+        for key, fmt, opts in (("rgb", "yuv420p", RGB_OPTIONS), ("depth", "yuv420p10le", DEPTH_OPTIONS),
+                               ("seg_instance_id", "yuv420p", RGB_OPTIONS)):
+            path = os.path.join(root, "videos", f"task-{task_id:04d}", f"observation.images.{key}.{cam}", f"{name}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            options = dict(opts)
+            if preset:
+                options["preset"] = preset
+            writers[key] = create_video_writer(path, (H, W), codec_name="libx265", pix_fmt=fmt, stream_options=options)
+            ep.paths[f"{key}.{cam}"] = path
+        for i in range(0, frames, chunk):
+            depth, rgb, ids = render(poses[cam][i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], res[cam], device)
+            write_video(rgb, writers["rgb"], mode="rgb")
+            write_video(depth, writers["depth"], mode="depth")
+            write_video(ids, writers["seg_instance_id"], mode="seg", seg_ids=np.asarray(unique[cam]))
+        for container, stream in writers.values():
+            for packet in stream.encode():
+                container.mux(packet)
+            container.close()
+    # parquet
+    rel = np.concatenate([poses[c] for c in cams], axis=1)  # (T, 21) in camera dict order
+    g = np.random.default_rng(episode_id)
+    T = frames
+    df = pd.DataFrame({
+        "index": np.arange(T, dtype=np.int64),
+        "episode_index": np.full(T, episode_id, dtype=np.int64),
+        "task_index": np.full(T, task_id, dtype=np.int64),
+        "timestamp": np.arange(T, dtype=np.float64) / 30.0,
+        "observation.state": list(g.normal(size=(T, 256)).astype(np.float32)),
+        "observation.cam_rel_poses": list(rel.astype(np.float32)),
+        "action": list(g.normal(size=(T, 23)).astype(np.float32)),
+        "observation.task_info": list(g.normal(size=(T, 8)).astype(np.float32)),
+    })
+    data = os.path.join(root, "data", f"task-{task_id:04d}", f"{name}.parquet")
+    os.makedirs(os.path.dirname(data), exist_ok=True)
+    df.to_parquet(data, index=False)
+    ep.paths["parquet"] = data
+    # meta
+    meta = os.path.join(root, "meta")
+    epmeta = os.path.join(meta, "episodes", f"task-{task_id:04d}", f"{name}.json")
+    os.makedirs(os.path.dirname(epmeta), exist_ok=True)
+    mapping = {str(0): "background", str(1): "unlabelled", **{str(k): v[0] for k, v in SCENE.items()}}
+    info = {"ins_id_mapping": json.dumps(mapping), "task_name": TASK_NAME}
+    for cam, cam_name in cams.items():
+        info[f"{cam_name}::unique_ins_ids"] = unique[cam]
+    with open(epmeta, "w") as f:
+        json.dump(info, f)
+    ep.paths["episode_meta"] = epmeta
+    with open(os.path.join(meta, "info.json"), "w") as f:
+        json.dump({
+            "codebase_version": "v2.1", "robot_type": "R1Pro", "fps": 30, "total_episodes": 1, "total_frames": T,
+            "total_tasks": 1, "data_path": "data/task-{episode_chunk:04d}/episode_{episode_index:08d}.parquet",
+            "video_path": "videos/task-{episode_chunk:04d}/{video_key}/episode_{episode_index:08d}.mp4",
+            "features": {
+                "observation.cam_rel_poses": {"dtype": "float32", "shape": [21]},
+                "observation.state": {"dtype": "float32", "shape": [256]},
+                "action": {"dtype": "float32", "shape": [23]},
+                **{f"observation.images.{k}.{c}": {"dtype": "video", "shape": list(res[c]) + ([3] if k != "depth" else [1])}
+                   for c in cams for k in ("rgb", "depth", "seg_instance_id")},
+            },
+        }, f, indent=1)
+    with open(os.path.join(meta, "episodes.jsonl"), "w") as f:
+        f.write(json.dumps({"episode_index": episode_id, "tasks": [TASK_NAME], "length": T}) + "\n")
+    with open(os.path.join(meta, "tasks.jsonl"), "w") as f:
+        f.write(json.dumps({"task_index": task_id, "task": TASK_NAME}) + "\n")
+    return ep

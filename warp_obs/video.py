@@ -1,0 +1,486 @@
+"""Video I/O with BEHAVIOR's encodings (PyAV): writers, and loaders with the seed's iteration
+semantics that decode in a background thread and finish each batch in a Warp kernel on the
+target device.
+
+How BEHAVIOR encodes (SPEC.md): rgb libx265 yuv420p; depth libx265 yuv420p10le lossless fed
+log-quantized uint16 as gray16le; seg_instance_id libx265 yuv420p fed palette colours as rgb24.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+from typing import Dict, Generator, List, Optional, Sequence, Tuple
+
+import av
+import numpy as np
+import torch
+
+from . import _torch as tb
+from .constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
+from .depth import dequantize_depth, quantize_depth
+from .kernels import depth as kdepth
+from .segmentation import generate_yuv_palette, palette_to_ids
+
+# ---------------------------------------------------------------------------------------
+# writers
+# ---------------------------------------------------------------------------------------
+
+
+def create_video_writer(fpath, resolution, codec_name="libx264", rate=30, pix_fmt="yuv420p",
+                        stream_options=None, context_options=None):
+    """Open a PyAV container and video stream to write to.
+
+    Parameters
+    ----------
+    fpath : str, ending in .mp4 or .mkv
+    resolution : (height, width)
+    codec_name, rate, pix_fmt : encoder, frame rate and pixel format
+    stream_options, context_options : dict, optional
+        Stream options (e.g. ``{"x265-params": "log-level=none"}``) and codec-context options.
+
+    Returns
+    -------
+    (av.container.OutputContainer, av.video.stream.VideoStream)
+    """
+    fpath = os.fspath(fpath)
+    if not (fpath.endswith(".mp4") or fpath.endswith(".mkv")):
+        raise ValueError(f"fpath: video writer path must end with .mp4 or .mkv, got {fpath!r}")
+    if len(resolution) != 2 or min(resolution) <= 0:
+        raise ValueError(f"resolution: expected (height, width) > 0, got {resolution!r}")
+    container = av.open(fpath, mode="w")
+    stream = container.add_stream(codec_name, rate=rate)
+    stream.height, stream.width = int(resolution[0]), int(resolution[1])
+    stream.pix_fmt = pix_fmt
+    if stream_options is not None:
+        stream.options = stream_options
+    if context_options is not None:
+        stream.codec_context.options = context_options
+    return container, stream
+
+
+def _numpy(obs) -> np.ndarray:
+    return obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)
+
+
+def _encode(container, stream, frames: np.ndarray, fmt: str):
+    for frame in frames:
+        for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format=fmt)):
+            container.mux(packet)
+
+
+def write_video(obs, video_writer, mode="rgb", batch_size=None, **kwargs) -> None:
+    """Encode frames into an open writer (``create_video_writer``); the caller closes it.
+
+    Parameters
+    ----------
+    obs : (T, H, W, C) uint8 rgb | (T, H, W) float depth in metres | (T, H, W) int instance ids
+        numpy or torch.
+    video_writer : (container, stream)
+    mode : "rgb", "depth" / "depth_linear" (log-quantized with ``bits``, default 14, fed as
+        gray16le), "seg" (``seg_ids=``: the ids whose palette colours are written as rgb24) or
+        "bbox" (rgb with ``bbox=``, ``instance_mapping=``, ``task_relevant_objects=`` overlays).
+    batch_size : int, optional; frames converted per chunk.
+    """
+    container, stream = video_writer
+    T = len(obs)
+    batch_size = batch_size or max(T, 1)
+    if mode == "rgb":
+        for i in range(0, T, batch_size):
+            _encode(container, stream, _numpy(obs[i:i + batch_size])[..., :3], "rgb24")
+    elif mode in ("depth", "depth_linear"):
+        bits = kwargs.get("bits", DEPTH_BITS)
+        for i in range(0, T, batch_size):
+            q = quantize_depth(_numpy(obs[i:i + batch_size]), kwargs.get("min_depth", MIN_DEPTH),
+                               kwargs.get("max_depth", MAX_DEPTH), kwargs.get("shift", DEPTH_SHIFT), bits)
+            _encode(container, stream, q, "gray16le")
+    elif mode == "seg":
+        if "seg_ids" not in kwargs:
+            raise ValueError("write_video: mode 'seg' needs seg_ids= (the ids in palette order)")
+        seg_ids = _numpy(kwargs["seg_ids"]).astype(np.int64).reshape(-1)
+        palette = generate_yuv_palette(len(seg_ids))
+        to_index = np.full(int(seg_ids.max()) + 1, -1, dtype=np.int64)
+        to_index[seg_ids] = np.arange(len(seg_ids))
+        for i in range(0, T, batch_size):
+            ids = _numpy(obs[i:i + batch_size]).astype(np.int64)
+            if ids.min() < 0 or ids.max() >= len(to_index) or (to_index[ids] < 0).any():
+                raise ValueError("obs: seg frames hold ids that are not in seg_ids")
+            _encode(container, stream, palette[to_index[ids]], "rgb24")
+    elif mode == "bbox":
+        from .viz import overlay_bboxes_with_names
+
+        for key in ("bbox", "instance_mapping", "task_relevant_objects"):
+            if key not in kwargs:
+                raise ValueError(f"write_video: mode 'bbox' needs {key}=")
+        for i in range(0, T, batch_size):
+            frames = _numpy(obs[i:i + batch_size])
+            drawn = [overlay_bboxes_with_names(f, kwargs["bbox"][i + j], kwargs["instance_mapping"],
+                                               kwargs["task_relevant_objects"]) for j, f in enumerate(frames)]
+            _encode(container, stream, np.stack(drawn)[..., :3], "rgb24")
+    else:
+        raise ValueError(f"mode: unsupported video mode {mode!r} (rgb, depth, depth_linear, seg, bbox)")
+
+
+# ---------------------------------------------------------------------------------------
+# loaders
+# ---------------------------------------------------------------------------------------
+
+
+def nearest_exact_index(n_in: int, n_out: int) -> np.ndarray:
+    """Source indices torch's ``interpolate(mode="nearest-exact")`` reads: floor((i + 0.5) * in / out)."""
+    return np.minimum(np.floor((np.arange(n_out) + 0.5) * (n_in / n_out)).astype(np.int64), n_in - 1)
+
+
+_END = object()
+
+
+class VideoLoader:
+    """Sequentially load a video in (possibly overlapping) batches.
+
+    Same arguments and iteration as the seed: ``batch_size`` frames a batch (all frames when
+    None), consecutive batches start ``stride`` frames apart, ``end_idx`` is exclusive, the start
+    is reached by seeking and decoding forward (``start_idx_is_keyframe`` skips that), and
+    ``downsample_factor`` keeps every n-th frame. Additions:
+
+    - decoding runs in a background thread (FFmpeg frame threading on), so batches are ready
+      while the caller computes;
+    - ``query_timestamps`` (seconds): yield the frames nearest these times instead, in the given
+      order, raising ValueError when the nearest frame is farther than ``tolerance_s``;
+    - ``device``: where batches are finished (dequantized, decoded to ids) and returned.
+    """
+
+    def __init__(self, *args, path: str, batch_size: Optional[int] = None, stride: int = 1,
+                 output_size: Optional[Tuple[int, int]] = None, start_idx: int = 0,
+                 end_idx: Optional[int] = None, start_idx_is_keyframe: bool = False, fps: int = 30,
+                 downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
+                 tolerance_s: float = 1e-4, device=None, prefetch: int = 64, **kwargs):
+        if batch_size is not None and batch_size < 1:
+            raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
+        if stride < 1:
+            raise ValueError(f"stride: expected a positive integer, got {stride}")
+        if downsample_factor < 1:
+            raise ValueError(f"downsample_factor: expected a positive integer, got {downsample_factor}")
+        self.path = os.fspath(path)
+        if not os.path.isfile(self.path.replace(":", "+")) and not os.path.isfile(self.path):
+            raise FileNotFoundError(f"video not found: {self.path}")
+        opened = self.path if os.path.isfile(self.path) else self.path.replace(":", "+")
+        try:
+            self.container = av.open(opened)
+            self.stream = self.container.streams.video[0]
+        except (av.error.FFmpegError, IndexError) as exc:
+            raise ValueError(f"{opened}: not a readable video ({exc})") from exc
+        self.stream.thread_type = "AUTO"
+        self.batch_size = batch_size
+        self.stride = stride
+        self.output_size = tuple(output_size) if output_size is not None else None
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._start_frame = int(start_idx)
+        self._end_frame = int(end_idx) if end_idx is not None else int(self.stream.frames)
+        self._start_idx_is_keyframe = start_idx_is_keyframe
+        self._time_base = self.stream.time_base
+        self._fps = fps
+        self._downsample_factor = int(downsample_factor)
+        self._query = None if query_timestamps is None else [float(t) for t in query_timestamps]
+        self._tolerance = float(tolerance_s)
+        self._prefetch = prefetch
+        self._thread = None
+        self._queue = None
+        self._stop = threading.Event()
+        self._frames: List[np.ndarray] = []
+        self._done = False
+        H, W = self.stream.height, self.stream.width
+        oh, ow = self.output_size if self.output_size is not None else (H, W)
+        self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
+        self._check_stream()
+        self.reset()
+
+    # -- subclass hooks -----------------------------------------------------------------
+    def _check_stream(self):
+        pass
+
+    def _decode(self, frame: av.VideoFrame) -> np.ndarray:
+        """Per frame, in the decoding thread: the raw resized array (cheap numpy work only)."""
+        raise NotImplementedError("Subclasses must implement this method")
+
+    def _finish(self, raw: np.ndarray) -> torch.Tensor:
+        """Per batch, in the caller: (n, ...) raw arrays -> the batch tensor on ``device``."""
+        raise NotImplementedError("Subclasses must implement this method")
+
+    def _process_single_frame(self, frame: av.VideoFrame) -> torch.Tensor:
+        return self._finish(self._decode(frame)[None])
+
+    # -- decoding thread ----------------------------------------------------------------
+    def _frame_index(self, frame) -> Optional[int]:
+        if frame.pts is None:
+            return None
+        return round(float(frame.pts * self._time_base) * self._fps)
+
+    def _seek(self, frame_idx: int):
+        pts = int(frame_idx / self._fps / self._time_base)
+        self.container.seek(pts, stream=self.stream, backward=True, any_frame=False)
+
+    def _produce(self, q: "queue.Queue", stop: threading.Event):
+        try:
+            if self._query is not None:
+                self._produce_queries(q, stop)
+                return
+            frames = self.container.decode(self.stream)
+            if self._start_frame > 0 and not self._start_idx_is_keyframe:
+                for frame in frames:
+                    idx = self._frame_index(frame)
+                    if idx is None:
+                        continue
+                    if idx == self._start_frame - 1:
+                        break
+                    if idx > self._start_frame - 1:
+                        raise ValueError(f"Start frame {self._start_frame} is beyond the video length. "
+                                         f"Current frame: {idx}")
+                else:
+                    raise ValueError(f"Start frame {self._start_frame} is beyond the video length of {self.path}")
+            n = 0
+            for frame in frames:
+                if stop.is_set():
+                    return
+                if n % self._downsample_factor == self._downsample_factor - 1:
+                    q.put(self._decode(frame))
+                n += 1
+            q.put(_END)
+        except BaseException as exc:  # handed to the consumer, which raises it
+            q.put(exc)
+
+    def _produce_queries(self, q, stop):
+        times = self._query
+        order = sorted(range(len(times)), key=lambda i: times[i])
+        results = [None] * len(times)
+
+        def take(i, t, frame):
+            err = abs(t - times[i])
+            if err > self._tolerance:
+                raise ValueError(f"{self.path}: no frame within tolerance_s={self._tolerance} of "
+                                 f"t={times[i]:.6f}s (nearest is {err:.6f}s away)")
+            results[i] = self._decode(frame)
+
+        k, prev = 0, None
+        if order:
+            self._seek(max(0, int(np.floor(times[order[0]] * self._fps)) - 1))
+            for frame in self.container.decode(self.stream):
+                if stop.is_set():
+                    return
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * self._time_base)
+                while k < len(order) and times[order[k]] <= t:
+                    target = times[order[k]]
+                    if prev is not None and abs(prev[0] - target) < abs(t - target):
+                        take(order[k], *prev)
+                    else:
+                        take(order[k], t, frame)
+                    k += 1
+                if k == len(order):
+                    break
+                prev = (t, frame)
+            while k < len(order):  # past the last frame: the last frame is the nearest
+                if prev is None:
+                    raise ValueError(f"{self.path}: no frames to answer t={times[order[k]]:.6f}s")
+                take(order[k], *prev)
+                k += 1
+        for r in results:
+            q.put(r)
+        q.put(_END)
+
+    def _stop_thread(self):
+        if self._thread is not None:
+            self._stop.set()
+            while self._thread.is_alive():
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    self._thread.join(timeout=0.01)
+            self._thread = None
+
+    def reset(self):
+        """Seek back to ``start_idx`` (or the first query) and restart the decoding thread."""
+        self._stop_thread()
+        self._stop = threading.Event()
+        self._current_frame = self._start_frame
+        self._frames = []
+        self._done = False
+        if self._query is None:
+            start = self._start_frame if self._start_idx_is_keyframe else max(0, self._start_frame - 5)
+            self._seek(start)
+        self._queue = queue.Queue(maxsize=self._prefetch)
+        self._thread = threading.Thread(target=self._produce, args=(self._queue, self._stop), daemon=True)
+        self._thread.start()
+
+    def _next_raw(self):
+        item = self._queue.get()
+        if item is _END:
+            raise StopIteration
+        if isinstance(item, BaseException):
+            if isinstance(item, av.error.FFmpegError):
+                raise ValueError(f"{self.path}: corrupt or truncated video ({item})") from item
+            raise item
+        return item
+
+    # -- iteration (the seed's state machine) ---------------------------------------------
+    def __iter__(self) -> Generator[torch.Tensor, None, None]:
+        self.reset()
+        return self
+
+    def __next__(self) -> torch.Tensor:
+        if self._done:
+            raise StopIteration
+        try:
+            while True:
+                self._frames.append(self._next_raw())
+                self._current_frame += 1
+                if self._query is None and self._current_frame == self._end_frame:
+                    self._done = True
+                if (self.batch_size and len(self._frames) == self.batch_size) or self._done:
+                    batch = self._finish(np.stack(self._frames))
+                    self._frames = self._frames[self.stride:]
+                    return batch
+        except StopIteration:
+            self._done = True
+            if self._frames:
+                batch = self._finish(np.stack(self._frames))
+                self._frames = []
+                return batch
+            raise
+        except Exception:
+            self._done = True
+            raise
+
+    @property
+    def frames(self) -> torch.Tensor:
+        """All frames at once (only without ``batch_size``)."""
+        if self.batch_size:
+            raise ValueError("Cannot get all frames at once when batch_size is set")
+        return next(iter(self))
+
+    def close(self):
+        self._stop_thread()
+        self.container.close()
+
+    def __del__(self):
+        try:
+            self._stop_thread()
+        except Exception:
+            pass
+
+
+def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
+    return f"{data_path}/videos/task-{int(task_id):04d}/observation.images.{key}.{camera_id}/episode_{demo_id}.mp4"
+
+
+class RGBVideoLoader(VideoLoader):
+    """RGB batches (B, 3, H, W) uint8. Decoded at full size, then the nearest-exact pixels are
+    taken (resizing inside the decoder is not exact for RGB)."""
+
+    def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
+        path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
+        super().__init__(*args, path=path, **kwargs)
+
+    def _decode(self, frame):
+        rgb = frame.to_ndarray(format="rgb24")
+        return np.ascontiguousarray(rgb[self._rows][:, self._cols].transpose(2, 0, 1))
+
+    def _finish(self, raw):
+        return torch.from_numpy(raw).to(self.device)
+
+
+_DEPTH_TABLES: Dict[tuple, np.ndarray] = {}
+
+
+def gray16_table(pix_fmt: str = "yuv420p10le") -> np.ndarray:
+    """What ``frame.reformat(format="gray16le")`` gives for each luma code of ``pix_fmt``
+    (1024 entries for 10-bit): the conversion depends on the code alone, so one frame holding
+    every code reproduces FFmpeg's conversion exactly."""
+    if pix_fmt not in _DEPTH_TABLES:
+        bits = 10 if "10" in pix_fmt else 8
+        n = 1 << bits
+        W = 64
+        frame = av.VideoFrame(W, n // W, pix_fmt)
+        dtype = np.uint16 if bits > 8 else np.uint8
+        width = frame.planes[0].line_size // np.dtype(dtype).itemsize
+        y = np.zeros((n // W, width), dtype=dtype)
+        y[:, :W] = np.arange(n, dtype=dtype).reshape(n // W, W)
+        frame.planes[0].update(y.tobytes())
+        for p in frame.planes[1:]:
+            p.update(np.full(p.buffer_size // np.dtype(dtype).itemsize, n // 2, dtype=dtype).tobytes())
+        _DEPTH_TABLES[pix_fmt] = frame.reformat(format="gray16le").to_ndarray().reshape(-1)[:n].copy()
+    return _DEPTH_TABLES[pix_fmt]
+
+
+class DepthVideoLoader(VideoLoader):
+    """Depth batches (B, H, W) float32 in metres.
+
+    The decoding thread keeps only the luma codes of the nearest-exact pixels (equal to
+    reformatting with POINT interpolation at an integer factor); one Warp kernel on ``device``
+    maps codes through a per-code table = dequantize_depth(gray16le(code)), so values equal the
+    seed's ``dequantize_depth(frame.reformat("gray16le"))`` to float32 rounding.
+    Keyword options: min_depth, max_depth, shift, bits (default 14).
+    """
+
+    def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
+        self.min_depth = kwargs.pop("min_depth", MIN_DEPTH)
+        self.max_depth = kwargs.pop("max_depth", MAX_DEPTH)
+        self.shift = kwargs.pop("shift", DEPTH_SHIFT)
+        self.bits = kwargs.pop("bits", DEPTH_BITS)
+        path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "depth")
+        super().__init__(*args, path=path, **kwargs)
+
+    def _check_stream(self):
+        fmt = self.stream.codec_context.pix_fmt
+        if fmt not in ("yuv420p10le", "gray10le", "yuv444p10le", "yuv422p10le"):
+            raise ValueError(f"{self.path}: depth video must be 10-bit (yuv420p10le), got pix_fmt {fmt}")
+        gray = gray16_table(fmt if fmt.startswith("yuv") else "yuv420p10le")
+        table = dequantize_depth(gray, self.min_depth, self.max_depth, self.shift, self.bits)
+        self._table = torch.from_numpy(table.astype(np.float32)).to(self.device)
+
+    def _decode(self, frame):
+        plane = frame.planes[0]
+        width = plane.line_size // 2
+        y = np.frombuffer(plane, dtype=np.uint16).reshape(frame.height, width)
+        return y[self._rows][:, self._cols].copy()
+
+    def _finish(self, raw):
+        codes = torch.from_numpy(raw.view(np.int16)).to(self.device)
+        out = torch.empty(codes.shape, dtype=torch.float32, device=self.device)
+        if out.numel():
+            import warp as wp
+
+            kdepth.launch_lookup(tb.as_warp(codes.view(-1), dtype=wp.uint16), tb.as_warp(self._table),
+                                 tb.as_warp(out.view(-1)), tb.wp_device(self.device), tb.wp_stream(self.device))
+        return out
+
+
+class SegVideoLoader(VideoLoader):
+    """Instance-id batches (B, H, W) int64: the nearest-exact pixels' colours are mapped to
+    ``id_list[i]`` of the nearest ``generate_yuv_palette`` colour by a Warp kernel (the seed
+    maps every full-size pixel first; picking pixels first gives the same ids, 16x cheaper)."""
+
+    def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
+        id_list = kwargs.pop("id_list", None)
+        if id_list is None:
+            raise ValueError("id_list must be provided for SegVideoLoader")
+        self.id_list = torch.as_tensor(id_list).to(torch.int64).reshape(-1)
+        self.palette = generate_yuv_palette(len(self.id_list))
+        path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "seg_instance_id")
+        super().__init__(*args, path=path, **kwargs)
+        self.id_list = self.id_list.to(self.device)
+
+    def _decode(self, frame):
+        rgb = frame.to_ndarray(format="rgb24")
+        return np.ascontiguousarray(rgb[self._rows][:, self._cols])
+
+    def _finish(self, raw):
+        return palette_to_ids(torch.from_numpy(raw).to(self.device), self.id_list, self.palette)
+
+
+OBS_LOADER_MAP = {
+    "rgb": RGBVideoLoader,
+    "depth_linear": DepthVideoLoader,
+    "seg_instance_id": SegVideoLoader,
+}
