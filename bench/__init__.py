@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("fused", "segmentation", "downsample")
+BENCHMARKS = ("fused", "segmentation", "downsample", "e2e")
+# e2e writes and converts a 1,000-frame episode (minutes on a small CPU): only on request
+DEFAULT = ("fused", "segmentation", "downsample")
 
 
 def run_all(device=None, frames=None, only=None) -> list[str]:
     lines = []
-    for name in BENCHMARKS:
-        if only and name not in only:
-            continue
+    for name in only or DEFAULT:
+        if name not in BENCHMARKS:
+            raise SystemExit(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARKS)}")
         module = importlib.import_module(f"{__name__}.{name}")
         lines += module.run(frames=frames, device=device)
     return lines

@@ -124,3 +124,68 @@ def instance_to_bbox(obs, instance_mapping, unique_ins_ids):
 def lookup_semantic(obs, lookup):
     """The seed's final step of instance_to_semantic: a long-tensor lookup indexed by the ids."""
     return lookup[obs]
+
+
+# ---- the seed's offline job: PyAV decode on one thread, per-frame numpy + torch -------------
+
+def _seed_loader(path, kind, size, batch_size):
+    """The seed's VideoLoader + subclass _process_single_frame, batches of batch_size."""
+    import av
+    import torch.nn.functional as F
+
+    from warp_obs.depth import dequantize_depth
+
+    container = av.open(path)
+    stream = container.streams.video[0]
+    frames = []
+    for frame in container.decode(stream):
+        if kind == "rgb":
+            rgb = frame.to_ndarray(format="rgb24")
+            x = F.interpolate(th.from_numpy(rgb).to(th.uint8).movedim(-1, -3).unsqueeze(0), size=size,
+                              mode="nearest-exact")
+        else:
+            g = frame.reformat(format="gray16le").to_ndarray()
+            d = th.from_numpy(dequantize_depth(g)).unsqueeze(0).unsqueeze(0).float()
+            x = F.interpolate(d, size=size, mode="nearest-exact").squeeze(0)
+        frames.append(x)
+        if len(frames) == batch_size:
+            yield th.cat(frames, 0)
+            frames = []
+    if frames:
+        yield th.cat(frames, 0)
+    container.close()
+
+
+def rgbd_vid_to_pcd(data_folder, task_id, demo_id, episode_id, out_path, downsample_ratio=4,
+                    pcd_range=(-0.2, 1.0, -1.0, 1.0, -0.2, 1.5), pcd_num_points=4096, batch_size=500, device="cpu"):
+    """The seed's rgbd_vid_to_pcd path (random sampling), writing to out_path."""
+    import h5py
+    import pandas as pd
+
+    from warp_obs.constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+
+    root = f"{data_folder}/2025-challenge-demos"
+    names = ROBOT_CAMERA_NAMES["R1Pro"]
+    in_f = pd.read_parquet(f"{root}/data/task-{task_id:04d}/episode_{demo_id:08d}.parquet")
+    loaders, intr = {}, {}
+    for cam_id, name in names.items():
+        res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
+        size = (res[0] // downsample_ratio, res[1] // downsample_ratio)
+        for key, vkey in (("rgb", "rgb"), ("depth_linear", "depth")):
+            path = f"{root}/videos/task-{task_id:04d}/observation.images.{vkey}.{cam_id}/episode_{demo_id:08d}.mp4"
+            loaders[f"{name}::{key}"] = _seed_loader(path, "rgb" if key == "rgb" else "depth", size, batch_size)
+        K = th.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / downsample_ratio
+        K[-1, -1] = 1.0
+        intr[name] = K
+    poses = th.from_numpy(np.array(in_f["observation.cam_rel_poses"].tolist(), dtype=np.float32))
+    T = poses.shape[0]
+    with h5py.File(out_path, "w") as out_f:
+        dset = out_f.create_dataset(f"data/demo_{episode_id}/robot_r1::fused_pcd", shape=(T, pcd_num_points, 6),
+                                    compression="lzf")
+        for i in range(0, T, batch_size):
+            obs = {"cam_rel_poses": poses[i:i + batch_size].to(device)}
+            for name in names.values():
+                obs[f"{name}::rgb"] = next(loaders[f"{name}::rgb"]).movedim(-3, -1).to(device)
+                obs[f"{name}::depth_linear"] = next(loaders[f"{name}::depth_linear"]).to(device)
+            pcd = process_fused_point_cloud(obs, intr, pcd_range, pcd_num_points=pcd_num_points, use_fps=False)
+            dset[i:i + batch_size] = pcd.cpu()

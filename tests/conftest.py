@@ -32,3 +32,13 @@ def rng():
     seed = np.random.SeedSequence().entropy % (2**32)
     print(f"numpy seed {seed}")
     return np.random.default_rng(seed)
+
+
+@pytest.fixture(scope="session")
+def episode(tmp_path_factory):
+    """A synthetic 12-frame BEHAVIOR episode at full R1Pro resolution, written once."""
+    from warp_obs.synthetic import write_episode
+
+    root = tmp_path_factory.mktemp("dataset")
+    ep = write_episode(str(root), frames=12)
+    return str(root), ep

@@ -1,0 +1,67 @@
+"""End to end: a synthetic episode at full R1Pro resolution (videos + parquet) to fused point
+clouds in HDF5, the seed's path (PyAV decode on one thread, torch ops) against
+rgbd_vid_to_pcd, in one process. Prints frames/s and where warp-obs' time goes.
+
+    python -m warp_obs.bench.e2e [--frames 1000] [--device D] [--data DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import torch
+
+from . import reference as ref
+from .common import best_device
+
+
+def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False) -> list[str]:
+    from warp_obs.offline import rgbd_vid_to_pcd
+    from warp_obs.synthetic import write_episode
+
+    import warp_obs as wo
+
+    dev = torch.device(device) if device else best_device()
+    frames = frames or 1000
+    wo.warmup((wo._torch.wp_device(dev),))
+    folder = data or tempfile.mkdtemp(prefix="warp-obs-e2e-")
+    ep_id = 10
+    marker = os.path.join(folder, "2025-challenge-demos", "data", "task-0000", f"episode_{ep_id:08d}.parquet")
+    if not os.path.exists(marker):
+        t0 = time.perf_counter()
+        write_episode(folder, frames=frames, episode_id=ep_id)
+        print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
+    out_ref = os.path.join(folder, "seed_reference.hdf5")
+    t0 = time.perf_counter()
+    ref.rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, out_ref, device=str(dev))
+    t_ref = time.perf_counter() - t0
+    res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False)
+    t = res["timing"]
+    n = res["frames"]
+    share = {k: v / res["seconds"] for k, v in t.items()}
+    line = (f"end-to-end {n} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}, "
+            f"{os.cpu_count()} CPUs): seed path {n / t_ref:.1f} frames/s ({t_ref:.1f} s), warp-obs {res['frames_per_s']:.1f} "
+            f"frames/s ({res['seconds']:.1f} s), speed-up {t_ref / res['seconds']:.1f}x | warp-obs time: "
+            + ", ".join(f"{k} {v:.2f} s ({share[k]:.0%})" for k, v in t.items()))
+    print(line, flush=True)
+    if not keep and data is None:
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+    return [line]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--device", default=None)
+    p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
+    a = p.parse_args(argv)
+    run(a.frames, a.device, a.data)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+import json
+import os
+
+import av
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import warp_obs as wo
+from warp_obs.constants import CAMERA_INTRINSICS
+from warp_obs.synthetic import camera_poses, render
+
+DEMO = "00000010"
+
+
+def seed_frames(path, kind, size):
+    """The seed's per-frame decode (PyAV on one thread + torch), for comparison."""
+    out = []
+    with av.open(path) as c:
+        for fr in c.decode(video=0):
+            if kind == "depth":
+                d = torch.from_numpy(wo.dequantize_depth(fr.reformat(format="gray16le").to_ndarray())).float()
+                out.append(F.interpolate(d[None, None], size=size, mode="nearest-exact")[0])
+            else:
+                rgb = torch.from_numpy(fr.to_ndarray(format="rgb24")).movedim(-1, -3)[None]
+                out.append(F.interpolate(rgb, size=size, mode="nearest-exact"))
+    return torch.cat(out)
+
+
+@pytest.mark.parametrize("cam,size", [("head", (180, 180)), ("left_wrist", (120, 120)), ("right_wrist", (240, 240))])
+def test_depth_loader_equals_seed_decode(episode, device, cam, size):
+    root, ep = episode
+    loader = wo.DepthVideoLoader(data_path=ep.root, task_id=0, camera_id=cam, demo_id=DEMO, output_size=size,
+                                 batch_size=5, stride=5, device=device)
+    got = torch.cat(list(loader)).cpu()
+    want = seed_frames(ep.paths[f"depth.{cam}"], "depth", size)
+    assert got.dtype == torch.float32 and got.shape == want.shape == (12, *size)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # against the rendered truth: the 14-bit codes through 10-bit limited-range video
+    depth, _, _ = render(camera_poses(12)[cam], CAMERA_INTRINSICS["R1Pro"][cam], (480, 480) if cam != "head" else (720, 720))
+    rows = np.floor((np.arange(size[0]) + 0.5) * depth.shape[1] / size[0]).astype(int)
+    truth = depth[:, rows][:, :, rows]
+    err = np.abs(got.numpy() - truth)[truth < 9.9]
+    assert err.mean() < 0.02 and err.max() < 0.07, (err.mean(), err.max())
+
+
+def test_rgb_loader_equals_seed_decode(episode, device):
+    root, ep = episode
+    got = wo.RGBVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, output_size=(180, 180),
+                            device=device).frames.cpu()
+    assert got.dtype == torch.uint8 and got.shape == (12, 3, 180, 180)
+    assert torch.equal(got, seed_frames(ep.paths["rgb.head"], "rgb", (180, 180)))
+    assert got.float().std() > 10
+
+
+def test_seg_loader_recovers_ids(episode, device):
+    root, ep = episode
+    meta = json.load(open(ep.paths["episode_meta"]))
+    ids = meta["robot_r1::robot_r1:zed_link:Camera:0::unique_ins_ids"]
+    got = wo.SegVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, output_size=(180, 180),
+                            id_list=torch.tensor(ids), device=device).frames.cpu()
+    _, _, truth = render(camera_poses(12)["head"], CAMERA_INTRINSICS["R1Pro"]["head"], (720, 720))
+    truth = torch.from_numpy(truth[:, 2::4, 2::4].astype(np.int64))
+    assert got.dtype == torch.int64 and (got == truth).float().mean() > 0.95
+    assert set(got.unique().tolist()) <= set(ids)
+
+
+def _loader(ep, **kw):
+    return wo.DepthVideoLoader(data_path=ep.root, task_id=0, camera_id="left_wrist", demo_id=DEMO,
+                               output_size=(30, 30), **kw)
+
+
+def test_batches_stride_start_end_downsample(episode):
+    root, ep = episode
+    full = _loader(ep).frames
+    assert full.shape[0] == 12
+    windows = list(_loader(ep, batch_size=4, stride=2))
+    assert [w.shape[0] for w in windows] == [4, 4, 4, 4, 4]
+    for k, w in enumerate(windows):
+        assert torch.equal(w, full[2 * k: 2 * k + 4])
+    part = list(_loader(ep, batch_size=3, stride=3, start_idx=5, end_idx=10))
+    assert torch.equal(torch.cat(part), full[5:10]) and [p.shape[0] for p in part] == [3, 2]
+    key = list(_loader(ep, batch_size=2, stride=2, start_idx=0, start_idx_is_keyframe=True))
+    assert torch.equal(torch.cat(key), full)
+    every2 = _loader(ep, downsample_factor=2).frames
+    assert torch.equal(every2, full[1::2])
+    loader = _loader(ep, batch_size=6, stride=6)
+    assert torch.equal(torch.cat(list(loader)), torch.cat(list(loader)))  # iterating again restarts
+    with pytest.raises(ValueError, match="batch_size"):
+        _loader(ep, batch_size=4).frames
+
+
+def test_query_timestamps(episode):
+    root, ep = episode
+    full = _loader(ep).frames
+    got = _loader(ep, query_timestamps=[0.1, 0.0, 11 / 30, 5 / 30 + 1e-5], tolerance_s=1e-4).frames
+    assert torch.equal(got, full[[3, 0, 11, 5]])
+    with pytest.raises(ValueError, match="tolerance_s"):
+        _loader(ep, query_timestamps=[0.05], tolerance_s=1e-3).frames
+    with pytest.raises(ValueError, match="tolerance_s"):
+        _loader(ep, query_timestamps=[2.0], tolerance_s=0.01).frames
+    near = _loader(ep, query_timestamps=[0.05], tolerance_s=0.02).frames
+    assert torch.equal(near, full[[2]])  # frames 1 and 2 are equally near: the later one
+
+
+def test_writers_and_bad_files(tmp_path, rng):
+    with pytest.raises(ValueError, match="fpath"):
+        wo.create_video_writer(str(tmp_path / "x.avi"), (16, 16))
+    path = str(tmp_path / "seg.mp4")
+    ids = np.array([0, 1, 7, 40, 41])
+    seg = rng.choice(ids, size=(3, 32, 32))
+    w = wo.create_video_writer(path, (32, 32), codec_name="libx265", stream_options={"x265-params": "log-level=none"})
+    with pytest.raises(ValueError, match="seg_ids"):
+        wo.write_video(seg, w, mode="seg")
+    with pytest.raises(ValueError, match="mode"):
+        wo.write_video(seg, w, mode="nope")
+    wo.write_video(np.repeat(np.repeat(seg, 8, 1), 8, 2)[:, :32, :32], w, mode="seg", seg_ids=ids)
+    for packet in w[1].encode():
+        w[0].mux(packet)
+    w[0].close()
+    back = wo.SegVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path, id_list=ids).frames
+    assert back.shape == (3, 32, 32) and set(back.unique().tolist()) <= set(ids.tolist())
+    with pytest.raises(FileNotFoundError, match="nope.mp4"):
+        wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=str(tmp_path / "nope.mp4"))
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"\x00" * 1000)
+    with pytest.raises(ValueError, match="junk.mp4"):
+        wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=str(junk))
+    with pytest.raises(ValueError, match="10-bit"):
+        wo.DepthVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path)
