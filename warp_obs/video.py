@@ -154,7 +154,7 @@ class VideoLoader:
                  output_size: Optional[Tuple[int, int]] = None, start_idx: int = 0,
                  end_idx: Optional[int] = None, start_idx_is_keyframe: bool = False, fps: int = 30,
                  downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
-                 tolerance_s: float = 1e-4, device=None, prefetch: int = 64, **kwargs):
+                 tolerance_s: float = 1e-4, device=None, prefetch: Optional[int] = None, **kwargs):
         if batch_size is not None and batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
         if stride < 1:
@@ -183,7 +183,9 @@ class VideoLoader:
         self._downsample_factor = int(downsample_factor)
         self._query = None if query_timestamps is None else [float(t) for t in query_timestamps]
         self._tolerance = float(tolerance_s)
-        self._prefetch = prefetch
+        # decode up to two batches ahead, so a caller that drains several loaders in turn keeps
+        # every decoding thread busy (0 = unbounded when the whole video is one batch)
+        self._prefetch = prefetch if prefetch is not None else (2 * batch_size if batch_size else 0)
         self._thread = None
         self._queue = None
         self._stop = threading.Event()
