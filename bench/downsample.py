@@ -8,6 +8,7 @@ importable (neither is a dependency).
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 import torch
@@ -31,6 +32,11 @@ def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
     pts = np.concatenate([table, wall, ball, rest])
     pts[g.choice(n, n // 10, replace=False)] = 0.0
     return pts[g.permutation(n)].astype(np.float32)
+
+
+def _sync(dev):
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
 
 
 def _fpsample():
@@ -64,9 +70,12 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     for name, xyz in clouds.items():
         ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
         # plain batched torch FPS: one full pass per step (slow: timed once)
-        t_ref = timeit(lambda: ref.fps_torch(xyz, M), dev, repeats=1, warmup=0)
-        a = wo.farthest_point_sampling(xyz, M, random_start=False)
+        _sync(dev)
+        t0 = time.perf_counter()
         b = ref.fps_torch(xyz, M)
+        _sync(dev)
+        t_ref = time.perf_counter() - t0
+        a = wo.farthest_point_sampling(xyz, M, random_start=False)
         agree = (a == b).float().mean().item()
         extra = f" | {B} x {N} -> {M} on {dev}, indices equal to torch FPS {agree:.1%}"
         tc = _torch_cluster_fps()
