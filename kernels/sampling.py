@@ -85,7 +85,7 @@ def launch_pad_indices(seed, n, idx, device, stream=None):
 # all N keys, a first pass keeps the points whose key is below a threshold chosen so that
 # comfortably more than num_points (and at most CAP) survive; the survivors are sorted in
 # shared memory. The threshold is re-chosen in the kernel until the count fits, so the result
-# is exact for every seed.
+# is exact for every seed. The shared-memory sort lives in kernels/tilesort.py.
 
 CAP = wp.constant(8192)
 MAX_SAMPLE = 7168  # largest num_points for which CAP leaves a safe margin
@@ -132,7 +132,7 @@ def sample_candidates_kernel(
             hi = t
             hi_set = 1
             t = wp.floor((lo + hi) * wp.float64(0.5))
-    offset = wp.tile_extract(wp.tile_scan_exclusive(wp.tile(mine)), lane)
+    offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
     limit = wp.uint32(wp.int64(t))
     base = b * CAP
     for j in range(lane, n, width):
@@ -144,33 +144,12 @@ def sample_candidates_kernel(
         keys[base + s] = EMPTY_KEY
 
 
-@wp.kernel
-def sort_candidates_kernel(
-    # inputs / outputs
-    keys: wp.array(dtype=wp.int64),
-    order: wp.array(dtype=wp.int32),
-):
-    b, lane = wp.tid()
-    kt = wp.tile_load(keys, shape=CAP, offset=b * CAP, storage="shared")
-    vt = wp.tile_load(order, shape=CAP, offset=b * CAP, storage="shared")
-    wp.tile_sort(kt, vt)
-    wp.tile_store(keys, kt, offset=b * CAP)
-
-
 def launch_sample_candidates(seed, n, k, keys, device, stream=None):
     """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
     k <= count <= CAP of them, then EMPTY_KEY padding."""
     B = keys.shape[0] // CAP
     wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys],
                     device=device, stream=stream, block_dim=BLOCK_DIM)
-
-
-def launch_sort_candidates(keys, order, device, stream=None):
-    """Sorts each CAP-slot row of keys in shared memory (order (B * CAP,) int32 is scratch).
-    Afterwards the first k keys of a row, low 32 bits, are that cloud's sample in order."""
-    B = keys.shape[0] // CAP
-    wp.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
-                    block_dim=BLOCK_DIM)
 
 
 @wp.kernel

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional, Tuple
 
 import torch
@@ -153,6 +154,9 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch
     return idx
 
 
+_tile_sort_ok: dict = {}
+
+
 def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, device,
                                 sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
@@ -167,10 +171,19 @@ def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, devi
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream)
+            if sort == "tile" and not _tile_sort_ok.get(wdev, True):
+                sort = "torch"
             if sort == "tile":
-                order = torch.empty(B * cap, dtype=torch.int32, device=device)
-                ksamp.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
-            else:
+                try:
+                    from .kernels import tilesort
+
+                    order = torch.empty(B * cap, dtype=torch.int32, device=device)
+                    tilesort.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
+                except Exception as exc:  # a device without the shared memory: same result via torch
+                    warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort")
+                    _tile_sort_ok[wdev] = False
+                    sort = "torch"
+            if sort == "torch":
                 keys = torch.sort(keys.view(B, cap), dim=1).values
         return keys.view(B, cap)[:, :num_points] & 0xFFFFFFFF
     # very large samples: the same keys for every point, sorted whole

@@ -9,7 +9,7 @@ import warp as wp
 
 from . import _torch as tb
 
-KERNEL_MODULES = ("geometry", "pointcloud", "depth", "segmentation", "fps", "sampling", "render")
+KERNEL_MODULES = ("geometry", "pointcloud", "depth", "segmentation", "fps", "sampling", "tilesort", "render")
 
 
 def warmup(devices=("cpu",)) -> float:
