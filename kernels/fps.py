@@ -25,7 +25,6 @@ wp.set_module_options({"enable_backward": False})
 
 BLOCK_DIM = 256
 BUCKET = 64
-MORTON_BITS = 10
 
 INF = wp.constant(3.0e38)
 BIG_INDEX = wp.constant(wp.int64(9223372036854775807))

@@ -25,6 +25,16 @@ def inside_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> bool:
     )
 
 
+@wp.func
+def row_ray(M: wp.mat33, v: int) -> wp.vec3:
+    return M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+
+
+@wp.func
+def column(M: wp.mat33) -> wp.vec3:
+    return wp.vec3(M[0, 0], M[1, 0], M[2, 0])
+
+
 @wp.kernel
 def depth_to_pcd_kernel(
     # inputs
@@ -38,8 +48,8 @@ def depth_to_pcd_kernel(
     f, v, j = wp.tid()
     M = rot[f]
     t = pos[f]
-    col0 = wp.vec3(M[0, 0], M[1, 0], M[2, 0])
-    ray0 = M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
+    col0 = column(M)
+    ray0 = row_ray(M, v)
     for u in range(j * run, wp.min(depth.shape[2], (j + 1) * run)):
         points[f, v, u] = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
 
@@ -64,16 +74,6 @@ def unit_color(c: wp.uint8, unit: wp.array(dtype=wp.float32)) -> wp.float32:
 def unit_color(c: wp.float32, unit: wp.array(dtype=wp.float32)) -> wp.float32:
     # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
     return c / wp.float32(255.0)
-
-
-@wp.func
-def row_ray(M: wp.mat33, v: int) -> wp.vec3:
-    return M @ wp.vec3(wp.float32(0.0), wp.float32(v), wp.float32(1.0))
-
-
-@wp.func
-def column(M: wp.mat33) -> wp.vec3:
-    return wp.vec3(M[0, 0], M[1, 0], M[2, 0])
 
 
 @wp.kernel
