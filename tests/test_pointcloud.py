@@ -13,10 +13,10 @@ BOUNDS = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
 
 def _assert_points(got, want, atol=2e-4):
     got = got.cpu().numpy().astype(np.float64)
-    finite = np.isfinite(want)
-    assert np.array_equal(np.isfinite(got), finite) or True  # non-finite patterns may differ (inf vs NaN)
-    np.testing.assert_allclose(got[np.all(finite, -1)], want[np.all(finite, -1)], rtol=1e-5, atol=atol)
-    assert not np.isfinite(got[~np.all(finite, -1)]).all(axis=-1).any(), "finite point from non-finite input"
+    # a point is finite exactly where the oracle's is (inf may come out as NaN or the reverse)
+    finite = np.all(np.isfinite(want), -1)
+    assert np.array_equal(np.all(np.isfinite(got), -1), finite)
+    np.testing.assert_allclose(got[finite], want[finite], rtol=1e-5, atol=atol)
 
 
 @pytest.mark.parametrize("time_dim", [False, True])
@@ -52,7 +52,8 @@ def _obs(rng, device, lead, sizes, rgb_dtype=torch.uint8, channels=3, pointcloud
     names = [f"cam{i}" for i in range(len(sizes))]
     F = math.prod(lead)
     poses = random_poses(rng, F * len(sizes)).reshape(F, len(sizes), 7)
-    # keep poses near identity-ish translations so many points land inside the crop box
+    # random orientations, cameras inside the crop box: a good share of points lands inside
+    poses[..., :3] = np.array([0.4, 0.0, 0.65]) + rng.uniform(-0.2, 0.2, size=(F, len(sizes), 3))
     obs = {"cam_rel_poses": torch.tensor(poses.reshape(*lead, 7 * len(sizes)), dtype=torch.float32, device=device)}
     intr, cams = {}, []
     for i, (name, (H, W)) in enumerate(zip(names, sizes)):

@@ -67,12 +67,13 @@ def test_instance_to_semantic(device, rng, is_instance_id):
     mapping = random_scene(rng)
     if not is_instance_id:
         mapping = {k: v.split("/")[3] for k, v in mapping.items()}
-    unique = [i for i in mapping if rng.random() < 0.85] + [0, 1]
+    # the robot's meshes are always listed, a random 85% of the rest
+    unique = [i for i in mapping if "robot" in mapping[i] or rng.random() < 0.85] + [0, 1]
     obs = random_ids(rng, list(mapping) + [max(mapping) + 3], (4, 17, 19))
     got = wo.instance_to_semantic(torch.tensor(obs, device=device), mapping, unique, is_instance_id=is_instance_id)
     want = oracle.semantic_seg(obs, mapping, unique, is_instance_id)
     np.testing.assert_array_equal(got.cpu().numpy(), want)
-    assert (want == oracle.md5_class_id("agent")).any() or "robot" not in str(mapping)
+    assert (want == oracle.md5_class_id("agent")).any()
     assert len(np.unique(want)) > 3
 
 
