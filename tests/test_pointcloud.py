@@ -220,3 +220,22 @@ def test_fused_downsample_equals_downsample_of_full_cloud(device, rng, use_fps, 
         for f in range(4):
             sel = np.flatnonzero((full.reshape(4, -1, 6)[f].cpu().numpy()[None] == got.reshape(4, n, 6)[f, :, None].cpu().numpy()).all(-1).any(0))
             assert len(sel) >= n * 0.5  # chosen rows are rows of the full cloud
+
+
+def test_single_frame_and_numpy_K(rng):
+    depth = random_depth(rng, (7, 9), special=False)
+    pose = random_poses(rng, 1)[0]
+    K = random_K(rng, 7, 9).astype(np.float32)
+    got = wo.depth_to_pcd(torch.tensor(depth, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32), K)
+    assert got.shape == (7, 9, 3)
+    np.testing.assert_allclose(got.numpy(), oracle.depth_to_pcd(depth.astype(np.float32), pose.astype(np.float32), K),
+                               rtol=1e-5, atol=2e-4)
+
+
+def test_pointcloud_only_inputs_need_no_poses(device, rng, capsys):
+    pcd = np.concatenate([rng.uniform(0, 255, (2, 50, 3)), rng.uniform(-0.5, 0.9, (2, 50, 3))], -1)
+    obs = {"a::pointcloud": torch.tensor(pcd, dtype=torch.float32, device=device)}
+    got = wo.process_fused_point_cloud(obs, {"a": torch.eye(3)}, BOUNDS, verbose=True)
+    assert "Processing fused point cloud" in capsys.readouterr().out
+    want, _ = oracle.fused_cloud([("pcd", pcd.astype(np.float32))], None, BOUNDS)
+    np.testing.assert_allclose(got.cpu().numpy(), want, rtol=1e-6, atol=1e-6)
