@@ -5,7 +5,6 @@ from __future__ import annotations
 import statistics
 import time
 
-import numpy as np
 import torch
 
 from warp_obs.constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION

@@ -71,7 +71,7 @@ def unit_color(c: wp.uint8, unit: wp.array(dtype=wp.float32)) -> wp.float32:
 
 
 @wp.func
-def unit_color(c: wp.float32, unit: wp.array(dtype=wp.float32)) -> wp.float32:
+def unit_color(c: wp.float32, unit: wp.array(dtype=wp.float32)) -> wp.float32:  # noqa: F811 (a Warp overload)
     # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
     return c / wp.float32(255.0)
 

@@ -3,7 +3,6 @@ import pytest
 import torch
 
 import warp_obs as wo
-from warp_obs.downsample import _fps
 import oracle
 
 

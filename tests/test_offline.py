@@ -1,4 +1,3 @@
-import json
 import os
 import shutil
 
@@ -6,7 +5,6 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 import warp_obs as wo
 from warp_obs.synthetic import SCENE, TABLE_TOP_Z

@@ -3,7 +3,6 @@ import sys
 import zipfile
 
 import pytest
-import torch
 
 import warp_obs
 

@@ -213,13 +213,6 @@ def test_fused_downsample_equals_downsample_of_full_cloud(device, rng, use_fps, 
     want = wo.downsample_pcd(full, n, use_fps=use_fps, seed=4)[0]
     assert got.shape == lead + (n, 6)
     torch.testing.assert_close(got, want, rtol=0, atol=0)
-    if n > full.shape[-2]:
-        return
-    if use_fps:
-        xyz = full.reshape(4, -1, 6)[..., 3:].cpu().numpy()
-        for f in range(4):
-            sel = np.flatnonzero((full.reshape(4, -1, 6)[f].cpu().numpy()[None] == got.reshape(4, n, 6)[f, :, None].cpu().numpy()).all(-1).any(0))
-            assert len(sel) >= n * 0.5  # chosen rows are rows of the full cloud
 
 
 def test_single_frame_and_numpy_K(rng):

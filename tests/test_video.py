@@ -1,5 +1,4 @@
 import json
-import os
 
 import av
 import numpy as np
