@@ -159,6 +159,19 @@ def gather_depth_kernel(
                              unit_color(rgb[f, v, u, 2], unit), lo, hi)
 
 
+@wp.func
+def cloud_xyz(pcd: wp.array3d(dtype=Any), b: int, i: int) -> wp.vec3:
+    return wp.vec3(wp.float32(pcd[b, i, 3]), wp.float32(pcd[b, i, 4]), wp.float32(pcd[b, i, 5]))
+
+
+@wp.func
+def cloud_row(pcd: wp.array3d(dtype=Any), b: int, i: int, lo: wp.vec3, hi: wp.vec3) -> vec6:
+    # a ready [r, g, b (0-255), x, y, z] row, colours scaled as the seed's `pcd[..., :3] / 255.0`
+    s = wp.float32(255.0)
+    return crop_row(cloud_xyz(pcd, b, i), wp.float32(pcd[b, i, 0]) / s, wp.float32(pcd[b, i, 1]) / s,
+                    wp.float32(pcd[b, i, 2]) / s, lo, hi)
+
+
 @wp.kernel
 def fuse_points_kernel(
     # inputs
@@ -170,10 +183,7 @@ def fuse_points_kernel(
     fused: wp.array2d(dtype=vec6),
 ):
     b, i = wp.tid()
-    p = wp.vec3(wp.float32(pcd[b, i, 3]), wp.float32(pcd[b, i, 4]), wp.float32(pcd[b, i, 5]))
-    s = wp.float32(255.0)
-    fused[b, offset + i] = crop_row(
-        p, wp.float32(pcd[b, i, 0]) / s, wp.float32(pcd[b, i, 1]) / s, wp.float32(pcd[b, i, 2]) / s, lo, hi)
+    fused[b, offset + i] = cloud_row(pcd, b, i, lo, hi)
 
 
 @wp.kernel
@@ -187,7 +197,7 @@ def crop_xyz_points_kernel(
     xyz: wp.array2d(dtype=wp.vec3),
 ):
     b, i = wp.tid()
-    p = wp.vec3(wp.float32(pcd[b, i, 3]), wp.float32(pcd[b, i, 4]), wp.float32(pcd[b, i, 5]))
+    p = cloud_xyz(pcd, b, i)
     xyz[b, offset + i] = wp.where(inside_box(p, lo, hi), p, wp.vec3(0.0))
 
 
@@ -205,10 +215,7 @@ def gather_points_kernel(
     f, i = wp.tid()
     g = int(idx[f, i]) - offset
     if g >= 0 and g < pcd.shape[1]:
-        p = wp.vec3(wp.float32(pcd[f, g, 3]), wp.float32(pcd[f, g, 4]), wp.float32(pcd[f, g, 5]))
-        s = wp.float32(255.0)
-        out[f, i] = crop_row(p, wp.float32(pcd[f, g, 0]) / s, wp.float32(pcd[f, g, 1]) / s,
-                             wp.float32(pcd[f, g, 2]) / s, lo, hi)
+        out[f, i] = cloud_row(pcd, f, g, lo, hi)
 
 
 RGB_DTYPES = (wp.uint8, wp.float32)

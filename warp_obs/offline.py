@@ -146,11 +146,10 @@ def rgbd_vid_to_pcd(
                         try:
                             batch = next(it)
                         except StopIteration:
-                            raise ValueError(f"{videos[_cam_key(robot_camera_names, cam_name, key)]}: ended "
-                                             f"before frame {i} of {T}") from None
+                            raise ValueError(f"{it.path}: ended before frame {i} of {T}") from None
                         if batch.shape[0] != n:
-                            raise ValueError(f"{videos[_cam_key(robot_camera_names, cam_name, key)]}: decoded "
-                                             f"{batch.shape[0]} frames for rows {i}..{i + n - 1}")
+                            raise ValueError(f"{it.path}: decoded {batch.shape[0]} frames for rows "
+                                             f"{i}..{i + n - 1}")
                         obs[f"{cam_name}::{key}"] = batch.movedim(-3, -1) if key == "rgb" else batch
                     t1 = time.perf_counter()
                     obs["cam_rel_poses"] = poses_t[i:i + n].to(dev, non_blocking=True)
@@ -183,11 +182,6 @@ def rgbd_vid_to_pcd(
     logger.info("Point cloud data saved!")
     return dict(path=out_path, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),
                 timing=timing, device=str(dev))
-
-
-def _cam_key(names, cam_name, key):
-    cam_id = next(c for c, n in names.items() if n == cam_name)
-    return (cam_id, key)
 
 
 def _sync(dev: torch.device):

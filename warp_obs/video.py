@@ -209,6 +209,10 @@ class VideoLoader:
         """Per batch, in the caller: (n, ...) raw arrays -> the batch tensor on ``device``."""
         raise NotImplementedError("Subclasses must implement this method")
 
+    def _pick(self, image: np.ndarray) -> np.ndarray:
+        """The nearest-exact pixels of an (H, W, ...) image at ``output_size``."""
+        return image[self._rows][:, self._cols]
+
     def _process_single_frame(self, frame: av.VideoFrame) -> torch.Tensor:
         return self._finish(self._decode(frame)[None])
 
@@ -385,8 +389,7 @@ class RGBVideoLoader(VideoLoader):
         super().__init__(*args, path=path, **kwargs)
 
     def _decode(self, frame):
-        rgb = frame.to_ndarray(format="rgb24")
-        return np.ascontiguousarray(rgb[self._rows][:, self._cols].transpose(2, 0, 1))
+        return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1))
 
     def _finish(self, raw):
         return torch.from_numpy(raw).to(self.device)
@@ -445,7 +448,7 @@ class DepthVideoLoader(VideoLoader):
         plane = frame.planes[0]
         width = plane.line_size // 2
         y = np.frombuffer(plane, dtype=np.uint16).reshape(frame.height, width)
-        return y[self._rows][:, self._cols].copy()
+        return self._pick(y).copy()
 
     def _finish(self, raw):
         codes = torch.from_numpy(raw.view(np.int16)).to(self.device)
@@ -474,8 +477,7 @@ class SegVideoLoader(VideoLoader):
         self.id_list = self.id_list.to(self.device)
 
     def _decode(self, frame):
-        rgb = frame.to_ndarray(format="rgb24")
-        return np.ascontiguousarray(rgb[self._rows][:, self._cols])
+        return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")))
 
     def _finish(self, raw):
         return palette_to_ids(torch.from_numpy(raw).to(self.device), self.id_list, self.palette)
