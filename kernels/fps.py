@@ -1,6 +1,6 @@
 """Exact greedy farthest point sampling with bucket pruning (in the spirit of QuickFPS).
 
-Each cloud's points are sorted along a Morton curve and cut into buckets of ``BUCKET``
+Each cloud's points are sorted along a Morton curve and cut into buckets of ``bucket``
 consecutive points with tight bounding boxes. Every step of the greedy loop:
 
 - visits the buckets; a bucket whose box is farther from the newly chosen point than the
@@ -24,7 +24,10 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 BLOCK_DIM = 256
-BUCKET = 64
+# (points per bucket, buckets per super-bucket), measured with bench/fps_tune.py: on the CPU one
+# lane walks every super-bucket, so small buckets in wide groups; on CUDA a block's lanes each
+# own about one super-bucket
+LAYOUT = {"cpu": (16, 32), "cuda": (64, 4)}
 
 INF = wp.constant(3.0e38)
 BIG_INDEX = wp.constant(wp.int64(9223372036854775807))
@@ -46,13 +49,44 @@ def finite3(p: wp.vec3) -> bool:
 
 
 @wp.kernel
+def cloud_bounds_kernel(
+    # inputs
+    xyz: wp.array2d(dtype=wp.vec3),
+    # outputs
+    lo: wp.array(dtype=wp.vec3),
+    hi: wp.array(dtype=wp.vec3),
+):
+    # box of each cloud's finite points (zeros when none): a block per cloud
+    b, lane = wp.tid()
+    mn = wp.vec3(INF)
+    mx = wp.vec3(-INF)
+    for i in range(lane, xyz.shape[1], wp.block_dim()):
+        p = xyz[b, i]
+        if finite3(p):
+            mn = wp.min(mn, p)
+            mx = wp.max(mx, p)
+    out_lo = wp.vec3(0.0)
+    out_hi = wp.vec3(0.0)
+    for a in range(3):
+        m0 = wp.tile_extract(wp.tile_min(wp.tile(mn[a])), 0)
+        m1 = wp.tile_extract(wp.tile_max(wp.tile(mx[a])), 0)
+        if m0 <= m1:
+            out_lo[a] = m0
+            out_hi[a] = m1
+    if lane == 0:
+        lo[b] = out_lo
+        hi[b] = out_hi
+
+
+@wp.kernel
 def morton_kernel(
     # inputs
     xyz: wp.array2d(dtype=wp.vec3),
     lo: wp.array(dtype=wp.vec3),
     hi: wp.array(dtype=wp.vec3),
-    # outputs
-    codes: wp.array2d(dtype=wp.int32),
+    # outputs: flat (B * N) sort keys and values, laid out for wp.utils.segmented_sort_pairs
+    codes: wp.array(dtype=wp.int32),
+    local: wp.array(dtype=wp.int32),
 ):
     b, i = wp.tid()
     p = xyz[b, i]
@@ -68,7 +102,28 @@ def morton_kernel(
             code = code | (spread_bits(q) << a)
     else:
         code = 1 << 30  # after every finite point
-    codes[b, i] = code
+    flat = b * xyz.shape[1] + i
+    codes[flat] = code
+    local[flat] = i
+
+
+@wp.kernel
+def gather_sorted_kernel(
+    # inputs
+    xyz: wp.array2d(dtype=wp.vec3),
+    local: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int64),
+    # outputs
+    pts: wp.array2d(dtype=wp.vec3),
+    orig: wp.array2d(dtype=wp.int32),
+    start_sorted: wp.array(dtype=wp.int32),
+):
+    b, j = wp.tid()
+    i = local[b * xyz.shape[1] + j]
+    pts[b, j] = xyz[b, i]
+    orig[b, j] = i
+    if wp.int64(i) == start[b]:
+        start_sorted[b] = j
 
 
 @wp.kernel
@@ -228,22 +283,33 @@ def fps_kernel(
             cur = int(key % wp.int64(4294967296))
 
 
-def launch_morton(xyz, lo, hi, codes, device, stream=None):
-    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, lo, hi], outputs=[codes],
+def launch_sort(xyz, lo, hi, start, codes, local, segments, pts, orig, start_sorted, device, stream=None):
+    """Morton-sort every cloud: xyz (B, N) vec3 with its box lo/hi (B,) -> pts (B, N) in curve
+    order, orig (B, N) int32 their indices, start_sorted (B,) int32 the sorted position of
+    start (B,) int64. codes/local: int32 scratch of 2 * B * N; segments (B + 1,) = k * N;
+    lo/hi (B,) vec3 scratch for the clouds' boxes."""
+    wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[lo, hi], device=device,
+                    stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, lo, hi], outputs=[codes, local],
               device=device, stream=stream, block_dim=BLOCK_DIM)
+    # a stable radix sort per cloud: about 6x torch.sort on the CPU
+    with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
+        wp.utils.segmented_sort_pairs(codes, local, xyz.shape[0] * xyz.shape[1], segments)
+    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pts, orig, start_sorted],
+              device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def layout(device) -> tuple:
+    """(bucket, group) for ``device``: points per bucket, buckets per super-bucket."""
+    return LAYOUT["cpu" if wp.get_device(device).is_cpu else "cuda"]
 
 
 def launch_bucket_bounds(pts, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
-    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pts, BUCKET], outputs=[box_lo, box_hi],
+    bucket, group = layout(device)
+    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pts, bucket], outputs=[box_lo, box_hi],
               device=device, stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group_size(device)],
+    wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group],
               outputs=[sbox_lo, sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
-
-
-def group_size(device) -> int:
-    """Buckets per super-bucket: wide on the CPU (one lane walks them all), narrow on CUDA so a
-    block's lanes each own about one super-bucket."""
-    return 16 if wp.get_device(device).is_cpu else 4
 
 
 def launch_fps(pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, dist, bmax, bkey, smax, skey,
@@ -255,7 +321,7 @@ def launch_fps(pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, d
     distance of each chosen point (INF for the first)."""
     wp.launch_tiled(
         fps_kernel, dim=[pts.shape[0]],
-        inputs=[pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, BUCKET, group_size(device)],
+        inputs=[pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)],
         outputs=[dist, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
         block_dim=BLOCK_DIM,
     )

@@ -1,12 +1,14 @@
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
 import warp_obs
 
 
 def _devices():
-    devices = ["cpu"]
+    # a CUDA-only Warp install (no warp-clang) has no CPU backend to test
+    devices = ["cpu"] if wp.is_cpu_available() else []
     if torch.cuda.is_available():
         devices.append("cuda")
     return devices

@@ -43,9 +43,9 @@ def test_rgbd_vid_to_pcd_layout_and_values(episode, tmp_path, device):
     assert np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)
 
 
-def test_fused_cloud_recovers_the_scene(episode, tmp_path):
+def test_fused_cloud_recovers_the_scene(episode, tmp_path, device):
     folder, ep = _copy(episode, tmp_path)
-    res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, pcd_num_points=None, device="cpu",
+    res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, pcd_num_points=None, device=device,
                              progress=False)
     with h5py.File(res["path"]) as f:
         cloud = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:]
@@ -150,7 +150,7 @@ def test_depth_pix_fmt_and_size_checked(episode, tmp_path):
     assert _outputs(folder) == []
 
 
-def test_cli_pcd_and_demo(episode, tmp_path, capsys):
+def test_cli_pcd_and_demo(episode, tmp_path, capsys, device):
     from warp_obs.cli import main
 
     folder, ep = _copy(episode, tmp_path)
@@ -162,7 +162,7 @@ def test_cli_pcd_and_demo(episode, tmp_path, capsys):
     assert main(["pcd", "--data", folder, "--task", "0", "--episodes", "99", "--quiet"]) == 1
     assert "FAILED" in capsys.readouterr().err
     demo = tmp_path / "demo"
-    assert main(["demo", "--out", str(demo), "--frames", "6", "--device", "cpu", "--quiet"]) == 0
+    assert main(["demo", "--out", str(demo), "--frames", "6", "--device", str(device), "--quiet"]) == 0
     png = (demo / "preview.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 2000
     assert (demo / "pcd_vid" / "task-0000" / "episode_00000010.hdf5").exists()

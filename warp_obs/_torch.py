@@ -55,6 +55,10 @@ def wp_device(device: torch.device) -> str:
     """Warp device string for a torch device (``"cpu"`` or ``"cuda:N"``)."""
     _init()
     if device.type == "cpu":
+        if not wp.is_cpu_available():
+            # e.g. a CUDA-only Warp install without warp-clang: name the fix, not a NoneType error
+            raise RuntimeError("warp-obs got CPU tensors, but this Warp install has no CPU backend "
+                               "(warp/bin/warp-clang.so is missing): move the inputs to CUDA or pass device='cuda'")
         return "cpu"
     if device.type == "cuda":
         index = device.index if device.index is not None else torch.cuda.current_device()

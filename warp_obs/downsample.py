@@ -42,19 +42,19 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     device = xyz.device
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     xyz = xyz.contiguous()
-    finite = torch.isfinite(xyz).all(-1, keepdim=True)
-    lo = torch.where(finite, xyz, torch.inf).amin(1).nan_to_num(0.0, posinf=0.0, neginf=0.0).contiguous()
-    hi = torch.where(finite, xyz, -torch.inf).amax(1).nan_to_num(0.0, posinf=0.0, neginf=0.0).contiguous()
-    codes = torch.empty((B, N), dtype=torch.int32, device=device)
-    kfps.launch_morton(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(lo, dtype=wp.vec3),
-                       tb.as_warp(hi, dtype=wp.vec3), tb.as_warp(codes), wdev, stream)
-    perm = torch.sort(codes, dim=1, stable=True).indices
-    pts = xyz.gather(1, perm.unsqueeze(-1).expand(B, N, 3)).contiguous()
-    inv = torch.empty_like(perm)
-    inv.scatter_(1, perm, torch.arange(N, device=device).expand(B, N))
-    start_sorted = inv.gather(1, start.view(B, 1)).view(B).to(torch.int32)
-    nb = math.ceil(N / kfps.BUCKET)
-    ns = math.ceil(nb / kfps.group_size(wdev))
+    lo, hi = torch.empty((B, 3), dtype=torch.float32, device=device), torch.empty((B, 3), dtype=torch.float32, device=device)
+    i32 = dict(dtype=torch.int32, device=device)
+    codes, local = torch.empty(2 * B * N, **i32), torch.empty(2 * B * N, **i32)
+    segments = torch.arange(0, (B + 1) * N, N, **i32)
+    pts = torch.empty_like(xyz)
+    orig = torch.empty((B, N), **i32)
+    start_sorted = torch.empty(B, **i32)
+    kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(lo, dtype=wp.vec3), tb.as_warp(hi, dtype=wp.vec3),
+                     tb.as_warp(start), tb.as_warp(codes), tb.as_warp(local), tb.as_warp(segments),
+                     tb.as_warp(pts, dtype=wp.vec3), tb.as_warp(orig), tb.as_warp(start_sorted), wdev, stream)
+    bucket, group = kfps.layout(wdev)
+    nb = math.ceil(N / bucket)
+    ns = math.ceil(nb / group)
     f32 = dict(dtype=torch.float32, device=device)
     box = [torch.empty((B, nb, 3), **f32) for _ in range(2)]
     sbox = [torch.empty((B, ns, 3), **f32) for _ in range(2)]
@@ -67,7 +67,7 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     skey = torch.empty((B, ns), dtype=torch.int64, device=device)
     idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
     picked = torch.empty((B, num_points), **f32)
-    kfps.launch_fps(pts_wp, tb.as_warp(perm.to(torch.int32)), *box_wp, tb.as_warp(start_sorted), num_points,
+    kfps.launch_fps(pts_wp, tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points,
                     *(tb.as_warp(t) for t in (dist, bmax, bkey, smax, skey, idx, picked)), wdev, stream)
     return idx, picked
 
