@@ -48,6 +48,11 @@ def finite3(p: wp.vec3) -> bool:
     return wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])
 
 
+@wp.func
+def xyz_of(q: wp.vec4) -> wp.vec3:
+    return wp.vec3(q[0], q[1], q[2])
+
+
 @wp.kernel
 def cloud_bounds_kernel(
     # inputs
@@ -114,13 +119,19 @@ def gather_sorted_kernel(
     local: wp.array(dtype=wp.int32),
     start: wp.array(dtype=wp.int64),
     # outputs
-    pts: wp.array2d(dtype=wp.vec3),
+    pd: wp.array2d(dtype=wp.vec4),
     orig: wp.array2d(dtype=wp.int32),
     start_sorted: wp.array(dtype=wp.int32),
 ):
+    # pd packs each point with its running distance (one 16-byte load a point in the loop):
+    # INF to start, 0 for non-finite points, which so come last
     b, j = wp.tid()
     i = local[b * xyz.shape[1] + j]
-    pts[b, j] = xyz[b, i]
+    p = xyz[b, i]
+    d = INF
+    if not finite3(p):
+        d = wp.float32(0.0)
+    pd[b, j] = wp.vec4(p[0], p[1], p[2], d)
     orig[b, j] = i
     if wp.int64(i) == start[b]:
         start_sorted[b] = j
@@ -149,18 +160,18 @@ def group_bounds_kernel(
 @wp.kernel
 def bucket_bounds_kernel(
     # inputs
-    pts: wp.array2d(dtype=wp.vec3),
+    pd: wp.array2d(dtype=wp.vec4),
     bucket: int,
     # outputs
     box_lo: wp.array2d(dtype=wp.vec3),
     box_hi: wp.array2d(dtype=wp.vec3),
 ):
     b, k = wp.tid()
-    n = pts.shape[1]
+    n = pd.shape[1]
     lo = wp.vec3(INF)
     hi = wp.vec3(-INF)
     for j in range(k * bucket, wp.min(n, (k + 1) * bucket)):
-        p = pts[b, j]
+        p = xyz_of(pd[b, j])
         if finite3(p):
             lo = wp.min(lo, p)
             hi = wp.max(hi, p)
@@ -177,23 +188,21 @@ def box_dist2(c: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.float32:
 @wp.func
 def refresh_bucket(
     b: int, k: int, bucket: int, cur: int, c: wp.vec3, c_ok: bool,
-    pts: wp.array2d(dtype=wp.vec3), orig: wp.array2d(dtype=wp.int32), dist: wp.array2d(dtype=wp.float32),
+    pd: wp.array2d(dtype=wp.vec4), orig: wp.array2d(dtype=wp.int32),
     bmax: wp.array2d(dtype=wp.float32), bkey: wp.array2d(dtype=wp.int64),
 ):
-    n = pts.shape[1]
+    n = pd.shape[1]
     nm = wp.float32(-1.0)
     nk = BIG_INDEX
     for j in range(k * bucket, wp.min(n, (k + 1) * bucket)):
-        d = dist[b, j]
+        q = pd[b, j]
+        d = q[3]
         if j == cur:
             d = wp.float32(-1.0)
-        elif d >= wp.float32(0.0):
-            p = pts[b, j]
-            if not finite3(p):
-                d = wp.float32(0.0)
-            elif c_ok:
-                d = wp.min(d, wp.length_sq(p - c))
-        dist[b, j] = d
+        elif d > wp.float32(0.0) and c_ok:
+            d = wp.min(d, wp.length_sq(xyz_of(q) - c))
+        if d != q[3]:
+            pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
         if d >= nm:
             # key: original index (ties -> lowest) above the sorted position
             key = wp.int64(orig[b, j]) * wp.int64(4294967296) + wp.int64(j)
@@ -207,7 +216,6 @@ def refresh_bucket(
 @wp.kernel
 def fps_kernel(
     # inputs
-    pts: wp.array2d(dtype=wp.vec3),
     orig: wp.array2d(dtype=wp.int32),
     box_lo: wp.array2d(dtype=wp.vec3),
     box_hi: wp.array2d(dtype=wp.vec3),
@@ -218,7 +226,7 @@ def fps_kernel(
     bucket: int,
     group: int,
     # state
-    dist: wp.array2d(dtype=wp.float32),
+    pd: wp.array2d(dtype=wp.vec4),
     bmax: wp.array2d(dtype=wp.float32),
     bkey: wp.array2d(dtype=wp.int64),
     smax: wp.array2d(dtype=wp.float32),
@@ -239,7 +247,7 @@ def fps_kernel(
         if lane == 0:
             out_idx[b, i] = wp.int64(orig[b, cur])
             out_dist[b, i] = chosen_dist
-        c = pts[b, cur]
+        c = xyz_of(pd[b, cur])
         c_ok = finite3(c)
         cur_bucket = cur // bucket
         cur_group = cur_bucket // group
@@ -258,7 +266,7 @@ def fps_kernel(
                     if not refresh and c_ok:
                         refresh = box_dist2(c, box_lo[b, k], box_hi[b, k]) < bmax[b, k]
                     if refresh:
-                        refresh_bucket(b, k, bucket, cur, c, c_ok, pts, orig, dist, bmax, bkey)
+                        refresh_bucket(b, k, bucket, cur, c, c_ok, pd, orig, bmax, bkey)
                     bm = bmax[b, k]
                     if bm >= gm:
                         bk = bkey[b, k]
@@ -283,9 +291,9 @@ def fps_kernel(
             cur = int(key % wp.int64(4294967296))
 
 
-def launch_sort(xyz, lo, hi, start, codes, local, segments, pts, orig, start_sorted, device, stream=None):
-    """Morton-sort every cloud: xyz (B, N) vec3 with its box lo/hi (B,) -> pts (B, N) in curve
-    order, orig (B, N) int32 their indices, start_sorted (B,) int32 the sorted position of
+def launch_sort(xyz, lo, hi, start, codes, local, segments, pd, orig, start_sorted, device, stream=None):
+    """Morton-sort every cloud: xyz (B, N) vec3 -> pd (B, N) vec4 (xyz, running distance) in
+    curve order, orig (B, N) int32 their indices, start_sorted (B,) int32 the sorted position of
     start (B,) int64. codes/local: int32 scratch of 2 * B * N; segments (B + 1,) = k * N;
     lo/hi (B,) vec3 scratch for the clouds' boxes."""
     wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[lo, hi], device=device,
@@ -295,7 +303,7 @@ def launch_sort(xyz, lo, hi, start, codes, local, segments, pts, orig, start_sor
     # a stable radix sort per cloud: about 6x torch.sort on the CPU
     with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
         wp.utils.segmented_sort_pairs(codes, local, xyz.shape[0] * xyz.shape[1], segments)
-    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pts, orig, start_sorted],
+    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pd, orig, start_sorted],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -304,24 +312,24 @@ def layout(device) -> tuple:
     return LAYOUT["cpu" if wp.get_device(device).is_cpu else "cuda"]
 
 
-def launch_bucket_bounds(pts, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
+def launch_bucket_bounds(pd, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
     bucket, group = layout(device)
-    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pts, bucket], outputs=[box_lo, box_hi],
+    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pd, bucket], outputs=[box_lo, box_hi],
               device=device, stream=stream, block_dim=BLOCK_DIM)
     wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group],
               outputs=[sbox_lo, sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_fps(pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, dist, bmax, bkey, smax, skey,
+def launch_fps(orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, pd, bmax, bkey, smax, skey,
                out_idx, out_dist, device, stream=None):
-    """pts (B, N) vec3 Morton-sorted, orig (B, N) int32 their original indices, bucket boxes
-    (B, nb), super-bucket boxes (B, ns), start (B,) int32 sorted position of each cloud's first
-    point; dist (B, N) float32 filled with INF; bmax/bkey (B, nb), smax/skey (B, ns) scratch.
-    Writes out_idx (B, M) int64 original indices and out_dist (B, M) float32, the running
-    distance of each chosen point (INF for the first)."""
+    """orig (B, N) int32 original indices of the Morton-sorted points, bucket boxes (B, nb),
+    super-bucket boxes (B, ns), start (B,) int32 sorted position of each cloud's first point;
+    pd (B, N) vec4 from launch_sort (updated in place); bmax/bkey (B, nb), smax/skey (B, ns)
+    scratch. Writes out_idx (B, M) int64 original indices and out_dist (B, M) float32, the
+    running distance of each chosen point (INF for the first)."""
     wp.launch_tiled(
-        fps_kernel, dim=[pts.shape[0]],
-        inputs=[pts, orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)],
-        outputs=[dist, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
+        fps_kernel, dim=[pd.shape[0]],
+        inputs=[orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)],
+        outputs=[pd, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
         block_dim=BLOCK_DIM,
     )

@@ -46,12 +46,12 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     i32 = dict(dtype=torch.int32, device=device)
     codes, local = torch.empty(2 * B * N, **i32), torch.empty(2 * B * N, **i32)
     segments = torch.arange(0, (B + 1) * N, N, **i32)
-    pts = torch.empty_like(xyz)
+    pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
     orig = torch.empty((B, N), **i32)
     start_sorted = torch.empty(B, **i32)
     kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(lo, dtype=wp.vec3), tb.as_warp(hi, dtype=wp.vec3),
                      tb.as_warp(start), tb.as_warp(codes), tb.as_warp(local), tb.as_warp(segments),
-                     tb.as_warp(pts, dtype=wp.vec3), tb.as_warp(orig), tb.as_warp(start_sorted), wdev, stream)
+                     tb.as_warp(pd, dtype=wp.vec4), tb.as_warp(orig), tb.as_warp(start_sorted), wdev, stream)
     bucket, group = kfps.layout(wdev)
     nb = math.ceil(N / bucket)
     ns = math.ceil(nb / group)
@@ -59,16 +59,15 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     box = [torch.empty((B, nb, 3), **f32) for _ in range(2)]
     sbox = [torch.empty((B, ns, 3), **f32) for _ in range(2)]
     box_wp = [tb.as_warp(t, dtype=wp.vec3) for t in box + sbox]
-    pts_wp = tb.as_warp(pts, dtype=wp.vec3)
-    kfps.launch_bucket_bounds(pts_wp, *box_wp, wdev, stream)
-    dist = torch.full((B, N), float(kfps.INF), **f32)
+    pd_wp = tb.as_warp(pd, dtype=wp.vec4)
+    kfps.launch_bucket_bounds(pd_wp, *box_wp, wdev, stream)
     bmax, smax = torch.empty((B, nb), **f32), torch.empty((B, ns), **f32)
     bkey = torch.empty((B, nb), dtype=torch.int64, device=device)
     skey = torch.empty((B, ns), dtype=torch.int64, device=device)
     idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
     picked = torch.empty((B, num_points), **f32)
-    kfps.launch_fps(pts_wp, tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points,
-                    *(tb.as_warp(t) for t in (dist, bmax, bkey, smax, skey, idx, picked)), wdev, stream)
+    kfps.launch_fps(tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points, pd_wp,
+                    *(tb.as_warp(t) for t in (bmax, bkey, smax, skey, idx, picked)), wdev, stream)
     return idx, picked
 
 
