@@ -47,3 +47,23 @@ def test_cuda_graph_capture_replays():
     torch.cuda.synchronize()
     want = wo.process_fused_point_cloud(static, intr, BOUNDS)
     torch.testing.assert_close(out, want, rtol=0, atol=0)
+
+
+def test_fps_and_sampling_on_a_side_stream():
+    g = torch.Generator(device="cuda").manual_seed(0)
+    xyz = torch.rand((16, 20000, 3), device="cuda", generator=g)
+    want = wo.farthest_point_sampling(xyz, 512, seed=5)
+    want_r = wo.downsample_pcd(torch.cat([xyz, xyz], -1), 512, use_fps=False, seed=5)[1]
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        # queue work ahead of the inputs on the side stream: a launch (or the radix sort) on the
+        # wrong stream would read them before they are written
+        big = torch.rand((4096, 4096), device="cuda")
+        for _ in range(4):
+            big = torch.tanh(big @ big)
+        xyz2 = xyz * 1 + big[0, 0] * 0
+        got = wo.farthest_point_sampling(xyz2, 512, seed=5)
+        got_r = wo.downsample_pcd(torch.cat([xyz2, xyz2], -1), 512, use_fps=False, seed=5)[1]
+    torch.cuda.current_stream().wait_stream(s)
+    assert torch.equal(got, want) and torch.equal(got_r, want_r)

@@ -1,0 +1,62 @@
+"""The CUDA code paths (256-lane blocks: block reductions, the shared-memory sort, lane-strided
+loops, CUDA's FPS bucket layout) run here on the CPU through Warp's cooperative CPU blocks
+(``wp.config.enable_cpu_blocks``), in a subprocess because the flag is process-wide. Their
+results must equal the one-lane CPU results index for index."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import torch
+
+import warp_obs as wo
+from warp_obs.downsample import _sample_without_replacement
+
+import oracle
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    import torch
+    import warp as wp
+
+    wp.config.enable_cpu_blocks = True
+    import warp_obs as wo
+    from warp_obs.downsample import _sample_without_replacement
+    from warp_obs.kernels import fps as kfps
+
+    kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
+    d = dict(np.load(sys.argv[1]))
+    xyz = torch.from_numpy(d["xyz"])
+    out = {
+        "fps": wo.farthest_point_sampling(xyz, int(d["m"]), seed=4).numpy(),
+        "fps0": wo.farthest_point_sampling(xyz, int(d["m"]), random_start=False).numpy(),
+        "tile": _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
+        "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
+    }
+    np.savez(sys.argv[2], **out)
+    """
+)
+
+
+def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
+    n, m = 6000, 700
+    xyz = rng.uniform(-1, 1, (3, n, 3)).astype(np.float32)
+    xyz[:, rng.choice(n, n // 5, replace=False)] = 0.0  # cropped points: many exact ties
+    xyz[1, :50] = np.nan
+    np.savez(tmp_path / "in.npz", xyz=xyz, m=m)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / "in.npz"), str(tmp_path / "out.npz")],
+                   check=True, env=env, cwd=tmp_path, timeout=600)
+    got = np.load(tmp_path / "out.npz")
+    t = torch.from_numpy(xyz)
+    assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
+    assert np.array_equal(got["fps0"], wo.farthest_point_sampling(t, m, random_start=False).numpy())
+    for b in (0, 2):
+        oracle.fps_check(xyz[b], got["fps0"][b])
+    assert np.array_equal(got["tile"], _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
+                                                                   sort="torch").numpy())
+    assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
