@@ -1,5 +1,6 @@
-"""Farthest point sampling launch parameters: bucket size, buckets per super-bucket and block
-size, on 500 (CUDA) or 1 (CPU) clouds of 61,200 points -> 4,096. Prints one line a setting and
+"""Farthest point sampling launch parameters: bucket size, buckets per super-bucket, refresh
+chunk (0: a lane refreshes its whole bucket; > 0: the block refreshes together, kernels/fps_coop.py)
+and block size, on 500 (CUDA) or 1 (CPU) clouds of 61,200 points -> 4,096. Prints one line a setting and
 the time of the set-up (Morton sort, bucket boxes) apart from the greedy loop. Indices must not
 depend on the setting; each line says whether they equal the default's.
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import time
 
 import numpy as np
 import torch
@@ -21,7 +23,7 @@ from .common import best_device, timeit
 from .downsample import surface_cloud
 
 
-def run(clouds: int | None = None, device: str | None = None, repeats: int = 3) -> list[str]:
+def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 90.0) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     B = clouds or (500 if dev.type == "cuda" else 1)
@@ -35,15 +37,19 @@ def run(clouds: int | None = None, device: str | None = None, repeats: int = 3) 
     ref_idx = wo.farthest_point_sampling(xyz, M, random_start=False)
     lines = []
     if dev.type == "cuda":
-        grid = itertools.product((16, 32, 64), (2, 4, 8, 16), (128, 256))
+        grid = [(16, 16, 0, 256), (64, 4, 0, 256)]
+        grid += [(b, g, c, k) for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
     else:
-        grid = itertools.product((8, 16, 32), (16, 32, 64), (256,))
+        grid = [(b, g, 0, 256) for b, g in itertools.product((8, 16, 32), (16, 32, 64))] + [(32, 8, 4, 256)]
+    t_end = time.perf_counter() + budget_s
     try:
-        for bucket, group, block in grid:
-            kfps.LAYOUT[key], kfps.BLOCK_DIM = (bucket, group), block
+        for bucket, group, chunk, block in grid:
+            if time.perf_counter() > t_end:
+                break
+            kfps.LAYOUT[key], kfps.BLOCK_DIM = (bucket, group, chunk), block
             t = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
             same = torch.equal(wo.farthest_point_sampling(xyz, M, random_start=False), ref_idx)
-            line = (f"FPS {B} x {N} -> {M} on {dev}: bucket {bucket}, group {group}, block {block}: "
+            line = (f"FPS {B} x {N} -> {M} on {dev}: bucket {bucket}, group {group}, chunk {chunk}, block {block}: "
                     f"{t * 1e3:.2f} ms, indices {'equal' if same else 'DIFFER'}")
             print(line, flush=True)
             lines.append(line)

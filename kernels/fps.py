@@ -24,10 +24,11 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 BLOCK_DIM = 256
-# (points per bucket, buckets per super-bucket), measured with bench/fps_tune.py: on the CPU one
-# lane walks every super-bucket, so small buckets in wide groups; on CUDA a block's lanes each
-# own about one super-bucket
-LAYOUT = {"cpu": (16, 32), "cuda": (64, 4)}
+# (points per bucket, buckets per super-bucket, chunk), measured with bench/fps_tune.py. chunk 0:
+# this module's kernel, where the lane owning a bucket refreshes it (on the CPU one lane walks
+# every super-bucket, so small buckets in wide groups); chunk > 0: fps_coop's kernel, where the
+# block refreshes the changed buckets together, chunk points a lane (wide CUDA blocks)
+LAYOUT = {"cpu": (16, 32, 0), "cuda": (32, 8, 4)}
 
 INF = wp.constant(3.0e38)
 BIG_INDEX = wp.constant(wp.int64(9223372036854775807))
@@ -121,6 +122,7 @@ def gather_sorted_kernel(
     # outputs
     pd: wp.array2d(dtype=wp.vec4),
     orig: wp.array2d(dtype=wp.int32),
+    inv: wp.array2d(dtype=wp.int32),
     start_sorted: wp.array(dtype=wp.int32),
 ):
     # pd packs each point with its running distance (one 16-byte load a point in the loop):
@@ -133,6 +135,7 @@ def gather_sorted_kernel(
         d = wp.float32(0.0)
     pd[b, j] = wp.vec4(p[0], p[1], p[2], d)
     orig[b, j] = i
+    inv[b, i] = j
     if wp.int64(i) == start[b]:
         start_sorted[b] = j
 
@@ -291,9 +294,10 @@ def fps_kernel(
             cur = int(key % wp.int64(4294967296))
 
 
-def launch_sort(xyz, lo, hi, start, codes, local, segments, pd, orig, start_sorted, device, stream=None):
+def launch_sort(xyz, lo, hi, start, codes, local, segments, pd, orig, inv, start_sorted, device, stream=None):
     """Morton-sort every cloud: xyz (B, N) vec3 -> pd (B, N) vec4 (xyz, running distance) in
-    curve order, orig (B, N) int32 their indices, start_sorted (B,) int32 the sorted position of
+    curve order, orig (B, N) int32 their indices (inv: the inverse permutation),
+    start_sorted (B,) int32 the sorted position of
     start (B,) int64. codes/local: int32 scratch of 2 * B * N; segments (B + 1,) = k * N;
     lo/hi (B,) vec3 scratch for the clouds' boxes."""
     wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[lo, hi], device=device,
@@ -303,17 +307,18 @@ def launch_sort(xyz, lo, hi, start, codes, local, segments, pd, orig, start_sort
     # a stable radix sort per cloud: about 6x torch.sort on the CPU
     with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
         wp.utils.segmented_sort_pairs(codes, local, xyz.shape[0] * xyz.shape[1], segments)
-    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pd, orig, start_sorted],
+    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pd, orig, inv, start_sorted],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def layout(device) -> tuple:
-    """(bucket, group) for ``device``: points per bucket, buckets per super-bucket."""
+    """(bucket, group, chunk) for ``device``: points per bucket, buckets per super-bucket,
+    points a lane refreshes in a row (0: a lane refreshes its whole bucket, this module's kernel)."""
     return LAYOUT["cpu" if wp.get_device(device).is_cpu else "cuda"]
 
 
 def launch_bucket_bounds(pd, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
-    bucket, group = layout(device)
+    bucket, group, _ = layout(device)
     wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pd, bucket], outputs=[box_lo, box_hi],
               device=device, stream=stream, block_dim=BLOCK_DIM)
     wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group],
@@ -329,7 +334,7 @@ def launch_fps(orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, pd, bm
     running distance of each chosen point (INF for the first)."""
     wp.launch_tiled(
         fps_kernel, dim=[pd.shape[0]],
-        inputs=[orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)],
+        inputs=[orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)[:2]],
         outputs=[pd, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
         block_dim=BLOCK_DIM,
     )

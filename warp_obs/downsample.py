@@ -11,6 +11,7 @@ import warp as wp
 
 from . import _torch as tb
 from .kernels import fps as kfps
+from .kernels import fps_coop as kfps_coop
 from .kernels import sampling as ksamp
 
 
@@ -47,12 +48,13 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     codes, local = torch.empty(2 * B * N, **i32), torch.empty(2 * B * N, **i32)
     segments = torch.arange(0, (B + 1) * N, N, **i32)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
-    orig = torch.empty((B, N), **i32)
+    orig, inv = torch.empty((B, N), **i32), torch.empty((B, N), **i32)
     start_sorted = torch.empty(B, **i32)
     kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(lo, dtype=wp.vec3), tb.as_warp(hi, dtype=wp.vec3),
                      tb.as_warp(start), tb.as_warp(codes), tb.as_warp(local), tb.as_warp(segments),
-                     tb.as_warp(pd, dtype=wp.vec4), tb.as_warp(orig), tb.as_warp(start_sorted), wdev, stream)
-    bucket, group = kfps.layout(wdev)
+                     tb.as_warp(pd, dtype=wp.vec4), tb.as_warp(orig), tb.as_warp(inv), tb.as_warp(start_sorted),
+                     wdev, stream)
+    bucket, group, chunk = kfps.layout(wdev)
     nb = math.ceil(N / bucket)
     ns = math.ceil(nb / group)
     f32 = dict(dtype=torch.float32, device=device)
@@ -61,13 +63,21 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     box_wp = [tb.as_warp(t, dtype=wp.vec3) for t in box + sbox]
     pd_wp = tb.as_warp(pd, dtype=wp.vec4)
     kfps.launch_bucket_bounds(pd_wp, *box_wp, wdev, stream)
-    bmax, smax = torch.empty((B, nb), **f32), torch.empty((B, ns), **f32)
     bkey = torch.empty((B, nb), dtype=torch.int64, device=device)
     skey = torch.empty((B, ns), dtype=torch.int64, device=device)
     idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
     picked = torch.empty((B, num_points), **f32)
-    kfps.launch_fps(tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points, pd_wp,
-                    *(tb.as_warp(t) for t in (bmax, bkey, smax, skey, idx, picked)), wdev, stream)
+    if chunk:
+        stamp = torch.full((B, ns), -1, **i32)
+        todo = torch.empty((B, nb), **i32)
+        kfps_coop.launch_fps_coop(tb.as_warp(orig), tb.as_warp(inv), *box_wp, tb.as_warp(start_sorted), num_points,
+                                  bucket, group, chunk, pd_wp,
+                                  *(tb.as_warp(t) for t in (bkey, skey, stamp, todo, idx, picked)), wdev, stream,
+                                  block_dim=kfps.BLOCK_DIM)
+    else:
+        bmax, smax = torch.empty((B, nb), **f32), torch.empty((B, ns), **f32)
+        kfps.launch_fps(tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points, pd_wp,
+                        *(tb.as_warp(t) for t in (bmax, bkey, smax, skey, idx, picked)), wdev, stream)
     return idx, picked
 
 

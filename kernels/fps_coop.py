@@ -1,0 +1,177 @@
+"""Farthest point sampling for wide blocks (CUDA): the pruned greedy loop of ``fps.py`` with the
+refresh shared by the whole block.
+
+In ``fps.py`` the lane owning a bucket refreshes its points one after another, so on a GPU a
+step costs a bucket's worth of dependent memory round trips. Here a step is four phases:
+
+1. lanes test their super-buckets and buckets against the new point (as ``fps.py``), and write
+   the buckets to refresh to a per-cloud list at offsets from a block scan;
+2. the whole block refreshes the listed buckets, ``chunk`` consecutive points a lane, and
+   folds each chunk's best into the bucket's packed key with one atomic max;
+3. lanes fold the visited super-buckets' packed keys;
+4. one block max of the packed keys gives the next point.
+
+A packed key holds the running distance's float bits (non-negative floats order as their
+bits) above ``0xFFFFFFFF - original index``, so one integer max takes the largest distance
+and, on ties, the lowest original index: the same choice as ``fps.py``, index for index.
+Chosen points have key -1. Block-wide tile operations order the phases: each synchronises the
+block, which makes the list and the atomics of one phase visible to the next.
+"""
+
+import warp as wp
+
+from .fps import INF, box_dist2, finite3, xyz_of
+
+wp.set_module_options({"enable_backward": False})
+
+SHIFT = wp.constant(wp.int64(4294967296))
+LOW = wp.constant(wp.int64(4294967295))
+NONE = wp.constant(wp.int64(-1))
+
+
+@wp.func
+def pack(d: wp.float32, o: wp.int32) -> wp.int64:
+    if d < wp.float32(0.0):
+        return NONE
+    return wp.int64(wp.cast(d, wp.int32)) * SHIFT + (LOW - wp.int64(o))
+
+
+@wp.func
+def packed_dist(p: wp.int64) -> wp.float32:
+    if p < wp.int64(0):
+        return wp.float32(-1.0)
+    return wp.cast(wp.int32(p // SHIFT), wp.float32)
+
+
+@wp.func
+def packed_index(p: wp.int64) -> wp.int32:
+    return wp.int32(LOW - (p - (p // SHIFT) * SHIFT))
+
+
+@wp.func
+def needs_refresh(i: int, k: int, cur_bucket: int, c: wp.vec3, c_ok: bool, b: int,
+                  box_lo: wp.array2d(dtype=wp.vec3), box_hi: wp.array2d(dtype=wp.vec3),
+                  bkey: wp.array2d(dtype=wp.int64)) -> bool:
+    if i == 0 or k == cur_bucket:
+        return True
+    if not c_ok:
+        return False
+    return box_dist2(c, box_lo[b, k], box_hi[b, k]) < packed_dist(bkey[b, k])
+
+
+@wp.func
+def visits(i: int, g: int, cur_group: int, c: wp.vec3, c_ok: bool, b: int,
+           sbox_lo: wp.array2d(dtype=wp.vec3), sbox_hi: wp.array2d(dtype=wp.vec3),
+           skey: wp.array2d(dtype=wp.int64)) -> bool:
+    if i == 0 or g == cur_group:
+        return True
+    if not c_ok:
+        return False
+    return box_dist2(c, sbox_lo[b, g], sbox_hi[b, g]) < packed_dist(skey[b, g])
+
+
+@wp.kernel
+def fps_coop_kernel(
+    # inputs
+    orig: wp.array2d(dtype=wp.int32),
+    inv: wp.array2d(dtype=wp.int32),
+    box_lo: wp.array2d(dtype=wp.vec3),
+    box_hi: wp.array2d(dtype=wp.vec3),
+    sbox_lo: wp.array2d(dtype=wp.vec3),
+    sbox_hi: wp.array2d(dtype=wp.vec3),
+    start: wp.array(dtype=wp.int32),
+    num_points: int,
+    bucket: int,
+    group: int,
+    chunk: int,
+    # state
+    pd: wp.array2d(dtype=wp.vec4),
+    bkey: wp.array2d(dtype=wp.int64),
+    skey: wp.array2d(dtype=wp.int64),
+    stamp: wp.array2d(dtype=wp.int32),
+    todo: wp.array2d(dtype=wp.int32),
+    # outputs
+    out_idx: wp.array2d(dtype=wp.int64),
+    out_dist: wp.array2d(dtype=wp.float32),
+):
+    b, lane = wp.tid()
+    n = pd.shape[1]
+    nb = box_lo.shape[1]
+    ns = sbox_lo.shape[1]
+    width = wp.block_dim()
+    units = (bucket + chunk - 1) // chunk
+    cur = start[b]
+    chosen_dist = INF
+    for i in range(num_points):
+        if lane == 0:
+            out_idx[b, i] = wp.int64(orig[b, cur])
+            out_dist[b, i] = chosen_dist
+        c = xyz_of(pd[b, cur])
+        c_ok = finite3(c)
+        cur_bucket = cur // bucket
+        cur_group = cur_bucket // group
+        # 1. which buckets change: count, scan, then list them (same tests both times)
+        count = int(0)
+        for g in range(lane, ns, width):
+            if visits(i, g, cur_group, c, c_ok, b, sbox_lo, sbox_hi, skey):
+                for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                    if needs_refresh(i, k, cur_bucket, c, c_ok, b, box_lo, box_hi, bkey):
+                        count += 1
+        scan = wp.tile_scan_inclusive(wp.tile(count))
+        total = wp.tile_extract(scan, width - 1)
+        slot = wp.untile(scan) - count
+        for g in range(lane, ns, width):
+            if visits(i, g, cur_group, c, c_ok, b, sbox_lo, sbox_hi, skey):
+                stamp[b, g] = i
+                for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                    if needs_refresh(i, k, cur_bucket, c, c_ok, b, box_lo, box_hi, bkey):
+                        todo[b, slot] = k
+                        bkey[b, k] = NONE
+                        slot += 1
+        wp.tile_sum(wp.tile(slot))  # block barrier: the list and the resets are written
+        # 2. refresh the listed buckets, a chunk of points a lane
+        for t in range(lane, total * units, width):
+            k = todo[b, t // units]
+            j0 = k * bucket + (t % units) * chunk
+            j1 = wp.min(wp.min(j0 + chunk, (k + 1) * bucket), n)
+            best = NONE
+            for j in range(j0, j1):
+                q = pd[b, j]
+                d = q[3]
+                if j == cur:
+                    d = wp.float32(-1.0)
+                elif d > wp.float32(0.0) and c_ok:
+                    d = wp.min(d, wp.length_sq(xyz_of(q) - c))
+                if d != q[3]:
+                    pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
+                best = wp.max(best, pack(d, orig[b, j]))
+            if best > NONE:
+                wp.atomic_max(bkey, b, k, best)
+        wp.tile_sum(wp.tile(total))  # block barrier: the buckets' keys are final
+        # 3. super-buckets visited this step; 4. the block's best
+        best = NONE
+        for g in range(lane, ns, width):
+            key = skey[b, g]
+            if stamp[b, g] == i:
+                key = NONE
+                for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                    key = wp.max(key, bkey[b, k])
+                skey[b, g] = key
+            best = wp.max(best, key)
+        top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+        if top > NONE:
+            chosen_dist = packed_dist(top)
+            cur = inv[b, packed_index(top)]
+
+
+def launch_fps_coop(orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk,
+                    pd, bkey, skey, stamp, todo, out_idx, out_dist, device, stream=None, block_dim=256):
+    """As ``fps.launch_fps``, plus inv (B, N) int32 (sorted position of each original index),
+    stamp (B, ns) int32 filled with -1 and todo (B, nb) int32 scratch; bkey/skey hold packed
+    keys. ``chunk``: points a lane refreshes in a row."""
+    wp.launch_tiled(
+        fps_coop_kernel, dim=[pd.shape[0]],
+        inputs=[orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk],
+        outputs=[pd, bkey, skey, stamp, todo, out_idx, out_dist], device=device, stream=stream,
+        block_dim=block_dim,
+    )
