@@ -28,14 +28,21 @@ SCRIPT = textwrap.dedent(
     from warp_obs.downsample import _sample_without_replacement
     from warp_obs.kernels import fps as kfps
 
+    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+
     kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
     d = dict(np.load(sys.argv[1]))
+    obs = synthetic_r1pro_obs(2, torch.device("cpu"), seed=3)
     xyz = torch.from_numpy(d["xyz"])
     out = {
         "fps": wo.farthest_point_sampling(xyz, int(d["m"]), seed=4).numpy(),
         "fps0": wo.farthest_point_sampling(xyz, int(d["m"]), random_start=False).numpy(),
         "tile": _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
+        "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
+                                                  use_fps=True, seed=2).numpy(),
+        "fused_rand": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
+                                                   use_fps=False, seed=2).numpy(),
     }
     np.savez(sys.argv[2], **out)
     """
@@ -60,3 +67,10 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["tile"], _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
                                                                    sort="torch").numpy())
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
+    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+
+    obs = synthetic_r1pro_obs(2, torch.device("cpu"), seed=3)
+    for use_fps in (True, False):
+        want = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
+                                            use_fps=use_fps, seed=2).numpy()
+        assert np.array_equal(got["fused_fps" if use_fps else "fused_rand"], want)
