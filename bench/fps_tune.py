@@ -23,7 +23,7 @@ from .common import best_device, timeit
 from .downsample import surface_cloud
 
 
-def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 90.0) -> list[str]:
+def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 45.0) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     B = clouds or (500 if dev.type == "cuda" else 1)
