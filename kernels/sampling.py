@@ -113,14 +113,21 @@ def sample_candidates_kernel(
     hi_set = int(0)
     mine = int(0)
     total = int(0)
-    for attempt in range(64):
+    base = b * CAP
+    written = bool(False)
+    for _attempt in range(64):
         limit = wp.uint32(wp.int64(t))
         mine = int(0)
         for j in range(lane, n, width):
-            if (draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)) < limit:
+            r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+            if r < limit:
+                if width == 1 and mine < CAP:
+                    # one lane (the CPU): write while counting, saving the second pass
+                    keys[base + mine] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
                 mine += 1
         total = wp.tile_extract(wp.tile_sum(wp.tile(mine)), 0)
         if total >= k and total <= CAP:
+            written = width == 1
             break
         if total < k:
             lo = t
@@ -134,12 +141,12 @@ def sample_candidates_kernel(
             t = wp.floor((lo + hi) * wp.float64(0.5))
     offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
     limit = wp.uint32(wp.int64(t))
-    base = b * CAP
-    for j in range(lane, n, width):
-        r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
-        if r < limit:
-            keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
-            offset += 1
+    if not written:
+        for j in range(lane, n, width):
+            r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+            if r < limit:
+                keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+                offset += 1
     for s in range(total + lane, CAP, width):
         keys[base + s] = EMPTY_KEY
 
