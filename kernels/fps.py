@@ -23,7 +23,9 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-BLOCK_DIM = 256
+# 128 lanes: the greedy kernels need about 96 registers a lane (ptxas, sm_90), so 256-lane blocks
+# fit 2 to an SM and 500 clouds take two waves on an H100's 132 SMs; 128-lane blocks fit 5
+BLOCK_DIM = 128
 # (points per bucket, buckets per super-bucket, chunk), measured with bench/fps_tune.py. chunk 0:
 # this module's kernel, where the lane owning a bucket refreshes it (on the CPU one lane walks
 # every super-bucket, so small buckets in wide groups); chunk > 0: fps_coop's kernel, where the

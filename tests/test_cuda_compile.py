@@ -1,0 +1,18 @@
+"""Every kernel module compiles for CUDA (sm_90, the H100) through Warp's bundled NVRTC, with no
+GPU: the CUDA tile code (block scans and reductions, shared-memory sort, atomics) is code the
+CPU backend never builds."""
+
+import importlib
+
+import pytest
+import warp as wp
+
+from warp_obs.warmup import KERNEL_MODULES
+
+
+@pytest.mark.parametrize("name", KERNEL_MODULES)
+def test_kernel_module_compiles_for_sm90(name, tmp_path):
+    wp.init()
+    module = importlib.import_module(f"warp_obs.kernels.{name}")
+    out = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=False)
+    assert out and all(p.exists() and p.stat().st_size > 1000 for p in out)
