@@ -20,6 +20,7 @@ block, which makes the list and the atomics of one phase visible to the next.
 
 import warp as wp
 
+from . import fps
 from .fps import INF, box_dist2, finite3, xyz_of
 
 wp.set_module_options({"enable_backward": False})
@@ -165,13 +166,14 @@ def fps_coop_kernel(
 
 
 def launch_fps_coop(orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk,
-                    pd, bkey, skey, stamp, todo, out_idx, out_dist, device, stream=None, block_dim=256):
+                    pd, bkey, skey, stamp, todo, out_idx, out_dist, device, stream=None, block_dim=None):
     """As ``fps.launch_fps``, plus inv (B, N) int32 (sorted position of each original index),
     stamp (B, ns) int32 filled with -1 and todo (B, nb) int32 scratch; bkey/skey hold packed
-    keys. ``chunk``: points a lane refreshes in a row."""
+    keys. ``chunk``: points a lane refreshes in a row. ``block_dim``: fps.BLOCK_DIM unless given
+    (the tuning sweep varies it)."""
     wp.launch_tiled(
         fps_coop_kernel, dim=[pd.shape[0]],
         inputs=[orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk],
         outputs=[pd, bkey, skey, stamp, todo, out_idx, out_dist], device=device, stream=stream,
-        block_dim=block_dim,
+        block_dim=block_dim or fps.BLOCK_DIM,
     )

@@ -72,8 +72,7 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
         todo = torch.empty((B, nb), **i32)
         kfps_coop.launch_fps_coop(tb.as_warp(orig), tb.as_warp(inv), *box_wp, tb.as_warp(start_sorted), num_points,
                                   bucket, group, chunk, pd_wp,
-                                  *(tb.as_warp(t) for t in (bkey, skey, stamp, todo, idx, picked)), wdev, stream,
-                                  block_dim=kfps.BLOCK_DIM)
+                                  *(tb.as_warp(t) for t in (bkey, skey, stamp, todo, idx, picked)), wdev, stream)
     else:
         bmax, smax = torch.empty((B, nb), **f32), torch.empty((B, ns), **f32)
         kfps.launch_fps(tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points, pd_wp,
