@@ -74,3 +74,30 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
         want = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
                                             use_fps=use_fps, seed=2).numpy()
         assert np.array_equal(got["fused_fps" if use_fps else "fused_rand"], want)
+
+
+def test_kernel_suites_pass_with_multi_lane_blocks():
+    # the oracle-checked kernel suites once more, every launch a 128- or 256-lane cooperative
+    # block and FPS in CUDA's layout and kernel
+    here = os.path.dirname(os.path.abspath(__file__))
+    boot = textwrap.dedent(
+        """
+        import sys
+        import warp as wp
+
+        wp.config.enable_cpu_blocks = True
+        from warp_obs.kernels import fps as kfps
+
+        kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
+        import pytest
+
+        sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
+        """
+    )
+    files = [os.path.join(here, f) for f in ("test_downsample.py", "test_pointcloud.py", "test_segmentation.py",
+                                             "test_transforms_depth.py")]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    res = subprocess.run([sys.executable, "-c", boot, *files], env=env, cwd=os.path.dirname(here),
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert " passed" in res.stdout and "failed" not in res.stdout
