@@ -191,6 +191,31 @@ def box_dist2(c: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.float32:
 
 
 @wp.func
+def near(always: bool, c: wp.vec3, c_ok: bool, lo: wp.vec3, hi: wp.vec3, bound: wp.float32) -> bool:
+    # whether a box must be visited: it may hold a point whose running distance drops below
+    # `bound` (its largest) now that c is chosen
+    if always:
+        return True
+    if not c_ok:
+        return False
+    return box_dist2(c, lo, hi) < bound
+
+
+@wp.func
+def relax(b: int, j: int, cur: int, c: wp.vec3, c_ok: bool, pd: wp.array2d(dtype=wp.vec4)) -> wp.float32:
+    # point j's running distance once c (at sorted position cur) is chosen; -1 marks chosen
+    q = pd[b, j]
+    d = q[3]
+    if j == cur:
+        d = wp.float32(-1.0)
+    elif d > wp.float32(0.0) and c_ok:
+        d = wp.min(d, wp.length_sq(xyz_of(q) - c))
+    if d != q[3]:
+        pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
+    return d
+
+
+@wp.func
 def refresh_bucket(
     b: int, k: int, bucket: int, cur: int, c: wp.vec3, c_ok: bool,
     pd: wp.array2d(dtype=wp.vec4), orig: wp.array2d(dtype=wp.int32),
@@ -200,14 +225,7 @@ def refresh_bucket(
     nm = wp.float32(-1.0)
     nk = BIG_INDEX
     for j in range(k * bucket, wp.min(n, (k + 1) * bucket)):
-        q = pd[b, j]
-        d = q[3]
-        if j == cur:
-            d = wp.float32(-1.0)
-        elif d > wp.float32(0.0) and c_ok:
-            d = wp.min(d, wp.length_sq(xyz_of(q) - c))
-        if d != q[3]:
-            pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
+        d = relax(b, j, cur, c, c_ok, pd)
         if d >= nm:
             # key: original index (ties -> lowest) above the sorted position
             key = wp.int64(orig[b, j]) * wp.int64(4294967296) + wp.int64(j)
@@ -260,17 +278,11 @@ def fps_kernel(
         best_key = BIG_INDEX
         for g in range(lane, ns, width):
             m = smax[b, g]
-            visit = i == 0 or g == cur_group
-            if not visit and c_ok:
-                visit = box_dist2(c, sbox_lo[b, g], sbox_hi[b, g]) < m
-            if visit:
+            if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], m):
                 gm = wp.float32(-1.0)
                 gk = BIG_INDEX
                 for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    refresh = i == 0 or k == cur_bucket
-                    if not refresh and c_ok:
-                        refresh = box_dist2(c, box_lo[b, k], box_hi[b, k]) < bmax[b, k]
-                    if refresh:
+                    if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k], bmax[b, k]):
                         refresh_bucket(b, k, bucket, cur, c, c_ok, pd, orig, bmax, bkey)
                     bm = bmax[b, k]
                     if bm >= gm:

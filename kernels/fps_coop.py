@@ -21,7 +21,7 @@ block, which makes the list and the atomics of one phase visible to the next.
 import warp as wp
 
 from . import fps
-from .fps import INF, box_dist2, finite3, xyz_of
+from .fps import INF, finite3, near, relax, xyz_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -47,28 +47,6 @@ def packed_dist(p: wp.int64) -> wp.float32:
 @wp.func
 def packed_index(p: wp.int64) -> wp.int32:
     return wp.int32(LOW - (p - (p // SHIFT) * SHIFT))
-
-
-@wp.func
-def needs_refresh(i: int, k: int, cur_bucket: int, c: wp.vec3, c_ok: bool, b: int,
-                  box_lo: wp.array2d(dtype=wp.vec3), box_hi: wp.array2d(dtype=wp.vec3),
-                  bkey: wp.array2d(dtype=wp.int64)) -> bool:
-    if i == 0 or k == cur_bucket:
-        return True
-    if not c_ok:
-        return False
-    return box_dist2(c, box_lo[b, k], box_hi[b, k]) < packed_dist(bkey[b, k])
-
-
-@wp.func
-def visits(i: int, g: int, cur_group: int, c: wp.vec3, c_ok: bool, b: int,
-           sbox_lo: wp.array2d(dtype=wp.vec3), sbox_hi: wp.array2d(dtype=wp.vec3),
-           skey: wp.array2d(dtype=wp.int64)) -> bool:
-    if i == 0 or g == cur_group:
-        return True
-    if not c_ok:
-        return False
-    return box_dist2(c, sbox_lo[b, g], sbox_hi[b, g]) < packed_dist(skey[b, g])
 
 
 @wp.kernel
@@ -114,18 +92,18 @@ def fps_coop_kernel(
         # 1. which buckets change: count, scan, then list them (same tests both times)
         count = int(0)
         for g in range(lane, ns, width):
-            if visits(i, g, cur_group, c, c_ok, b, sbox_lo, sbox_hi, skey):
+            if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
                 for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    if needs_refresh(i, k, cur_bucket, c, c_ok, b, box_lo, box_hi, bkey):
+                    if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k], packed_dist(bkey[b, k])):
                         count += 1
         scan = wp.tile_scan_inclusive(wp.tile(count))
         total = wp.tile_extract(scan, width - 1)
         slot = wp.untile(scan) - count
         for g in range(lane, ns, width):
-            if visits(i, g, cur_group, c, c_ok, b, sbox_lo, sbox_hi, skey):
+            if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
                 stamp[b, g] = i
                 for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    if needs_refresh(i, k, cur_bucket, c, c_ok, b, box_lo, box_hi, bkey):
+                    if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k], packed_dist(bkey[b, k])):
                         todo[b, slot] = k
                         bkey[b, k] = NONE
                         slot += 1
@@ -137,15 +115,7 @@ def fps_coop_kernel(
             j1 = wp.min(wp.min(j0 + chunk, (k + 1) * bucket), n)
             best = NONE
             for j in range(j0, j1):
-                q = pd[b, j]
-                d = q[3]
-                if j == cur:
-                    d = wp.float32(-1.0)
-                elif d > wp.float32(0.0) and c_ok:
-                    d = wp.min(d, wp.length_sq(xyz_of(q) - c))
-                if d != q[3]:
-                    pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
-                best = wp.max(best, pack(d, orig[b, j]))
+                best = wp.max(best, pack(relax(b, j, cur, c, c_ok, pd), orig[b, j]))
             if best > NONE:
                 wp.atomic_max(bkey, b, k, best)
         wp.tile_sum(wp.tile(total))  # block barrier: the buckets' keys are final
