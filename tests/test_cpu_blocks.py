@@ -16,21 +16,34 @@ from warp_obs.downsample import _sample_without_replacement
 
 import oracle
 
-SCRIPT = textwrap.dedent(
+# every launch of the subprocess a 128- or 256-lane cooperative block, FPS in CUDA's layout
+PREAMBLE = textwrap.dedent(
     """
-    import sys
-    import numpy as np
-    import torch
     import warp as wp
 
     wp.config.enable_cpu_blocks = True
-    import warp_obs as wo
-    from warp_obs.downsample import _sample_without_replacement
     from warp_obs.kernels import fps as kfps
 
-    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
-
     kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
+    """
+)
+
+
+def _run_with_cpu_blocks(script: str, *args, cwd, capture=False):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    return subprocess.run([sys.executable, "-c", PREAMBLE + textwrap.dedent(script), *map(str, args)],
+                          check=not capture, env=env, cwd=cwd, capture_output=capture, text=True, timeout=900)
+
+
+SCRIPT = """
+    import sys
+    import numpy as np
+    import torch
+
+    import warp_obs as wo
+    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+    from warp_obs.downsample import _sample_without_replacement
+
     d = dict(np.load(sys.argv[1]))
     obs = synthetic_r1pro_obs(2, torch.device("cpu"), seed=3)
     xyz = torch.from_numpy(d["xyz"])
@@ -46,7 +59,6 @@ SCRIPT = textwrap.dedent(
     }
     np.savez(sys.argv[2], **out)
     """
-)
 
 
 def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
@@ -55,9 +67,7 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     xyz[:, rng.choice(n, n // 5, replace=False)] = 0.0  # cropped points: many exact ties
     xyz[1, :50] = np.nan
     np.savez(tmp_path / "in.npz", xyz=xyz, m=m)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / "in.npz"), str(tmp_path / "out.npz")],
-                   check=True, env=env, cwd=tmp_path, timeout=600)
+    _run_with_cpu_blocks(SCRIPT, tmp_path / "in.npz", tmp_path / "out.npz", cwd=tmp_path)
     got = np.load(tmp_path / "out.npz")
     t = torch.from_numpy(xyz)
     assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
@@ -77,27 +87,16 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
 
 
 def test_kernel_suites_pass_with_multi_lane_blocks():
-    # the oracle-checked kernel suites once more, every launch a 128- or 256-lane cooperative
-    # block and FPS in CUDA's layout and kernel
+    # the oracle-checked kernel suites once more, under the same preamble
     here = os.path.dirname(os.path.abspath(__file__))
-    boot = textwrap.dedent(
-        """
+    boot = """
         import sys
-        import warp as wp
-
-        wp.config.enable_cpu_blocks = True
-        from warp_obs.kernels import fps as kfps
-
-        kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
         import pytest
 
         sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
         """
-    )
     files = [os.path.join(here, f) for f in ("test_downsample.py", "test_pointcloud.py", "test_segmentation.py",
                                              "test_transforms_depth.py")]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    res = subprocess.run([sys.executable, "-c", boot, *files], env=env, cwd=os.path.dirname(here),
-                         capture_output=True, text=True, timeout=900)
+    res = _run_with_cpu_blocks(boot, *files, cwd=os.path.dirname(here), capture=True)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert " passed" in res.stdout and "failed" not in res.stdout
