@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("fused", "segmentation", "downsample", "e2e")
+BENCHMARKS = ("fused", "segmentation", "downsample", "online", "e2e")
 # e2e writes and converts a 1,000-frame episode (minutes on a small CPU): only on request
-DEFAULT = ("fused", "segmentation", "downsample")
+DEFAULT = ("fused", "segmentation", "downsample", "online")
 
 
 def run_all(device=None, frames=None, only=None) -> list[str]:

@@ -38,16 +38,25 @@ def timeit(fn, device: torch.device, repeats: int = 10, warmup: int = 2) -> floa
     return statistics.median(times)
 
 
-def r1pro_intrinsics(downsample_ratio: int = 4) -> dict:
+def device_name(dev: torch.device) -> str:
+    return f"{dev} ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else f"{dev} (cpu)"
+
+
+def _ratio(downsample_ratio, cam_id: str) -> int:
+    # one ratio for every camera, or a {camera id: ratio} dict (the online case: 240 x 240 each)
+    return downsample_ratio[cam_id] if isinstance(downsample_ratio, dict) else downsample_ratio
+
+
+def r1pro_intrinsics(downsample_ratio: int | dict = 4) -> dict:
     out = {}
     for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
-        K = torch.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / downsample_ratio
+        K = torch.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / _ratio(downsample_ratio, cam_id)
         K[-1, -1] = 1.0
         out[name] = K
     return out
 
 
-def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int = 4, seed: int = 0) -> dict:
+def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int | dict = 4, seed: int = 0) -> dict:
     """Random R1Pro frames shaped as rgbd_vid_to_pcd feeds them: rgb (B, 3, H, W) uint8 moved to
     (B, H, W, 3) (a strided view), depth (B, H, W) float32, cam_rel_poses (B, 21)."""
     g = torch.Generator().manual_seed(seed)
@@ -55,7 +64,7 @@ def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int
     poses = []
     for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
         res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
-        H, W = res[0] // downsample_ratio, res[1] // downsample_ratio
+        H, W = res[0] // _ratio(downsample_ratio, cam_id), res[1] // _ratio(downsample_ratio, cam_id)
         obs[f"{name}::rgb"] = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8).to(device).movedim(-3, -1)
         obs[f"{name}::depth_linear"] = (torch.rand((frames, H, W), generator=g) * 3.0 + 0.2).to(device)
         # cameras look forward-down from about 1.2 m: quaternion of a pitch near 35 degrees

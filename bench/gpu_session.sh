@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# The GPU work of one session, for the device machine (no package index; see ../shared/gpu).
+# Two calls on the same warm machine, because Warp (56 MB) and av (30 MB) don't fit one upload:
+#
+#   kernels: carry .gpu/warp.tar.xz .gpu/setup.sh .gpu-extra/torch_cluster-1.6.3.tar.gz
+#            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
+#            reference (torch_cluster built from its sdist in the background)
+#   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
+#            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
+#            the NVDEC probe, the end-to-end benchmark
+#
+# Usage there: . .gpu/setup.sh && pip install ... -e . && bash bench/gpu_session.sh kernels|video
+# Logs go to $OUT (what the call brings back).
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+step() { echo "=== $(date +%T) $*" | tee -a "$OUT/summary.txt"; }
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv | tee -a "$OUT/summary.txt"
+
+case "${1:-kernels}" in
+kernels)
+  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz && ! -d /tmp/tcsite/torch_cluster ]]; then
+    # torch_cluster (the seed's FPS) has no wheel for the node's torch: build it while the tests run
+    (mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz &&
+      cd /tmp/tc/torch_cluster-1.6.3 &&
+      TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 MAX_JOBS=10 python3 -m pip install -q --no-build-isolation \
+        --no-deps --target /tmp/tcsite . >"$OUT/torch_cluster_build.log" 2>&1
+      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
+    TC_PID=$!
+  fi
+  step "pytest on CUDA (video, offline and CPU-backend tests run in the video call)"
+  timeout 300 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
+    --ignore=tests/test_cpu_blocks.py --ignore=tests/test_video.py --ignore=tests/test_offline.py \
+    --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
+  for b in fused segmentation; do
+    step "bench $b"
+    timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  done
+  step "bench fps_tune"
+  timeout 120 python -m warp_obs.bench.fps_tune --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  if [[ -n ${TC_PID:-} ]]; then
+    step "waiting for torch_cluster"
+    timeout 200 tail --pid="$TC_PID" -f /dev/null
+    tail -3 "$OUT/torch_cluster_build.log"
+  fi
+  export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
+  python -c "import torch_cluster; print('torch_cluster', torch_cluster.__version__)" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
+  for b in online downsample; do
+    step "bench $b"
+    timeout 150 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  done
+  ;;
+video)
+  site=/tmp/site
+  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f $site/warp/bin/warp-clang.so ]]; then
+    xz -dc .gpu-extra/warp-clang.so.xz >"$site/warp/bin/warp-clang.so"
+  fi
+  python -c "import warp as wp; wp.init(); print('warp cpu backend:', wp.is_cpu_available())" | tee -a "$OUT/summary.txt"
+  export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
+  step "pytest: CPU==CUDA, video, offline, CLI"
+  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_video.py tests/test_offline.py \
+    tests/test_seed_parity.py -k "not every_pair" \
+    tests/test_downsample.py::test_fps_same_indices_on_cpu_and_cuda \
+    tests/test_downsample.py::test_cpu_and_cuda_draw_the_same_random_sample \
+    2>&1 | tee "$OUT/pytest_video.log" | tail -25
+  step "NVDEC probe"
+  timeout 150 python -m warp_obs.bench.nvdec_probe 2>&1 | tee "$OUT/nvdec.log"
+  step "bench e2e"
+  timeout 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+esac
+step "done"

@@ -1,0 +1,155 @@
+"""What PyAV's CUDA hardware decoding gives on this machine, for BEHAVIOR's two HEVC encodings:
+does the decoder open, do frames stay on the GPU (``is_hw_owned``), what do their planes export
+through DLPack, is the 10-bit luma the same as libavcodec's CPU decode, and how fast is each path
+(frames/s, one stream, and six streams in threads as an episode decodes).
+
+    python -m warp_obs.bench.nvdec_probe [--frames 240]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import threading
+import time
+
+import av
+import numpy as np
+import torch
+
+
+def _write(path: str, kind: str, frames: int, size: int) -> None:
+    g = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:size, 0:size]
+    with av.open(path, mode="w") as c:
+        s = c.add_stream("libx265", rate=30)
+        s.width = s.height = size
+        if kind == "depth":
+            s.pix_fmt = "yuv420p10le"
+            s.options = {"x265-params": "lossless=1:log-level=none", "preset": "ultrafast"}
+        else:
+            s.pix_fmt = "yuv420p"
+            s.options = {"x265-params": "log-level=none", "preset": "ultrafast"}
+        for t in range(frames):
+            if kind == "depth":
+                # smooth 14-bit codes with some noise, as log-quantized depth looks
+                img = (8000 + 6000 * np.sin((xx + 3 * t) / 40.0) * np.cos(yy / 55.0)
+                       + g.integers(0, 40, (size, size))).clip(0, 16383).astype(np.uint16)
+                f = av.VideoFrame.from_ndarray(img, format="gray16le")
+            else:
+                img = np.stack([(xx + t) % 256, (yy * 2) % 256, ((xx + yy) // 2 + 5 * t) % 256], -1)
+                img = (img + g.integers(0, 30, img.shape)).clip(0, 255).astype(np.uint8)
+                f = av.VideoFrame.from_ndarray(img, format="rgb24")
+            for p in s.encode(f):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def _cpu_luma(path: str) -> tuple[list[np.ndarray], float]:
+    out = []
+    t0 = time.perf_counter()
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        for f in c.decode(s):
+            out.append(np.frombuffer(f.planes[0], np.uint16 if "10" in f.format.name else np.uint8)
+                       .reshape(f.height, -1)[:, : f.width].copy())
+    return out, len(out) / (time.perf_counter() - t0)
+
+
+def _hw_decode(path: str, hw_owned: bool, keep: bool):
+    from av.codec.hwaccel import HWAccel
+
+    acc = HWAccel(device_type="cuda", allow_software_fallback=False, is_hw_owned=hw_owned)
+    info = {}
+    lumas = []
+    n = 0
+    t0 = time.perf_counter()
+    with av.open(path, hwaccel=acc) as c:
+        s = c.streams.video[0]
+        for f in c.decode(s):
+            if n == 0:
+                info["format"] = f.format.name
+                info["sw_format"] = getattr(getattr(f, "sw_format", None), "name", None)
+                info["planes"] = len(f.planes)
+                info["codec"] = s.codec_context.name
+                if hw_owned:
+                    y = torch.from_dlpack(f.planes[0])
+                    info["plane0"] = (tuple(y.shape), str(y.dtype), str(y.device), y.stride())
+                    if len(f.planes) > 1:
+                        uv = torch.from_dlpack(f.planes[1])
+                        info["plane1"] = (tuple(uv.shape), str(uv.dtype), str(uv.device))
+            if keep:
+                if hw_owned:
+                    lumas.append(torch.from_dlpack(f.planes[0]).clone())
+                else:
+                    lumas.append(f.to_ndarray())
+            n += 1
+    if hw_owned:
+        torch.cuda.synchronize()
+    return info, lumas, n / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--frames", type=int, default=240)
+    a = p.parse_args(argv)
+    from av.codec.hwaccel import hwdevices_available
+
+    print("av", av.__version__, "| hw devices:", hwdevices_available(), "| cuvid decoders:",
+          sorted(c for c in av.codecs_available if "cuvid" in c or "nvdec" in c))
+    tmp = tempfile.mkdtemp(prefix="nvdec-")
+    files = {}
+    for kind, size in (("depth", 720), ("rgb", 720), ("depth480", 480), ("rgb480", 480)):
+        path = os.path.join(tmp, f"{kind}.mp4")
+        t0 = time.perf_counter()
+        _write(path, kind.rstrip("480"), a.frames, size)
+        files[kind] = path
+        print(f"wrote {kind} ({size}x{size}, {a.frames} frames) in {time.perf_counter() - t0:.1f} s", flush=True)
+    for kind, path in files.items():
+        cpu, cpu_fps = _cpu_luma(path)
+        print(f"[{kind}] CPU decode (threads AUTO): {cpu_fps:.0f} frames/s", flush=True)
+        for owned in (True, False):
+            try:
+                info, lumas, fps = _hw_decode(path, owned, keep=True)
+            except Exception as e:  # the probe reports, whatever breaks
+                print(f"[{kind}] hwaccel cuda is_hw_owned={owned}: FAILED {type(e).__name__}: {e}", flush=True)
+                continue
+            same = None
+            if owned and lumas:
+                shift = 6 if cpu[0].dtype == np.uint16 else 0
+                got = [(y[:, : cpu[0].shape[1]].cpu().numpy().astype(np.int64) >> shift) for y in lumas]
+                same = len(got) == len(cpu) and all(np.array_equal(g_, c_) for g_, c_ in zip(got, cpu))
+            print(f"[{kind}] hwaccel cuda is_hw_owned={owned}: {info}, {len(lumas)} frames, "
+                  f"luma equal to CPU: {same}", flush=True)
+            _, _, fps = _hw_decode(path, owned, keep=False)
+            print(f"[{kind}]   decode alone: {fps:.0f} frames/s", flush=True)
+    # an episode's six streams at once, in threads (as the loaders decode)
+    six = [files["rgb"], files["depth"], files["rgb480"], files["depth480"], files["rgb480"], files["depth480"]]
+    for label, fn in (("CPU", lambda pth: _cpu_luma(pth)),
+                      ("NVDEC hw-owned", lambda pth: _hw_decode(pth, True, keep=False))):
+        errors = []
+
+        def guarded(pth, fn=fn):
+            try:
+                fn(pth)
+            except Exception as e:  # reported below
+                errors.append(f"{type(e).__name__}: {e}")
+
+        t0 = time.perf_counter()
+        ths = [threading.Thread(target=guarded, args=(pth,)) for pth in six]
+        for t in ths:
+            t.start()
+        for t in ths:
+            t.join()
+        dt = time.perf_counter() - t0
+        if errors:
+            print(f"six streams in threads, {label}: FAILED ({errors[0]})", flush=True)
+        else:
+            print(f"six streams in threads, {label}: {a.frames / dt:.0f} episode frames/s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

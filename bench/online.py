@@ -1,0 +1,84 @@
+"""The online policy step: one observation of the three R1Pro cameras at 240 x 240 (172,800
+points) fused, cropped and reduced to 4,096 points by exact FPS, as a policy calls
+``process_fused_point_cloud(..., pcd_num_points=4096, use_fps=True)`` on every step; and FPS
+alone for B = 1 and B = 8 clouds of 61,200 points. The reference is torch_cluster.fps (the
+seed's FPS) where importable, else the plain batched torch FPS of ``bench/reference.py``.
+
+    python -m warp_obs.bench.online [--device D]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+import warp_obs as wo
+
+from . import reference as ref
+from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .downsample import _torch_cluster_fps
+
+
+def _ref_fps_time(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> tuple[str, float, torch.Tensor]:
+    B, N, _ = xyz.shape
+    tc = _torch_cluster_fps()
+    if tc is not None:
+        flat = xyz.reshape(-1, 3)
+        batch = torch.arange(B, device=dev).repeat_interleave(N)
+        t = timeit(lambda: tc(flat, batch, ratio=M / N, random_start=False), dev, repeats, warmup=1)
+        return "torch_cluster.fps", t, None
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+    t0 = time.perf_counter()
+    idx = ref.fps_torch(xyz, M)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+    return "plain torch FPS", time.perf_counter() - t0, idx
+
+
+def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
+    dev = torch.device(device) if device else best_device()
+    wo.warmup((wo._torch.wp_device(dev),))
+    M = 4096
+    lines = []
+    # 1 x 3 cameras at 240 x 240: head 720 / 3, wrists 480 / 2
+    ratios = {"head": 3, "left_wrist": 2, "right_wrist": 2}
+    obs = synthetic_r1pro_obs(1, dev, downsample_ratio=ratios)
+    intr = r1pro_intrinsics(ratios)
+    full = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
+    xyz = full[..., 3:].contiguous()
+    N = xyz.shape[-2]
+    step = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, pcd_num_points=M, use_fps=True,
+                                                       random_start=False), dev, repeats, warmup=2)
+    fps_only = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=2)
+    name, t_ref, idx = _ref_fps_time(xyz, M, dev, repeats)
+    extra = f" | 1 x {N} -> {M} on {device_name(dev)}; FPS alone {fps_only * 1e3:.2f} ms ({t_ref / fps_only:.1f}x {name})"
+    if idx is not None:
+        same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
+        extra += f", indices {'equal' if same else 'DIFFER'}"
+    lines.append(report(f"online step (fuse + crop + FPS) vs {name}", t_ref, step, extra))
+    # FPS alone on B = 1 and B = 8 fused R1Pro frames at 1/4 resolution
+    for B in (1, 8):
+        obs = synthetic_r1pro_obs(B, dev, seed=B)
+        xyz = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)[..., 3:].contiguous()
+        ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=2)
+        name, t_ref, idx = _ref_fps_time(xyz, M, dev, max(2, repeats // 3))
+        extra = f" | {B} x {xyz.shape[-2]} -> {M} on {device_name(dev)}"
+        if idx is not None:
+            extra += f", indices {'equal' if torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False)) else 'DIFFER'}"
+        lines.append(report(f"FPS B={B} vs {name}", t_ref, ours, extra))
+    return lines
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--device", default=None)
+    p.add_argument("--repeats", type=int, default=10)
+    a = p.parse_args(argv)
+    run(None, a.device, a.repeats)
+
+
+if __name__ == "__main__":
+    main()
