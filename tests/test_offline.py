@@ -141,8 +141,9 @@ def _reencode(src, dst, pix_fmt, size=None, fmt="gray16le"):
 def test_depth_pix_fmt_and_size_checked(episode, tmp_path):
     folder, ep = _copy(episode, tmp_path)
     path = _video(folder, ep, "depth.left_wrist")
-    _reencode(ep.paths["depth.left_wrist"], path, "yuv420p")
-    with pytest.raises(ValueError, match=r"depth.left_wrist.*10-bit"):
+    # planar RGB holds no luma plane to read codes from (8-bit yuv is read, as the seed does)
+    _reencode(ep.paths["depth.left_wrist"], path, "gbrp")
+    with pytest.raises(ValueError, match=r"depth.left_wrist.*cannot read depth"):
         wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False)
     _reencode(ep.paths["depth.left_wrist"], path, "yuv420p10le", size=(400, 400))
     with pytest.raises(ValueError, match=r"depth.left_wrist.*480x480"):

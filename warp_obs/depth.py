@@ -24,6 +24,10 @@ def _params(min_depth, max_depth, shift, bits):
     return qmax, float(np.log(min_depth + shift)), float(np.log(max_depth + shift))
 
 
+def _np_log_bounds(min_depth, max_depth, shift):
+    return np.log(min_depth + shift), np.log(max_depth + shift)
+
+
 def quantize_depth(depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
                    shift: float = DEPTH_SHIFT, bits: int = DEPTH_BITS):
     """Log-quantize metric depth to ``bits``-bit codes (0 .. 2**bits - 1).
@@ -39,14 +43,17 @@ def quantize_depth(depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_D
 
     Returns
     -------
-    np.ndarray uint16 for numpy input (the seed's expression, evaluated in the input's
-    precision); torch.Tensor for tensor input, same shape and device, uint16 when this torch
+    np.ndarray uint16 for numpy input (the seed's expression with its numpy-scalar bounds, so
+    float32 depth is computed in float64 under NumPy 2, as the seed does); torch.Tensor for tensor input, same shape and device, uint16 when this torch
     has it (else int32), computed in float64 by a Warp kernel. Depth below ``min_depth`` and
     NaN give code 0; depth above ``max_depth`` and +inf give the top code.
     """
     qmax, log_min, log_max = _params(min_depth, max_depth, shift, bits)
     if not isinstance(depth, torch.Tensor):
         depth = np.asarray(depth)
+        # the seed's bounds are numpy scalars (np.log of a float: float64), which under NumPy 2
+        # promote float32 depth to float64 arithmetic; Python floats would keep it float32
+        log_min, log_max = _np_log_bounds(min_depth, max_depth, shift)
         log_depth = np.log(depth + shift)
         log_norm = (log_depth - log_min) / (log_max - log_min)
         return np.clip(np.nan_to_num((log_norm * qmax).round(), nan=0.0), 0, qmax).astype(np.uint16)
@@ -79,6 +86,7 @@ def dequantize_depth(quantized_depth, min_depth: float = MIN_DEPTH, max_depth: f
     """
     qmax, log_min, log_max = _params(min_depth, max_depth, shift, bits)
     if not isinstance(quantized_depth, torch.Tensor):
+        log_min, log_max = _np_log_bounds(min_depth, max_depth, shift)
         log_norm = np.asarray(quantized_depth) / qmax
         return np.clip(np.exp(log_norm * (log_max - log_min) + log_min) - shift, min_depth, max_depth)
 

@@ -8,6 +8,7 @@ log-quantized uint16 as gray16le; seg_instance_id libx265 yuv420p fed palette co
 
 from __future__ import annotations
 
+import functools
 import os
 import queue
 import threading
@@ -127,9 +128,26 @@ def write_video(obs, video_writer, mode="rgb", batch_size=None, **kwargs) -> Non
 # ---------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=256)
+def _nearest_exact_rows(n_in: int, n_out: int) -> np.ndarray:
+    x = torch.arange(n_in, dtype=torch.float32).view(1, 1, n_in, 1)
+    rows = torch.nn.functional.interpolate(x, size=(n_out, 1), mode="nearest-exact").view(-1).numpy().astype(np.int64)
+    rows.flags.writeable = False  # shared by every loader of this size pair
+    return rows
+
+
 def nearest_exact_index(n_in: int, n_out: int) -> np.ndarray:
-    """Source indices torch's ``interpolate(mode="nearest-exact")`` reads: floor((i + 0.5) * in / out)."""
-    return np.minimum(np.floor((np.arange(n_out) + 0.5) * (n_in / n_out)).astype(np.int64), n_in - 1)
+    """Source indices the seed's loaders read along one axis (``F.interpolate(...,
+    mode="nearest-exact")`` of a (1, C, H, W) frame on the CPU).
+
+    torch's CPU kernels compute ``floor(float32((i + 0.5) * float32(in / out)))`` but round
+    some upsampling ties differently from that closed form (its 1-D and 2-D kernels disagree
+    with each other too), so the table comes from torch's own 2-D kernel, once per size pair:
+    it equals what the installed torch gives, ties included.
+    """
+    if n_in < 1 or n_out < 1:
+        raise ValueError(f"nearest_exact_index: sizes must be positive, got {n_in} -> {n_out}")
+    return _nearest_exact_rows(int(n_in), int(n_out))
 
 
 _END = object()
@@ -161,15 +179,15 @@ class VideoLoader:
             raise ValueError(f"stride: expected a positive integer, got {stride}")
         if downsample_factor < 1:
             raise ValueError(f"downsample_factor: expected a positive integer, got {downsample_factor}")
-        self.path = os.fspath(path)
-        if not os.path.isfile(self.path.replace(":", "+")) and not os.path.isfile(self.path):
+        # as the seed: BEHAVIOR names its files with "+" where camera names hold ":"
+        self.path = os.fspath(path).replace(":", "+")
+        if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video not found: {self.path}")
-        opened = self.path if os.path.isfile(self.path) else self.path.replace(":", "+")
         try:
-            self.container = av.open(opened)
+            self.container = av.open(self.path)
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError) as exc:
-            raise ValueError(f"{opened}: not a readable video ({exc})") from exc
+            raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
         self.stream.thread_type = "AUTO"
         self.batch_size = batch_size
         self.stride = stride
@@ -395,17 +413,34 @@ class RGBVideoLoader(VideoLoader):
         return torch.from_numpy(raw).to(self.device)
 
 
-_DEPTH_TABLES: Dict[tuple, np.ndarray] = {}
+_DEPTH_TABLES: Dict[str, np.ndarray] = {}
+
+
+def luma_bits(pix_fmt: str) -> int:
+    """Bits of the first (luma or gray) component of a little-endian planar or gray format,
+    the only plane a depth video needs; ValueError for formats the depth loader can't read."""
+    try:
+        fmt = av.VideoFormat(pix_fmt)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"unknown pixel format {pix_fmt!r}") from exc
+    name = fmt.name
+    planar_luma = name.startswith(("yuv", "yuvj", "gray")) and not name.endswith("be") and "f" not in name[4:]
+    bits = fmt.components[0].bits if fmt.components else 0
+    if not planar_luma or not 8 <= bits <= 16 or (bits > 8 and not name.endswith("le")):
+        raise ValueError(f"pixel format {pix_fmt}: depth needs a planar YUV or gray format of 8 to 16 "
+                         f"bits, little-endian (yuv420p10le, yuv420p12le, gray12le, gray16le, ...)")
+    return bits
 
 
 def gray16_table(pix_fmt: str = "yuv420p10le") -> np.ndarray:
     """What ``frame.reformat(format="gray16le")`` gives for each luma code of ``pix_fmt``
-    (1024 entries for 10-bit): the conversion depends on the code alone, so one frame holding
-    every code reproduces FFmpeg's conversion exactly."""
+    (2**bits entries: 1,024 for 10-bit, 4,096 for 12-bit, 65,536 for gray16le): the conversion
+    depends on the code alone, so one frame holding every code reproduces FFmpeg's conversion
+    exactly, limited-range scaling included."""
     if pix_fmt not in _DEPTH_TABLES:
-        bits = 10 if "10" in pix_fmt else 8
+        bits = luma_bits(pix_fmt)
         n = 1 << bits
-        W = 64
+        W = 256 if n >= 1 << 14 else 64
         frame = av.VideoFrame(W, n // W, pix_fmt)
         dtype = np.uint16 if bits > 8 else np.uint8
         width = frame.planes[0].line_size // np.dtype(dtype).itemsize
@@ -414,18 +449,24 @@ def gray16_table(pix_fmt: str = "yuv420p10le") -> np.ndarray:
         frame.planes[0].update(y.tobytes())
         for p in frame.planes[1:]:
             p.update(np.full(p.buffer_size // np.dtype(dtype).itemsize, n // 2, dtype=dtype).tobytes())
-        _DEPTH_TABLES[pix_fmt] = frame.reformat(format="gray16le").to_ndarray().reshape(-1)[:n].copy()
+        gray = frame.reformat(format="gray16le")
+        gw = gray.planes[0].line_size // 2
+        _DEPTH_TABLES[pix_fmt] = np.frombuffer(gray.planes[0], np.uint16).reshape(-1, gw)[:, :W].reshape(-1).copy()
     return _DEPTH_TABLES[pix_fmt]
 
 
 class DepthVideoLoader(VideoLoader):
     """Depth batches (B, H, W) float32 in metres.
 
-    The decoding thread keeps only the luma codes of the nearest-exact pixels (equal to
-    reformatting with POINT interpolation at an integer factor); one Warp kernel on ``device``
-    maps codes through a per-code table = dequantize_depth(gray16le(code)), so values equal the
-    seed's ``dequantize_depth(frame.reformat("gray16le"))`` to float32 rounding.
-    Keyword options: min_depth, max_depth, shift, bits (default 14).
+    Reads any depth video the seed's ``reformat("gray16le")`` reads: BEHAVIOR's yuv420p10le
+    (HEVC Main 10, lossless), 12-bit yuv420p12le / gray12le (HEVC Main 12, as LeRobot writes
+    depth), gray16le (FFV1), 8-bit yuv/gray. The decoding thread keeps only the luma codes of
+    the nearest-exact pixels; one Warp kernel on ``device`` maps them through a per-code table
+    = dequantize_depth(gray16le(code)), so values equal the seed's
+    ``dequantize_depth(frame.reformat("gray16le"))`` bit for bit.
+
+    Keyword options: ``min_depth``, ``max_depth``, ``shift`` and ``bits`` (the quantization the
+    codes were written with; defaults are the seed's: 0, 10, 3.5 and 14).
     """
 
     def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
@@ -438,17 +479,20 @@ class DepthVideoLoader(VideoLoader):
 
     def _check_stream(self):
         fmt = self.stream.codec_context.pix_fmt
-        if fmt not in ("yuv420p10le", "gray10le", "yuv444p10le", "yuv422p10le"):
-            raise ValueError(f"{self.path}: depth video must be 10-bit (yuv420p10le), got pix_fmt {fmt}")
-        gray = gray16_table(fmt if fmt.startswith("yuv") else "yuv420p10le")
+        try:
+            self._luma_dtype = np.uint16 if luma_bits(fmt) > 8 else np.uint8
+            gray = gray16_table(fmt)
+        except ValueError as exc:
+            raise ValueError(f"{self.path}: cannot read depth from this video ({exc})") from None
+        # the seed decodes gray16le values as codes of `bits` bits: dequantize clips what lies above
         table = dequantize_depth(gray, self.min_depth, self.max_depth, self.shift, self.bits)
         self._table = torch.from_numpy(table.astype(np.float32)).to(self.device)
 
     def _decode(self, frame):
         plane = frame.planes[0]
-        width = plane.line_size // 2
-        y = np.frombuffer(plane, dtype=np.uint16).reshape(frame.height, width)
-        return self._pick(y).copy()
+        item = np.dtype(self._luma_dtype).itemsize
+        y = np.frombuffer(plane, dtype=self._luma_dtype).reshape(frame.height, plane.line_size // item)
+        return np.ascontiguousarray(self._pick(y), dtype=np.uint16)
 
     def _finish(self, raw):
         codes = torch.from_numpy(raw.view(np.int16)).to(self.device)
@@ -485,6 +529,7 @@ class SegVideoLoader(VideoLoader):
 
 OBS_LOADER_MAP = {
     "rgb": RGBVideoLoader,
+    "depth": DepthVideoLoader,  # upstream's alias of depth_linear
     "depth_linear": DepthVideoLoader,
     "seg_instance_id": SegVideoLoader,
 }
