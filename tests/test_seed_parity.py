@@ -115,7 +115,15 @@ def test_quantize_depth_numpy_promotion_as_the_seed(rng, dtype):
     assert np.array_equal(wo.dequantize_depth(want), seed_dequantize(want))
 
 
-def test_depth_video_written_as_the_seed_writes(tmp_path, rng):
+def test_depth_writer_feeds_the_seeds_codes(tmp_path, rng, monkeypatch):
+    # what write_video hands the encoder, compared with the seed's quantization of the same frames
+    # (comparing two encodes would not do: FFmpeg's encode-side gray16le -> yuv420p10le conversion
+    # varies between runs here, 3 of 32 identical encodes differed)
+    import warp_obs.video as wv
+
+    fed = []
+    real = wv._encode
+    monkeypatch.setattr(wv, "_encode", lambda c, s, frames, fmt: (fed.append((frames.copy(), fmt)), real(c, s, frames, fmt)))
     d = rng.uniform(0.2, 9.0, size=(3, 64, 64)).astype(np.float32)
     path = str(tmp_path / "d.mp4")
     c, s = wo.create_video_writer(path, (64, 64), codec_name="libx265", pix_fmt="yuv420p10le",
@@ -124,21 +132,10 @@ def test_depth_video_written_as_the_seed_writes(tmp_path, rng):
     for p in s.encode():
         c.mux(p)
     c.close()
+    assert [f for _, f in fed] == ["gray16le"]
+    assert np.array_equal(fed[0][0], seed_quantize(d))
     with av.open(path) as f:
-        y = np.stack([fr.reformat(format="gray16le").to_ndarray() for fr in f.decode(video=0)])
-    # what the seed feeds the encoder, through the same lossless 10-bit path
-    want_path = str(tmp_path / "want.mp4")
-    c, s = wo.create_video_writer(want_path, (64, 64), codec_name="libx265", pix_fmt="yuv420p10le",
-                                  stream_options={"x265-params": "lossless=1:log-level=none"})
-    for q in seed_quantize(d):
-        for p in s.encode(av.VideoFrame.from_ndarray(q, format="gray16le")):
-            c.mux(p)
-    for p in s.encode():
-        c.mux(p)
-    c.close()
-    with av.open(want_path) as f:
-        want = np.stack([fr.reformat(format="gray16le").to_ndarray() for fr in f.decode(video=0)])
-    assert np.array_equal(y, want)
+        assert sum(1 for _ in f.decode(video=0)) == 3
 
 
 # ---------------------------------------------------------------------------------------
