@@ -126,5 +126,6 @@ def test_writers_and_bad_files(tmp_path, rng):
     junk.write_bytes(b"\x00" * 1000)
     with pytest.raises(ValueError, match="junk.mp4"):
         wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=str(junk))
-    with pytest.raises(ValueError, match="10-bit"):
-        wo.DepthVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path)
+    # an 8-bit video read as depth: the seed reads it through gray16le, and so does warp-obs
+    depth = wo.DepthVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path).frames
+    torch.testing.assert_close(depth, seed_frames(path, "depth", (32, 32)), rtol=0, atol=0)

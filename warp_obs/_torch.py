@@ -17,6 +17,9 @@ Every public function converts its tensors here and nowhere else. Conventions:
 from __future__ import annotations
 
 import math
+import os
+import sys
+import tempfile
 from typing import Iterable, Sequence
 
 import torch
@@ -42,12 +45,57 @@ if hasattr(torch, "uint16"):
     _TORCH_TO_WARP[torch.uint16] = wp.uint16
 
 _initialised = False
+_quiet = False
+
+
+def set_quiet(quiet: bool = True) -> None:
+    """Silence Warp's start-up output, its native "CUDA driver not found" warning included
+    (it garbles progress bars on CPU machines). Takes effect at Warp's initialisation."""
+    global _quiet
+    _quiet = bool(quiet)
+    wp.config.quiet = _quiet
+
+
+def _writable(folder: str) -> bool:
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def _kernel_cache_fallback():
+    # Warp caches compiled kernels in ~/.cache/warp (or WARP_CACHE_PATH); with a read-only home
+    # every launch would fail with a bare "Read-only file system"
+    if wp.config.kernel_cache_dir is not None:
+        return
+    base = os.environ.get("WARP_CACHE_PATH") or os.path.join(os.path.expanduser("~"), ".cache", "warp")
+    if not _writable(base):
+        fallback = os.path.join(tempfile.gettempdir(), f"warp-obs-kernel-cache-{os.getuid()}")
+        wp.config.kernel_cache_dir = fallback
+        if not _quiet:
+            print(f"warp-obs: {base} is not writable; Warp's kernel cache is {fallback} "
+                  f"(set WARP_CACHE_PATH to choose)", file=sys.stderr)
 
 
 def _init():
     global _initialised
     if not _initialised:
-        wp.init()
+        _kernel_cache_fallback()
+        if _quiet:
+            # the driver warning is printed by Warp's native library, straight to fd 2
+            sys.stderr.flush()
+            saved = os.dup(2)
+            try:
+                with open(os.devnull, "w") as null:
+                    os.dup2(null.fileno(), 2)
+                    wp.init()
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+        else:
+            wp.init()
         _initialised = True
 
 
@@ -149,8 +197,19 @@ def check_intrinsics(name: str, K, device: torch.device) -> torch.Tensor:
         raise ValueError(f"{name}: expected shape (3, 3), got {tuple(K.shape)}")
     if not K.is_floating_point():
         K = K.to(torch.float32)
+    if host_checks_allowed(K.device):
+        k = K.detach().to("cpu", torch.float64)
+        scale = float(k.abs().max()) if bool(torch.isfinite(k).all()) else float("nan")
+        if not math.isfinite(scale) or abs(float(torch.linalg.det(k))) <= 1e-9 * max(scale, 1e-30) ** 3:
+            raise ValueError(f"{name}: expected finite, invertible intrinsics, got {k.tolist()}")
     # a small host -> device copy when K lives on the host; all-device inputs stay sync-free
     return K.to(device=device, dtype=torch.float32).contiguous()
+
+
+def host_checks_allowed(device: torch.device) -> bool:
+    """Whether validation may read values on the host: always for CPU memory; for CUDA memory
+    (one synchronisation) except while a CUDA graph is being captured."""
+    return device.type != "cuda" or not torch.cuda.is_current_stream_capturing()
 
 
 def check_range(name: str, pcd_range) -> tuple[float, ...]:

@@ -3,10 +3,87 @@
 from __future__ import annotations
 
 import argparse
-import glob
 import os
+import re
+import signal
 import sys
 import time
+
+EPISODE_FILE = re.compile(r"^episode_(\d{8})\.parquet$")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with an error as one line (no usage block) and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class Interrupted(BaseException):
+    """SIGTERM (what SLURM and Kubernetes send) or SIGINT, raised where the job is."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum, frame):
+    raise Interrupted(signum)
+
+
+def _fail(msg: str) -> int:
+    print(f"warp-obs: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _device(spec):
+    """A torch.device the job can run on, or SystemExit with one line."""
+    if spec is None:
+        return None
+    import torch
+
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, ValueError):
+        raise SystemExit(_fail(f"--device: expected cpu or cuda[:N], got {spec!r}"))
+    if dev.type not in ("cpu", "cuda"):
+        raise SystemExit(_fail(f"--device: expected cpu or cuda[:N], got {spec!r}"))
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit(_fail(f"--device {spec}: torch sees no CUDA GPU here (use --device cpu)"))
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise SystemExit(_fail(f"--device {spec}: only {torch.cuda.device_count()} CUDA device(s) here"))
+    return dev
+
+
+def _positive(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _shard(spec: str):
+    try:
+        i, n = (int(x) for x in spec.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/4), got {spec!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"expected 0 <= i < n, got {spec!r}")
+    return i, n
 
 
 def _bench(args) -> int:
@@ -19,104 +96,197 @@ def _bench(args) -> int:
 def _demo(args) -> int:
     import h5py
 
-    from .offline import DEFAULT_PCD_RANGE, rgbd_vid_to_pcd
+    from .constants import DEFAULT_PCD_RANGE
+    from .offline import dataset_name, rgbd_vid_to_pcd
     from .preview import render_preview
     from .synthetic import write_episode
 
+    dev = _device(args.device)
+    if args.frames < 2:
+        return _fail(f"--frames {args.frames}: the demo episode needs at least 2 frames (FFmpeg's MP4 muxer "
+                     f"refuses a one-frame HEVC stream)")
     out = os.path.abspath(args.out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        return _fail(f"--out {args.out}: exists and is not a folder")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        return _fail(f"--out {args.out}: cannot create it ({exc.strerror})")
+    if not os.access(out, os.W_OK):
+        return _fail(f"--out {args.out}: not writable")
     t0 = time.perf_counter()
-    ep = write_episode(out, frames=args.frames)
+    ep = write_episode(out, frames=args.frames, progress=not args.quiet)
     t1 = time.perf_counter()
     print(f"wrote a synthetic episode of {args.frames} frames under {ep.root} in {t1 - t0:.1f} s")
-    res = rgbd_vid_to_pcd(out, ep.task_id, ep.episode_id, ep.episode_id, device=args.device,
-                          use_fps=args.fps, progress=not args.quiet)
+    res = rgbd_vid_to_pcd(out, ep.task_id, ep.episode_id, ep.episode_id, device=dev,
+                          use_fps=args.farthest_point_sampling, progress=not args.quiet)
     t = res["timing"]
     print(f"converted to {res['path']}: {res['frames']} frames in {res['seconds']:.2f} s, "
           f"{res['frames_per_s']:.1f} frames/s on {res['device']} "
           f"(waiting for decode {t['decode_wait']:.2f} s, kernels {t['kernels']:.2f} s, "
           f"hdf5 {t['hdf5_write']:.2f} s)")
+    frame = res["frames"] // 2
     with h5py.File(res["path"], "r") as f:
-        cloud = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][0]
+        cloud = f[dataset_name(ep.episode_id)][frame]
     preview = os.path.join(out, "preview.png")
-    render_preview(cloud, preview, DEFAULT_PCD_RANGE)
-    print(f"preview of frame 0 (top, front, side views): {preview}")
+    render_preview(cloud, preview, DEFAULT_PCD_RANGE, title=f"episode {ep.episode_id:08d}, frame {frame}")
+    print(f"preview of frame {frame} (top, front and side views, crop box, axes in metres): {preview}")
     return 0
 
 
-def _shard(spec: str):
-    try:
-        i, n = (int(x) for x in spec.split("/"))
-    except ValueError:
-        raise SystemExit(f"--shard: expected i/n (e.g. 0/4), got {spec!r}")
-    if not 0 <= i < n:
-        raise SystemExit(f"--shard: expected 0 <= i < n, got {spec!r}")
-    return i, n
+def _task_episodes(data_dir: str):
+    """Episode ids of a task folder, and the names of stray parquet files left out."""
+    episodes, stray = [], []
+    for name in sorted(os.listdir(data_dir)):
+        if not name.endswith(".parquet"):
+            continue
+        m = EPISODE_FILE.match(name)
+        (episodes.append(int(m.group(1))) if m else stray.append(name))
+    return episodes, stray
 
 
 def _pcd(args) -> int:
-    from .offline import episode_paths, rgbd_vid_to_pcd
+    from .offline import DATASET_DIR, convert_episode
 
-    data_dir = os.path.join(args.data, "2025-challenge-demos", "data", f"task-{args.task:04d}")
+    dev = _device(args.device)
+    data_dir = os.path.join(args.data, DATASET_DIR, "data", f"task-{args.task:04d}")
+    if not os.path.isdir(os.path.join(args.data, DATASET_DIR)):
+        return _fail(f"--data {args.data}: no {DATASET_DIR}/ folder in it")
     if args.episodes:
-        episodes = [int(e) for e in args.episodes]
+        episodes = sorted(set(args.episodes))
     else:
-        episodes = sorted(int(os.path.basename(p)[8:16]) for p in glob.glob(os.path.join(data_dir, "episode_*.parquet")))
-    if not episodes:
-        print(f"no episodes found in {data_dir}", file=sys.stderr)
-        return 1
-    i, n = _shard(args.shard)
+        if not os.path.isdir(data_dir):
+            return _fail(f"--task {args.task}: no folder {data_dir}")
+        episodes, stray = _task_episodes(data_dir)
+        for name in stray:
+            print(f"warp-obs: warning: skipping {os.path.join(data_dir, name)} (not episode_<8 digits>.parquet)",
+                  file=sys.stderr)
+        if not episodes:
+            return _fail(f"no episodes in {data_dir}")
+    i, n = args.shard
+    total = len(episodes)
     episodes = episodes[i::n]
-    failed = 0
-    from .constants import ROBOT_CAMERA_NAMES
-
-    for ep in episodes:
-        out = episode_paths(args.data, args.task, ep, ROBOT_CAMERA_NAMES["R1Pro"])[3]
-        if os.path.exists(out) and not args.overwrite:
-            print(f"episode {ep:08d}: done already ({out})")
-            continue
+    if not episodes:
+        return _fail(f"--shard {i}/{n}: no episodes for this shard (the task has {total})")
+    out_dir = args.out
+    if out_dir is not None:
         try:
-            res = rgbd_vid_to_pcd(args.data, args.task, ep, ep, device=args.device, use_fps=args.fps,
-                                  batch_size=args.batch_size, progress=not args.quiet)
-            print(f"episode {ep:08d}: {res['frames']} frames, {res['frames_per_s']:.1f} frames/s -> {res['path']}")
-        except Exception as exc:  # keep going: report every episode, fail at the end
-            failed += 1
-            print(f"episode {ep:08d}: FAILED: {type(exc).__name__}: {exc}", file=sys.stderr)
-    if failed:
-        print(f"{failed} of {len(episodes)} episodes failed", file=sys.stderr)
-    return 1 if failed else 0
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as exc:
+            return _fail(f"--out {out_dir}: cannot create it ({exc.strerror})")
+        if not os.access(out_dir, os.W_OK):
+            return _fail(f"--out {out_dir}: not writable")
+
+    counts = dict(done=0, skipped=0, claimed=0, failed=0)
+    frames = 0
+    t_start = time.perf_counter()
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}", dynamic_ncols=True)
+
+    def say(line, err=False):
+        if bar is not None:
+            bar.write(line, file=sys.stderr if err else sys.stdout)
+        else:
+            print(line, file=sys.stderr if err else sys.stdout, flush=True)
+
+    current = None
+    old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        for ep in episodes:
+            current = ep
+            res = convert_episode(args.data, args.task, ep, out_dir=out_dir, overwrite=args.overwrite,
+                                  claim_timeout_s=args.claim_timeout, device=dev,
+                                  use_fps=args.farthest_point_sampling, batch_size=args.batch_size,
+                                  progress=False)
+            counts[res.status] += 1
+            frames += res.frames if res.status == "done" else 0
+            if res.status == "done":
+                say(f"episode {ep:08d}: {res.frames} frames, {res.frames / max(res.seconds, 1e-9):.1f} frames/s "
+                    f"-> {res.path}")
+            elif res.status == "skipped":
+                say(f"episode {ep:08d}: done already ({res.path})")
+            elif res.status == "claimed":
+                say(f"episode {ep:08d}: being converted by {res.holder}, left to it")
+            else:
+                say(f"episode {ep:08d}: FAILED: {res.error}", err=True)
+            if bar is not None:
+                wall = time.perf_counter() - t_start
+                bar.set_postfix_str(f"{frames / wall:.0f} frames/s, {counts['failed']} failed", refresh=False)
+                bar.update(1)
+            current = None
+    except Interrupted as exc:
+        if bar is not None:
+            bar.close()
+        where = f"during episode {current:08d} (its temporary file and claim were removed)" if current is not None \
+            else "between episodes"
+        print(f"warp-obs: interrupted by {exc} {where}; rerun the same command to resume", file=sys.stderr)
+        return 128 + exc.signum
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    print(f"summary: {counts['done']} done, {counts['skipped']} skipped (complete), {counts['claimed']} left to "
+          f"other workers, {counts['failed']} failed; {frames} frames in {wall:.1f} s "
+          f"({frames / wall if wall else 0.0:.1f} frames/s)", file=sys.stderr if counts["failed"] else sys.stdout)
+    return 1 if counts["failed"] else 0
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="warp-obs", description="BEHAVIOR-1K observation utilities on NVIDIA Warp")
-    sub = parser.add_subparsers(dest="command", required=True)
+    from . import __version__
+
+    parser = _Parser(prog="warp-obs", description="BEHAVIOR-1K observation utilities on NVIDIA Warp")
+    parser.add_argument("--version", action="version", version=f"warp-obs {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     d = sub.add_parser("demo", help="write a synthetic episode, convert it to point clouds, draw a preview")
     d.add_argument("--out", default="warp-obs-demo", help="output folder (default ./warp-obs-demo)")
-    d.add_argument("--frames", type=int, default=90)
+    d.add_argument("--frames", type=_positive, default=90)
     d.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
-    d.add_argument("--fps", action="store_true", help="farthest point sampling instead of random sampling")
-    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--farthest-point-sampling", "--fps", dest="farthest_point_sampling", action="store_true",
+                   help="farthest point sampling instead of random sampling (--fps is an alias)")
+    d.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     d.set_defaults(func=_demo)
 
     p = sub.add_parser("pcd", help="convert a dataset's episodes to fused point clouds (HDF5)")
     p.add_argument("--data", required=True, help="folder holding 2025-challenge-demos/")
-    p.add_argument("--task", type=int, required=True)
-    p.add_argument("--episodes", nargs="*", default=None, help="episode ids (default: every parquet of the task)")
-    p.add_argument("--fps", action="store_true", help="farthest point sampling instead of random sampling")
-    p.add_argument("--device", default=None)
-    p.add_argument("--shard", default="0/1", help="i/n: take every n-th episode starting at i")
-    p.add_argument("--overwrite", action="store_true", help="redo episodes whose output exists")
-    p.add_argument("--batch-size", type=int, default=500)
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--task", type=_non_negative, required=True)
+    p.add_argument("--episodes", nargs="*", type=_non_negative, default=None,
+                   help="episode ids (default: every episode_<8 digits>.parquet of the task)")
+    p.add_argument("--out", default=None, help="output folder (default: <data>/pcd_vid); the dataset may be read-only")
+    p.add_argument("--farthest-point-sampling", "--fps", dest="farthest_point_sampling", action="store_true",
+                   help="farthest point sampling instead of random sampling (--fps is an alias)")
+    p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
+    p.add_argument("--shard", type=_shard, default=(0, 1), help="i/n: take every n-th episode starting at i")
+    p.add_argument("--overwrite", action="store_true", help="redo episodes whose output is complete")
+    p.add_argument("--batch-size", type=_positive, default=500)
+    p.add_argument("--claim-timeout", type=float, default=900.0,
+                   help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 
     b = sub.add_parser("bench", help="time warp-obs against the seed's torch path on synthetic R1Pro data")
     b.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
-    b.add_argument("--frames", type=int, default=None, help="batch size (default: per benchmark, by device)")
+    b.add_argument("--frames", type=_positive, default=None,
+                   help="batch size (default: per benchmark, by device)")
     b.add_argument("--only", nargs="*", default=None, help="benchmark names to run (default: all)")
     b.set_defaults(func=_bench)
-    args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a bad argument (one line already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    if getattr(args, "quiet", False):
+        from . import _torch
+
+        _torch.set_quiet(True)
+    try:
+        return args.func(args)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
 
 
 if __name__ == "__main__":

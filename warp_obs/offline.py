@@ -1,40 +1,171 @@
-"""rgbd_vid_to_pcd: an episode's RGB-D videos -> fused, cropped, downsampled point clouds in HDF5."""
+"""rgbd_vid_to_pcd: an episode's RGB-D videos -> fused, cropped, downsampled point clouds in HDF5.
+
+Also the pieces a many-worker job needs around it: ``EpisodePaths`` (BEHAVIOR's episode layout:
+parquet, meta, videos, output), ``expected_output`` and ``episode_done`` (an output is done only
+when it opens and holds every frame), and ``convert_episode`` (done-check, claim, convert,
+release), which the CLI and the Ray job run for each episode.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
-from typing import Dict, Optional, Tuple
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Optional, Tuple
 
 import h5py
 import numpy as np
 import pandas as pd
 import torch
 
-from .constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+from . import claims
+from .constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
+from .h5writer import EpisodeWriter
 from .pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_PCD_RANGE = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+DATASET_DIR = "2025-challenge-demos"
+VIDEO_KEYS = {"rgb": "rgb", "depth_linear": "depth"}  # loader key -> video folder key
 
 
-def episode_paths(data_folder: str, task_id: int, demo_id: int, robot_camera_names: Dict[str, str]):
-    """The seed's input and output paths for one episode."""
-    root = os.path.join(os.fspath(data_folder), "2025-challenge-demos")
-    name = f"episode_{int(demo_id):08d}"
-    parquet = os.path.join(root, "data", f"task-{int(task_id):04d}", f"{name}.parquet")
-    videos = {(cam, key): os.path.join(root, "videos", f"task-{int(task_id):04d}",
-                                       f"observation.images.{'depth' if key == 'depth_linear' else key}.{cam}", f"{name}.mp4")
-              for cam in robot_camera_names for key in ("rgb", "depth_linear")}
-    out = os.path.join(os.fspath(data_folder), "pcd_vid", f"task-{int(task_id):04d}", f"{name}.hdf5")
-    return root, parquet, videos, out
+@dataclass(frozen=True)
+class EpisodePaths:
+    """Where BEHAVIOR keeps one episode's files, and where its point clouds go."""
+
+    root: str  # <data>/2025-challenge-demos
+    parquet: str
+    meta: str
+    videos: Dict[Tuple[str, str], str] = field(hash=False)  # (camera id, "rgb" | "depth_linear") -> mp4
+    out: str
+
+    @classmethod
+    def of(cls, data_folder: str, task_id: int, demo_id: int, camera_ids=ROBOT_CAMERA_NAMES["R1Pro"],
+           out_dir: Optional[str] = None) -> "EpisodePaths":
+        data_folder = os.fspath(data_folder)
+        root = os.path.join(data_folder, DATASET_DIR)
+        task, name = f"task-{int(task_id):04d}", f"episode_{int(demo_id):08d}"
+        videos = {(cam, key): os.path.join(root, "videos", task, f"observation.images.{folder}.{cam}", f"{name}.mp4")
+                  for cam in camera_ids for key, folder in VIDEO_KEYS.items()}
+        out_root = os.fspath(out_dir) if out_dir is not None else os.path.join(data_folder, "pcd_vid")
+        return cls(root, os.path.join(root, "data", task, f"{name}.parquet"),
+                   os.path.join(root, "meta", "episodes", task, f"{name}.json"), videos,
+                   os.path.join(out_root, task, f"{name}.hdf5"))
+
+
+def episode_paths(data_folder: str, task_id: int, demo_id: int, robot_camera_names: Dict[str, str],
+                  out_dir: Optional[str] = None) -> EpisodePaths:
+    """The seed's input and output paths for one episode (see ``EpisodePaths``)."""
+    return EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
+
+
+def dataset_name(episode_id: int) -> str:
+    return f"data/demo_{int(episode_id)}/robot_r1::fused_pcd"
+
+
+def points_per_frame(robot_camera_names: Dict[str, str], downsample_ratio: int, pcd_num_points: Optional[int]) -> int:
+    if pcd_num_points is not None:
+        return int(pcd_num_points)
+    return sum(int(np.prod(downsampled_size(cam, downsample_ratio))) for cam in robot_camera_names)
+
+
+def parquet_rows(path: str) -> int:
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(path).metadata.num_rows
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable parquet file ({exc})") from exc
+
+
+def episode_done(out_path: str, episode_id: int, frames: int, points: int) -> bool:
+    """An output counts as done when it opens and holds ``dataset_name(episode_id)`` of shape
+    (frames, points, 6) float32: a 0-byte, truncated or foreign file does not."""
+    if not os.path.isfile(out_path):
+        return False
+    try:
+        with h5py.File(out_path, "r") as f:
+            d = f.get(dataset_name(episode_id))
+            return isinstance(d, h5py.Dataset) and d.shape == (frames, points, 6) and d.dtype == np.float32
+    except (OSError, ValueError, KeyError):
+        return False
 
 
 def _default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def _check_args(downsample_ratio, batch_size, pcd_num_points):
+    if int(downsample_ratio) != downsample_ratio or downsample_ratio < 1:
+        raise ValueError(f"downsample_ratio: expected a positive integer, got {downsample_ratio}")
+    if int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
+    if pcd_num_points is not None and (int(pcd_num_points) != pcd_num_points or pcd_num_points < 1):
+        raise ValueError(f"pcd_num_points: expected a positive integer or None, got {pcd_num_points}")
+
+
+def _read_poses(parquet: str, n_cams: int) -> np.ndarray:
+    try:
+        frame = pd.read_parquet(parquet, columns=["observation.cam_rel_poses"])
+        poses = np.stack(frame["observation.cam_rel_poses"].to_numpy()).astype(np.float32)
+    except Exception as exc:
+        raise ValueError(f"{parquet}: cannot read observation.cam_rel_poses ({exc})") from exc
+    if poses.ndim != 2 or poses.shape[1] < 7 * n_cams:
+        raise ValueError(f"{parquet}: observation.cam_rel_poses must be (T, {7 * n_cams}), got {poses.shape}")
+    return poses
+
+
+def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera_names, downsample_ratio,
+                  batch_size, frames: int, dev: torch.device):
+    """Every camera's rgb and depth loader (closed by ``stack`` on every path), checked against
+    the parquet's frame count and the camera's resolution; and the scaled intrinsics."""
+    loaders, intrinsics = {}, {}
+    for cam_id, cam_name in robot_camera_names.items():
+        res, size = camera_resolution(cam_id), downsampled_size(cam_id, downsample_ratio)
+        intrinsics[cam_name] = torch.from_numpy(scaled_intrinsics(cam_id, downsample_ratio)).to(dev)
+        for key in VIDEO_KEYS:
+            path = paths.videos[(cam_id, key)]
+            loader = stack.enter_context(OBS_LOADER_MAP[key](
+                data_path=paths.root, task_id=0, demo_id="", camera_id=cam_id, path=path, output_size=size,
+                batch_size=batch_size, stride=batch_size, device=dev))
+            if (loader.stream.height, loader.stream.width) != tuple(res):
+                raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
+                                 f"got {loader.stream.height}x{loader.stream.width}")
+            if loader.stream.frames != frames:
+                raise ValueError(f"{path}: {loader.stream.frames} video frames, but {paths.parquet} has {frames} rows")
+            loaders[(cam_name, key)] = iter(loader)
+    return loaders, intrinsics
+
+
+def _next_batch(loaders, start: int, n: int, frames: int) -> dict:
+    obs = {}
+    for (cam_name, key), it in loaders.items():
+        try:
+            batch = next(it)
+        except StopIteration:
+            raise ValueError(f"{it.path}: ended before frame {start} of {frames}") from None
+        if batch.shape[0] != n:
+            raise ValueError(f"{it.path}: decoded {batch.shape[0]} frames for rows {start}..{start + n - 1}")
+        obs[f"{cam_name}::{key}"] = batch.movedim(-3, -1) if key == "rgb" else batch
+    return obs
+
+
+def _publish(tmp_path: str, out_path: str) -> None:
+    """Rename the finished (fsynced) file into place and make the rename durable."""
+    os.replace(tmp_path, out_path)
+    try:
+        fd = os.open(os.path.dirname(out_path) or ".", os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems refuse fsync on folders
+        pass
+    finally:
+        os.close(fd)
 
 
 def rgbd_vid_to_pcd(
@@ -50,109 +181,71 @@ def rgbd_vid_to_pcd(
     use_fps: bool = False,
     *,
     device=None,
+    out_dir: Optional[str] = None,
     overwrite: bool = True,
     progress: bool = True,
     seed: Optional[int] = None,
     chunk_frames: int = 10,
+    on_batch: Optional[Callable[[int], None]] = None,
 ) -> dict:
     """Convert one episode's RGB-D videos into fused point clouds, as the seed does, faster.
 
     Reads ``{data_folder}/2025-challenge-demos/data/task-{task_id:04d}/episode_{demo_id:08d}.parquet``
     (``observation.cam_rel_poses``) and the rgb and depth videos of every camera, and writes
-    ``{data_folder}/pcd_vid/task-{task_id:04d}/episode_{demo_id:08d}.hdf5`` with dataset
+    ``{out_dir}/task-{task_id:04d}/episode_{demo_id:08d}.hdf5`` (``out_dir`` defaults to
+    ``{data_folder}/pcd_vid``, as the seed; set it when the dataset is read-only) with dataset
     ``data/demo_{episode_id}/robot_r1::fused_pcd`` of shape (T, pcd_num_points or N, 6) float32,
     lzf-compressed in chunks of ``chunk_frames`` frames.
 
     Differences from the seed: the six video streams decode in background threads while the
-    kernels run on ``device`` (default CUDA when present, else CPU); the file is written under a
-    temporary name and renamed on success, so an interrupted or failed run leaves no partial
-    output; ``overwrite=False`` refuses to replace an existing output; every input is checked
-    first (missing files, frame counts that differ from the parquet's rows, wrong depth sizes
-    or pixel formats), each error naming its file.
+    kernels run on ``device`` (default CUDA when present, else CPU), and a writer process
+    compresses and writes one batch while the next is computed; the file is written under a
+    temporary name unique across hosts and containers, fsynced and renamed on success, so an
+    interrupted or failed run (a full disk included) leaves no partial output and holds no
+    open file or thread; ``overwrite=False`` refuses to replace an existing output; every input
+    is checked first (missing files, frame counts that differ from the parquet's rows, wrong
+    depth sizes or pixel formats), each error naming its file. ``on_batch(frames)`` is called
+    after each written batch (progress, claim refresh).
 
     Returns
     -------
-    dict with ``path``, ``frames``, ``seconds``, ``frames_per_s`` and ``timing`` (seconds
-    spent waiting for decoded frames, in host->device transfer, in kernels, in device->host
-    copies and in HDF5 writes).
+    dict with ``path``, ``frames``, ``seconds``, ``frames_per_s``, ``device`` and ``timing``
+    (seconds spent waiting for decoded frames, in host->device transfer, in kernels, in
+    device->host copies and waiting for the HDF5 writer).
     """
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
-    if int(downsample_ratio) != downsample_ratio or downsample_ratio < 1:
-        raise ValueError(f"downsample_ratio: expected a positive integer, got {downsample_ratio}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
-    root, parquet, videos, out_path = episode_paths(data_folder, task_id, demo_id, robot_camera_names)
-    for path in [parquet, *videos.values()]:
+    _check_args(downsample_ratio, batch_size, pcd_num_points)
+    paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
+    for path in [paths.parquet, *paths.videos.values()]:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"missing input: {path}")
-    if os.path.exists(out_path) and not overwrite:
-        raise FileExistsError(f"{out_path} exists (pass overwrite=True to replace it)")
+    if os.path.exists(paths.out) and not overwrite:
+        raise FileExistsError(f"{paths.out} exists (pass overwrite=True to replace it)")
     logger.info("Generating point cloud data from RGBD for %s in %s", demo_id, data_folder)
-
-    try:
-        frame = pd.read_parquet(parquet, columns=["observation.cam_rel_poses"])
-        poses = np.stack(frame["observation.cam_rel_poses"].to_numpy()).astype(np.float32)
-    except Exception as exc:
-        raise ValueError(f"{parquet}: cannot read observation.cam_rel_poses ({exc})") from exc
-    n_cams = len(robot_camera_names)
-    if poses.ndim != 2 or poses.shape[1] < 7 * n_cams:
-        raise ValueError(f"{parquet}: observation.cam_rel_poses must be (T, {7 * n_cams}), got {poses.shape}")
+    poses = torch.from_numpy(_read_poses(paths.parquet, len(robot_camera_names)))
     T = poses.shape[0]
+    n_out = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
+    timing = dict(decode_wait=0.0, transfer=0.0, kernels=0.0, download=0.0, hdf5_write=0.0)
 
-    loaders, intrinsics, total = {}, {}, 0
-    try:
-        for cam_id, cam_name in robot_camera_names.items():
-            res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
-            size = (res[0] // downsample_ratio, res[1] // downsample_ratio)
-            total += size[0] * size[1]
-            K = torch.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / downsample_ratio
-            K[-1, -1] = 1.0
-            intrinsics[cam_name] = K.to(dev)
-            for key in ("rgb", "depth_linear"):
-                path = videos[(cam_id, key)]
-                loader = OBS_LOADER_MAP[key](data_path=root, task_id=task_id, demo_id=f"{int(demo_id):08d}",
-                                             camera_id=cam_id, output_size=size, batch_size=batch_size,
-                                             stride=batch_size, device=dev, path=path)
-                stream = loader.stream
-                if (stream.height, stream.width) != tuple(res):
-                    raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
-                                     f"got {stream.height}x{stream.width}")
-                if stream.frames != T:
-                    raise ValueError(f"{path}: {stream.frames} video frames, but {parquet} has {T} rows")
-                loaders[(cam_name, key)] = iter(loader)
-
-        n_out = pcd_num_points if pcd_num_points is not None else total
-        out_dir = os.path.dirname(out_path)
-        os.makedirs(out_dir, exist_ok=True)
-        tmp_path = f"{out_path}.tmp-{os.getpid()}"
-        timing = dict(decode_wait=0.0, transfer=0.0, kernels=0.0, download=0.0, hdf5_write=0.0)
-        poses_t = torch.from_numpy(poses)
+    with contextlib.ExitStack() as stack:
+        loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev)
+        os.makedirs(os.path.dirname(paths.out), exist_ok=True)
+        tmp_path = claims.temp_path(paths.out)
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False)
+            bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False))
         try:
-            with h5py.File(tmp_path, "w") as out_f:
-                dset = out_f.create_dataset(
-                    f"data/demo_{episode_id}/robot_r1::fused_pcd", shape=(T, n_out, 6), dtype="float32",
-                    chunks=(max(1, min(chunk_frames, T)), n_out, 6), compression="lzf")
+            with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
+                               (max(1, min(chunk_frames, T)), n_out, 6)) as writer:
                 for i in range(0, T, batch_size):
                     n = min(batch_size, T - i)
-                    obs = {}
                     t0 = time.perf_counter()
-                    for (cam_name, key), it in loaders.items():
-                        try:
-                            batch = next(it)
-                        except StopIteration:
-                            raise ValueError(f"{it.path}: ended before frame {i} of {T}") from None
-                        if batch.shape[0] != n:
-                            raise ValueError(f"{it.path}: decoded {batch.shape[0]} frames for rows "
-                                             f"{i}..{i + n - 1}")
-                        obs[f"{cam_name}::{key}"] = batch.movedim(-3, -1) if key == "rgb" else batch
+                    obs = _next_batch(loaders, i, n, T)
                     t1 = time.perf_counter()
-                    obs["cam_rel_poses"] = poses_t[i:i + n].to(dev, non_blocking=True)
+                    obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
                     _sync(dev)
                     t2 = time.perf_counter()
                     pcd = process_fused_point_cloud(obs, intrinsics, pcd_range, pcd_num_points=pcd_num_points,
@@ -161,27 +254,76 @@ def rgbd_vid_to_pcd(
                     t3 = time.perf_counter()
                     host = pcd.cpu().numpy()
                     t4 = time.perf_counter()
-                    dset[i:i + n] = host
+                    writer.write(i, host)
                     t5 = time.perf_counter()
                     for k, dt in zip(timing, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                         timing[k] += dt
                     if bar is not None:
                         bar.update(n)
-            os.replace(tmp_path, out_path)
+                    if on_batch is not None:
+                        on_batch(n)
+                t_close = time.perf_counter()
+            timing["hdf5_write"] += time.perf_counter() - t_close
+            _publish(tmp_path, paths.out)
         except BaseException:
-            if os.path.exists(tmp_path):
+            with contextlib.suppress(FileNotFoundError):
                 os.remove(tmp_path)
             raise
-        finally:
-            if bar is not None:
-                bar.close()
-    finally:
-        for it in loaders.values():
-            it.close()
     seconds = time.perf_counter() - t_start
     logger.info("Point cloud data saved!")
-    return dict(path=out_path, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),
+    return dict(path=paths.out, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),
                 timing=timing, device=str(dev))
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    status: str  # "done", "skipped" (output complete), "claimed" (another worker has it), "failed"
+    frames: int = 0
+    seconds: float = 0.0
+    path: str = ""
+    error: str = ""
+    holder: str = ""
+
+
+def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Optional[str] = None,
+                    overwrite: bool = False, claim_timeout_s: float = claims.DEFAULT_TIMEOUT_S,
+                    robot_camera_names: Dict[str, str] = ROBOT_CAMERA_NAMES["R1Pro"], downsample_ratio: int = 4,
+                    pcd_num_points: Optional[int] = 4096, on_batch: Optional[Callable[[int], None]] = None,
+                    **kwargs) -> EpisodeResult:
+    """One episode as a worker of a shared job does it: skip it when its output is complete,
+    claim it (or leave it to the live worker that holds it), convert it, release the claim.
+    Errors of the episode are returned as status "failed"; interrupts propagate, after the temp
+    file and claim are removed. ``kwargs`` go to ``rgbd_vid_to_pcd``."""
+    paths = EpisodePaths.of(data_folder, task_id, episode, robot_camera_names, out_dir)
+    points = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
+    try:
+        frames = parquet_rows(paths.parquet) if os.path.isfile(paths.parquet) else None
+        if not overwrite and frames is not None and episode_done(paths.out, episode, frames, points):
+            return EpisodeResult(episode, "skipped", frames=frames, path=paths.out)
+        claim = claims.try_claim(paths.out, claim_timeout_s)
+        if claim is None:
+            return EpisodeResult(episode, "claimed", path=paths.out,
+                                 holder=claims.describe(claims.read_claim(f"{paths.out}.claim")))
+    except (OSError, ValueError) as exc:
+        return EpisodeResult(episode, "failed", path=paths.out, error=f"{type(exc).__name__}: {exc}")
+    last = [time.monotonic()]
+
+    def batch_done(n):
+        if time.monotonic() - last[0] > min(60.0, claim_timeout_s / 4):
+            claim.refresh()
+            last[0] = time.monotonic()
+        if on_batch is not None:
+            on_batch(n)
+
+    try:
+        res = rgbd_vid_to_pcd(data_folder, task_id, episode, episode, robot_camera_names, downsample_ratio,
+                              pcd_num_points=pcd_num_points, out_dir=out_dir, on_batch=batch_done, **kwargs)
+        return EpisodeResult(episode, "done", frames=res["frames"], seconds=res["seconds"], path=res["path"])
+    except Exception as exc:  # this episode failed; the job goes on with the others
+        return EpisodeResult(episode, "failed", path=paths.out, error=f"{type(exc).__name__}: {exc}")
+    finally:
+        claim.release()
 
 
 def _sync(dev: torch.device):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
@@ -10,6 +11,7 @@ import torch
 import warp as wp
 
 from . import _torch as tb
+from .constants import ROBOT_CAMERA_NAMES
 from .kernels import geometry as kgeo
 from .kernels import pointcloud as kpc
 
@@ -169,7 +171,32 @@ def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
         if tuple(raw.shape[:-1]) != lead:
             raise ValueError(f"obs['cam_rel_poses']: expected batch dims {lead}, got {tuple(raw.shape[:-1])}")
         poses = _poses_2d("obs['cam_rel_poses']", raw, frames, device)
+        _check_poses_finite(poses, [c for c in cameras if c.depth is not None])
     return cameras, device, lead, frames, poses
+
+
+def _check_poses_finite(poses: torch.Tensor, cameras) -> None:
+    # a NaN pose would silently zero the camera's whole cloud (NaN fails every crop bound)
+    if not poses.numel() or not tb.host_checks_allowed(poses.device):
+        return
+    per_cam = torch.stack([torch.isfinite(poses[:, 7 * c.index:7 * c.index + 7]).all(dim=1) for c in cameras])
+    bad = (~per_cam).nonzero()[:1].tolist()  # one host sync
+    if bad:
+        cam, frame = cameras[bad[0][0]], bad[0][1]
+        raise ValueError(f"obs['cam_rel_poses']: non-finite pose for camera '{cam.name}' "
+                         f"(columns {7 * cam.index}:{7 * cam.index + 7}) in frame {frame}")
+
+
+def _warn_camera_order(camera_intrinsics: dict) -> None:
+    names = list(camera_intrinsics)
+    for robot, cams in ROBOT_CAMERA_NAMES.items():
+        expected = list(cams.values())
+        if names != expected and sorted(names) == sorted(expected):
+            warnings.warn(
+                f"camera_intrinsics: the {robot} cameras come in the order {names}, but cam_rel_poses holds "
+                f"their poses in ROBOT_CAMERA_NAMES['{robot}'] order {expected}; camera i is paired with pose "
+                f"columns 7*i:7*i+7, so these clouds are misplaced. Build the dict in ROBOT_CAMERA_NAMES "
+                f"order (see the README).", UserWarning, stacklevel=3)
 
 
 def process_fused_point_cloud(
@@ -216,6 +243,7 @@ def process_fused_point_cloud(
     """
     if verbose:
         print("Processing fused point cloud from observations...")
+    _warn_camera_order(camera_intrinsics)
     cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
     bounds = tb.check_range("pcd_range", pcd_range)
     lo = wp.vec3(bounds[0], bounds[2], bounds[4])

@@ -144,16 +144,18 @@ DEPTH_OPTIONS = {"x265-params": "lossless=1:log-level=none"}
 
 
 def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX, episode_id: Optional[int] = None,
-                  device: str = "cpu", preset: Optional[str] = "ultrafast", chunk: int = 30) -> Episode:
+                  device: str = "cpu", preset: Optional[str] = "ultrafast", chunk: int = 30,
+                  progress: bool = False) -> Episode:
     """Write a complete synthetic episode under ``data_folder/2025-challenge-demos``.
 
-    Videos use BEHAVIOR's codecs and pixel formats (SPEC.md); ``preset`` (x265 speed preset,
+    Videos use BEHAVIOR's codecs and pixel formats (see warp_obs.video); ``preset`` (x265 speed preset,
     "ultrafast" by default so generation is quick on small machines; None for x265's default)
     only changes compression, not what a decoder returns for depth (lossless) or the layout.
-    Returns the Episode with every written path.
+    ``progress`` shows a bar over the rendering and encoding. Returns the Episode with every
+    written path.
     """
-    if frames < 1:
-        raise ValueError(f"frames: expected at least 1, got {frames}")
+    if frames < 2:
+        raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), got {frames}")
     episode_id = task_id * 10000 + 10 if episode_id is None else int(episode_id)
     root = os.path.join(os.fspath(data_folder), "2025-challenge-demos")
     ep = Episode(root, task_id, episode_id, frames)
@@ -163,13 +165,18 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     # first pass: which ids each camera sees (palettes are per camera, in unique_ins_ids order)
     cams = ROBOT_CAMERA_NAMES["R1Pro"]
     res = {c: HEAD_RESOLUTION if c == "head" else WRIST_RESOLUTION for c in cams}
-    rendered = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=2 * frames * len(cams), unit="frame", desc="synthetic episode (render, encode)", leave=False)
     for cam in cams:
         seen[cam] = set()
         for i in range(0, frames, chunk):
             _, _, ids = render(poses[cam][i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], res[cam], device)
             seen[cam] |= set(np.unique(ids).tolist())
-        rendered[cam] = None
+            if bar is not None:
+                bar.update(len(ids))
     unique = {cam: sorted(seen[cam] | {0, 1}) for cam in cams}
     for cam in cams:
         H, W = res[cam]
@@ -188,10 +195,14 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
             write_video(rgb, writers["rgb"], mode="rgb")
             write_video(depth, writers["depth"], mode="depth")
             write_video(ids, writers["seg_instance_id"], mode="seg", seg_ids=np.asarray(unique[cam]))
+            if bar is not None:
+                bar.update(len(ids))
         for container, stream in writers.values():
             for packet in stream.encode():
                 container.mux(packet)
             container.close()
+    if bar is not None:
+        bar.close()
     # parquet
     rel = np.concatenate([poses[c] for c in cams], axis=1)  # (T, 21) in camera dict order
     g = np.random.default_rng(episode_id)

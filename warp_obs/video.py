@@ -2,7 +2,7 @@
 semantics that decode in a background thread and finish each batch in a Warp kernel on the
 target device.
 
-How BEHAVIOR encodes (SPEC.md): rgb libx265 yuv420p; depth libx265 yuv420p10le lossless fed
+How BEHAVIOR encodes: rgb libx265 yuv420p; depth libx265 yuv420p10le lossless fed
 log-quantized uint16 as gray16le; seg_instance_id libx265 yuv420p fed palette colours as rgb24.
 """
 
@@ -211,9 +211,13 @@ class VideoLoader:
         self._done = False
         H, W = self.stream.height, self.stream.width
         oh, ow = self.output_size if self.output_size is not None else (H, W)
-        self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
-        self._check_stream()
-        self.reset()
+        try:
+            self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
+            self._check_stream()
+            self.reset()
+        except BaseException:
+            self.close()  # a loader that fails its checks holds no file or thread
+            raise
 
     # -- subclass hooks -----------------------------------------------------------------
     def _check_stream(self):
@@ -384,8 +388,16 @@ class VideoLoader:
         return next(iter(self))
 
     def close(self):
+        """Stop the decoding thread and close the file (idempotent)."""
         self._stop_thread()
         self.container.close()
+
+    def __enter__(self) -> "VideoLoader":
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self.close()
+        return None
 
     def __del__(self):
         try:

@@ -1,0 +1,131 @@
+"""An episode's HDF5 output, written by a child process (``_h5child.py``).
+
+Why a process: after a failed write (disk full, quota, EFBIG) HDF5 2.0 leaves ids that crash the
+interpreter when they are freed, whatever order they are closed in; the job must instead fail
+that episode and go on with the next. The child reports the error and exits without freeing
+anything; the parent raises a plain ``OSError`` naming the file. The child also compresses
+(lzf) and writes one batch while the parent decodes and computes the next. One child serves a
+process's episodes in turn and is started again after an error.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from typing import Optional, Tuple
+
+import numpy as np
+
+_CHILD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_h5child.py")
+_lock = threading.Lock()
+_shared: Optional["_Child"] = None
+
+
+class _Child:
+    def __init__(self):
+        parent, child = socket.socketpair()
+        # errors come back through the socket; h5py's own noise after a failed write does not
+        self.proc = subprocess.Popen([sys.executable, _CHILD, str(child.fileno())], pass_fds=[child.fileno()],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     close_fds=True)
+        child.close()
+        self.conn = Connection(parent.detach())
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+
+def _child() -> _Child:
+    global _shared
+    with _lock:
+        if _shared is None or not _shared.alive():
+            _shared = _Child()
+        return _shared
+
+
+class EpisodeWriter:
+    """Writes (T, N, 6) float32 frames to ``dataset`` of a new HDF5 file at ``path``, lzf in
+    ``chunks``. ``write(start, frames)`` sends a batch (returns once the child has it: one batch
+    is written while the next is computed); ``close()`` waits for every write, closes and fsyncs
+    the file. Errors of the child are raised as ``OSError`` naming the file. On an exception the
+    context manager aborts; the caller removes the file.
+    """
+
+    def __init__(self, path: str, dataset: str, shape: Tuple[int, int, int], chunks: Tuple[int, int, int]):
+        self.path = path
+        self.shape = tuple(int(s) for s in shape)
+        self.wait_s = 0.0
+        self._c = _child()
+        self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks)), expect="ready")
+
+    def _fail(self, what: str):
+        # the child reports its error before it exits: read it, else say how it ended
+        msg = None
+        try:
+            if self._c.conn.poll(5):
+                msg = self._c.conn.recv()
+        except (EOFError, OSError):
+            pass
+        try:
+            code = self._c.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self._c.proc.kill()
+            code = self._c.proc.wait()
+        if msg is not None and msg[0] == "error":
+            raise OSError(f"{self.path}: {msg[1]}") from None
+        raise OSError(f"{self.path}: the HDF5 writer process ended (exit code {code}) while {what}") from None
+
+    def _call(self, msg, expect: Optional[str] = None, payload=None):
+        t0 = time.perf_counter()
+        try:
+            self._c.conn.send(msg)
+            if payload is not None:
+                self._c.conn.send_bytes(payload)
+            reply = self._c.conn.recv() if expect else None
+        except (EOFError, OSError):
+            self._fail(msg[0])
+        finally:
+            self.wait_s += time.perf_counter() - t0
+        if expect and reply[0] != expect:
+            if reply[0] == "error":
+                self._c.proc.wait(timeout=5)
+                raise OSError(f"{self.path}: {reply[1]}")
+            raise OSError(f"{self.path}: HDF5 writer answered {reply[0]!r}, expected {expect!r}")
+
+    def write(self, start: int, frames: np.ndarray) -> None:
+        frames = np.ascontiguousarray(frames, dtype=np.float32)
+        if frames.shape[1:] != self.shape[1:] or not 0 <= start <= self.shape[0] - frames.shape[0]:
+            raise ValueError(f"frames {frames.shape} at {start} do not fit dataset {self.shape}")
+        self._call(("write", int(start), int(frames.shape[0])), payload=memoryview(frames).cast("B"))
+
+    def close(self) -> None:
+        self._call(("close",), expect="closed")
+
+    def abort(self) -> None:
+        """Stop writing: the child is killed (a message cut short by an interrupt would leave
+        the protocol out of step) and the next episode starts a fresh one."""
+        global _shared
+        with _lock:
+            c = self._c
+            if c.alive():
+                c.proc.kill()
+                c.proc.wait()
+            c.conn.close()
+            if _shared is c:
+                _shared = None
+
+    def __enter__(self) -> "EpisodeWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return None
