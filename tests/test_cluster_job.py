@@ -356,3 +356,15 @@ def test_camera_order_warns_and_bad_K_or_pose_raise():
 def test_gitignore_holds_the_demo_folder():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     assert "warp-obs-demo/" in open(os.path.join(root, ".gitignore")).read().split()
+
+
+def test_unwritable_kernel_cache_falls_back(data, tmp_path):
+    # HOME below a plain file: ~/.cache/warp cannot be created (as with a read-only home)
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    env = {**os.environ, "HOME": str(blocker / "home")}
+    env.pop("WARP_CACHE_PATH", None)
+    p = _cli(["pcd", "--data", data, "--task", "0", "--episodes", "10", "--device", "cpu"], env=env)
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err[-1500:]
+    assert "is not writable; Warp's kernel cache is" in err and "summary: 1 done" in out
