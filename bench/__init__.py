@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("fused", "segmentation", "downsample", "online", "e2e")
-# e2e writes and converts a 1,000-frame episode (minutes on a small CPU): only on request
+BENCHMARKS = ("fused", "segmentation", "downsample", "online", "e2e", "ray_job")
+# e2e and ray_job write and convert synthetic episodes (minutes on a small CPU): only on request
 DEFAULT = ("fused", "segmentation", "downsample", "online")
 
 

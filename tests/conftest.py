@@ -44,3 +44,14 @@ def episode(tmp_path_factory):
     root = tmp_path_factory.mktemp("dataset")
     ep = write_episode(str(root), frames=12)
     return str(root), ep
+
+
+@pytest.fixture(scope="session")
+def task(tmp_path_factory):
+    """A task with a 3-frame and two 8-frame episodes (ids 10, 20, 30), written once."""
+    from warp_obs.synthetic import write_episode
+
+    root = tmp_path_factory.mktemp("task")
+    for ep, frames in ((10, 3), (20, 8), (30, 8)):
+        write_episode(str(root), frames=frames, episode_id=ep)
+    return str(root)

@@ -27,17 +27,6 @@ from warp_obs.offline import EpisodePaths, dataset_name, episode_done
 PY = sys.executable
 
 
-@pytest.fixture(scope="module")
-def task(tmp_path_factory):
-    """A task with a 3-frame and two 8-frame episodes (ids 10, 20, 30)."""
-    from warp_obs.synthetic import write_episode
-
-    root = tmp_path_factory.mktemp("cluster")
-    for ep, frames in ((10, 3), (20, 8), (30, 8)):
-        write_episode(str(root), frames=frames, episode_id=ep)
-    return str(root)
-
-
 @pytest.fixture
 def data(task, tmp_path):
     dst = tmp_path / "data"

@@ -41,6 +41,7 @@ from .semantics import (
     semantic_class_name_to_id,
 )
 from .offline import rgbd_vid_to_pcd
+from .ray_job import rgbd_vid_to_pcd_ray
 from .video import (
     OBS_LOADER_MAP,
     DepthVideoLoader,
@@ -65,6 +66,7 @@ __all__ = [
     "VideoLoader",
     "create_video_writer",
     "rgbd_vid_to_pcd",
+    "rgbd_vid_to_pcd_ray",
     "write_video",
     "CAMERA_INTRINSICS",
     "DEPTH_BITS",

@@ -146,7 +146,7 @@ def _task_episodes(data_dir: str):
 
 
 def _pcd(args) -> int:
-    from .offline import DATASET_DIR, convert_episode
+    from .offline import DATASET_DIR, JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
     data_dir = os.path.join(args.data, DATASET_DIR, "data", f"task-{args.task:04d}")
@@ -177,44 +177,28 @@ def _pcd(args) -> int:
         if not os.access(out_dir, os.W_OK):
             return _fail(f"--out {out_dir}: not writable")
 
-    counts = dict(done=0, skipped=0, claimed=0, failed=0)
-    frames = 0
+    job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
+               use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed)
+    if args.ray is not None:
+        return _pcd_ray(args, episodes, job)
+    summary = JobSummary()
     t_start = time.perf_counter()
     bar = None
     if not args.quiet:
         from tqdm import tqdm
 
         bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}", dynamic_ncols=True)
-
-    def say(line, err=False):
-        if bar is not None:
-            bar.write(line, file=sys.stderr if err else sys.stdout)
-        else:
-            print(line, file=sys.stderr if err else sys.stdout, flush=True)
-
     current = None
     old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         for ep in episodes:
             current = ep
-            res = convert_episode(args.data, args.task, ep, out_dir=out_dir, overwrite=args.overwrite,
-                                  claim_timeout_s=args.claim_timeout, device=dev,
-                                  use_fps=args.farthest_point_sampling, batch_size=args.batch_size,
-                                  progress=False)
-            counts[res.status] += 1
-            frames += res.frames if res.status == "done" else 0
-            if res.status == "done":
-                say(f"episode {ep:08d}: {res.frames} frames, {res.frames / max(res.seconds, 1e-9):.1f} frames/s "
-                    f"-> {res.path}")
-            elif res.status == "skipped":
-                say(f"episode {ep:08d}: done already ({res.path})")
-            elif res.status == "claimed":
-                say(f"episode {ep:08d}: being converted by {res.holder}, left to it")
-            else:
-                say(f"episode {ep:08d}: FAILED: {res.error}", err=True)
+            res = convert_episode(args.data, args.task, ep, progress=False, **job)
+            summary.add(res)
+            _say(result_line(res), bar)
             if bar is not None:
                 wall = time.perf_counter() - t_start
-                bar.set_postfix_str(f"{frames / wall:.0f} frames/s, {counts['failed']} failed", refresh=False)
+                bar.set_postfix_str(f"{summary.frames / wall:.0f} frames/s, {summary.failed} failed", refresh=False)
                 bar.update(1)
             current = None
     except Interrupted as exc:
@@ -229,11 +213,45 @@ def _pcd(args) -> int:
             signal.signal(s, h)
     if bar is not None:
         bar.close()
-    wall = time.perf_counter() - t_start
-    print(f"summary: {counts['done']} done, {counts['skipped']} skipped (complete), {counts['claimed']} left to "
-          f"other workers, {counts['failed']} failed; {frames} frames in {wall:.1f} s "
-          f"({frames / wall if wall else 0.0:.1f} frames/s)", file=sys.stderr if counts["failed"] else sys.stdout)
-    return 1 if counts["failed"] else 0
+    summary.seconds = time.perf_counter() - t_start
+    print(summary.line(), file=sys.stderr if summary.failed else sys.stdout)
+    return 1 if summary.failed else 0
+
+
+def _say(line: dict, bar=None):
+    (stream, text), = line.items()
+    out = sys.stderr if stream == "err" else sys.stdout
+    if bar is not None:
+        bar.write(text, file=out)
+    else:
+        print(text, file=out, flush=True)
+
+
+def _pcd_ray(args, episodes, job) -> int:
+    from .offline import result_line
+
+    try:
+        from .ray_job import rgbd_vid_to_pcd_ray
+
+        import ray  # noqa: F401
+    except ImportError:
+        from .ray_job import INSTALL_HINT
+
+        return _fail(f"--ray: {INSTALL_HINT}")
+    address = None if args.ray == "local" else args.ray
+    if job["device"] is None:
+        job.pop("device")  # each task takes the GPU Ray gives it, else the CPU
+    try:
+        summary = rgbd_vid_to_pcd_ray(args.data, args.task, episodes, address=address, progress=not args.quiet,
+                                      on_result=lambda r: _say(result_line(r)), **job)
+    except KeyboardInterrupt:
+        print("warp-obs: interrupted; the Ray tasks were cancelled, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    except ConnectionError as exc:
+        return _fail(f"--ray {args.ray}: cannot reach the Ray cluster ({exc})")
+    print(summary.line(), file=sys.stderr if summary.failed else sys.stdout)
+    return 1 if summary.failed else 0
 
 
 def main(argv=None) -> int:
@@ -266,6 +284,11 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=_positive, default=500)
     p.add_argument("--claim-timeout", type=float, default=900.0,
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
+    p.add_argument("--seed", type=_non_negative, default=None,
+                   help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
+                        "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

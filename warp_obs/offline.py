@@ -13,7 +13,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import h5py
 import numpy as np
@@ -284,6 +284,45 @@ class EpisodeResult:
     path: str = ""
     error: str = ""
     holder: str = ""
+
+
+@dataclass
+class JobSummary:
+    done: int = 0
+    skipped: int = 0
+    claimed: int = 0
+    failed: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    gpus: int = 0
+    results: List[EpisodeResult] = field(default_factory=list)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds else 0.0
+
+    def line(self) -> str:
+        per_gpu = f", {self.frames_per_s / self.gpus:.1f} frames/s per GPU on {self.gpus} GPUs" if self.gpus else ""
+        return (f"summary: {self.done} done, {self.skipped} skipped (complete), {self.claimed} left to other workers, "
+                f"{self.failed} failed; {self.frames} frames in {self.seconds:.1f} s "
+                f"({self.frames_per_s:.1f} frames/s{per_gpu})")
+
+    def add(self, r: EpisodeResult) -> None:
+        self.results.append(r)
+        setattr(self, r.status, getattr(self, r.status) + 1)
+        if r.status == "done":
+            self.frames += r.frames
+
+
+def result_line(r: EpisodeResult) -> Dict[str, str]:
+    """The plain job's line for an episode result, and the stream it goes to."""
+    if r.status == "done":
+        return {"out": f"episode {r.episode:08d}: {r.frames} frames, {r.frames / max(r.seconds, 1e-9):.1f} frames/s -> {r.path}"}
+    if r.status == "skipped":
+        return {"out": f"episode {r.episode:08d}: done already ({r.path})"}
+    if r.status == "claimed":
+        return {"out": f"episode {r.episode:08d}: being converted by {r.holder}, left to it"}
+    return {"err": f"episode {r.episode:08d}: FAILED: {r.error}"}
 
 
 def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Optional[str] = None,

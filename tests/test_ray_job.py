@@ -1,0 +1,143 @@
+"""The offline job on a local Ray instance (CPU only here): equal to the plain job's output, a
+worker killed mid-episode is retried with nothing lost or left behind, episode errors are
+reported once, and Ray stays optional."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import warp_obs as wo
+from warp_obs.offline import EpisodePaths, convert_episode, dataset_name
+
+ray = pytest.importorskip("ray")
+
+EPISODES = (10, 20, 30)
+FRAMES = {10: 3, 20: 8, 30: 8}
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _plain(task, out, batch_size):
+    for ep in EPISODES:
+        assert convert_episode(task, 0, ep, out_dir=out, seed=0, batch_size=batch_size, device="cpu").status == "done"
+    return out
+
+
+@pytest.fixture(scope="module")
+def plain(task, tmp_path_factory):
+    return _plain(task, str(tmp_path_factory.mktemp("plain")), 4)
+
+
+@pytest.fixture(scope="module")
+def plain_batch1(task, tmp_path_factory):
+    # the random sample's seed advances per batch: compare runs of equal batch size
+    return _plain(task, str(tmp_path_factory.mktemp("plain1")), 1)
+
+
+def _cloud(out, ep):
+    with h5py.File(EpisodePaths.of("", 0, ep, out_dir=out).out, "r") as f:
+        return f[dataset_name(ep)][:]
+
+
+def _leftovers(folder):
+    return [f for _, _, fs in os.walk(folder) for f in fs if ".tmp-" in f or ".claim" in f]
+
+
+def test_ray_job_equals_the_plain_job(task, plain, tmp_path, local_ray):
+    out = str(tmp_path / "ray")
+    seen = []
+    s = wo.rgbd_vid_to_pcd_ray(task, 0, EPISODES, out_dir=out, seed=0, batch_size=4, progress=False,
+                               on_result=seen.append)
+    assert (s.done, s.skipped, s.claimed, s.failed) == (3, 0, 0, 0) and s.frames == 19
+    assert sorted(r.episode for r in seen) == list(EPISODES)
+    for ep in EPISODES:
+        a, b = _cloud(plain, ep), _cloud(out, ep)
+        assert a.shape == (FRAMES[ep], 4096, 6) and np.array_equal(a, b)
+    # a rerun (Ray or plain) finds every output complete
+    s = wo.rgbd_vid_to_pcd_ray(task, 0, EPISODES, out_dir=out, seed=0, progress=False)
+    assert s.skipped == 3 and s.done == 0
+    assert "summary: 0 done, 3 skipped" in s.line()
+
+
+def test_a_killed_worker_is_retried_and_nothing_is_lost(task, plain_batch1, tmp_path, local_ray):
+    out = str(tmp_path / "ray")
+    result = {}
+    job = threading.Thread(target=lambda: result.update(s=wo.rgbd_vid_to_pcd_ray(
+        task, 0, EPISODES, out_dir=out, seed=0, batch_size=1, progress=False, max_retries=2)))
+    job.start()
+    claim = EpisodePaths.of("", 0, 20, out_dir=out).out + ".claim"
+    tmp_dir = os.path.dirname(claim)
+    killed = None
+    deadline = time.time() + 240
+    while time.time() < deadline and killed is None:
+        # mid-episode: the worker holds the claim and has its temporary file open
+        if os.path.exists(claim) and os.path.isdir(tmp_dir) and any(".tmp-" in f for f in os.listdir(tmp_dir)):
+            try:
+                pid = json.load(open(claim))["pid"]
+            except (OSError, ValueError, KeyError):
+                continue
+            os.kill(pid, signal.SIGKILL)
+            killed = pid
+        time.sleep(0.01)
+    job.join(timeout=300)
+    assert killed is not None, "never caught episode 20 mid-conversion"
+    s = result["s"]
+    assert (s.done, s.failed) == (3, 0), [r for r in s.results if r.status != "done"]
+    for ep in EPISODES:
+        assert np.array_equal(_cloud(plain_batch1, ep), _cloud(out, ep))
+    assert _leftovers(out) == []
+
+
+def test_a_failing_episode_is_reported_once(task, tmp_path, local_ray):
+    import shutil
+
+    data = str(tmp_path / "data")
+    shutil.copytree(task, data)
+    p = EpisodePaths.of(data, 0, 30)
+    os.remove(p.videos[("head", "rgb")])
+    t0 = time.perf_counter()
+    s = wo.rgbd_vid_to_pcd_ray(data, 0, EPISODES, out_dir=str(tmp_path / "o"), seed=0, progress=False)
+    assert (s.done, s.failed) == (2, 1)
+    (bad,) = [r for r in s.results if r.status == "failed"]
+    assert bad.episode == 30 and "observation.images.rgb.head" in bad.error
+    assert time.perf_counter() - t0 < 120
+
+
+def test_cli_ray_flag_runs_the_job(task, tmp_path, local_ray, capsys):
+    from warp_obs.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["pcd", "--data", task, "--task", "0", "--out", str(out), "--ray", "--quiet", "--seed", "0",
+                 "--episodes", "10", "20"]) == 0
+    cap = capsys.readouterr().out
+    assert "episode 00000010: 3 frames" in cap and "summary: 2 done" in cap
+
+
+BLOCK_RAY = "import sys; sys.modules['ray'] = None; "
+
+
+def test_without_ray_the_package_and_plain_job_work_and_ray_says_how_to_install(task, tmp_path):
+    code = (BLOCK_RAY + "import warp_obs as wo; from warp_obs.cli import main; "
+            f"assert main(['pcd', '--data', {task!r}, '--task', '0', '--episodes', '10', '--out', "
+            f"{str(tmp_path / 'o')!r}, '--device', 'cpu', '--quiet']) == 0; "
+            f"sys.exit(main(['pcd', '--data', {task!r}, '--task', '0', '--ray', '--quiet']))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr[-1500:]
+    assert "pip install 'warp-obs[ray]'" in p.stderr and "Traceback" not in p.stderr
+    assert "summary: 1 done" in p.stdout
+    code = BLOCK_RAY + "import warp_obs as wo; wo.rgbd_vid_to_pcd_ray('x', 0, [1])"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "pip install 'warp-obs[ray]'" in p.stderr
