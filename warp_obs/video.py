@@ -21,6 +21,7 @@ import torch
 from . import _torch as tb
 from .constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
 from .depth import dequantize_depth, quantize_depth
+from .kernels import color as kcolor
 from .kernels import depth as kdepth
 from .segmentation import generate_yuv_palette, palette_to_ids
 
@@ -227,8 +228,8 @@ class VideoLoader:
         """Per frame, in the decoding thread: the raw resized array (cheap numpy work only)."""
         raise NotImplementedError("Subclasses must implement this method")
 
-    def _finish(self, raw: np.ndarray) -> torch.Tensor:
-        """Per batch, in the caller: (n, ...) raw arrays -> the batch tensor on ``device``."""
+    def _finish(self, raw: List) -> torch.Tensor:
+        """Per batch, in the caller: the n frames ``_decode`` gave -> the batch tensor on ``device``."""
         raise NotImplementedError("Subclasses must implement this method")
 
     def _pick(self, image: np.ndarray) -> np.ndarray:
@@ -236,7 +237,7 @@ class VideoLoader:
         return image[self._rows][:, self._cols]
 
     def _process_single_frame(self, frame: av.VideoFrame) -> torch.Tensor:
-        return self._finish(self._decode(frame)[None])
+        return self._finish([self._decode(frame)])
 
     # -- decoding thread ----------------------------------------------------------------
     def _frame_index(self, frame) -> Optional[int]:
@@ -366,13 +367,13 @@ class VideoLoader:
                 if self._query is None and self._current_frame == self._end_frame:
                     self._done = True
                 if (self.batch_size and len(self._frames) == self.batch_size) or self._done:
-                    batch = self._finish(np.stack(self._frames))
+                    batch = self._finish(self._frames)
                     self._frames = self._frames[self.stride:]
                     return batch
         except StopIteration:
             self._done = True
             if self._frames:
-                batch = self._finish(np.stack(self._frames))
+                batch = self._finish(self._frames)
                 self._frames = []
                 return batch
             raise
@@ -411,18 +412,86 @@ def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
 
 
 class RGBVideoLoader(VideoLoader):
-    """RGB batches (B, 3, H, W) uint8. Decoded at full size, then the nearest-exact pixels are
-    taken (resizing inside the decoder is not exact for RGB)."""
+    """RGB batches (B, 3, H, W) uint8, equal to the seed's ``to_ndarray("rgb24")`` then
+    nearest-exact resize. For yuv420p video (BEHAVIOR's) the decoding thread keeps only the Y, U
+    and V samples of the pixels the resize keeps, and a Warp kernel on ``device`` converts them
+    through tables read off swscale's own conversion (``yuv_rgb_tables``): the same bytes, for
+    1/16 of the pixels at ratio 4. Other pixel formats are converted by swscale in full."""
 
     def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
         path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
         super().__init__(*args, path=path, **kwargs)
 
+    def _check_stream(self):
+        cc = self.stream.codec_context
+        self._luts = None
+        if cc.pix_fmt == "yuv420p":
+            self._color_key = (int(cc.colorspace), int(cc.color_range))
+            self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(*self._color_key)]
+            self._chroma_rows, self._chroma_cols = self._rows // 2, self._cols // 2
+
     def _decode(self, frame):
-        return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1))
+        if self._luts is None or (int(frame.colorspace), int(frame.color_range)) != self._color_key:
+            rgb = self._pick(frame.to_ndarray(format="rgb24"))
+            return ("rgb", np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+        planes = [np.frombuffer(p, np.uint8).reshape(p.height, p.line_size) for p in frame.planes[:3]]
+        out = np.empty((3, len(self._rows), len(self._cols)), np.uint8)
+        out[0] = planes[0][self._rows][:, self._cols]
+        out[1] = planes[1][self._chroma_rows][:, self._chroma_cols]
+        out[2] = planes[2][self._chroma_rows][:, self._chroma_cols]
+        return ("yuv", out)
 
     def _finish(self, raw):
-        return torch.from_numpy(raw).to(self.device)
+        kinds = {k for k, _ in raw}
+        batch = torch.from_numpy(np.stack([a for _, a in raw])).to(self.device)
+        if kinds == {"rgb"}:
+            return batch
+        if kinds != {"yuv"}:  # colour metadata changed within a batch: convert what was kept
+            raise ValueError(f"{self.path}: colour metadata changes between frames")
+        rgb = torch.empty_like(batch)
+        if rgb.numel():
+            kcolor.launch_picked_yuv_rgb(tb.as_warp(batch), [tb.as_warp(t) for t in self._luts], tb.as_warp(rgb),
+                                         tb.wp_device(self.device), tb.wp_stream(self.device))
+        return rgb
+
+
+_RGB_TABLES: Dict[tuple, tuple] = {}
+
+
+def yuv_rgb_tables(colorspace: int = 2, color_range: int = 0) -> tuple:
+    """Tables that reproduce swscale's yuv420p -> rgb24 conversion for frames of this
+    colorspace and colour range: (R[Y * 256 + V], B[Y * 256 + U], class[U * 256 + V],
+    G[class * 256 + Y]). Read off one conversion of a 4096 x 4096 frame that holds every
+    (Y, U, V) (about a second, once per process and colour setting)."""
+    key = (int(colorspace), int(color_range))
+    if key not in _RGB_TABLES:
+        u = np.arange(256, dtype=np.uint8)
+        uv = np.stack(np.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # every (U, V) pair
+        U = np.repeat(uv[:, 0], 64).reshape(2048, 2048)  # each pair 64 times: 64 x 4 luma values
+        V = np.repeat(uv[:, 1], 64).reshape(2048, 2048)
+        quarter = np.tile(np.arange(64, dtype=np.uint8), 65536).reshape(2048, 2048)
+        Y = np.empty((4096, 4096), np.uint8)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                Y[dy::2, dx::2] = 4 * quarter + 2 * dy + dx
+        frame = av.VideoFrame(4096, 4096, "yuv420p")
+        frame.colorspace, frame.color_range = key
+        for plane, values in zip(frame.planes, (Y, U, V)):
+            buf = np.zeros((plane.height, plane.line_size), np.uint8)
+            buf[:, :values.shape[1]] = values
+            plane.update(buf.tobytes())
+        rgb = frame.to_ndarray(format="rgb24")
+        Uf = np.repeat(np.repeat(U, 2, 0), 2, 1)
+        Vf = np.repeat(np.repeat(V, 2, 0), 2, 1)
+        lut_r = np.zeros(65536, np.uint8)
+        lut_b = np.zeros(65536, np.uint8)
+        lut_r[Y.astype(np.int64) * 256 + Vf] = rgb[..., 0]
+        lut_b[Y.astype(np.int64) * 256 + Uf] = rgb[..., 2]
+        g = np.zeros((65536, 256), np.uint8)  # (U, V) -> G over Y
+        g[Uf.astype(np.int64) * 256 + Vf, Y] = rgb[..., 1]
+        shapes, g_class = np.unique(g, axis=0, return_inverse=True)
+        _RGB_TABLES[key] = (lut_r, lut_b, g_class.reshape(-1).astype(np.int32), np.ascontiguousarray(shapes).reshape(-1))
+    return _RGB_TABLES[key]
 
 
 _DEPTH_TABLES: Dict[str, np.ndarray] = {}
@@ -507,7 +576,7 @@ class DepthVideoLoader(VideoLoader):
         return np.ascontiguousarray(self._pick(y), dtype=np.uint16)
 
     def _finish(self, raw):
-        codes = torch.from_numpy(raw.view(np.int16)).to(self.device)
+        codes = torch.from_numpy(np.stack(raw).view(np.int16)).to(self.device)
         out = torch.empty(codes.shape, dtype=torch.float32, device=self.device)
         if out.numel():
             import warp as wp
@@ -536,7 +605,7 @@ class SegVideoLoader(VideoLoader):
         return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")))
 
     def _finish(self, raw):
-        return palette_to_ids(torch.from_numpy(raw).to(self.device), self.id_list, self.palette)
+        return palette_to_ids(torch.from_numpy(np.stack(raw)).to(self.device), self.id_list, self.palette)
 
 
 OBS_LOADER_MAP = {

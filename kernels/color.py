@@ -1,0 +1,113 @@
+"""Decoded video planes -> the seed loaders' pixels, through tables that reproduce FFmpeg's
+CPU conversions exactly.
+
+RGB: swscale's yuv420p -> rgb24 (what ``frame.to_ndarray(format="rgb24")`` runs) takes each
+pixel's chroma from its 2x2 block and computes R from (Y, V), B from (Y, U) and G from (Y, U, V).
+The tables are read off one conversion of a frame holding every (Y, U, V): R[Y, V], B[Y, U]
+(65,536 entries each) and, since G over Y takes only a few hundred distinct shapes across (U, V),
+a class per (U, V) and G2[class, Y]. All fit in cache; the result equals swscale bit for bit.
+
+Depth: the 10-bit luma code, P010 (NVDEC's output, ``Y << 6``) or yuv420p10le, maps through
+the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.video.gray16_table``).
+
+Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+BLOCK_DIM = 256
+
+
+@wp.func
+def yuv_to_rgb(
+    y: int, u: int, v: int,
+    lut_r: wp.array(dtype=wp.uint8), lut_b: wp.array(dtype=wp.uint8),
+    g_class: wp.array(dtype=wp.int32), lut_g: wp.array(dtype=wp.uint8),
+):
+    r = lut_r[y * 256 + v]
+    b = lut_b[y * 256 + u]
+    g = lut_g[g_class[u * 256 + v] * 256 + y]
+    return wp.vec3ub(r, g, b)
+
+
+@wp.kernel
+def picked_yuv_rgb_kernel(
+    # inputs: per frame, each output pixel's Y, U and V (picked by the decoder thread)
+    yuv: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W)
+    lut_r: wp.array(dtype=wp.uint8),
+    lut_b: wp.array(dtype=wp.uint8),
+    g_class: wp.array(dtype=wp.int32),
+    lut_g: wp.array(dtype=wp.uint8),
+    # outputs
+    rgb: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W)
+):
+    f, i, j = wp.tid()
+    c = yuv_to_rgb(int(yuv[f, 0, i, j]), int(yuv[f, 1, i, j]), int(yuv[f, 2, i, j]), lut_r, lut_b, g_class, lut_g)
+    rgb[f, 0, i, j] = c[0]
+    rgb[f, 1, i, j] = c[1]
+    rgb[f, 2, i, j] = c[2]
+
+
+@wp.kernel
+def nv12_pick_rgb_kernel(
+    # inputs: one frame's planes as decoded (NV12: interleaved U, V), row pitch in bytes
+    y_plane: wp.array2d(dtype=wp.uint8),
+    uv_plane: wp.array2d(dtype=wp.uint8),
+    rows: wp.array(dtype=wp.int32),
+    cols: wp.array(dtype=wp.int32),
+    lut_r: wp.array(dtype=wp.uint8),
+    lut_b: wp.array(dtype=wp.uint8),
+    g_class: wp.array(dtype=wp.int32),
+    lut_g: wp.array(dtype=wp.uint8),
+    frame: int,
+    # outputs
+    rgb: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W), this frame's slice written
+):
+    i, j = wp.tid()
+    r = rows[i]
+    c = cols[j]
+    half = (c // 2) * 2
+    col = yuv_to_rgb(int(y_plane[r, c]), int(uv_plane[r // 2, half]), int(uv_plane[r // 2, half + 1]),
+                     lut_r, lut_b, g_class, lut_g)
+    rgb[frame, 0, i, j] = col[0]
+    rgb[frame, 1, i, j] = col[1]
+    rgb[frame, 2, i, j] = col[2]
+
+
+@wp.kernel
+def p010_pick_depth_kernel(
+    # inputs: one frame's 16-bit luma plane (P010 holds the 10-bit code << 6; shift 0 for *p10le)
+    y_plane: wp.array2d(dtype=wp.uint16),
+    rows: wp.array(dtype=wp.int32),
+    cols: wp.array(dtype=wp.int32),
+    shift: int,
+    table: wp.array(dtype=wp.float32),
+    frame: int,
+    # outputs
+    depth: wp.array3d(dtype=wp.float32),  # (n, H, W), this frame's slice written
+):
+    i, j = wp.tid()
+    code = int(y_plane[rows[i], cols[j]]) >> shift
+    depth[frame, i, j] = table[wp.min(code, table.shape[0] - 1)]
+
+
+def launch_picked_yuv_rgb(yuv, luts, rgb, device, stream=None):
+    """yuv (n, 3, H, W) uint8 picked Y, U, V -> rgb (n, 3, H, W) uint8 (luts: r, b, g_class, g)."""
+    wp.launch(picked_yuv_rgb_kernel, dim=(yuv.shape[0], yuv.shape[2], yuv.shape[3]), inputs=[yuv, *luts],
+              outputs=[rgb], device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_nv12_pick_rgb(y_plane, uv_plane, rows, cols, luts, frame, rgb, device, stream=None):
+    """One NV12 frame's planes -> rgb[frame] (3, len(rows), len(cols)) uint8."""
+    wp.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
+              inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
+              block_dim=BLOCK_DIM)
+
+
+def launch_p010_pick_depth(y_plane, rows, cols, shift, table, frame, depth, device, stream=None):
+    """One frame's 16-bit luma plane -> depth[frame] (len(rows), len(cols)) float32."""
+    wp.launch(p010_pick_depth_kernel, dim=(rows.shape[0], cols.shape[0]),
+              inputs=[y_plane, rows, cols, shift, table, frame], outputs=[depth], device=device, stream=stream,
+              block_dim=BLOCK_DIM)

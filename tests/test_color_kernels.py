@@ -1,0 +1,100 @@
+"""The plane kernels the GPU decode path uses (NV12 -> RGB, P010 -> depth), run here on the raw
+planes PyAV decodes on the CPU, against the seed's loaders; and the swscale tables against
+swscale itself on random frames."""
+
+import av
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import warp_obs as wo
+from warp_obs import _torch as tb
+from warp_obs.kernels import color as kcolor
+from warp_obs.video import gray16_table, nearest_exact_index, yuv_rgb_tables
+
+
+def _planes(fr):
+    return [np.frombuffer(p, np.uint8 if "10" not in fr.format.name else np.uint16).reshape(p.height, -1)
+            for p in fr.planes]
+
+
+def _frame(Y, U, V):
+    f = av.VideoFrame(Y.shape[1], Y.shape[0], "yuv420p")
+    for p, a in zip(f.planes, (Y, U, V)):
+        buf = np.zeros((p.height, p.line_size), np.uint8)
+        buf[:a.shape[0], :a.shape[1]] = a
+        p.update(buf.tobytes())
+    return f
+
+
+@pytest.mark.parametrize("H,W", [(720, 720), (480, 480), (90, 64)])
+def test_tables_equal_swscale_on_random_frames(rng, H, W):
+    lut_r, lut_b, g_class, lut_g = yuv_rgb_tables()
+    Y = rng.integers(0, 256, (H, W), dtype=np.uint8)
+    U = rng.integers(0, 256, (H // 2, W // 2), dtype=np.uint8)
+    V = rng.integers(0, 256, (H // 2, W // 2), dtype=np.uint8)
+    want = _frame(Y, U, V).to_ndarray(format="rgb24")
+    Uf = np.repeat(np.repeat(U, 2, 0), 2, 1).astype(np.int64)
+    Vf = np.repeat(np.repeat(V, 2, 0), 2, 1).astype(np.int64)
+    y = Y.astype(np.int64)
+    got = np.stack([lut_r[y * 256 + Vf], lut_g[g_class[Uf * 256 + Vf] * 256 + y], lut_b[y * 256 + Uf]], -1)
+    assert np.array_equal(got, want)
+    assert len(lut_g) // 256 < 1024  # G over Y takes few shapes: the tables stay in cache
+
+
+def _seed_rgb(path, size):
+    out = []
+    with av.open(path) as c:
+        for fr in c.decode(video=0):
+            rgb = torch.from_numpy(fr.to_ndarray(format="rgb24")).movedim(-1, -3).unsqueeze(0)
+            out.append(F.interpolate(rgb, size=size, mode="nearest-exact"))
+    return torch.cat(out)
+
+
+@pytest.mark.parametrize("cam,size", [("head", (180, 180)), ("left_wrist", (53, 53))])
+def test_nv12_kernel_equals_the_seeds_rgb_loader(episode, device, cam, size):
+    root, ep = episode
+    path = ep.paths[f"rgb.{cam}"]
+    luts = [tb.as_warp(torch.from_numpy(t).to(device)) for t in yuv_rgb_tables()]
+    want = _seed_rgb(path, size)
+    with av.open(path) as c:
+        frames = list(c.decode(video=0))
+    H, W = frames[0].height, frames[0].width
+    rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
+    cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
+    out = torch.full((len(frames), 3, *size), 7, dtype=torch.uint8, device=device)
+    for k, fr in enumerate(frames):
+        Y, U, V = _planes(fr)
+        # NV12, as NVDEC returns: the luma plane, then U and V interleaved, rows padded
+        pitch = W + 32
+        y_plane = np.zeros((H, pitch), np.uint8)
+        y_plane[:, :W] = Y[:, :W]
+        uv = np.zeros((H // 2, pitch), np.uint8)
+        uv[:, 0:W:2], uv[:, 1:W:2] = U[:, :W // 2], V[:, :W // 2]
+        kcolor.launch_nv12_pick_rgb(tb.as_warp(torch.from_numpy(y_plane).to(device)),
+                                    tb.as_warp(torch.from_numpy(uv).to(device)), tb.as_warp(rows), tb.as_warp(cols),
+                                    luts, k, tb.as_warp(out), tb.wp_device(device), tb.wp_stream(device))
+    assert torch.equal(out.cpu(), want)
+
+
+@pytest.mark.parametrize("cam,size", [("head", (180, 180)), ("right_wrist", (43, 43))])
+def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
+    root, ep = episode
+    path = ep.paths[f"depth.{cam}"]
+    table = torch.from_numpy(wo.dequantize_depth(gray16_table("yuv420p10le")).astype(np.float32)).to(device)
+    with av.open(path) as c:
+        frames = list(c.decode(video=0))
+        want = torch.cat([F.interpolate(torch.from_numpy(wo.dequantize_depth(fr.reformat(format="gray16le").to_ndarray()))
+                                        .float()[None, None], size=size, mode="nearest-exact")[0] for fr in frames])
+    H, W = frames[0].height, frames[0].width
+    rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
+    cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
+    out = torch.full((len(frames), *size), float("nan"), device=device)
+    for k, fr in enumerate(frames):
+        y10 = _planes(fr)[0]
+        p010 = (y10.astype(np.uint16) << 6)  # NVDEC's P010: the 10-bit code in the top bits
+        kcolor.launch_p010_pick_depth(tb.as_warp(torch.from_numpy(p010.view(np.int16)).to(device), dtype=__import__("warp").uint16),
+                                      tb.as_warp(rows), tb.as_warp(cols), 6, tb.as_warp(table), k, tb.as_warp(out),
+                                      tb.wp_device(device), tb.wp_stream(device))
+    torch.testing.assert_close(out.cpu(), want, rtol=0, atol=0)
