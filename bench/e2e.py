@@ -18,7 +18,8 @@ from . import reference as ref
 from .common import best_device
 
 
-def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False) -> list[str]:
+def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
+        decoders=("cpu",)) -> list[str]:
     from warp_obs.offline import rgbd_vid_to_pcd
     from warp_obs.synthetic import write_episode
 
@@ -38,20 +39,25 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     t0 = time.perf_counter()
     ref.rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, out_ref, device=str(dev))
     t_ref = time.perf_counter() - t0
-    res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False)
-    t = res["timing"]
-    n = res["frames"]
-    share = {k: v / res["seconds"] for k, v in t.items()}
-    line = (f"end-to-end {n} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}, "
-            f"{os.cpu_count()} CPUs): seed path {n / t_ref:.1f} frames/s ({t_ref:.1f} s), warp-obs {res['frames_per_s']:.1f} "
-            f"frames/s ({res['seconds']:.1f} s), speed-up {t_ref / res['seconds']:.1f}x | warp-obs time: "
-            + ", ".join(f"{k} {v:.2f} s ({share[k]:.0%})" for k, v in t.items()))
-    print(line, flush=True)
+    lines = []
+    for decoder in decoders:
+        res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False, decoder=decoder,
+                              out_dir=os.path.join(folder, f"out-{decoder}"))
+        t = res["timing"]
+        n = res["frames"]
+        share = {k: v / res["seconds"] for k, v in t.items()}
+        line = (f"end-to-end {n} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}, "
+                f"{os.cpu_count()} CPUs), decoder {decoder}: seed path {n / t_ref:.1f} frames/s ({t_ref:.1f} s), "
+                f"warp-obs {res['frames_per_s']:.1f} frames/s ({res['seconds']:.1f} s), speed-up "
+                f"{t_ref / res['seconds']:.1f}x | warp-obs time: "
+                + ", ".join(f"{k} {v:.2f} s ({share[k]:.0%})" for k, v in t.items()))
+        print(line, flush=True)
+        lines.append(line)
     if not keep and data is None:
         import shutil
 
         shutil.rmtree(folder, ignore_errors=True)
-    return [line]
+    return lines
 
 
 def main(argv=None):
@@ -59,8 +65,10 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=1000)
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
+    p.add_argument("--decoders", nargs="+", default=["cpu"], choices=["cpu", "nvdec"],
+                   help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
-    run(a.frames, a.device, a.data)
+    run(a.frames, a.device, a.data, decoders=a.decoders)
 
 
 if __name__ == "__main__":

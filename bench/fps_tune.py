@@ -66,8 +66,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--device", default=None)
     p.add_argument("--clouds", type=int, default=None)
+    p.add_argument("--budget", type=float, default=45.0, help="seconds for the sweep (settings past it are skipped)")
     a = p.parse_args(argv)
-    run(a.clouds, a.device)
+    run(a.clouds, a.device, budget_s=a.budget)
 
 
 if __name__ == "__main__":

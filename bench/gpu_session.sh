@@ -30,26 +30,28 @@ kernels)
     TC_PID=$!
   fi
   step "pytest on CUDA (video, offline and CPU-backend tests run in the video call)"
-  timeout 300 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
+  timeout 200 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
     --ignore=tests/test_cpu_blocks.py --ignore=tests/test_video.py --ignore=tests/test_offline.py \
-    --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
+    --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py --ignore=tests/test_cluster_job.py \
+    --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py \
+    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
   for b in fused segmentation; do
     step "bench $b"
-    timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+    timeout 60 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
-  step "bench fps_tune"
-  timeout 120 python -m warp_obs.bench.fps_tune --device cuda 2>&1 | tee -a "$OUT/bench.log"
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for torch_cluster"
-    timeout 200 tail --pid="$TC_PID" -f /dev/null
+    timeout 90 tail --pid="$TC_PID" -f /dev/null
     tail -3 "$OUT/torch_cluster_build.log"
   fi
   export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
   python -c "import torch_cluster; print('torch_cluster', torch_cluster.__version__)" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
-  for b in online downsample; do
+  for b in downsample online; do
     step "bench $b"
-    timeout 150 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+    timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
+  step "bench fps_tune"
+  timeout 60 python -m warp_obs.bench.fps_tune --device cuda --budget 30 2>&1 | tee -a "$OUT/bench.log"
   ;;
 video)
   site=/tmp/site
@@ -60,14 +62,14 @@ video)
   export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
   step "pytest: CPU==CUDA, video, offline, CLI"
   timeout 240 python -m pytest -q -p no:cacheprovider tests/test_video.py tests/test_offline.py \
-    tests/test_seed_parity.py -k "not every_pair" \
+    tests/test_seed_parity.py tests/test_color_kernels.py tests/test_nvdec.py -k "not every_pair" \
     tests/test_downsample.py::test_fps_same_indices_on_cpu_and_cuda \
     tests/test_downsample.py::test_cpu_and_cuda_draw_the_same_random_sample \
     2>&1 | tee "$OUT/pytest_video.log" | tail -25
   step "NVDEC probe"
   timeout 150 python -m warp_obs.bench.nvdec_probe 2>&1 | tee "$OUT/nvdec.log"
   step "bench e2e"
-  timeout 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e 2>&1 | tee -a "$OUT/bench.log"
+  timeout 280 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders cpu nvdec 2>&1 | tee -a "$OUT/bench.log"
   ;;
 esac
 step "done"

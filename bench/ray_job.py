@@ -46,13 +46,15 @@ def run(frames: int | None = None, device: str | None = None, episodes: int = 4,
     out = tempfile.mkdtemp(prefix="warp-obs-ray-out-")
     device = "cuda" if gpus else "cpu"
     wo.warmup((wo._torch.wp_device(torch.device(device)),))
-    # the plain job: one process, episodes in turn
-    t0 = time.perf_counter()
-    for ep in eps:
-        r = convert_episode(data, 0, ep, out_dir=os.path.join(out, "plain"), overwrite=True, device=device, seed=0,
-                            progress=False)
-        assert r.status == "done", r
-    t_plain = time.perf_counter() - t0
+    # the plain job: one process, episodes in turn; a first pass pays the process's one-time
+    # costs (swscale tables, the HDF5 writer's start), as Ray's cold pass does for its workers
+    for name in ("plain-cold", "plain"):
+        t0 = time.perf_counter()
+        for ep in eps:
+            r = convert_episode(data, 0, ep, out_dir=os.path.join(out, name), overwrite=True, device=device, seed=0,
+                                progress=False)
+            assert r.status == "done", r
+        t_plain = time.perf_counter() - t0
     n_frames = episodes * frames
     cpus = os.cpu_count() or 1
     ray.init(num_cpus=cpus, num_gpus=gpus, include_dashboard=False, log_to_driver=False)
@@ -65,6 +67,7 @@ def run(frames: int | None = None, device: str | None = None, episodes: int = 4,
             s = wo.rgbd_vid_to_pcd_ray(data, 0, eps, out_dir=os.path.join(out, name), overwrite=True, seed=0,
                                        cpus_per_task=per_task, progress=False)
             runs.append((time.perf_counter() - t0, sum(r.seconds for r in s.results)))
+            task_s = sorted(r.seconds for r in s.results)
             assert s.done == episodes, s.results
     finally:
         ray.shutdown()
@@ -76,7 +79,8 @@ def run(frames: int | None = None, device: str | None = None, episodes: int = 4,
             f"frames/s ({t_plain:.1f} s), Ray {n_frames / t_ray:.1f} frames/s ({t_ray:.1f} s); Ray overhead "
             f"{per_episode * 1e3:+.0f} ms an episode = {share:+.1%} of an episode's time (goal < 5%), of which "
             f"{(t_ray - in_tasks) / episodes * 1e3:.0f} ms outside the tasks (scheduling, transfer); the cold "
-            f"first pass (worker start, imports, kernel load) took {t_cold:.1f} s")
+            f"first pass (worker start, imports, kernel load) took {t_cold:.1f} s; warm pass task times "
+            f"{', '.join(f'{t:.2f}' for t in task_s)} s against {t_plain / episodes:.2f} s an episode in the plain job")
     print(line, flush=True)
     return [line]
 

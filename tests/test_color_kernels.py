@@ -98,3 +98,19 @@ def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
                                       tb.as_warp(rows), tb.as_warp(cols), 6, tb.as_warp(table), k, tb.as_warp(out),
                                       tb.wp_device(device), tb.wp_stream(device))
     torch.testing.assert_close(out.cpu(), want, rtol=0, atol=0)
+
+
+def test_nvdec_request_falls_back_with_one_notice(episode, capsys):
+    root, ep = episode
+    from warp_obs import video
+
+    video._NOTICES.clear()
+    kw = dict(data_path="", task_id=0, camera_id="head", demo_id="", output_size=(90, 90), device="cpu")
+    want = wo.RGBVideoLoader(path=ep.paths["rgb.head"], **kw).frames
+    for _ in range(2):
+        loader = wo.RGBVideoLoader(path=ep.paths["rgb.head"], decoder="nvdec", **kw)
+        assert not loader.hw and torch.equal(loader.frames, want)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "on the CPU (device cpu is not CUDA)" in err[0]
+    with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec"):
+        wo.RGBVideoLoader(path=ep.paths["rgb.head"], decoder="gpu", **kw)

@@ -178,7 +178,8 @@ def _pcd(args) -> int:
             return _fail(f"--out {out_dir}: not writable")
 
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
-               use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed)
+               use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
+               decoder=args.decoder)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
     summary = JobSummary()
@@ -284,6 +285,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=_positive, default=500)
     p.add_argument("--claim-timeout", type=float, default=900.0,
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
+    p.add_argument("--decoder", choices=("cpu", "nvdec"), default="cpu",
+                   help="nvdec: decode on the GPU's video engines when --device is CUDA (CPU otherwise, with "
+                        "a notice); default cpu")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",

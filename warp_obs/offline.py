@@ -119,7 +119,7 @@ def _read_poses(parquet: str, n_cams: int) -> np.ndarray:
 
 
 def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera_names, downsample_ratio,
-                  batch_size, frames: int, dev: torch.device):
+                  batch_size, frames: int, dev: torch.device, decoder: str = "cpu"):
     """Every camera's rgb and depth loader (closed by ``stack`` on every path), checked against
     the parquet's frame count and the camera's resolution; and the scaled intrinsics."""
     loaders, intrinsics = {}, {}
@@ -130,7 +130,7 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
             path = paths.videos[(cam_id, key)]
             loader = stack.enter_context(OBS_LOADER_MAP[key](
                 data_path=paths.root, task_id=0, demo_id="", camera_id=cam_id, path=path, output_size=size,
-                batch_size=batch_size, stride=batch_size, device=dev))
+                batch_size=batch_size, stride=batch_size, device=dev, decoder=decoder))
             if (loader.stream.height, loader.stream.width) != tuple(res):
                 raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
                                  f"got {loader.stream.height}x{loader.stream.width}")
@@ -187,6 +187,7 @@ def rgbd_vid_to_pcd(
     seed: Optional[int] = None,
     chunk_frames: int = 10,
     on_batch: Optional[Callable[[int], None]] = None,
+    decoder: str = "cpu",
 ) -> dict:
     """Convert one episode's RGB-D videos into fused point clouds, as the seed does, faster.
 
@@ -205,7 +206,10 @@ def rgbd_vid_to_pcd(
     open file or thread; ``overwrite=False`` refuses to replace an existing output; every input
     is checked first (missing files, frame counts that differ from the parquet's rows, wrong
     depth sizes or pixel formats), each error naming its file. ``on_batch(frames)`` is called
-    after each written batch (progress, claim refresh).
+    after each written batch (progress, claim refresh). ``decoder="nvdec"`` decodes the rgb and
+    depth videos on the GPU's video engines when ``device`` is CUDA and the hardware opens the
+    stream (frames stay in GPU memory; Warp kernels convert them exactly as the CPU path does),
+    and on the CPU otherwise, with a one-line notice.
 
     Returns
     -------
@@ -229,7 +233,8 @@ def rgbd_vid_to_pcd(
     timing = dict(decode_wait=0.0, transfer=0.0, kernels=0.0, download=0.0, hdf5_write=0.0)
 
     with contextlib.ExitStack() as stack:
-        loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev)
+        loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
+                                            decoder)
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
         tmp_path = claims.temp_path(paths.out)
         bar = None

@@ -11,12 +11,14 @@ from __future__ import annotations
 import functools
 import os
 import queue
+import sys
 import threading
 from typing import Dict, Generator, List, Optional, Sequence, Tuple
 
 import av
 import numpy as np
 import torch
+import warp as wp
 
 from . import _torch as tb
 from .constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
@@ -152,6 +154,14 @@ def nearest_exact_index(n_in: int, n_out: int) -> np.ndarray:
 
 
 _END = object()
+DECODERS = ("cpu", "nvdec")
+_NOTICES: set = set()
+
+
+def _notice_once(line: str) -> None:
+    if line not in _NOTICES:
+        _NOTICES.add(line)
+        print(line, file=sys.stderr, flush=True)
 
 
 class VideoLoader:
@@ -173,7 +183,8 @@ class VideoLoader:
                  output_size: Optional[Tuple[int, int]] = None, start_idx: int = 0,
                  end_idx: Optional[int] = None, start_idx_is_keyframe: bool = False, fps: int = 30,
                  downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
-                 tolerance_s: float = 1e-4, device=None, prefetch: Optional[int] = None, **kwargs):
+                 tolerance_s: float = 1e-4, device=None, prefetch: Optional[int] = None, decoder: str = "cpu",
+                 **kwargs):
         if batch_size is not None and batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
         if stride < 1:
@@ -184,16 +195,23 @@ class VideoLoader:
         self.path = os.fspath(path).replace(":", "+")
         if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video not found: {self.path}")
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, got {decoder!r}")
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.hw = False
         try:
-            self.container = av.open(self.path)
+            self.container = self._open_hw() if decoder != "cpu" else None
+            self.hw = self.container is not None
+            if not self.hw:
+                self.container = av.open(self.path)
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError) as exc:
             raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
-        self.stream.thread_type = "AUTO"
+        if not self.hw:  # FFmpeg's frame threads (the hardware decoder runs on its own)
+            self.stream.thread_type = "AUTO"
         self.batch_size = batch_size
         self.stride = stride
         self.output_size = tuple(output_size) if output_size is not None else None
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
         self._start_frame = int(start_idx)
         self._end_frame = int(end_idx) if end_idx is not None else int(self.stream.frames)
         self._start_idx_is_keyframe = start_idx_is_keyframe
@@ -219,6 +237,55 @@ class VideoLoader:
         except BaseException:
             self.close()  # a loader that fails its checks holds no file or thread
             raise
+
+    # -- GPU decoding ---------------------------------------------------------------------
+    _HW_FORMATS: Tuple[str, ...] = ()  # the NVDEC surface formats a subclass converts on the GPU
+
+    def _open_hw(self):
+        """The container opened on NVDEC (frames stay in GPU memory), or None after a one-line
+        notice when that cannot be: CPU device, no plane kernel for this loader, no CUDA
+        hwaccel in this FFmpeg, a stream the hardware decoder refuses, or a surface format the
+        kernels don't read. The first frame is decoded to check."""
+        reason = None
+        if self.device.type != "cuda":
+            reason = f"device {self.device} is not CUDA"
+        elif not self._HW_FORMATS:
+            reason = f"{type(self).__name__} has no GPU plane kernel"
+        else:
+            try:
+                from av.codec.hwaccel import HWAccel
+
+                index = self.device.index if self.device.index is not None else torch.cuda.current_device()
+                accel = HWAccel(device_type="cuda", device=str(index), allow_software_fallback=False, is_hw_owned=True)
+                with av.open(self.path, hwaccel=accel) as probe:
+                    first = next(probe.decode(video=0))
+                    fmt = getattr(first.sw_format, "name", None)
+                    if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
+                        raise ValueError(f"frames come as {first.format.name}/{fmt}, not cuda/{'|'.join(self._HW_FORMATS)}")
+                self._hw_format = fmt
+                self._hw_stream = torch.cuda.Stream(self.device)
+                return av.open(self.path, hwaccel=accel)
+            except Exception as exc:  # any failure: decode on the CPU instead
+                reason = f"{type(exc).__name__}: {exc}"
+        _notice_once(f"warp-obs: decoding {os.path.basename(os.path.dirname(self.path)) or self.path} on the CPU "
+                     f"({reason})")
+        return None
+
+    def _hw_planes(self, frame):
+        """The frame's planes as torch views of GPU memory (2-D, rows of pitch bytes). PyAV asks
+        for a synchronisation before export: the decoder's copy into the surface is done."""
+        torch.cuda.synchronize(self.device)
+        planes = []
+        for p in frame.planes[:2]:
+            t = torch.from_dlpack(p)
+            planes.append(t.flatten(-2) if t.dim() == 3 else t)  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
+        return planes
+
+    def _hw_indices(self):
+        if not hasattr(self, "_hw_rows"):
+            self._hw_rows = torch.from_numpy(self._rows.astype(np.int32)).to(self.device)
+            self._hw_cols = torch.from_numpy(self._cols.astype(np.int32)).to(self.device)
+        return tb.as_warp(self._hw_rows), tb.as_warp(self._hw_cols)
 
     # -- subclass hooks -----------------------------------------------------------------
     def _check_stream(self):
@@ -422,15 +489,26 @@ class RGBVideoLoader(VideoLoader):
         path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
         super().__init__(*args, path=path, **kwargs)
 
+    _HW_FORMATS = ("nv12",)
+
     def _check_stream(self):
         cc = self.stream.codec_context
         self._luts = None
-        if cc.pix_fmt == "yuv420p":
+        if self.hw or cc.pix_fmt == "yuv420p":
             self._color_key = (int(cc.colorspace), int(cc.color_range))
             self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(*self._color_key)]
             self._chroma_rows, self._chroma_cols = self._rows // 2, self._cols // 2
 
     def _decode(self, frame):
+        if self.hw:
+            y, uv = self._hw_planes(frame)
+            out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
+            rows, cols = self._hw_indices()
+            kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
+                                        0, tb.as_warp(out), tb.wp_device(self.device),
+                                        wp.stream_from_torch(self._hw_stream))
+            self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
+            return ("dev", out)
         if self._luts is None or (int(frame.colorspace), int(frame.color_range)) != self._color_key:
             rgb = self._pick(frame.to_ndarray(format="rgb24"))
             return ("rgb", np.ascontiguousarray(rgb.transpose(2, 0, 1)))
@@ -443,6 +521,8 @@ class RGBVideoLoader(VideoLoader):
 
     def _finish(self, raw):
         kinds = {k for k, _ in raw}
+        if kinds == {"dev"}:
+            return torch.cat([a for _, a in raw])
         batch = torch.from_numpy(np.stack([a for _, a in raw])).to(self.device)
         if kinds == {"rgb"}:
             return batch
@@ -559,7 +639,8 @@ class DepthVideoLoader(VideoLoader):
         super().__init__(*args, path=path, **kwargs)
 
     def _check_stream(self):
-        fmt = self.stream.codec_context.pix_fmt
+        # on NVDEC the codec reports its hardware format: the codes are the 10-bit stream's
+        fmt = "yuv420p10le" if self.hw else self.stream.codec_context.pix_fmt
         try:
             self._luma_dtype = np.uint16 if luma_bits(fmt) > 8 else np.uint8
             gray = gray16_table(fmt)
@@ -569,18 +650,29 @@ class DepthVideoLoader(VideoLoader):
         table = dequantize_depth(gray, self.min_depth, self.max_depth, self.shift, self.bits)
         self._table = torch.from_numpy(table.astype(np.float32)).to(self.device)
 
+    _HW_FORMATS = ("p010le",)
+
     def _decode(self, frame):
+        if self.hw:
+            (y, _) = self._hw_planes(frame)
+            out = torch.empty((1, len(self._rows), len(self._cols)), dtype=torch.float32, device=self.device)
+            rows, cols = self._hw_indices()
+            kcolor.launch_p010_pick_depth(tb.as_warp(y.view(torch.int16), dtype=wp.uint16), rows, cols, 6,
+                                          tb.as_warp(self._table), 0, tb.as_warp(out), tb.wp_device(self.device),
+                                          wp.stream_from_torch(self._hw_stream))
+            self._hw_stream.synchronize()
+            return out
         plane = frame.planes[0]
         item = np.dtype(self._luma_dtype).itemsize
         y = np.frombuffer(plane, dtype=self._luma_dtype).reshape(frame.height, plane.line_size // item)
         return np.ascontiguousarray(self._pick(y), dtype=np.uint16)
 
     def _finish(self, raw):
+        if self.hw:
+            return torch.cat(raw)
         codes = torch.from_numpy(np.stack(raw).view(np.int16)).to(self.device)
         out = torch.empty(codes.shape, dtype=torch.float32, device=self.device)
         if out.numel():
-            import warp as wp
-
             kdepth.launch_lookup(tb.as_warp(codes.view(-1), dtype=wp.uint16), tb.as_warp(self._table),
                                  tb.as_warp(out.view(-1)), tb.wp_device(self.device), tb.wp_stream(self.device))
         return out

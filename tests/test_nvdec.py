@@ -1,0 +1,38 @@
+"""CUDA only: the NVDEC path (PyAV's CUDA hwaccel, frames kept in GPU memory, converted by the
+plane kernels) gives the CPU path's batches bit for bit, for rgb and depth."""
+
+import pytest
+import torch
+
+import warp_obs as wo
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+@pytest.mark.parametrize("kind,cam,size", [("rgb", "head", (180, 180)), ("depth", "head", (180, 180)),
+                                           ("rgb", "left_wrist", (120, 120)), ("depth", "right_wrist", (53, 53))])
+def test_nvdec_equals_cpu_decoding(episode, kind, cam, size):
+    root, ep = episode
+    cls = wo.RGBVideoLoader if kind == "rgb" else wo.DepthVideoLoader
+    kw = dict(data_path="", task_id=0, camera_id=cam, demo_id="", path=ep.paths[f"{kind}.{cam}"], output_size=size,
+              batch_size=5, stride=5, device="cuda")
+    hw = cls(decoder="nvdec", **kw)
+    assert hw.hw, "the hardware decoder did not open (see the notice above)"
+    got = torch.cat(list(hw))
+    want = torch.cat(list(cls(**kw)))
+    assert got.shape == want.shape and got.device.type == "cuda"
+    assert torch.equal(got, want)
+
+
+def test_offline_job_with_nvdec_equals_cpu_decoding(episode, tmp_path):
+    import h5py
+
+    root, ep = episode
+    data = root.rsplit("/2025-challenge-demos", 1)[0]
+    outs = []
+    for decoder in ("cpu", "nvdec"):
+        res = wo.rgbd_vid_to_pcd(data, 0, ep.episode_id, ep.episode_id, device="cuda", progress=False, seed=0,
+                                 out_dir=str(tmp_path / decoder), decoder=decoder)
+        with h5py.File(res["path"]) as f:
+            outs.append(f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:])
+    assert (outs[0] == outs[1]).all()
