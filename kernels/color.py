@@ -32,6 +32,13 @@ def yuv_to_rgb(
     return wp.vec3ub(r, g, b)
 
 
+@wp.func
+def store_rgb(rgb: wp.array4d(dtype=wp.uint8), f: int, i: int, j: int, c: wp.vec3ub):
+    rgb[f, 0, i, j] = c[0]
+    rgb[f, 1, i, j] = c[1]
+    rgb[f, 2, i, j] = c[2]
+
+
 @wp.kernel
 def picked_yuv_rgb_kernel(
     # inputs: per frame, each output pixel's Y, U and V (picked by the decoder thread)
@@ -45,9 +52,7 @@ def picked_yuv_rgb_kernel(
 ):
     f, i, j = wp.tid()
     c = yuv_to_rgb(int(yuv[f, 0, i, j]), int(yuv[f, 1, i, j]), int(yuv[f, 2, i, j]), lut_r, lut_b, g_class, lut_g)
-    rgb[f, 0, i, j] = c[0]
-    rgb[f, 1, i, j] = c[1]
-    rgb[f, 2, i, j] = c[2]
+    store_rgb(rgb, f, i, j, c)
 
 
 @wp.kernel
@@ -71,9 +76,7 @@ def nv12_pick_rgb_kernel(
     half = (c // 2) * 2
     col = yuv_to_rgb(int(y_plane[r, c]), int(uv_plane[r // 2, half]), int(uv_plane[r // 2, half + 1]),
                      lut_r, lut_b, g_class, lut_g)
-    rgb[frame, 0, i, j] = col[0]
-    rgb[frame, 1, i, j] = col[1]
-    rgb[frame, 2, i, j] = col[2]
+    store_rgb(rgb, frame, i, j, col)
 
 
 @wp.kernel
