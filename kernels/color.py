@@ -10,7 +10,8 @@ a class per (U, V) and G2[class, Y]. All fit in cache; the result equals swscale
 Depth: the 10-bit luma code, P010 (NVDEC's output, ``Y << 6``) or yuv420p10le, maps through
 the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.video.gray16_table``).
 
-Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``).
+Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``), straight from
+the decoder's planes in GPU memory (NVDEC). On the CPU, swscale itself is as fast.
 """
 
 import warp as wp
@@ -30,29 +31,6 @@ def yuv_to_rgb(
     b = lut_b[y * 256 + u]
     g = lut_g[g_class[u * 256 + v] * 256 + y]
     return wp.vec3ub(r, g, b)
-
-
-@wp.func
-def store_rgb(rgb: wp.array4d(dtype=wp.uint8), f: int, i: int, j: int, c: wp.vec3ub):
-    rgb[f, 0, i, j] = c[0]
-    rgb[f, 1, i, j] = c[1]
-    rgb[f, 2, i, j] = c[2]
-
-
-@wp.kernel
-def picked_yuv_rgb_kernel(
-    # inputs: per frame, each output pixel's Y, U and V (picked by the decoder thread)
-    yuv: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W)
-    lut_r: wp.array(dtype=wp.uint8),
-    lut_b: wp.array(dtype=wp.uint8),
-    g_class: wp.array(dtype=wp.int32),
-    lut_g: wp.array(dtype=wp.uint8),
-    # outputs
-    rgb: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W)
-):
-    f, i, j = wp.tid()
-    c = yuv_to_rgb(int(yuv[f, 0, i, j]), int(yuv[f, 1, i, j]), int(yuv[f, 2, i, j]), lut_r, lut_b, g_class, lut_g)
-    store_rgb(rgb, f, i, j, c)
 
 
 @wp.kernel
@@ -76,7 +54,9 @@ def nv12_pick_rgb_kernel(
     half = (c // 2) * 2
     col = yuv_to_rgb(int(y_plane[r, c]), int(uv_plane[r // 2, half]), int(uv_plane[r // 2, half + 1]),
                      lut_r, lut_b, g_class, lut_g)
-    store_rgb(rgb, frame, i, j, col)
+    rgb[frame, 0, i, j] = col[0]
+    rgb[frame, 1, i, j] = col[1]
+    rgb[frame, 2, i, j] = col[2]
 
 
 @wp.kernel
@@ -94,12 +74,6 @@ def p010_pick_depth_kernel(
     i, j = wp.tid()
     code = int(y_plane[rows[i], cols[j]]) >> shift
     depth[frame, i, j] = table[wp.min(code, table.shape[0] - 1)]
-
-
-def launch_picked_yuv_rgb(yuv, luts, rgb, device, stream=None):
-    """yuv (n, 3, H, W) uint8 picked Y, U, V -> rgb (n, 3, H, W) uint8 (luts: r, b, g_class, g)."""
-    wp.launch(picked_yuv_rgb_kernel, dim=(yuv.shape[0], yuv.shape[2], yuv.shape[3]), inputs=[yuv, *luts],
-              outputs=[rgb], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_nv12_pick_rgb(y_plane, uv_plane, rows, cols, luts, frame, rgb, device, stream=None):

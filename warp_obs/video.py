@@ -480,59 +480,38 @@ def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
 
 class RGBVideoLoader(VideoLoader):
     """RGB batches (B, 3, H, W) uint8, equal to the seed's ``to_ndarray("rgb24")`` then
-    nearest-exact resize. For yuv420p video (BEHAVIOR's) the decoding thread keeps only the Y, U
-    and V samples of the pixels the resize keeps, and a Warp kernel on ``device`` converts them
-    through tables read off swscale's own conversion (``yuv_rgb_tables``): the same bytes, for
-    1/16 of the pixels at ratio 4. Other pixel formats are converted by swscale in full."""
+    nearest-exact resize. On the CPU the decoding thread converts with swscale (SIMD, about
+    0.8 ms a 720x720 frame) and keeps the pixels the resize keeps. On NVDEC (``decoder="nvdec"``)
+    frames stay in GPU memory and a Warp kernel converts only the kept pixels of the NV12 planes
+    through tables read off swscale's own conversion (``yuv_rgb_tables``): the same bytes."""
+
+    _HW_FORMATS = ("nv12",)
 
     def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
         path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
         super().__init__(*args, path=path, **kwargs)
 
-    _HW_FORMATS = ("nv12",)
-
     def _check_stream(self):
-        cc = self.stream.codec_context
-        self._luts = None
-        if self.hw or cc.pix_fmt == "yuv420p":
-            self._color_key = (int(cc.colorspace), int(cc.color_range))
-            self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(*self._color_key)]
-            self._chroma_rows, self._chroma_cols = self._rows // 2, self._cols // 2
+        if self.hw:
+            cc = self.stream.codec_context
+            self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(int(cc.colorspace),
+                                                                                       int(cc.color_range))]
 
     def _decode(self, frame):
-        if self.hw:
-            y, uv = self._hw_planes(frame)
-            out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
-            rows, cols = self._hw_indices()
-            kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
-                                        0, tb.as_warp(out), tb.wp_device(self.device),
-                                        wp.stream_from_torch(self._hw_stream))
-            self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
-            return ("dev", out)
-        if self._luts is None or (int(frame.colorspace), int(frame.color_range)) != self._color_key:
-            rgb = self._pick(frame.to_ndarray(format="rgb24"))
-            return ("rgb", np.ascontiguousarray(rgb.transpose(2, 0, 1)))
-        planes = [np.frombuffer(p, np.uint8).reshape(p.height, p.line_size) for p in frame.planes[:3]]
-        out = np.empty((3, len(self._rows), len(self._cols)), np.uint8)
-        out[0] = planes[0][self._rows][:, self._cols]
-        out[1] = planes[1][self._chroma_rows][:, self._chroma_cols]
-        out[2] = planes[2][self._chroma_rows][:, self._chroma_cols]
-        return ("yuv", out)
+        if not self.hw:
+            return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1))
+        y, uv = self._hw_planes(frame)
+        out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
+        rows, cols = self._hw_indices()
+        kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
+                                    0, tb.as_warp(out), tb.wp_device(self.device), wp.stream_from_torch(self._hw_stream))
+        self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
+        return out
 
     def _finish(self, raw):
-        kinds = {k for k, _ in raw}
-        if kinds == {"dev"}:
-            return torch.cat([a for _, a in raw])
-        batch = torch.from_numpy(np.stack([a for _, a in raw])).to(self.device)
-        if kinds == {"rgb"}:
-            return batch
-        if kinds != {"yuv"}:  # colour metadata changed within a batch: convert what was kept
-            raise ValueError(f"{self.path}: colour metadata changes between frames")
-        rgb = torch.empty_like(batch)
-        if rgb.numel():
-            kcolor.launch_picked_yuv_rgb(tb.as_warp(batch), [tb.as_warp(t) for t in self._luts], tb.as_warp(rgb),
-                                         tb.wp_device(self.device), tb.wp_stream(self.device))
-        return rgb
+        if self.hw:
+            return torch.cat(raw)
+        return torch.from_numpy(np.stack(raw)).to(self.device)
 
 
 _RGB_TABLES: Dict[tuple, tuple] = {}
