@@ -20,8 +20,8 @@ from .common import best_device
 
 def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
         decoders=("cpu",)) -> list[str]:
-    from warp_obs.offline import rgbd_vid_to_pcd
-    from warp_obs.synthetic import write_episode
+    from warp_obs.behavior.offline import rgbd_vid_to_pcd
+    from warp_obs.demo.synthetic import write_episode
 
     import warp_obs as wo
 

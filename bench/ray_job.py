@@ -19,8 +19,8 @@ import torch
 
 
 def _write(data: str, episodes, frames: int) -> None:
-    from warp_obs.offline import EpisodePaths
-    from warp_obs.synthetic import write_episode
+    from warp_obs.behavior.offline import EpisodePaths
+    from warp_obs.demo.synthetic import write_episode
 
     for ep in episodes:
         if not os.path.exists(EpisodePaths.of(data, 0, ep).parquet):
@@ -35,7 +35,7 @@ def run(frames: int | None = None, device: str | None = None, episodes: int = 4,
     import ray
 
     import warp_obs as wo
-    from warp_obs.offline import convert_episode
+    from warp_obs.behavior.offline import convert_episode
 
     frames = frames or 150
     if gpus is None:

@@ -39,7 +39,7 @@ def rng():
 @pytest.fixture(scope="session")
 def episode(tmp_path_factory):
     """A synthetic 12-frame BEHAVIOR episode at full R1Pro resolution, written once."""
-    from warp_obs.synthetic import write_episode
+    from warp_obs.demo.synthetic import write_episode
 
     root = tmp_path_factory.mktemp("dataset")
     ep = write_episode(str(root), frames=12)
@@ -49,7 +49,7 @@ def episode(tmp_path_factory):
 @pytest.fixture(scope="session")
 def task(tmp_path_factory):
     """A task with a 3-frame and two 8-frame episodes (ids 10, 20, 30), written once."""
-    from warp_obs.synthetic import write_episode
+    from warp_obs.demo.synthetic import write_episode
 
     root = tmp_path_factory.mktemp("task")
     for ep, frames in ((10, 3), (20, 8), (30, 8)):

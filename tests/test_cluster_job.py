@@ -20,9 +20,9 @@ import pytest
 import torch
 
 import warp_obs as wo
-from warp_obs import claims
+from warp_obs.behavior import claims
 from warp_obs.cli import main
-from warp_obs.offline import EpisodePaths, dataset_name, episode_done
+from warp_obs.behavior.offline import EpisodePaths, dataset_name, episode_done
 
 PY = sys.executable
 

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 import warp_obs as wo
 from warp_obs import _torch as tb
 from warp_obs.kernels import color as kcolor
-from warp_obs.video import gray16_table, nearest_exact_index, yuv_rgb_tables
+from warp_obs.behavior.video import gray16_table, nearest_exact_index, yuv_rgb_tables
 
 
 def _planes(fr):
@@ -102,7 +102,7 @@ def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
 
 def test_nvdec_request_falls_back_with_one_notice(episode, capsys):
     root, ep = episode
-    from warp_obs import video
+    from warp_obs.behavior import video
 
     video._NOTICES.clear()
     kw = dict(data_path="", task_id=0, camera_id="head", demo_id="", output_size=(90, 90), device="cpu")

@@ -10,9 +10,12 @@ import warp as wp
 from warp_obs.warmup import KERNEL_MODULES
 
 
-@pytest.mark.parametrize("name", KERNEL_MODULES)
+MODULES = [f"warp_obs.kernels.{name}" for name in KERNEL_MODULES] + ["warp_obs.demo.render_kernels"]
+
+
+@pytest.mark.parametrize("name", MODULES)
 def test_kernel_module_compiles_for_sm90(name, tmp_path):
     wp.init()
-    module = importlib.import_module(f"warp_obs.kernels.{name}")
+    module = importlib.import_module(name)
     out = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     assert out and all(p.exists() and p.stat().st_size > 1000 for p in out)

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 import warp_obs as wo
-from warp_obs.synthetic import SCENE, TABLE_TOP_Z
+from warp_obs.demo.synthetic import SCENE, TABLE_TOP_Z
 
 APPLE_CENTER, APPLE_R = SCENE[11][2]
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import warp_obs as wo
-from warp_obs.offline import EpisodePaths, convert_episode, dataset_name
+from warp_obs.behavior.offline import EpisodePaths, convert_episode, dataset_name
 
 ray = pytest.importorskip("ray")
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 import warp_obs as wo
-from warp_obs.video import nearest_exact_index
+from warp_obs.behavior.video import nearest_exact_index
 
 # ---------------------------------------------------------------------------------------
 # the seed's own expressions, written out here as the oracle (obs_utils, verbatim semantics)
@@ -119,7 +119,7 @@ def test_depth_writer_feeds_the_seeds_codes(tmp_path, rng, monkeypatch):
     # what write_video hands the encoder, compared with the seed's quantization of the same frames
     # (comparing two encodes would not do: FFmpeg's encode-side gray16le -> yuv420p10le conversion
     # varies between runs here, 3 of 32 identical encodes differed)
-    import warp_obs.video as wv
+    import warp_obs.behavior.video as wv
 
     fed = []
     real = wv._encode

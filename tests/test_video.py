@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 import warp_obs as wo
 from warp_obs.constants import CAMERA_INTRINSICS
-from warp_obs.synthetic import camera_poses, render
+from warp_obs.demo.synthetic import camera_poses, render
 
 DEMO = "00000010"
 

@@ -4,16 +4,7 @@ Swap ``from omnigibson.learning.utils.obs_utils import ...`` for ``from warp_obs
 same names, signatures and semantics, on CPU or CUDA torch tensors.
 """
 
-import os as _os
-
-# A checkout keeps kernels/ and bench/ beside warp_obs/; they install as warp_obs.kernels and
-# warp_obs.bench. When the package is imported straight from a checkout (the repository root on
-# sys.path, as `python -m pytest` there does), let those subpackages resolve beside it.
-_root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
-if _os.path.isfile(_os.path.join(_root, "kernels", "__init__.py")) and _root not in __path__:
-    __path__.append(_root)
-
-from .constants import (  # noqa: E402
+from .constants import (
     CAMERA_INTRINSICS,
     DEPTH_BITS,
     DEPTH_SHIFT,
@@ -40,9 +31,9 @@ from .semantics import (
     semantic_class_id_to_name,
     semantic_class_name_to_id,
 )
-from .offline import rgbd_vid_to_pcd
-from .ray_job import rgbd_vid_to_pcd_ray
-from .video import (
+from .behavior.offline import rgbd_vid_to_pcd
+from .behavior.ray_job import rgbd_vid_to_pcd_ray
+from .behavior.video import (
     OBS_LOADER_MAP,
     DepthVideoLoader,
     RGBVideoLoader,

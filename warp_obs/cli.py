@@ -94,9 +94,9 @@ def _demo(args) -> int:
     import h5py
 
     from .constants import DEFAULT_PCD_RANGE
-    from .offline import dataset_name, rgbd_vid_to_pcd
-    from .preview import render_preview
-    from .synthetic import write_episode
+    from .behavior.offline import dataset_name, rgbd_vid_to_pcd
+    from .demo.preview import render_preview
+    from .demo.synthetic import write_episode
 
     dev = _device(args.device)
     if args.frames < 2:
@@ -143,7 +143,7 @@ def _task_episodes(data_dir: str):
 
 
 def _pcd(args) -> int:
-    from .offline import DATASET_DIR, JobSummary, convert_episode, result_line
+    from .behavior.offline import DATASET_DIR, JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
     data_dir = os.path.join(args.data, DATASET_DIR, "data", f"task-{args.task:04d}")
@@ -226,14 +226,14 @@ def _say(line: dict, bar=None):
 
 
 def _pcd_ray(args, episodes, job) -> int:
-    from .offline import result_line
+    from .behavior.offline import result_line
 
     try:
-        from .ray_job import rgbd_vid_to_pcd_ray
+        from .behavior.ray_job import rgbd_vid_to_pcd_ray
 
         import ray  # noqa: F401
     except ImportError:
-        from .ray_job import INSTALL_HINT
+        from .behavior.ray_job import INSTALL_HINT
 
         return _fail(f"--ray: {INSTALL_HINT}")
     address = None if args.ray == "local" else args.ray

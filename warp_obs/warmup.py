@@ -9,7 +9,7 @@ import warp as wp
 
 from . import _torch as tb
 
-KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "sampling", "tilesort", "render")
+KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "sampling", "tilesort")
 
 
 def warmup(devices=("cpu",)) -> float:

@@ -20,12 +20,12 @@ import numpy as np
 import torch
 import warp as wp
 
-from . import _torch as tb
-from .constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
-from .depth import dequantize_depth, quantize_depth
-from .kernels import color as kcolor
-from .kernels import depth as kdepth
-from .segmentation import generate_yuv_palette, palette_to_ids
+from .. import _torch as tb
+from ..constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
+from ..depth import dequantize_depth, quantize_depth
+from ..kernels import color as kcolor
+from ..kernels import depth as kdepth
+from ..segmentation import generate_yuv_palette, palette_to_ids
 
 # ---------------------------------------------------------------------------------------
 # writers
@@ -112,7 +112,7 @@ def write_video(obs, video_writer, mode="rgb", batch_size=None, **kwargs) -> Non
                 raise ValueError("obs: seg frames hold ids that are not in seg_ids")
             _encode(container, stream, palette[to_index[ids]], "rgb24")
     elif mode == "bbox":
-        from .viz import overlay_bboxes_with_names
+        from ..viz import overlay_bboxes_with_names
 
         for key in ("bbox", "instance_mapping", "task_relevant_objects"):
             if key not in kwargs:

@@ -21,9 +21,9 @@ import pandas as pd
 import torch
 
 from . import claims
-from .constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
+from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
 from .h5writer import EpisodeWriter
-from .pointcloud import process_fused_point_cloud
+from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP
 
 logger = logging.getLogger(__name__)

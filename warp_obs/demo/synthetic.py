@@ -1,5 +1,5 @@
 """A synthetic BEHAVIOR episode in the real 2025-challenge layout: a table-top scene seen by
-the three R1Pro cameras from plausible poses with slow motion, ray-cast (kernels/render.py),
+the three R1Pro cameras from plausible poses with slow motion, ray-cast (render_kernels.py),
 encoded as BEHAVIOR encodes, with parquet, meta/episodes json, info.json, episodes.jsonl and
 tasks.jsonl. Its geometry is known, so a fused cloud can be checked against it.
 """
@@ -16,10 +16,10 @@ import pandas as pd
 import torch
 import warp as wp
 
-from . import _torch as tb
-from .constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, MAX_DEPTH, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
-from .kernels import render as krender
-from .video import create_video_writer, write_video
+from .. import _torch as tb
+from ..constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, MAX_DEPTH, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+from . import render_kernels as krender
+from ..behavior.video import create_video_writer, write_video
 
 TABLE_TOP_Z = 0.70
 TABLE = (np.array([0.35, -0.45, 0.66]), np.array([0.95, 0.45, TABLE_TOP_Z]))  # top slab, inside the crop box
@@ -115,7 +115,7 @@ def render(poses: np.ndarray, K: np.ndarray, resolution, device: str = "cpu"):
     """Ray-cast frames: poses (F, 7), K (3, 3) -> depth (F, H, W) float32 m, rgb (F, H, W, 3)
     uint8, ids (F, H, W) int32."""
     tb._init()
-    from .transforms import quat2mat
+    from ..transforms import quat2mat
 
     F = len(poses)
     H, W = resolution
