@@ -19,6 +19,17 @@ step() { echo "=== $(date +%T) $*" | tee -a "$OUT/summary.txt"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv | tee -a "$OUT/summary.txt"
 
 case "${1:-kernels}" in
+quick)
+  # what matters most when little device time is left: CUDA tests, then the headline benchmarks
+  step "pytest on CUDA (quick)"
+  timeout 150 python -m pytest -q -p no:cacheprovider tests/test_pointcloud.py tests/test_downsample.py \
+    tests/test_segmentation.py tests/test_transforms_depth.py tests/test_cuda_streams.py -k "not cpu_and_cuda" \
+    2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  for b in fused downsample online; do
+    step "bench $b"
+    timeout 90 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  done
+  ;;
 kernels)
   if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz && ! -d /tmp/tcsite/torch_cluster ]]; then
     # torch_cluster (the seed's FPS) has no wheel for the node's torch: build it while the tests run
