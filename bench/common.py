@@ -65,7 +65,8 @@ def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int
     for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
         res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
         H, W = res[0] // _ratio(downsample_ratio, cam_id), res[1] // _ratio(downsample_ratio, cam_id)
-        obs[f"{name}::rgb"] = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8).to(device).movedim(-3, -1)
+        rgb = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8)
+        obs[f"{name}::rgb"] = rgb.to(device).movedim(-3, -1)
         obs[f"{name}::depth_linear"] = (torch.rand((frames, H, W), generator=g) * 3.0 + 0.2).to(device)
         # cameras look forward-down from about 1.2 m: quaternion of a pitch near 35 degrees
         pitch = 0.6 + 0.05 * torch.randn(frames, generator=g)

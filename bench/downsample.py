@@ -66,7 +66,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     N = 61200
     clouds = {"surface cloud": torch.tensor(np.stack([surface_cloud(N, s) for s in range(B)]), device=dev)}
     obs = synthetic_r1pro_obs(B, dev)
-    clouds["fused synthetic R1Pro frame"] = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)[..., 3:].contiguous()
+    fused = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)
+    clouds["fused synthetic R1Pro frame"] = fused[..., 3:].contiguous()
     for name, xyz in clouds.items():
         ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
         # plain batched torch FPS: one full pass per step (slow: timed once)

@@ -54,7 +54,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
                                                        random_start=False), dev, repeats, warmup=2)
     fps_only = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=2)
     name, t_ref, idx = _ref_fps_time(xyz, M, dev, repeats)
-    extra = f" | 1 x {N} -> {M} on {device_name(dev)}; FPS alone {fps_only * 1e3:.2f} ms ({t_ref / fps_only:.1f}x {name})"
+    extra = (f" | 1 x {N} -> {M} on {device_name(dev)}; FPS alone {fps_only * 1e3:.2f} ms "
+             f"({t_ref / fps_only:.1f}x {name})")
     if idx is not None:
         same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
         extra += f", indices {'equal' if same else 'DIFFER'}"
@@ -67,7 +68,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
         name, t_ref, idx = _ref_fps_time(xyz, M, dev, max(2, repeats // 3))
         extra = f" | {B} x {xyz.shape[-2]} -> {M} on {device_name(dev)}"
         if idx is not None:
-            extra += f", indices {'equal' if torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False)) else 'DIFFER'}"
+            same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
+            extra += f", indices {'equal' if same else 'DIFFER'}"
         lines.append(report(f"FPS B={B} vs {name}", t_ref, ours, extra))
     return lines
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+import warp as wp
 
 import warp_obs as wo
 from warp_obs import _torch as tb
@@ -85,8 +86,9 @@ def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
     table = torch.from_numpy(wo.dequantize_depth(gray16_table("yuv420p10le")).astype(np.float32)).to(device)
     with av.open(path) as c:
         frames = list(c.decode(video=0))
-        want = torch.cat([F.interpolate(torch.from_numpy(wo.dequantize_depth(fr.reformat(format="gray16le").to_ndarray()))
-                                        .float()[None, None], size=size, mode="nearest-exact")[0] for fr in frames])
+        seed = [torch.from_numpy(wo.dequantize_depth(fr.reformat(format="gray16le").to_ndarray())).float()
+                for fr in frames]
+        want = torch.cat([F.interpolate(d[None, None], size=size, mode="nearest-exact")[0] for d in seed])
     H, W = frames[0].height, frames[0].width
     rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
     cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
@@ -94,7 +96,8 @@ def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
     for k, fr in enumerate(frames):
         y10 = _planes(fr)[0]
         p010 = (y10.astype(np.uint16) << 6)  # NVDEC's P010: the 10-bit code in the top bits
-        kcolor.launch_p010_pick_depth(tb.as_warp(torch.from_numpy(p010.view(np.int16)).to(device), dtype=__import__("warp").uint16),
+        y_plane = tb.as_warp(torch.from_numpy(p010.view(np.int16)).to(device), dtype=wp.uint16)
+        kcolor.launch_p010_pick_depth(y_plane,
                                       tb.as_warp(rows), tb.as_warp(cols), 6, tb.as_warp(table), k, tb.as_warp(out),
                                       tb.wp_device(device), tb.wp_stream(device))
     torch.testing.assert_close(out.cpu(), want, rtol=0, atol=0)

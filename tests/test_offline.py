@@ -29,7 +29,8 @@ def test_rgbd_vid_to_pcd_layout_and_values(episode, tmp_path, device):
     res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, batch_size=5, device=device, progress=False,
                              seed=0)
     assert res["path"] == os.path.join(folder, "pcd_vid", "task-0000", f"episode_{ep.episode_id:08d}.hdf5")
-    assert res["frames"] == 12 and set(res["timing"]) == {"decode_wait", "transfer", "kernels", "download", "hdf5_write"}
+    assert res["frames"] == 12
+    assert set(res["timing"]) == {"decode_wait", "transfer", "kernels", "download", "hdf5_write"}
     with h5py.File(res["path"]) as f:
         d = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"]
         assert d.shape == (12, 4096, 6) and d.dtype == np.float32 and d.compression == "lzf"
@@ -65,7 +66,8 @@ def test_fused_cloud_recovers_the_scene(episode, tmp_path, device):
     centers = []
     for cam, sl in slices.items():
         c = cloud[:, sl].reshape(-1, 6)
-        red = c[(c[:, 0] > 0.35) & (c[:, 1] < 0.15) & (c[:, 2] < 0.15) & (np.abs(c[:, 3:] - APPLE_CENTER).max(-1) < 0.1)]
+        near = np.abs(c[:, 3:] - APPLE_CENTER).max(-1) < 0.1
+        red = c[(c[:, 0] > 0.35) & (c[:, 1] < 0.15) & (c[:, 2] < 0.15) & near]
         assert len(red) > 20, cam
         r = np.linalg.norm(red[:, 3:] - APPLE_CENTER, axis=1)
         assert np.median(np.abs(r - APPLE_R)) < 0.015, cam

@@ -123,7 +123,11 @@ def test_depth_writer_feeds_the_seeds_codes(tmp_path, rng, monkeypatch):
 
     fed = []
     real = wv._encode
-    monkeypatch.setattr(wv, "_encode", lambda c, s, frames, fmt: (fed.append((frames.copy(), fmt)), real(c, s, frames, fmt)))
+    def spy(c, s, frames, fmt):
+        fed.append((frames.copy(), fmt))
+        return real(c, s, frames, fmt)
+
+    monkeypatch.setattr(wv, "_encode", spy)
     d = rng.uniform(0.2, 9.0, size=(3, 64, 64)).astype(np.float32)
     path = str(tmp_path / "d.mp4")
     c, s = wo.create_video_writer(path, (64, 64), codec_name="libx265", pix_fmt="yuv420p10le",

@@ -37,7 +37,8 @@ def test_depth_loader_equals_seed_decode(episode, device, cam, size):
     assert got.dtype == torch.float32 and got.shape == want.shape == (12, *size)
     torch.testing.assert_close(got, want, rtol=0, atol=0)
     # against the rendered truth: the 14-bit codes through 10-bit limited-range video
-    depth, _, _ = render(camera_poses(12)[cam], CAMERA_INTRINSICS["R1Pro"][cam], (480, 480) if cam != "head" else (720, 720))
+    full = (480, 480) if cam != "head" else (720, 720)
+    depth, _, _ = render(camera_poses(12)[cam], CAMERA_INTRINSICS["R1Pro"][cam], full)
     rows = np.floor((np.arange(size[0]) + 0.5) * depth.shape[1] / size[0]).astype(int)
     truth = depth[:, rows][:, :, rows]
     err = np.abs(got.numpy() - truth)[truth < 9.9]

@@ -45,7 +45,7 @@ def _device(spec):
     try:
         dev = torch.device(spec)
     except (RuntimeError, ValueError):
-        raise SystemExit(_fail(f"--device: expected cpu or cuda[:N], got {spec!r}"))
+        raise SystemExit(_fail(f"--device: expected cpu or cuda[:N], got {spec!r}")) from None
     if dev.type not in ("cpu", "cuda"):
         raise SystemExit(_fail(f"--device: expected cpu or cuda[:N], got {spec!r}"))
     if dev.type == "cuda":

@@ -44,8 +44,9 @@ def quantize_depth(depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_D
     Returns
     -------
     np.ndarray uint16 for numpy input (the seed's expression with its numpy-scalar bounds, so
-    float32 depth is computed in float64 under NumPy 2, as the seed does); torch.Tensor for tensor input, same shape and device, uint16 when this torch
-    has it (else int32), computed in float64 by a Warp kernel. Depth below ``min_depth`` and
+    float32 depth is computed in float64 under NumPy 2, as the seed does); torch.Tensor for
+    tensor input, same shape and device, uint16 when this torch has it (else int32), computed
+    in float64 by a Warp kernel. Depth below ``min_depth`` and
     NaN give code 0; depth above ``max_depth`` and +inf give the top code.
     """
     qmax, log_min, log_max = _params(min_depth, max_depth, shift, bits)

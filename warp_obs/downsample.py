@@ -43,7 +43,8 @@ def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch
     device = xyz.device
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     xyz = xyz.contiguous()
-    lo, hi = torch.empty((B, 3), dtype=torch.float32, device=device), torch.empty((B, 3), dtype=torch.float32, device=device)
+    lo = torch.empty((B, 3), dtype=torch.float32, device=device)
+    hi = torch.empty((B, 3), dtype=torch.float32, device=device)
     i32 = dict(dtype=torch.int32, device=device)
     codes, local = torch.empty(2 * B * N, **i32), torch.empty(2 * B * N, **i32)
     segments = torch.arange(0, (B + 1) * N, N, **i32)
@@ -188,7 +189,8 @@ def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, devi
                     order = torch.empty(B * cap, dtype=torch.int32, device=device)
                     tilesort.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
                 except Exception as exc:  # a device without the shared memory: same result via torch
-                    warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort")
+                    warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort",
+                                  stacklevel=2)
                     _tile_sort_ok[wdev] = False
                     sort = "torch"
             if sort == "torch":

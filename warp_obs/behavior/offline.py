@@ -322,7 +322,8 @@ class JobSummary:
 def result_line(r: EpisodeResult) -> Dict[str, str]:
     """The plain job's line for an episode result, and the stream it goes to."""
     if r.status == "done":
-        return {"out": f"episode {r.episode:08d}: {r.frames} frames, {r.frames / max(r.seconds, 1e-9):.1f} frames/s -> {r.path}"}
+        rate = r.frames / max(r.seconds, 1e-9)
+        return {"out": f"episode {r.episode:08d}: {r.frames} frames, {rate:.1f} frames/s -> {r.path}"}
     if r.status == "skipped":
         return {"out": f"episode {r.episode:08d}: done already ({r.path})"}
     if r.status == "claimed":

@@ -74,7 +74,8 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
     gpus = int(resources.get("GPU", 0))
     cpus = float(resources.get("CPU", 1))
     if gpus:
-        options = dict(num_gpus=1, num_cpus=cpus_per_task if cpus_per_task is not None else max(1.0, min(8.0, cpus // gpus)))
+        share = max(1.0, min(8.0, cpus // gpus))  # the node's CPUs per GPU, for decoding threads
+        options = dict(num_gpus=1, num_cpus=cpus_per_task if cpus_per_task is not None else share)
     else:
         options = dict(num_gpus=0, num_cpus=cpus_per_task if cpus_per_task is not None else min(2.0, cpus))
     task = ray.remote(_convert_task).options(max_retries=max_retries, retry_exceptions=False, **options)

@@ -261,7 +261,8 @@ class VideoLoader:
                     first = next(probe.decode(video=0))
                     fmt = getattr(first.sw_format, "name", None)
                     if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
-                        raise ValueError(f"frames come as {first.format.name}/{fmt}, not cuda/{'|'.join(self._HW_FORMATS)}")
+                        raise ValueError(f"frames come as {first.format.name}/{fmt}, "
+                                         f"not cuda/{'|'.join(self._HW_FORMATS)}")
                 self._hw_format = fmt
                 self._hw_stream = torch.cuda.Stream(self.device)
                 return av.open(self.path, hwaccel=accel)
@@ -504,7 +505,8 @@ class RGBVideoLoader(VideoLoader):
         out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
         rows, cols = self._hw_indices()
         kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
-                                    0, tb.as_warp(out), tb.wp_device(self.device), wp.stream_from_torch(self._hw_stream))
+                                    0, tb.as_warp(out), tb.wp_device(self.device),
+                                    wp.stream_from_torch(self._hw_stream))
         self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
         return out
 
@@ -549,7 +551,8 @@ def yuv_rgb_tables(colorspace: int = 2, color_range: int = 0) -> tuple:
         g = np.zeros((65536, 256), np.uint8)  # (U, V) -> G over Y
         g[Uf.astype(np.int64) * 256 + Vf, Y] = rgb[..., 1]
         shapes, g_class = np.unique(g, axis=0, return_inverse=True)
-        _RGB_TABLES[key] = (lut_r, lut_b, g_class.reshape(-1).astype(np.int32), np.ascontiguousarray(shapes).reshape(-1))
+        _RGB_TABLES[key] = (lut_r, lut_b, g_class.reshape(-1).astype(np.int32),
+                            np.ascontiguousarray(shapes).reshape(-1))
     return _RGB_TABLES[key]
 
 

@@ -125,7 +125,8 @@ def render(poses: np.ndarray, K: np.ndarray, resolution, device: str = "cpu"):
     depth = wp.empty((F, H, W), dtype=wp.float32, device=device)
     rgb = wp.empty((F, H, W, 3), dtype=wp.uint8, device=device)
     ids = wp.empty((F, H, W), dtype=wp.int32, device=device)
-    krender.launch_render(wp.array(M, dtype=wp.mat33, device=device), wp.array(poses[:, :3], dtype=wp.vec3, device=device),
+    krender.launch_render(wp.array(M, dtype=wp.mat33, device=device),
+                          wp.array(poses[:, :3], dtype=wp.vec3, device=device),
                           boxes, spheres, FLOOR_ID, MAX_DEPTH, depth, rgb, ids, device)
     return depth.numpy(), rgb.numpy(), ids.numpy()
 
@@ -155,7 +156,8 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     written path.
     """
     if frames < 2:
-        raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), got {frames}")
+        raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), "
+                         f"got {frames}")
     episode_id = task_id * 10000 + 10 if episode_id is None else int(episode_id)
     root = os.path.join(os.fspath(data_folder), "2025-challenge-demos")
     ep = Episode(root, task_id, episode_id, frames)
@@ -241,7 +243,8 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
                 "observation.cam_rel_poses": {"dtype": "float32", "shape": [21]},
                 "observation.state": {"dtype": "float32", "shape": [256]},
                 "action": {"dtype": "float32", "shape": [23]},
-                **{f"observation.images.{k}.{c}": {"dtype": "video", "shape": list(res[c]) + ([3] if k != "depth" else [1])}
+                **{f"observation.images.{k}.{c}": {"dtype": "video",
+                                                   "shape": list(res[c]) + ([3] if k != "depth" else [1])}
                    for c in cams for k in ("rgb", "depth", "seg_instance_id")},
             },
         }, f, indent=1)
