@@ -130,3 +130,13 @@ def test_writers_and_bad_files(tmp_path, rng):
     # an 8-bit video read as depth: the seed reads it through gray16le, and so does warp-obs
     depth = wo.DepthVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path).frames
     torch.testing.assert_close(depth, seed_frames(path, "depth", (32, 32)), rtol=0, atol=0)
+
+
+def test_unknown_loader_options_are_refused(episode):
+    root, ep = episode
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['batchsize'\]"):
+        wo.RGBVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, batchsize=4)
+    with pytest.raises(TypeError, match="positional"):
+        wo.DepthVideoLoader(ep.root, 0, "head", DEMO, 4)
+    # what each loader knows is taken: depth quantization, seg ids
+    wo.DepthVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, bits=14, shift=3.5).close()

@@ -176,7 +176,9 @@ class VideoLoader:
       while the caller computes;
     - ``query_timestamps`` (seconds): yield the frames nearest these times instead, in the given
       order, raising ValueError when the nearest frame is farther than ``tolerance_s``;
-    - ``device``: where batches are finished (dequantized, decoded to ids) and returned.
+    - ``device``: where batches are finished (dequantized, decoded to ids) and returned;
+    - ``decoder="nvdec"``: decode on the GPU's video engines (see ``rgbd_vid_to_pcd``);
+    - unknown options raise TypeError (the seed ignores them, so a misspelt one went unnoticed).
     """
 
     def __init__(self, *args, path: str, batch_size: Optional[int] = None, stride: int = 1,
@@ -195,6 +197,11 @@ class VideoLoader:
         self.path = os.fspath(path).replace(":", "+")
         if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video not found: {self.path}")
+        # the seed swallows unknown options; a misspelt one (batchsize=...) would then be ignored
+        if args:
+            raise TypeError(f"{type(self).__name__}: unexpected positional arguments {args!r} (options are keywords)")
+        if kwargs:
+            raise TypeError(f"{type(self).__name__}: unexpected keyword arguments {sorted(kwargs)}")
         if decoder not in DECODERS:
             raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, got {decoder!r}")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
