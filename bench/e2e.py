@@ -20,6 +20,7 @@ from .common import best_device
 
 def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
         decoders=("cpu",)) -> list[str]:
+    from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import rgbd_vid_to_pcd
     from warp_obs.demo.synthetic import write_episode
 
@@ -30,7 +31,7 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     wo.warmup((wo._torch.wp_device(dev),))
     folder = data or tempfile.mkdtemp(prefix="warp-obs-e2e-")
     ep_id = 10
-    marker = os.path.join(folder, "2025-challenge-demos", "data", "task-0000", f"episode_{ep_id:08d}.parquet")
+    marker = EpisodePaths.of(folder, 0, ep_id).parquet
     if not os.path.exists(marker):
         t0 = time.perf_counter()
         write_episode(folder, frames=frames, episode_id=ep_id)

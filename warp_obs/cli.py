@@ -143,10 +143,11 @@ def _task_episodes(data_dir: str):
 
 
 def _pcd(args) -> int:
-    from .behavior.offline import DATASET_DIR, JobSummary, convert_episode, result_line
+    from .behavior.layout import DATASET_DIR, task_data_folder
+    from .behavior.offline import JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
-    data_dir = os.path.join(args.data, DATASET_DIR, "data", f"task-{args.task:04d}")
+    data_dir = task_data_folder(args.data, args.task)
     if not os.path.isdir(os.path.join(args.data, DATASET_DIR)):
         return _fail(f"--data {args.data}: no {DATASET_DIR}/ folder in it")
     if args.episodes:

@@ -21,40 +21,13 @@ import pandas as pd
 import torch
 
 from . import claims
+from .layout import DATASET_DIR, VIDEO_KEYS, EpisodePaths  # noqa: F401  (DATASET_DIR: public)
 from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
 from .h5writer import EpisodeWriter
 from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP
 
 logger = logging.getLogger(__name__)
-
-DATASET_DIR = "2025-challenge-demos"
-VIDEO_KEYS = {"rgb": "rgb", "depth_linear": "depth"}  # loader key -> video folder key
-
-
-@dataclass(frozen=True)
-class EpisodePaths:
-    """Where BEHAVIOR keeps one episode's files, and where its point clouds go."""
-
-    root: str  # <data>/2025-challenge-demos
-    parquet: str
-    meta: str
-    videos: Dict[Tuple[str, str], str] = field(hash=False)  # (camera id, "rgb" | "depth_linear") -> mp4
-    out: str
-
-    @classmethod
-    def of(cls, data_folder: str, task_id: int, demo_id: int, camera_ids=ROBOT_CAMERA_NAMES["R1Pro"],
-           out_dir: Optional[str] = None) -> "EpisodePaths":
-        data_folder = os.fspath(data_folder)
-        root = os.path.join(data_folder, DATASET_DIR)
-        task, name = f"task-{int(task_id):04d}", f"episode_{int(demo_id):08d}"
-        videos = {(cam, key): os.path.join(root, "videos", task, f"observation.images.{folder}.{cam}", f"{name}.mp4")
-                  for cam in camera_ids for key, folder in VIDEO_KEYS.items()}
-        out_root = os.fspath(out_dir) if out_dir is not None else os.path.join(data_folder, "pcd_vid")
-        return cls(root, os.path.join(root, "data", task, f"{name}.parquet"),
-                   os.path.join(root, "meta", "episodes", task, f"{name}.json"), videos,
-                   os.path.join(out_root, task, f"{name}.hdf5"))
-
 
 def episode_paths(data_folder: str, task_id: int, demo_id: int, robot_camera_names: Dict[str, str],
                   out_dir: Optional[str] = None) -> EpisodePaths:

@@ -26,6 +26,7 @@ from ..depth import dequantize_depth, quantize_depth
 from ..kernels import color as kcolor
 from ..kernels import depth as kdepth
 from ..segmentation import generate_yuv_palette, palette_to_ids
+from .layout import video_path
 
 # ---------------------------------------------------------------------------------------
 # writers
@@ -483,7 +484,7 @@ class VideoLoader:
 
 
 def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
-    return f"{data_path}/videos/task-{int(task_id):04d}/observation.images.{key}.{camera_id}/episode_{demo_id}.mp4"
+    return video_path(data_path, task_id, key, camera_id, str(demo_id))
 
 
 class RGBVideoLoader(VideoLoader):

@@ -19,6 +19,7 @@ import warp as wp
 from .. import _torch as tb
 from ..constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, MAX_DEPTH, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
 from . import render_kernels as krender
+from ..behavior.layout import EpisodePaths, video_path
 from ..behavior.video import create_video_writer, write_video
 
 TABLE_TOP_Z = 0.70
@@ -159,9 +160,9 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
         raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), "
                          f"got {frames}")
     episode_id = task_id * 10000 + 10 if episode_id is None else int(episode_id)
-    root = os.path.join(os.fspath(data_folder), "2025-challenge-demos")
+    paths = EpisodePaths.of(data_folder, task_id, episode_id)
+    root = paths.root
     ep = Episode(root, task_id, episode_id, frames)
-    name = f"episode_{episode_id:08d}"
     poses = camera_poses(frames)
     seen: Dict[str, set] = {}
     # first pass: which ids each camera sees (palettes are per camera, in unique_ins_ids order)
@@ -185,7 +186,7 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
         writers = {}
         for key, fmt, opts in (("rgb", "yuv420p", RGB_OPTIONS), ("depth", "yuv420p10le", DEPTH_OPTIONS),
                                ("seg_instance_id", "yuv420p", RGB_OPTIONS)):
-            path = os.path.join(root, "videos", f"task-{task_id:04d}", f"observation.images.{key}.{cam}", f"{name}.mp4")
+            path = video_path(root, task_id, key, cam, episode_id)
             os.makedirs(os.path.dirname(path), exist_ok=True)
             options = dict(opts)
             if preset:
@@ -219,13 +220,13 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
         "action": list(g.normal(size=(T, 23)).astype(np.float32)),
         "observation.task_info": list(g.normal(size=(T, 8)).astype(np.float32)),
     })
-    data = os.path.join(root, "data", f"task-{task_id:04d}", f"{name}.parquet")
+    data = paths.parquet
     os.makedirs(os.path.dirname(data), exist_ok=True)
     df.to_parquet(data, index=False)
     ep.paths["parquet"] = data
     # meta
     meta = os.path.join(root, "meta")
-    epmeta = os.path.join(meta, "episodes", f"task-{task_id:04d}", f"{name}.json")
+    epmeta = paths.meta
     os.makedirs(os.path.dirname(epmeta), exist_ok=True)
     mapping = {str(0): "background", str(1): "unlabelled", **{str(k): v[0] for k, v in SCENE.items()}}
     info = {"ins_id_mapping": json.dumps(mapping), "task_name": TASK_NAME}
