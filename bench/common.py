@@ -7,9 +7,9 @@ import time
 
 import torch
 
-from warp_obs.constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+from warp_obs.constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, downsampled_size, scaled_intrinsics
 
-PCD_RANGE = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+PCD_RANGE = DEFAULT_PCD_RANGE
 
 
 def best_device() -> torch.device:
@@ -50,9 +50,7 @@ def _ratio(downsample_ratio, cam_id: str) -> int:
 def r1pro_intrinsics(downsample_ratio: int | dict = 4) -> dict:
     out = {}
     for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
-        K = torch.from_numpy(CAMERA_INTRINSICS["R1Pro"][cam_id]) / _ratio(downsample_ratio, cam_id)
-        K[-1, -1] = 1.0
-        out[name] = K
+        out[name] = torch.from_numpy(scaled_intrinsics(cam_id, _ratio(downsample_ratio, cam_id)))
     return out
 
 
@@ -63,8 +61,7 @@ def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int
     obs = {}
     poses = []
     for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
-        res = HEAD_RESOLUTION if cam_id == "head" else WRIST_RESOLUTION
-        H, W = res[0] // _ratio(downsample_ratio, cam_id), res[1] // _ratio(downsample_ratio, cam_id)
+        H, W = downsampled_size(cam_id, _ratio(downsample_ratio, cam_id))
         rgb = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8)
         obs[f"{name}::rgb"] = rgb.to(device).movedim(-3, -1)
         obs[f"{name}::depth_linear"] = (torch.rand((frames, H, W), generator=g) * 3.0 + 0.2).to(device)

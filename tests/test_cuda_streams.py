@@ -4,10 +4,11 @@ import pytest
 import torch
 
 import warp_obs as wo
+from warp_obs.constants import DEFAULT_PCD_RANGE
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
-BOUNDS = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+BOUNDS = DEFAULT_PCD_RANGE
 
 
 def _obs(frames=8):

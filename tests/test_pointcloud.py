@@ -5,10 +5,11 @@ import pytest
 import torch
 
 import warp_obs as wo
+from warp_obs.constants import DEFAULT_PCD_RANGE
 from helpers import random_K, random_depth, random_poses, strided_copy
 import oracle
 
-BOUNDS = (-0.2, 1.0, -1.0, 1.0, -0.2, 1.5)
+BOUNDS = DEFAULT_PCD_RANGE
 
 
 def _assert_points(got, want, atol=2e-4):

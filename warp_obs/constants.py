@@ -49,9 +49,9 @@ def camera_resolution(camera_id: str) -> tuple:
 
 
 def scaled_intrinsics(camera_id: str, downsample_ratio: int = 4, robot: str = "R1Pro") -> np.ndarray:
-    """K of a camera at 1/downsample_ratio resolution, as the seed scales it: K / ratio with
-    K[2, 2] reset to 1."""
-    K = CAMERA_INTRINSICS[robot][camera_id].astype(np.float64) / downsample_ratio
+    """K of a camera at 1/downsample_ratio resolution, as the seed scales it: K / ratio in the
+    constants' float32, with K[2, 2] reset to 1."""
+    K = CAMERA_INTRINSICS[robot][camera_id] / np.float32(downsample_ratio)
     K[-1, -1] = 1.0
     return K
 

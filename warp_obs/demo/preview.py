@@ -8,6 +8,8 @@ import zlib
 
 import numpy as np
 
+from ..constants import DEFAULT_PCD_RANGE
+
 
 def write_png(path: str, image: np.ndarray) -> None:
     """image (H, W, 3) uint8 -> an 8-bit RGB PNG."""
@@ -116,7 +118,7 @@ def _panel(view: np.ndarray, name: str, h_axis: str, h_range, v_axis: str, v_ran
     return panel
 
 
-def render_preview(cloud: np.ndarray, path: str, pcd_range=(-0.2, 1.0, -1.0, 1.0, -0.2, 1.5), size: int = 360,
+def render_preview(cloud: np.ndarray, path: str, pcd_range=DEFAULT_PCD_RANGE, size: int = 360,
                    title: str = "") -> None:
     """cloud (N, 6) [r, g, b (0-1), x, y, z] in the robot base frame -> a PNG of three views
     (top, front, side), each framed by the crop box ``pcd_range`` with axis ticks in metres

@@ -17,7 +17,7 @@ import torch
 import warp as wp
 
 from .. import _torch as tb
-from ..constants import CAMERA_INTRINSICS, HEAD_RESOLUTION, MAX_DEPTH, ROBOT_CAMERA_NAMES, WRIST_RESOLUTION
+from ..constants import CAMERA_INTRINSICS, MAX_DEPTH, ROBOT_CAMERA_NAMES, camera_resolution
 from . import render_kernels as krender
 from ..behavior.layout import EpisodePaths, video_path
 from ..behavior.video import create_video_writer, write_video
@@ -167,7 +167,7 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     seen: Dict[str, set] = {}
     # first pass: which ids each camera sees (palettes are per camera, in unique_ins_ids order)
     cams = ROBOT_CAMERA_NAMES["R1Pro"]
-    res = {c: HEAD_RESOLUTION if c == "head" else WRIST_RESOLUTION for c in cams}
+    res = {c: camera_resolution(c) for c in cams}
     bar = None
     if progress:
         from tqdm import tqdm
