@@ -35,6 +35,13 @@ def column(M: wp.mat33) -> wp.vec3:
     return wp.vec3(M[0, 0], M[1, 0], M[2, 0])
 
 
+@wp.func
+def back_project(d: wp.float32, ray0: wp.vec3, col0: wp.vec3, u: int, t: wp.vec3) -> wp.vec3:
+    # p = R diag(1, -1, -1) (d K^-1 [u, v, 1]) + t, with the frame's folded 3x3 matrix M:
+    # M [u, v, 1] = M [0, v, 1] + u M[:, 0] (row ray + u column), one multiply-add a pixel
+    return d * (ray0 + wp.float32(u) * col0) + t
+
+
 @wp.kernel
 def depth_to_pcd_kernel(
     # inputs
@@ -51,7 +58,7 @@ def depth_to_pcd_kernel(
     col0 = column(M)
     ray0 = row_ray(M, v)
     for u in range(j * run, wp.min(depth.shape[2], (j + 1) * run)):
-        points[f, v, u] = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
+        points[f, v, u] = back_project(depth[f, v, u], ray0, col0, u, t)
 
 
 @wp.func
@@ -74,6 +81,13 @@ def unit_color(c: wp.uint8, unit: wp.array(dtype=wp.float32)) -> wp.float32:
 def unit_color(c: wp.float32, unit: wp.array(dtype=wp.float32)) -> wp.float32:  # noqa: F811 (a Warp overload)
     # true division, as the seed's `rgb / 255.0`, so colours match bit for bit
     return c / wp.float32(255.0)
+
+
+@wp.func
+def pixel_row(p: wp.vec3, rgb: wp.array4d(dtype=Any), f: int, v: int, u: int, unit: wp.array(dtype=wp.float32),
+              lo: wp.vec3, hi: wp.vec3) -> vec6:
+    return crop_row(p, unit_color(rgb[f, v, u, 0], unit), unit_color(rgb[f, v, u, 1], unit),
+                    unit_color(rgb[f, v, u, 2], unit), lo, hi)
 
 
 @wp.kernel
@@ -100,10 +114,8 @@ def fuse_depth_kernel(
     col0 = column(M)
     ray0 = row_ray(M, v)
     for u in range(j * run, wp.min(W, (j + 1) * run)):
-        p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
-        fused[f, offset + v * W + u] = crop_row(
-            p, unit_color(rgb[f, v, u, 0], unit), unit_color(rgb[f, v, u, 1], unit),
-            unit_color(rgb[f, v, u, 2], unit), lo, hi)
+        p = back_project(depth[f, v, u], ray0, col0, u, t)
+        fused[f, offset + v * W + u] = pixel_row(p, rgb, f, v, u, unit, lo, hi)
 
 
 @wp.kernel
@@ -127,7 +139,7 @@ def crop_xyz_depth_kernel(
     col0 = column(M)
     ray0 = row_ray(M, v)
     for u in range(j * run, wp.min(W, (j + 1) * run)):
-        p = depth[f, v, u] * (ray0 + wp.float32(u) * col0) + t
+        p = back_project(depth[f, v, u], ray0, col0, u, t)
         xyz[f, offset + v * W + u] = wp.where(inside_box(p, lo, hi), p, wp.vec3(0.0))
 
 
@@ -154,9 +166,8 @@ def gather_depth_kernel(
         v = g // W
         u = g - v * W
         M = rot[f]
-        p = depth[f, v, u] * (row_ray(M, v) + wp.float32(u) * column(M)) + pos[f]
-        out[f, i] = crop_row(p, unit_color(rgb[f, v, u, 0], unit), unit_color(rgb[f, v, u, 1], unit),
-                             unit_color(rgb[f, v, u, 2], unit), lo, hi)
+        p = back_project(depth[f, v, u], row_ray(M, v), column(M), u, pos[f])
+        out[f, i] = pixel_row(p, rgb, f, v, u, unit, lo, hi)
 
 
 @wp.func

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Optional, Tuple
+from typing import Callable, Optional, Tuple
 
 import torch
 import warp as wp
@@ -24,7 +24,7 @@ def _seed(seed: Optional[int]) -> int:
     return int(seed) % (2**32)
 
 
-def _num_points(num_points, name: str = "num_points") -> int:
+def check_num_points(num_points, name: str = "num_points") -> int:
     if isinstance(num_points, bool) or int(num_points) != num_points or num_points < 1:
         raise ValueError(f"{name}: expected a positive integer, got {num_points!r}")
     return int(num_points)
@@ -103,7 +103,7 @@ def farthest_point_sampling(
     torch.Tensor, (B, num_points) int64, indices local to each cloud, distinct.
     """
     tb.check_tensor("xyz", xyz, ndim=3, floating=True, last_dim=3)
-    num_points = _num_points(num_points)
+    num_points = check_num_points(num_points)
     B, N, _ = xyz.shape
     if num_points > N:
         raise ValueError(f"num_points: expected at most N = {N} points (downsample_pcd pads), got {num_points}")
@@ -136,20 +136,27 @@ def downsample_pcd(
     tb.check_tensor("color_pcd", color_pcd, min_ndim=2, floating=True)
     if color_pcd.shape[-1] < 6:
         raise ValueError(f"color_pcd: expected at least 6 channels [r, g, b, x, y, z], got {tuple(color_pcd.shape)}")
-    num_points = _num_points(num_points)
+    num_points = check_num_points(num_points)
     lead, (N, C) = color_pcd.shape[:-2], color_pcd.shape[-2:]
     flat = tb.flatten_batch(color_pcd, 2)
     B, device = flat.shape[0], flat.device
-    s = _seed(seed)
-    if N > num_points and use_fps:
-        start = _starts(B, N, random_start, s, device)
-        idx = _fps(flat[..., 3:6].float(), num_points, start)[0]
-    else:
-        if N == 0 and B:
-            raise ValueError("color_pcd: cannot sample from clouds of 0 points")
-        idx = _sample_indices(B, N, num_points, s, device)
+    if N == 0 and B and not (N > num_points and use_fps):
+        raise ValueError("color_pcd: cannot sample from clouds of 0 points")
+    idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device)
     points = flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
     return points.reshape(*lead, num_points, C), idx
+
+
+def sample_indices(B: int, N: int, num_points: int, use_fps: bool, xyz: Callable[[], torch.Tensor],
+                   random_start: bool, seed: Optional[int], device) -> torch.Tensor:
+    """The (B, num_points) int64 indices ``downsample_pcd`` picks from B clouds of N points:
+    exact FPS over ``xyz()`` ((B, N, 3) float32, asked for only then) when ``use_fps`` and
+    N > num_points, else the seed's random rule. ``process_fused_point_cloud(pcd_num_points=)``
+    asks the same, so both pick the same points for the same seed."""
+    s = _seed(seed)
+    if N > num_points and use_fps:
+        return _fps(xyz(), num_points, _starts(B, N, random_start, s, device))[0]
+    return _sample_indices(B, N, num_points, s, device)
 
 
 def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch.Tensor:

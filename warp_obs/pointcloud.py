@@ -250,9 +250,9 @@ def process_fused_point_cloud(
     hi = wp.vec3(bounds[1], bounds[3], bounds[5])
     total = sum(c.n_points for c in cameras)
     if pcd_num_points is not None:
-        from .downsample import _num_points
+        from .downsample import check_num_points
 
-        n = _num_points(pcd_num_points, "pcd_num_points")
+        n = check_num_points(pcd_num_points, "pcd_num_points")
         if verbose:
             print(f"Downsampling point cloud to {n} points using {'FPS' if use_fps else 'random sampling'}")
         out = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed)
@@ -303,11 +303,11 @@ def _launch_plan(cameras, poses, device):
 def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed):
     """Sample indices into the fused cloud first, then back-project only those pixels: the
     (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3)."""
-    from . import downsample as ds
+    from .downsample import sample_indices
 
-    s = ds._seed(seed)
     plan = list(_launch_plan(cameras, poses, device))
-    if total > n and use_fps:
+
+    def cropped_xyz():
         xyz = torch.empty((frames, total, 3), dtype=torch.float32, device=device)
         xyz_wp = tb.as_warp(xyz, dtype=wp.vec3)
         for c, offset, ctx in plan:
@@ -315,9 +315,9 @@ def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, ran
                 kpc.launch_crop_xyz_points(ctx.src, lo, hi, offset, xyz_wp, ctx.wdev, ctx.stream)
             else:
                 kpc.launch_crop_xyz_depth(ctx.depth, ctx.rot, ctx.pos, lo, hi, offset, xyz_wp, ctx.wdev, ctx.stream)
-        idx = ds._fps(xyz, n, ds._starts(frames, total, random_start, s, device))[0]
-    else:
-        idx = ds._sample_indices(frames, total, n, s, device)
+        return xyz
+
+    idx = sample_indices(frames, total, n, use_fps, cropped_xyz, random_start, seed, device)
     out = torch.empty((frames, n, 6), dtype=torch.float32, device=device)
     if out.numel():
         idx_wp, out_wp = tb.as_warp(idx), tb.as_warp(out, dtype=kpc.vec6)
