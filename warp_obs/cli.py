@@ -83,6 +83,19 @@ def _shard(spec: str):
     return i, n
 
 
+def _output_folder_problem(folder: str) -> str:
+    """Why ``--out`` cannot be written to ("" when it can), creating it if need be."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        return f"--out {folder}: exists and is not a folder"
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as exc:
+        return f"--out {folder}: cannot create it ({exc.strerror})"
+    if not os.access(folder, os.W_OK):
+        return f"--out {folder}: not writable"
+    return ""
+
+
 def _bench(args) -> int:
     from .bench import run_all
 
@@ -103,14 +116,9 @@ def _demo(args) -> int:
         return _fail(f"--frames {args.frames}: the demo episode needs at least 2 frames (FFmpeg's MP4 muxer "
                      f"refuses a one-frame HEVC stream)")
     out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        return _fail(f"--out {args.out}: exists and is not a folder")
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as exc:
-        return _fail(f"--out {args.out}: cannot create it ({exc.strerror})")
-    if not os.access(out, os.W_OK):
-        return _fail(f"--out {args.out}: not writable")
+    problem = _output_folder_problem(args.out)
+    if problem:
+        return _fail(problem)
     t0 = time.perf_counter()
     ep = write_episode(out, frames=args.frames, progress=not args.quiet)
     t1 = time.perf_counter()
@@ -167,13 +175,9 @@ def _pcd(args) -> int:
     if not episodes:
         return _fail(f"--shard {i}/{n}: no episodes for this shard (the task has {total})")
     out_dir = args.out
-    if out_dir is not None:
-        try:
-            os.makedirs(out_dir, exist_ok=True)
-        except OSError as exc:
-            return _fail(f"--out {out_dir}: cannot create it ({exc.strerror})")
-        if not os.access(out_dir, os.W_OK):
-            return _fail(f"--out {out_dir}: not writable")
+    problem = out_dir is not None and _output_folder_problem(out_dir)
+    if problem:
+        return _fail(problem)
 
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
