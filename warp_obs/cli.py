@@ -221,9 +221,9 @@ def _pcd(args) -> int:
     return 1 if summary.failed else 0
 
 
-def _say(line: dict, bar=None):
-    (stream, text), = line.items()
-    out = sys.stderr if stream == "err" else sys.stdout
+def _say(line, bar=None):
+    text, to_stderr = line
+    out = sys.stderr if to_stderr else sys.stdout
     if bar is not None:
         bar.write(text, file=out)
     else:
@@ -242,8 +242,6 @@ def _pcd_ray(args, episodes, job) -> int:
 
         return _fail(f"--ray: {INSTALL_HINT}")
     address = None if args.ray == "local" else args.ray
-    if job["device"] is None:
-        job.pop("device")  # each task takes the GPU Ray gives it, else the CPU
     try:
         summary = rgbd_vid_to_pcd_ray(args.data, args.task, episodes, address=address, progress=not args.quiet,
                                       on_result=lambda r: _say(result_line(r)), **job)

@@ -27,6 +27,10 @@ def worker_tag() -> str:
     return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
 
 
+def claim_path(out_path: str) -> str:
+    return f"{out_path}.claim"
+
+
 def temp_path(out_path: str) -> str:
     return f"{out_path}.tmp-{worker_tag()}"
 
@@ -93,7 +97,7 @@ def is_stale(info: dict, timeout_s: float = DEFAULT_TIMEOUT_S) -> bool:
 
 def try_claim(out_path: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> Optional[Claim]:
     """Claim ``out_path`` for this process, or return None when a live worker holds it."""
-    path = f"{out_path}.claim"
+    path = claim_path(out_path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     took_over = False
     for _ in range(3):

@@ -15,7 +15,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from multiprocessing.connection import Connection
 from typing import Optional, Tuple
 
@@ -40,7 +39,6 @@ class _Child:
         return self.proc.poll() is None
 
 
-
 def _child() -> _Child:
     global _shared
     with _lock:
@@ -60,7 +58,6 @@ class EpisodeWriter:
     def __init__(self, path: str, dataset: str, shape: Tuple[int, int, int], chunks: Tuple[int, int, int]):
         self.path = path
         self.shape = tuple(int(s) for s in shape)
-        self.wait_s = 0.0
         self._c = _child()
         self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks)), expect="ready")
 
@@ -82,7 +79,6 @@ class EpisodeWriter:
         raise OSError(f"{self.path}: the HDF5 writer process ended (exit code {code}) while {what}") from None
 
     def _call(self, msg, expect: Optional[str] = None, payload=None):
-        t0 = time.perf_counter()
         try:
             self._c.conn.send(msg)
             if payload is not None:
@@ -90,8 +86,6 @@ class EpisodeWriter:
             reply = self._c.conn.recv() if expect else None
         except (EOFError, OSError):
             self._fail(msg[0])
-        finally:
-            self.wait_s += time.perf_counter() - t0
         if expect and reply[0] != expect:
             if reply[0] == "error":
                 self._c.proc.wait(timeout=5)

@@ -1,9 +1,9 @@
 """rgbd_vid_to_pcd: an episode's RGB-D videos -> fused, cropped, downsampled point clouds in HDF5.
 
-Also the pieces a many-worker job needs around it: ``EpisodePaths`` (BEHAVIOR's episode layout:
-parquet, meta, videos, output), ``expected_output`` and ``episode_done`` (an output is done only
-when it opens and holds every frame), and ``convert_episode`` (done-check, claim, convert,
-release), which the CLI and the Ray job run for each episode.
+Also the pieces a many-worker job needs around it: ``episode_done`` (an output is done only when
+it opens and holds every frame), ``convert_episode`` (done-check, claim, convert, release), which
+the CLI and the Ray job run for each episode, and the job's ``JobSummary``. The episode layout
+is ``layout.EpisodePaths``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pandas as pd
 import torch
 
 from . import claims
-from .layout import DATASET_DIR, VIDEO_KEYS, EpisodePaths  # noqa: F401  (DATASET_DIR: public)
+from .layout import VIDEO_KEYS, EpisodePaths
 from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
 from .h5writer import EpisodeWriter
 from ..pointcloud import process_fused_point_cloud
@@ -29,10 +29,6 @@ from .video import OBS_LOADER_MAP
 
 logger = logging.getLogger(__name__)
 
-def episode_paths(data_folder: str, task_id: int, demo_id: int, robot_camera_names: Dict[str, str],
-                  out_dir: Optional[str] = None) -> EpisodePaths:
-    """The seed's input and output paths for one episode (see ``EpisodePaths``)."""
-    return EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
 
 
 def dataset_name(episode_id: int) -> str:
@@ -292,23 +288,22 @@ class JobSummary:
             self.frames += r.frames
 
 
-def result_line(r: EpisodeResult) -> Dict[str, str]:
-    """The plain job's line for an episode result, and the stream it goes to."""
+def result_line(r: EpisodeResult) -> Tuple[str, bool]:
+    """The job's line for an episode result, and whether it goes to stderr (failures)."""
     if r.status == "done":
         rate = r.frames / max(r.seconds, 1e-9)
-        return {"out": f"episode {r.episode:08d}: {r.frames} frames, {rate:.1f} frames/s -> {r.path}"}
+        return f"episode {r.episode:08d}: {r.frames} frames, {rate:.1f} frames/s -> {r.path}", False
     if r.status == "skipped":
-        return {"out": f"episode {r.episode:08d}: done already ({r.path})"}
+        return f"episode {r.episode:08d}: done already ({r.path})", False
     if r.status == "claimed":
-        return {"out": f"episode {r.episode:08d}: being converted by {r.holder}, left to it"}
-    return {"err": f"episode {r.episode:08d}: FAILED: {r.error}"}
+        return f"episode {r.episode:08d}: being converted by {r.holder}, left to it", False
+    return f"episode {r.episode:08d}: FAILED: {r.error}", True
 
 
 def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Optional[str] = None,
                     overwrite: bool = False, claim_timeout_s: float = claims.DEFAULT_TIMEOUT_S,
                     robot_camera_names: Dict[str, str] = ROBOT_CAMERA_NAMES["R1Pro"], downsample_ratio: int = 4,
-                    pcd_num_points: Optional[int] = 4096, on_batch: Optional[Callable[[int], None]] = None,
-                    **kwargs) -> EpisodeResult:
+                    pcd_num_points: Optional[int] = 4096, **kwargs) -> EpisodeResult:
     """One episode as a worker of a shared job does it: skip it when its output is complete,
     claim it (or leave it to the live worker that holds it), convert it, release the claim.
     Errors of the episode are returned as status "failed"; interrupts propagate, after the temp
@@ -322,17 +317,15 @@ def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Op
         claim = claims.try_claim(paths.out, claim_timeout_s)
         if claim is None:
             return EpisodeResult(episode, "claimed", path=paths.out,
-                                 holder=claims.describe(claims.read_claim(f"{paths.out}.claim")))
+                                 holder=claims.describe(claims.read_claim(claims.claim_path(paths.out))))
     except (OSError, ValueError) as exc:
         return EpisodeResult(episode, "failed", path=paths.out, error=f"{type(exc).__name__}: {exc}")
     last = [time.monotonic()]
 
-    def batch_done(n):
+    def batch_done(n):  # keeps the claim fresh while the episode converts
         if time.monotonic() - last[0] > min(60.0, claim_timeout_s / 4):
             claim.refresh()
             last[0] = time.monotonic()
-        if on_batch is not None:
-            on_batch(n)
 
     try:
         res = rgbd_vid_to_pcd(data_folder, task_id, episode, episode, robot_camera_names, downsample_ratio,

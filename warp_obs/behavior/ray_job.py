@@ -31,11 +31,8 @@ def _ray():
 
 
 def _convert_task(data_folder, task_id, episode, kwargs) -> dict:
-    # inside a Ray worker: Ray's CUDA_VISIBLE_DEVICES makes the task's GPU cuda:0
-    import torch
-
-    if kwargs.get("device") is None:
-        kwargs = {**kwargs, "device": "cuda" if torch.cuda.is_available() else "cpu"}
+    # inside a Ray worker: Ray's CUDA_VISIBLE_DEVICES makes the task's GPU cuda:0, which
+    # rgbd_vid_to_pcd takes when no device is given (else the CPU)
     return asdict(convert_episode(data_folder, task_id, episode, progress=False, **kwargs))
 
 

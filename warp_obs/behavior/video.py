@@ -271,7 +271,6 @@ class VideoLoader:
                     if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
                         raise ValueError(f"frames come as {first.format.name}/{fmt}, "
                                          f"not cuda/{'|'.join(self._HW_FORMATS)}")
-                self._hw_format = fmt
                 self._hw_stream = torch.cuda.Stream(self.device)
                 return av.open(self.path, hwaccel=accel)
             except Exception as exc:  # any failure: decode on the CPU instead
