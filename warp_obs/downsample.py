@@ -140,7 +140,7 @@ def downsample_pcd(
     lead, (N, C) = color_pcd.shape[:-2], color_pcd.shape[-2:]
     flat = tb.flatten_batch(color_pcd, 2)
     B, device = flat.shape[0], flat.device
-    if N == 0 and B and not (N > num_points and use_fps):
+    if N == 0 and B:
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
     idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device)
     points = flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))

@@ -24,6 +24,7 @@ from . import claims
 from .layout import VIDEO_KEYS, EpisodePaths
 from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
 from .h5writer import EpisodeWriter
+from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP
 
@@ -72,8 +73,8 @@ def _check_args(downsample_ratio, batch_size, pcd_num_points):
         raise ValueError(f"downsample_ratio: expected a positive integer, got {downsample_ratio}")
     if int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size: expected a positive integer, got {batch_size}")
-    if pcd_num_points is not None and (int(pcd_num_points) != pcd_num_points or pcd_num_points < 1):
-        raise ValueError(f"pcd_num_points: expected a positive integer or None, got {pcd_num_points}")
+    if pcd_num_points is not None:
+        check_num_points(pcd_num_points, "pcd_num_points")
 
 
 def _read_poses(parquet: str, n_cams: int) -> np.ndarray:
