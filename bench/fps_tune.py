@@ -1,10 +1,10 @@
-"""Farthest point sampling launch parameters: bucket size, buckets per super-bucket, refresh
-chunk (0: a lane refreshes its whole bucket; > 0: the block refreshes together, kernels/fps_coop.py)
-and block size, on 500 (CUDA) or 1 (CPU) clouds of 61,200 points -> 4,096. Prints one line a setting and
-the time of the set-up (Morton sort, bucket boxes) apart from the greedy loop. Indices must not
-depend on the setting; each line says whether they equal the default's.
+"""Farthest point sampling plans (kernels/fps_plan.py): the kernel (lane, block, grid), bucket
+size, buckets per super-bucket, refresh chunk, blocks a cloud and block size, on 500 (CUDA) or 1
+(CPU) clouds of 61,200 points -> 4,096. Prints one line a plan and the time of the set-up apart
+from the greedy loop. Indices must not depend on the plan; each line says whether they equal
+the default plan's.
 
-    python -m warp_obs.bench.fps_tune [--device D] [--clouds B]
+    python -m warp_obs.bench.fps_tune [--device D] [--clouds B] [--points N] [--budget S]
 """
 
 from __future__ import annotations
@@ -16,48 +16,62 @@ import time
 import numpy as np
 import torch
 
-import warp_obs as wo
-from warp_obs.kernels import fps as kfps
+import warp as wp
 
-from .common import best_device, timeit
+import warp_obs as wo
+from warp_obs.downsample import _fps, fps_plan
+from warp_obs.kernels.fps_plan import FpsPlan
+
+from .common import best_device, device_name, timeit
 from .downsample import surface_cloud
 
 
-def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 45.0) -> list[str]:
+def sweep(dev: torch.device, B: int) -> list[FpsPlan]:
+    if dev.type == "cpu":
+        sizes = itertools.product((8, 16, 32), (16, 32, 64))
+        grid = [FpsPlan("lane", bucket=b, group=g, block_dim=256) for b, g in sizes]
+        return grid + [FpsPlan("block", bucket=32, group=8, chunk=4, block_dim=256)]
+    grid = [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
+    grid += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
+             for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
+    sms = wp.get_device(wo._torch.wp_device(dev)).sm_count
+    if B * 2 <= sms:
+        # the grid kernel (a cloud over several blocks) at a few widths
+        most = sms // B
+        for blocks in sorted({2, most // 4, most // 2, most}):
+            for k in (128, 256):
+                if blocks >= 2:
+                    grid.append(FpsPlan("grid", blocks=blocks, block_dim=k))
+    return grid
+
+
+def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 45.0,
+        points: int = 61200) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     B = clouds or (500 if dev.type == "cuda" else 1)
-    N, M = 61200, 4096
+    N, M = points, 4096
     base = torch.tensor(np.stack([surface_cloud(N, s) for s in range(min(B, 16))]), device=dev)
     g = torch.Generator(device=dev).manual_seed(0)
     xyz = base[torch.arange(B, device=dev) % base.shape[0]]
     xyz = (xyz + 1e-3 * torch.randn(xyz.shape, generator=g, device=dev)).contiguous()
-    key = "cpu" if dev.type == "cpu" else "cuda"
-    defaults = (kfps.LAYOUT[key], kfps.BLOCK_DIM)
-    ref_idx = wo.farthest_point_sampling(xyz, M, random_start=False)
-    lines = []
-    if dev.type == "cuda":
-        grid = [(16, 16, 0, 256), (64, 4, 0, 256)]
-        grid += [(b, g, c, k) for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
-    else:
-        grid = [(b, g, 0, 256) for b, g in itertools.product((8, 16, 32), (16, 32, 64))] + [(32, 8, 4, 256)]
+    start = torch.zeros(B, dtype=torch.int64, device=dev)
+    default = fps_plan(B, N, dev)
+    ref_idx = _fps(xyz, M, start)[0]
+    lines = [f"FPS {B} x {N} -> {M} on {device_name(dev)}: default plan {default}"]
+    print(lines[0], flush=True)
     t_end = time.perf_counter() + budget_s
-    try:
-        for bucket, group, chunk, block in grid:
-            if time.perf_counter() > t_end:
-                break
-            kfps.LAYOUT[key], kfps.BLOCK_DIM = (bucket, group, chunk), block
-            t = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
-            same = torch.equal(wo.farthest_point_sampling(xyz, M, random_start=False), ref_idx)
-            line = (f"FPS {B} x {N} -> {M} on {dev}: bucket {bucket}, group {group}, chunk {chunk}, block {block}: "
-                    f"{t * 1e3:.2f} ms, indices {'equal' if same else 'DIFFER'}")
-            print(line, flush=True)
-            lines.append(line)
-    finally:
-        kfps.LAYOUT[key], kfps.BLOCK_DIM = defaults
+    for plan in sweep(dev, B):
+        if time.perf_counter() > t_end:
+            break
+        t = timeit(lambda: _fps(xyz, M, start, plan), dev, repeats, warmup=1)
+        same = torch.equal(_fps(xyz, M, start, plan)[0], ref_idx)
+        line = f"  {plan}: {t * 1e3:.2f} ms, indices {'equal' if same else 'DIFFER'}"
+        print(line, flush=True)
+        lines.append(line)
     # set-up alone: everything but the greedy loop (num_points = 1 leaves one step)
-    t1 = timeit(lambda: wo.farthest_point_sampling(xyz, 1, random_start=False), dev, repeats, warmup=1)
-    line = f"FPS set-up (Morton sort, gather, boxes) + one step, {B} x {N}: {t1 * 1e3:.2f} ms"
+    t1 = timeit(lambda: _fps(xyz, 1, start, default), dev, repeats, warmup=1)
+    line = f"FPS set-up + one step, default plan, {B} x {N}: {t1 * 1e3:.2f} ms"
     print(line, flush=True)
     return lines + [line]
 
@@ -66,9 +80,10 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--device", default=None)
     p.add_argument("--clouds", type=int, default=None)
+    p.add_argument("--points", type=int, default=61200)
     p.add_argument("--budget", type=float, default=45.0, help="seconds for the sweep (settings past it are skipped)")
     a = p.parse_args(argv)
-    run(a.clouds, a.device, budget_s=a.budget)
+    run(a.clouds, a.device, budget_s=a.budget, points=a.points)
 
 
 if __name__ == "__main__":

@@ -73,7 +73,7 @@ video)
   export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
   step "pytest: CPU==CUDA, video, offline, CLI"
   timeout 240 python -m pytest -q -p no:cacheprovider tests/test_video.py tests/test_offline.py \
-    tests/test_seed_parity.py tests/test_color_kernels.py tests/test_nvdec.py -k "not every_pair" \
+    tests/test_seed_parity.py tests/test_color_kernels.py tests/test_nvdec.py tests/test_fps_plans.py -k "not every_pair" \
     tests/test_downsample.py::test_fps_same_indices_on_cpu_and_cuda \
     tests/test_downsample.py::test_cpu_and_cuda_draw_the_same_random_sample \
     2>&1 | tee "$OUT/pytest_video.log" | tail -25

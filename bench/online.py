@@ -15,6 +15,8 @@ import time
 import torch
 
 import warp_obs as wo
+from warp_obs.downsample import _fps, fps_plan
+from warp_obs.kernels import fps_plan as kplan
 
 from . import reference as ref
 from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
@@ -38,6 +40,18 @@ def _ref_fps_time(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) ->
     return "plain torch FPS", time.perf_counter() - t0, idx
 
 
+def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> str:
+    """Which FPS kernel ran, and on CUDA the one-block-a-cloud kernel's time beside it."""
+    B, N, _ = xyz.shape
+    plan = fps_plan(B, N, dev)
+    note = f"; FPS kernel {plan.kernel}" + (f" ({plan.blocks} blocks a cloud)" if plan.kernel == "grid" else "")
+    if plan.kernel == "grid":
+        start = torch.zeros(B, dtype=torch.int64, device=dev)
+        one = timeit(lambda: _fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
+        note += f", one block a cloud {one * 1e3:.2f} ms"
+    return note
+
+
 def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
@@ -55,7 +69,7 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     fps_only = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=2)
     name, t_ref, idx = _ref_fps_time(xyz, M, dev, repeats)
     extra = (f" | 1 x {N} -> {M} on {device_name(dev)}; FPS alone {fps_only * 1e3:.2f} ms "
-             f"({t_ref / fps_only:.1f}x {name})")
+             f"({t_ref / fps_only:.1f}x {name}){_plan_note(xyz, M, dev, repeats)}")
     if idx is not None:
         same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
         extra += f", indices {'equal' if same else 'DIFFER'}"
@@ -66,7 +80,7 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
         xyz = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)[..., 3:].contiguous()
         ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=2)
         name, t_ref, idx = _ref_fps_time(xyz, M, dev, max(2, repeats // 3))
-        extra = f" | {B} x {xyz.shape[-2]} -> {M} on {device_name(dev)}"
+        extra = f" | {B} x {xyz.shape[-2]} -> {M} on {device_name(dev)}{_plan_note(xyz, M, dev, repeats)}"
         if idx is not None:
             same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
             extra += f", indices {'equal' if same else 'DIFFER'}"

@@ -19,21 +19,56 @@ remain, so indices are distinct whenever N >= num_points even with duplicated po
 Points with non-finite coordinates have distance 0: they come last, in index order.
 """
 
+
+from dataclasses import dataclass
+from typing import Optional
+
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
+# fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
+# and on CUDA, so both choose the same points
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 # 128 lanes: the greedy kernels need about 96 registers a lane (ptxas, sm_90), so 256-lane blocks
 # fit 2 to an SM and 500 clouds take two waves on an H100's 132 SMs; 128-lane blocks fit 5
 BLOCK_DIM = 128
-# (points per bucket, buckets per super-bucket, chunk), measured with bench/fps_tune.py. chunk 0:
-# this module's kernel, where the lane owning a bucket refreshes it (on the CPU one lane walks
-# every super-bucket, so small buckets in wide groups); chunk > 0: fps_coop's kernel, where the
-# block refreshes the changed buckets together, chunk points a lane (wide CUDA blocks)
-LAYOUT = {"cpu": (16, 32, 0), "cuda": (32, 8, 4)}
 
 INF = wp.constant(3.0e38)
 BIG_INDEX = wp.constant(wp.int64(9223372036854775807))
+
+
+@dataclass
+class FpsState:
+    """The arrays of one bucketed FPS run over B clouds of N points (nb buckets, ns super-buckets).
+
+    Sort: codes, local (2 * B * N,) int32 scratch; segments (B + 1,) int32 = k * N; lo, hi (B,)
+    vec3 the clouds' boxes. Sorted clouds: pd (B, N) vec4 (xyz, running distance) in Morton
+    order, orig (B, N) int32 their original indices, inv (B, N) int32 the inverse permutation,
+    start (B,) int32 the sorted position of each cloud's first point. Buckets: box_lo/box_hi
+    (B, nb) vec3, sbox_lo/sbox_hi (B, ns) vec3, bkey (B, nb) / skey (B, ns) int64. The lane
+    kernel (``fps_kernel``) also needs bmax (B, nb) / smax (B, ns) float32; the block kernel
+    (``fps_coop``) stamp (B, ns) int32 filled with -1 and todo (B, nb) int32.
+    """
+
+    codes: wp.array
+    local: wp.array
+    segments: wp.array
+    lo: wp.array
+    hi: wp.array
+    pd: wp.array
+    orig: wp.array
+    inv: wp.array
+    start: wp.array
+    box_lo: wp.array
+    box_hi: wp.array
+    sbox_lo: wp.array
+    sbox_hi: wp.array
+    bkey: wp.array
+    skey: wp.array
+    bmax: Optional[wp.array] = None
+    smax: Optional[wp.array] = None
+    stamp: Optional[wp.array] = None
+    todo: Optional[wp.array] = None
 
 
 @wp.func
@@ -308,47 +343,38 @@ def fps_kernel(
             cur = int(key % wp.int64(4294967296))
 
 
-def launch_sort(xyz, lo, hi, start, codes, local, segments, pd, orig, inv, start_sorted, device, stream=None):
-    """Morton-sort every cloud: xyz (B, N) vec3 -> pd (B, N) vec4 (xyz, running distance) in
-    curve order, orig (B, N) int32 their indices (inv: the inverse permutation),
-    start_sorted (B,) int32 the sorted position of
-    start (B,) int64. codes/local: int32 scratch of 2 * B * N; segments (B + 1,) = k * N;
-    lo/hi (B,) vec3 scratch for the clouds' boxes."""
-    wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[lo, hi], device=device,
-                    stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, lo, hi], outputs=[codes, local],
+def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device, stream=None) -> None:
+    """Morton-sort every cloud of xyz (B, N) vec3 into ``state``'s pd, orig, inv and start
+    (the sorted position of start (B,) int64)."""
+    wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[state.lo, state.hi],
+                    device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, state.lo, state.hi], outputs=[state.codes, state.local],
               device=device, stream=stream, block_dim=BLOCK_DIM)
     # a stable radix sort per cloud: about 6x torch.sort on the CPU
     with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
-        wp.utils.segmented_sort_pairs(codes, local, xyz.shape[0] * xyz.shape[1], segments)
-    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, local, start], outputs=[pd, orig, inv, start_sorted],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+        wp.utils.segmented_sort_pairs(state.codes, state.local, xyz.shape[0] * xyz.shape[1], state.segments)
+    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, state.local, start],
+              outputs=[state.pd, state.orig, state.inv, state.start], device=device, stream=stream,
+              block_dim=BLOCK_DIM)
 
 
-def layout(device) -> tuple:
-    """(bucket, group, chunk) for ``device``: points per bucket, buckets per super-bucket,
-    points a lane refreshes in a row (0: a lane refreshes its whole bucket, this module's kernel)."""
-    return LAYOUT["cpu" if wp.get_device(device).is_cpu else "cuda"]
+def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device, stream=None) -> None:
+    """Boxes of ``bucket`` consecutive sorted points and of ``group`` consecutive buckets."""
+    wp.launch(bucket_bounds_kernel, dim=state.box_lo.shape, inputs=[state.pd, bucket],
+              outputs=[state.box_lo, state.box_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(group_bounds_kernel, dim=state.sbox_lo.shape, inputs=[state.box_lo, state.box_hi, group],
+              outputs=[state.sbox_lo, state.sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_bucket_bounds(pd, box_lo, box_hi, sbox_lo, sbox_hi, device, stream=None):
-    bucket, group, _ = layout(device)
-    wp.launch(bucket_bounds_kernel, dim=box_lo.shape, inputs=[pd, bucket], outputs=[box_lo, box_hi],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(group_bounds_kernel, dim=sbox_lo.shape, inputs=[box_lo, box_hi, group],
-              outputs=[sbox_lo, sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
-
-
-def launch_fps(orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, pd, bmax, bkey, smax, skey,
-               out_idx, out_dist, device, stream=None):
-    """orig (B, N) int32 original indices of the Morton-sorted points, bucket boxes (B, nb),
-    super-bucket boxes (B, ns), start (B,) int32 sorted position of each cloud's first point;
-    pd (B, N) vec4 from launch_sort (updated in place); bmax/bkey (B, nb), smax/skey (B, ns)
-    scratch. Writes out_idx (B, M) int64 original indices and out_dist (B, M) float32, the
-    running distance of each chosen point (INF for the first)."""
+def launch_fps(state: FpsState, num_points: int, bucket: int, group: int, out_idx: wp.array, out_dist: wp.array,
+               device, stream=None, block_dim: int = BLOCK_DIM) -> None:
+    """The greedy loop, a lane refreshing its own buckets. Updates ``state`` (pd, bmax, bkey,
+    smax, skey) in place; writes out_idx (B, M) int64 original indices and out_dist (B, M)
+    float32, the running distance of each chosen point (INF for the first)."""
+    s = state
     wp.launch_tiled(
-        fps_kernel, dim=[pd.shape[0]],
-        inputs=[orig, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, *layout(device)[:2]],
-        outputs=[pd, bmax, bkey, smax, skey, out_idx, out_dist], device=device, stream=stream,
-        block_dim=BLOCK_DIM,
+        fps_kernel, dim=[s.pd.shape[0]],
+        inputs=[s.orig, s.box_lo, s.box_hi, s.sbox_lo, s.sbox_hi, s.start, num_points, bucket, group],
+        outputs=[s.pd, s.bmax, s.bkey, s.smax, s.skey, out_idx, out_dist], device=device, stream=stream,
+        block_dim=block_dim,
     )

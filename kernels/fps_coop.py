@@ -21,9 +21,11 @@ block, which makes the list and the atomics of one phase visible to the next.
 import warp as wp
 
 from . import fps
-from .fps import INF, finite3, near, relax, xyz_of
+from .fps import INF, FpsState, finite3, near, relax, xyz_of
 
-wp.set_module_options({"enable_backward": False})
+# fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
+# and on CUDA, so both choose the same points
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 SHIFT = wp.constant(wp.int64(4294967296))
 LOW = wp.constant(wp.int64(4294967295))
@@ -135,15 +137,14 @@ def fps_coop_kernel(
             cur = inv[b, packed_index(top)]
 
 
-def launch_fps_coop(orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk,
-                    pd, bkey, skey, stamp, todo, out_idx, out_dist, device, stream=None, block_dim=None):
-    """As ``fps.launch_fps``, plus inv (B, N) int32 (sorted position of each original index),
-    stamp (B, ns) int32 filled with -1 and todo (B, nb) int32 scratch; bkey/skey hold packed
-    keys. ``chunk``: points a lane refreshes in a row. ``block_dim``: fps.BLOCK_DIM unless given
-    (the tuning sweep varies it)."""
+def launch_fps_coop(state: FpsState, num_points: int, bucket: int, group: int, chunk: int, out_idx: wp.array,
+                    out_dist: wp.array, device, stream=None, block_dim: int = fps.BLOCK_DIM) -> None:
+    """As ``fps.launch_fps``, the block refreshing the changed buckets together, ``chunk``
+    points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys)."""
+    s = state
     wp.launch_tiled(
-        fps_coop_kernel, dim=[pd.shape[0]],
-        inputs=[orig, inv, box_lo, box_hi, sbox_lo, sbox_hi, start, num_points, bucket, group, chunk],
-        outputs=[pd, bkey, skey, stamp, todo, out_idx, out_dist], device=device, stream=stream,
-        block_dim=block_dim or fps.BLOCK_DIM,
+        fps_coop_kernel, dim=[s.pd.shape[0]],
+        inputs=[s.orig, s.inv, s.box_lo, s.box_hi, s.sbox_lo, s.sbox_hi, s.start, num_points, bucket, group, chunk],
+        outputs=[s.pd, s.bkey, s.skey, s.stamp, s.todo, out_idx, out_dist], device=device, stream=stream,
+        block_dim=block_dim,
     )

@@ -12,19 +12,22 @@ import numpy as np
 import torch
 
 import warp_obs as wo
+from warp_obs import downsample as ds
 from warp_obs.downsample import _sample_without_replacement
 
 import oracle
 
-# every launch of the subprocess a 128- or 256-lane cooperative block, FPS in CUDA's layout
+# every launch of the subprocess a 128- or 256-lane cooperative block, FPS in CUDA's kernel and
+# layout (the grid kernel, a launch a step, is asked for by name below)
 PREAMBLE = textwrap.dedent(
     """
     import warp as wp
 
     wp.config.enable_cpu_blocks = True
-    from warp_obs.kernels import fps as kfps
+    import warp_obs.downsample as ds
+    from warp_obs.kernels import fps_plan as kplan
 
-    kfps.LAYOUT["cpu"] = kfps.LAYOUT["cuda"]
+    ds.fps_plan = lambda B, N, device: kplan.CUDA_PLAN
     """
 )
 
@@ -50,6 +53,8 @@ SCRIPT = """
     out = {
         "fps": wo.farthest_point_sampling(xyz, int(d["m"]), seed=4).numpy(),
         "fps0": wo.farthest_point_sampling(xyz, int(d["m"]), random_start=False).numpy(),
+        "grid": ds._fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
+                        kplan.FpsPlan("grid", blocks=6, step_launches=True))[0].numpy(),
         "tile": _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
@@ -72,6 +77,7 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     t = torch.from_numpy(xyz)
     assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
     assert np.array_equal(got["fps0"], wo.farthest_point_sampling(t, m, random_start=False).numpy())
+    assert np.array_equal(got["grid"], ds._fps(t, m, torch.tensor([0, 1, 2]))[0].numpy())
     for b in (0, 2):
         oracle.fps_check(xyz[b], got["fps0"][b])
     assert np.array_equal(got["tile"], _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
@@ -95,8 +101,8 @@ def test_kernel_suites_pass_with_multi_lane_blocks():
 
         sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
         """
-    files = [os.path.join(here, f) for f in ("test_downsample.py", "test_pointcloud.py", "test_segmentation.py",
-                                             "test_transforms_depth.py")]
+    files = [os.path.join(here, f) for f in ("test_downsample.py", "test_fps_plans.py", "test_pointcloud.py",
+                                             "test_segmentation.py", "test_transforms_depth.py")]
     res = _run_with_cpu_blocks(boot, *files, cwd=os.path.dirname(here), capture=True)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert " passed" in res.stdout and "failed" not in res.stdout

@@ -12,6 +12,9 @@ import warp as wp
 from . import _torch as tb
 from .kernels import fps as kfps
 from .kernels import fps_coop as kfps_coop
+from .kernels import fps_grid as kgrid
+from .kernels import fps_plan as kplan
+from .kernels.fps_plan import FpsPlan
 from .kernels import sampling as ksamp
 
 
@@ -37,48 +40,91 @@ def _starts(B: int, N: int, random_start: bool, seed: int, device) -> torch.Tens
     return start
 
 
-def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-    """xyz (B, N, 3) float32 -> (idx (B, M) int64, running distance of each pick (B, M) float32)."""
+def fps_plan(B: int, N: int, device: torch.device) -> FpsPlan:
+    """The FPS kernel and launch parameters for B clouds of N points on ``device``
+    (``kernels/fps_plan.py``)."""
+    return kplan.plan(tb.wp_device(device), B, N)
+
+
+def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
+         plan: Optional[FpsPlan] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """xyz (B, N, 3) float32, start (B,) int64 -> (idx (B, M) int64, running distance of each
+    pick (B, M) float32). ``plan``: fps_plan's unless given (the tuner and tests vary it)."""
+    B, N, _ = xyz.shape
+    xyz = xyz.contiguous()
+    plan = plan or fps_plan(B, N, xyz.device)
+    idx = torch.empty((B, num_points), dtype=torch.int64, device=xyz.device)
+    picked = torch.empty((B, num_points), dtype=torch.float32, device=xyz.device)
+    if plan.kernel == "grid":
+        if _fps_grid(xyz, num_points, start, plan, idx, picked):
+            return idx, picked
+        warnings.warn(f"FPS: the {plan.blocks} blocks a cloud were not resident together on {xyz.device}; "
+                      "ran again with one block a cloud", RuntimeWarning, stacklevel=3)
+        plan = kplan.CUDA_PLAN
+    _fps_bucketed(xyz, num_points, start, plan, idx, picked)
+    return idx, picked
+
+
+def _fps_grid(xyz, num_points, start, plan, idx, picked) -> bool:
+    """The grid kernel (several blocks a cloud); False when a block gave up waiting for the others."""
     B, N, _ = xyz.shape
     device = xyz.device
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
-    xyz = xyz.contiguous()
-    lo = torch.empty((B, 3), dtype=torch.float32, device=device)
-    hi = torch.empty((B, 3), dtype=torch.float32, device=device)
-    i32 = dict(dtype=torch.int32, device=device)
-    codes, local = torch.empty(2 * B * N, **i32), torch.empty(2 * B * N, **i32)
-    segments = torch.arange(0, (B + 1) * N, N, **i32)
+    per_block = math.ceil(N / plan.blocks)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
-    orig, inv = torch.empty((B, N), **i32), torch.empty((B, N), **i32)
-    start_sorted = torch.empty(B, **i32)
-    kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(lo, dtype=wp.vec3), tb.as_warp(hi, dtype=wp.vec3),
-                     tb.as_warp(start), tb.as_warp(codes), tb.as_warp(local), tb.as_warp(segments),
-                     tb.as_warp(pd, dtype=wp.vec4), tb.as_warp(orig), tb.as_warp(inv), tb.as_warp(start_sorted),
-                     wdev, stream)
-    bucket, group, chunk = kfps.layout(wdev)
-    nb = math.ceil(N / bucket)
-    ns = math.ceil(nb / group)
-    f32 = dict(dtype=torch.float32, device=device)
-    box = [torch.empty((B, nb, 3), **f32) for _ in range(2)]
-    sbox = [torch.empty((B, ns, 3), **f32) for _ in range(2)]
-    box_wp = [tb.as_warp(t, dtype=wp.vec3) for t in box + sbox]
+    slots = torch.empty((2, B, plan.blocks), dtype=torch.int64, device=device)
+    for buf, value in enumerate(kgrid.SLOT_INIT):
+        slots[buf] = value
+    failed = torch.zeros(1, dtype=torch.int32, device=device)
     pd_wp = tb.as_warp(pd, dtype=wp.vec4)
-    kfps.launch_bucket_bounds(pd_wp, *box_wp, wdev, stream)
-    bkey = torch.empty((B, nb), dtype=torch.int64, device=device)
-    skey = torch.empty((B, ns), dtype=torch.int64, device=device)
-    idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
-    picked = torch.empty((B, num_points), **f32)
-    if chunk:
-        stamp = torch.full((B, ns), -1, **i32)
-        todo = torch.empty((B, nb), **i32)
-        kfps_coop.launch_fps_coop(tb.as_warp(orig), tb.as_warp(inv), *box_wp, tb.as_warp(start_sorted), num_points,
-                                  bucket, group, chunk, pd_wp,
-                                  *(tb.as_warp(t) for t in (bkey, skey, stamp, todo, idx, picked)), wdev, stream)
+    kgrid.launch_init(tb.as_warp(xyz, dtype=wp.vec3), pd_wp, wdev, stream)
+    args = (tb.as_warp(start), num_points, per_block, pd_wp, tb.as_warp(slots), tb.as_warp(failed),
+            tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
+    if plan.step_launches:
+        for i in range(num_points):
+            kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim)
     else:
-        bmax, smax = torch.empty((B, nb), **f32), torch.empty((B, ns), **f32)
-        kfps.launch_fps(tb.as_warp(orig), *box_wp, tb.as_warp(start_sorted), num_points, pd_wp,
-                        *(tb.as_warp(t) for t in (bmax, bkey, smax, skey, idx, picked)), wdev, stream)
-    return idx, picked
+        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim)
+    # one small read back: a grid whose blocks could not all be resident must not pass silently
+    return not bool(failed.item())
+
+
+def _fps_bucketed(xyz, num_points, start, plan, idx, picked) -> None:
+    """The lane or block kernel: clouds Morton-sorted and cut into buckets, one block a cloud."""
+    B, N, _ = xyz.shape
+    device = xyz.device
+    wdev, stream = tb.wp_device(device), tb.wp_stream(device)
+    nb = math.ceil(N / plan.bucket)
+    ns = math.ceil(nb / plan.group)
+    i32 = dict(dtype=torch.int32, device=device)
+    f32 = dict(dtype=torch.float32, device=device)
+    i64 = dict(dtype=torch.int64, device=device)
+
+    def vec3(*shape):
+        return tb.as_warp(torch.empty((*shape, 3), **f32), dtype=wp.vec3)
+
+    def new(*shape, fill=None, **kind):
+        t = torch.empty(shape, **kind) if fill is None else torch.full(shape, fill, **kind)
+        return tb.as_warp(t)
+
+    block = plan.kernel == "block"
+    state = kfps.FpsState(
+        codes=new(2 * B * N, **i32), local=new(2 * B * N, **i32),
+        segments=tb.as_warp(torch.arange(0, (B + 1) * N, N, **i32)), lo=vec3(B), hi=vec3(B),
+        pd=tb.as_warp(torch.empty((B, N, 4), **f32), dtype=wp.vec4), orig=new(B, N, **i32), inv=new(B, N, **i32),
+        start=new(B, **i32), box_lo=vec3(B, nb), box_hi=vec3(B, nb), sbox_lo=vec3(B, ns), sbox_hi=vec3(B, ns),
+        bkey=new(B, nb, **i64), skey=new(B, ns, **i64),
+        bmax=None if block else new(B, nb, **f32), smax=None if block else new(B, ns, **f32),
+        stamp=new(B, ns, fill=-1, **i32) if block else None, todo=new(B, nb, **i32) if block else None,
+    )
+    kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(start), state, wdev, stream)
+    kfps.launch_bucket_bounds(state, plan.bucket, plan.group, wdev, stream)
+    out = (tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
+    if block:
+        kfps_coop.launch_fps_coop(state, num_points, plan.bucket, plan.group, plan.chunk, *out,
+                                  block_dim=plan.block_dim)
+    else:
+        kfps.launch_fps(state, num_points, plan.bucket, plan.group, *out, block_dim=plan.block_dim)
 
 
 def farthest_point_sampling(

@@ -9,7 +9,8 @@ import warp as wp
 
 from . import _torch as tb
 
-KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "sampling", "tilesort")
+KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "fps_grid",
+                  "sampling", "tilesort")
 
 
 def warmup(devices=("cpu",)) -> float:

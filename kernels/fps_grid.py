@@ -1,0 +1,171 @@
+"""Farthest point sampling of a few large clouds (CUDA): each cloud split over many blocks.
+
+With one block per cloud (``fps.py``, ``fps_coop.py``) a batch of one cloud keeps one SM busy
+and every step of the greedy loop waits on that SM's memory round trips. Here ``P`` blocks share
+a cloud: block ``p`` owns the points ``[p * per_block, (p + 1) * per_block)`` in their original
+order, keeps their running distances, and a step is
+
+1. read the ``P`` blocks' best keys of the previous step and take their max: the new point,
+   the same in every block (no pruning: a block's slice is small enough, ~1,300 points for
+   one 172,800-point cloud on 132 SMs, to relax whole every step);
+2. relax the slice against the new point, reduce it to the block's best key and publish it.
+
+The blocks of a cloud meet through ``slots`` (2, B, P) int64: a key holds the running
+distance's float bits (non-negative floats order as their bits) plus one, then
+``MAX_INDEX - index`` (ties go to the lowest index, as in ``fps.py``), then the step's low
+``TAG_BITS`` bits. A reader polls a slot with an atomic (L2, never a stale L1 line) until its
+tag is the step's, so no fence or barrier counter is needed; steps alternate between the two
+buffers, and a block cannot publish step i + 2 before every block has read its step i + 1,
+so an entry is never overwritten before it is read.
+
+Polling needs every block of the launch resident at once: the planner launches at most one
+block per SM. A poll that waits ``spin_limit`` times gives up and raises ``failed``; the
+caller then reruns on the one-block kernels. Warp's CPU backend runs blocks one after another,
+so on the CPU the loop is launched one step at a time (``step_begin``/``step_end``), where
+the kernel boundary orders the steps and no poll ever waits: that is how the tests here check
+this kernel's result against ``fps.py``'s, index for index.
+"""
+
+import warp as wp
+
+from .fps import INF, finite3, xyz_of
+
+# fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
+# and on CUDA, so both choose the same points
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+
+BLOCK_DIM = 128
+TAG_BITS = 12
+MAX_POINTS = 1 << 20  # points a cloud may have here: the index field of a key
+TAG_MASK = wp.constant(wp.int64((1 << TAG_BITS) - 1))
+MAX_INDEX = wp.constant(wp.int64(MAX_POINTS - 1))
+INDEX_SHIFT = wp.constant(wp.int64(1 << TAG_BITS))
+DIST_SHIFT = wp.constant(wp.int64(1 << 32))
+# initial slot values: buffer 0 carries even steps, buffer 1 odd ones, so an odd tag in
+# buffer 0 (an even one in buffer 1) never matches a step
+SLOT_INIT = (1, 0)
+
+
+@wp.func
+def point_key(d: wp.float32, j: int) -> wp.int64:
+    # 0 (below every candidate) for a chosen point (d = -1)
+    if d < wp.float32(0.0):
+        return wp.int64(0)
+    return (wp.int64(wp.cast(d, wp.int32)) + wp.int64(1)) * DIST_SHIFT + (MAX_INDEX - wp.int64(j)) * INDEX_SHIFT
+
+
+@wp.func
+def key_index(k: wp.int64) -> int:
+    return int(MAX_INDEX - (k % DIST_SHIFT) // INDEX_SHIFT)
+
+
+@wp.func
+def key_dist(k: wp.int64) -> wp.float32:
+    return wp.cast(wp.int32(k // DIST_SHIFT - wp.int64(1)), wp.float32)
+
+
+@wp.kernel
+def init_kernel(
+    # inputs
+    xyz: wp.array2d(dtype=wp.vec3),
+    # outputs
+    pd: wp.array2d(dtype=wp.vec4),
+):
+    # as fps.gather_sorted_kernel, in the original order: INF to start, 0 for non-finite points
+    b, j = wp.tid()
+    p = xyz[b, j]
+    d = INF
+    if not finite3(p):
+        d = wp.float32(0.0)
+    pd[b, j] = wp.vec4(p[0], p[1], p[2], d)
+
+
+@wp.kernel
+def fps_grid_kernel(
+    # inputs
+    start: wp.array(dtype=wp.int64),
+    num_points: int,
+    step_begin: int,
+    step_end: int,
+    per_block: int,
+    spin_limit: int,
+    # state
+    pd: wp.array2d(dtype=wp.vec4),
+    slots: wp.array3d(dtype=wp.int64),
+    failed: wp.array(dtype=wp.int32),
+    # outputs
+    out_idx: wp.array2d(dtype=wp.int64),
+    out_dist: wp.array2d(dtype=wp.float32),
+):
+    b, p, lane = wp.tid()
+    n = pd.shape[1]
+    blocks = slots.shape[2]
+    width = wp.block_dim()
+    j0 = p * per_block
+    j1 = wp.min(n, j0 + per_block)
+    for i in range(step_begin, step_end):
+        # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
+        cur = int(start[b])
+        chosen = INF
+        if i > 0:
+            if failed[0] != 0:
+                break  # the launch is void (see the module's note): stop waiting
+            buf = (i - 1) % 2
+            tag = wp.int64(i - 1) & TAG_MASK
+            best = wp.int64(0)
+            for q in range(lane, blocks, width):
+                v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+                tries = int(0)
+                while (v & TAG_MASK) != tag and tries < spin_limit:
+                    v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+                    tries += 1
+                if (v & TAG_MASK) != tag:
+                    wp.atomic_max(failed, 0, 1)
+                best = wp.max(best, v - tag)
+            top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+            if top > wp.int64(0):
+                cur = key_index(top)
+                chosen = key_dist(top)
+        if p == 0 and lane == 0:
+            out_idx[b, i] = wp.int64(cur)
+            out_dist[b, i] = chosen
+        c = xyz_of(pd[b, cur])
+        c_ok = finite3(c)
+        # 2. relax this block's slice (the same arithmetic as fps.relax) and publish its best
+        mine = wp.int64(0)
+        for j in range(j0 + lane, j1, width):
+            q4 = pd[b, j]
+            d = q4[3]
+            if j == cur:
+                d = wp.float32(-1.0)
+            elif d > wp.float32(0.0) and c_ok:
+                d = wp.min(d, wp.length_sq(xyz_of(q4) - c))
+            if d != q4[3]:
+                pd[b, j] = wp.vec4(q4[0], q4[1], q4[2], d)
+            mine = wp.max(mine, point_key(d, j))
+        top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
+        if lane == 0:
+            wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
+
+
+def launch_init(xyz, pd, device, stream=None):
+    """xyz (B, N) vec3 -> pd (B, N) vec4: each point with its starting running distance."""
+    wp.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
+              block_dim=BLOCK_DIM)
+
+
+def launch_fps_grid(start, num_points, per_block, pd, slots, failed, out_idx, out_dist, device, stream=None,
+                    step_begin=0, step_end=None, spin_limit=1 << 22, block_dim=BLOCK_DIM):
+    """Steps ``[step_begin, step_end)`` of the greedy loop on (B, P) blocks.
+
+    start (B,) int64 first index of each cloud; pd (B, N) vec4 from ``launch_init`` (updated in
+    place); slots (2, B, P) int64 filled with ``SLOT_INIT`` per buffer; failed (1,) int32, 0,
+    raised when a poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as
+    ``fps.launch_fps``. N <= MAX_POINTS; per_block * P >= N.
+    """
+    B, P = slots.shape[1], slots.shape[2]
+    wp.launch_tiled(
+        fps_grid_kernel, dim=[B, P],
+        inputs=[start, num_points, step_begin, num_points if step_end is None else step_end, per_block, spin_limit],
+        outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
+    )

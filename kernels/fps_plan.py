@@ -1,0 +1,84 @@
+"""Which farthest point sampling kernel runs a batch, with which launch parameters.
+
+Three kernels compute the same greedy result, index for index:
+
+- ``lane`` (``fps.py``): one block a cloud, a lane refreshing the buckets it owns. On the CPU a
+  block is one lane, which makes it the sequential pruned algorithm: the CPU's kernel.
+- ``block`` (``fps_coop.py``): one block a cloud, the whole block refreshing the changed
+  buckets together. CUDA's kernel for batches that fill the GPU with a block per cloud.
+- ``grid`` (``fps_grid.py``): a cloud split over several blocks that meet every step. CUDA's
+  kernel for a few large clouds (the online policy step: one observation), which would
+  otherwise leave all but B SMs idle.
+"""
+
+import math
+from dataclasses import dataclass
+
+import warp as wp
+
+from . import fps, fps_grid
+
+# smallest slice of a cloud worth a block of its own in the grid kernel: 8 points a lane
+GRID_MIN_SLICE = 1024
+
+
+@dataclass(frozen=True)
+class FpsPlan:
+    """Launch parameters of one FPS run.
+
+    kernel : "lane", "block" or "grid"
+    bucket, group : points per bucket and buckets per super-bucket (lane, block)
+    chunk : points a lane refreshes in a row (block)
+    blocks : blocks per cloud (grid)
+    step_launches : grid only: launch the loop one step at a time (the CPU backend, where a
+        launch's blocks run one after another and could not meet within a launch)
+    block_dim : lanes a block
+    """
+
+    kernel: str
+    bucket: int = 0
+    group: int = 0
+    chunk: int = 0
+    blocks: int = 1
+    step_launches: bool = False
+    block_dim: int = fps.BLOCK_DIM
+
+    def __post_init__(self):
+        if self.kernel not in ("lane", "block", "grid"):
+            raise ValueError(f"kernel: expected 'lane', 'block' or 'grid', got {self.kernel!r}")
+        if self.kernel != "grid" and (self.bucket < 1 or self.group < 1):
+            raise ValueError(f"bucket, group: expected positive sizes for the {self.kernel} kernel")
+        if self.kernel == "block" and self.chunk < 1:
+            raise ValueError("chunk: expected a positive size for the block kernel")
+        if self.kernel == "grid" and self.blocks < 1:
+            raise ValueError("blocks: expected at least one block a cloud for the grid kernel")
+
+
+# measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small
+# buckets in wide groups; on CUDA the block refreshes 4 points a lane in a row
+CPU_PLAN = FpsPlan("lane", bucket=16, group=32)
+CUDA_PLAN = FpsPlan("block", bucket=32, group=8, chunk=4)
+
+
+def grid_blocks(sms: int, clouds: int, points: int) -> int:
+    """Blocks a cloud gets in the grid kernel on a GPU of ``sms`` SMs: one SM each at most
+    (every block of the launch must be resident at once), no slice under GRID_MIN_SLICE points."""
+    return max(1, min(sms // max(clouds, 1), math.ceil(points / GRID_MIN_SLICE)))
+
+
+def choose(sms: int, clouds: int, points: int) -> FpsPlan:
+    """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
+    CPU): CPU_PLAN on the CPU; on CUDA the grid kernel while it gives a cloud two blocks or
+    more, else CUDA_PLAN."""
+    if sms <= 0:
+        return CPU_PLAN
+    blocks = grid_blocks(sms, clouds, points)
+    if blocks >= 2 and points <= fps_grid.MAX_POINTS:
+        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM)
+    return CUDA_PLAN
+
+
+def plan(device, clouds: int, points: int) -> FpsPlan:
+    """``choose`` for a Warp device."""
+    dev = wp.get_device(device)
+    return choose(0 if dev.is_cpu else dev.sm_count, clouds, points)

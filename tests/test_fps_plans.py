@@ -1,0 +1,129 @@
+"""The three FPS kernels (lane, block, grid: kernels/fps_plan.py) choose the same points, index
+for index and distance for distance, on every device; and the planner picks the grid kernel
+for a few large clouds on a GPU."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+import warp_obs as wo
+from warp_obs import downsample as ds
+from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+from warp_obs.kernels import fps_grid
+from warp_obs.kernels import fps_plan as kplan
+from warp_obs.kernels.fps_plan import FpsPlan
+
+import oracle
+from test_downsample import surface_cloud
+
+
+def plans(device):
+    """Every kernel in a few layouts; on the CPU the grid kernel runs a launch a step."""
+    cpu = device.type == "cpu"
+    out = [FpsPlan("lane", bucket=16, group=32), FpsPlan("lane", bucket=64, group=4),
+           FpsPlan("block", bucket=32, group=8, chunk=4), FpsPlan("block", bucket=16, group=16, chunk=8)]
+    for blocks in (1, 3, 8):
+        out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, block_dim=fps_grid.BLOCK_DIM))
+    if not cpu:
+        out.append(FpsPlan("grid", blocks=5, step_launches=True))
+    return out
+
+
+def fused_frame(device, frames=1, seed=0):
+    """Fused, cropped R1Pro frames (three cameras at 1/4 resolution, 61,200 points): the points
+    outside the box are exact zeros, thousands of duplicates."""
+    obs = synthetic_r1pro_obs(frames, device, seed=seed)
+    pcd = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=None)
+    return pcd[..., 3:6].contiguous()
+
+
+def clouds(rng, device):
+    a = np.stack([surface_cloud(rng, 4000) for _ in range(3)])
+    a[1, :40] = np.nan  # non-finite points come last
+    a[2, 100:140, 1] = np.inf
+    return torch.tensor(a, device=device)
+
+
+@pytest.mark.parametrize("source", ["surface", "fused"])
+def test_every_plan_picks_the_same_points(device, rng, source):
+    xyz = clouds(rng, device) if source == "surface" else fused_frame(device, 2, seed=int(rng.integers(100)))
+    B, N, _ = xyz.shape
+    m = 400 if source == "surface" else 700
+    start = torch.tensor(rng.integers(0, N, B), device=device)
+    if source == "fused":
+        zero = (xyz == 0).all(-1)
+        assert zero.sum() > 1000, "the fused frame has many duplicate zero points"
+    ref_idx, ref_dist = ds._fps(xyz, m, start, kplan.CPU_PLAN)
+    for plan in plans(device):
+        idx, dist = ds._fps(xyz, m, start, plan)
+        assert torch.equal(idx, ref_idx), plan
+        assert torch.equal(dist, ref_dist), plan
+    idx = ref_idx.cpu().numpy()
+    assert np.array_equal(idx[:, 0], start.cpu().numpy())
+    for b in range(B):
+        assert len(np.unique(idx[b])) == m
+        if source == "fused" or b == 0:
+            oracle.fps_check(xyz[b].cpu().numpy(), idx[b])
+
+
+def test_grid_kernel_orders_ties_by_index(device):
+    # 20 distinct positions over 3,000 points split across 7 blocks: once the 20 are chosen
+    # every distance is 0 and the picks go in index order across the blocks' slices
+    pos = np.random.default_rng(1).uniform(-1, 1, (20, 3))
+    xyz = torch.tensor(pos[np.arange(3000) % 20], dtype=torch.float32, device=device)[None]
+    plan = FpsPlan("grid", blocks=7, step_launches=device.type == "cpu")
+    idx = ds._fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
+    assert set(idx[:20]) == set(range(20))
+    assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580]
+
+
+@pytest.mark.skipif(not wp.is_cpu_available(), reason="needs Warp's CPU backend")
+def test_grid_kernel_falls_back_when_blocks_cannot_meet():
+    # on the CPU a launch's blocks run one after another: in one launch, block 0 waits for
+    # block 1 in vain, gives up, and the call reruns on the one-block kernel with a warning
+    xyz = torch.rand(2, 3000, 3)
+    start = torch.tensor([5, 9])
+    want = ds._fps(xyz, 200, start, kplan.CPU_PLAN)
+    with pytest.warns(RuntimeWarning, match="not resident together"):
+        got = ds._fps(xyz, 200, start, FpsPlan("grid", blocks=3))
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
+def test_planner_choice():
+    assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
+    online = kplan.choose(132, 1, 172800)
+    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches
+    eight = kplan.choose(132, 8, 61200)
+    assert eight.kernel == "grid" and eight.blocks == 16
+    assert kplan.choose(132, 500, 61200) == kplan.CUDA_PLAN  # a block a cloud fills the GPU
+    assert kplan.choose(132, 100, 61200) == kplan.CUDA_PLAN  # one SM a cloud
+    assert kplan.choose(132, 1, 3000).blocks == 3  # no slice under GRID_MIN_SLICE
+    assert kplan.choose(132, 1, 900) == kplan.CUDA_PLAN
+    assert kplan.choose(132, 1, fps_grid.MAX_POINTS + 1) == kplan.CUDA_PLAN  # past the key's index field
+    for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 10**6)]:
+        p = kplan.choose(sms, b, n)
+        assert p.blocks * b <= sms, "every block of a grid launch must be resident"
+    with pytest.raises(ValueError, match="kernel"):
+        FpsPlan("warp")
+    with pytest.raises(ValueError, match="chunk"):
+        FpsPlan("block", bucket=32, group=8)
+    assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
+
+
+def test_online_step_on_cpu_and_cuda():
+    # the online policy step: one observation, three cameras at 240 x 240 -> 4,096 points
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    ratios = {"head": 3, "left_wrist": 2, "right_wrist": 2}
+    obs = synthetic_r1pro_obs(1, torch.device("cpu"), downsample_ratio=ratios, seed=4)
+    K = r1pro_intrinsics(ratios)
+    want = wo.process_fused_point_cloud(obs, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
+    cuda = {k: v.cuda() for k, v in obs.items()}
+    assert ds.fps_plan(1, 172800, torch.device("cuda")).kernel == "grid"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback
+        got = wo.process_fused_point_cloud(cuda, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
+    assert torch.equal(got.cpu(), want)
