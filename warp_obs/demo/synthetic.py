@@ -150,66 +150,86 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
                   progress: bool = False) -> Episode:
     """Write a complete synthetic episode under ``data_folder/2025-challenge-demos``.
 
-    Videos use BEHAVIOR's codecs and pixel formats (see warp_obs.video); ``preset`` (x265 speed preset,
-    "ultrafast" by default so generation is quick on small machines; None for x265's default)
-    only changes compression, not what a decoder returns for depth (lossless) or the layout.
-    ``progress`` shows a bar over the rendering and encoding. Returns the Episode with every
-    written path.
+    Videos use BEHAVIOR's codecs and pixel formats (see warp_obs.behavior.video); ``preset``
+    (x265 speed preset, "ultrafast" by default so generation is quick on small machines; None
+    for x265's default) only changes compression, not what a decoder returns for depth
+    (lossless) or the layout. ``progress`` shows a bar over the rendering and encoding. Returns
+    the Episode with every written path.
     """
     if frames < 2:
         raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), "
                          f"got {frames}")
     episode_id = task_id * 10000 + 10 if episode_id is None else int(episode_id)
     paths = EpisodePaths.of(data_folder, task_id, episode_id)
-    root = paths.root
-    ep = Episode(root, task_id, episode_id, frames)
+    ep = Episode(paths.root, task_id, episode_id, frames)
     poses = camera_poses(frames)
-    seen: Dict[str, set] = {}
-    # first pass: which ids each camera sees (palettes are per camera, in unique_ins_ids order)
     cams = ROBOT_CAMERA_NAMES["R1Pro"]
-    res = {c: camera_resolution(c) for c in cams}
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=2 * frames * len(cams), unit="frame", desc="synthetic episode (render, encode)", leave=False)
-    for cam in cams:
-        seen[cam] = set()
-        for i in range(0, frames, chunk):
-            _, _, ids = render(poses[cam][i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], res[cam], device)
-            seen[cam] |= set(np.unique(ids).tolist())
-            if bar is not None:
-                bar.update(len(ids))
-    unique = {cam: sorted(seen[cam] | {0, 1}) for cam in cams}
-    for cam in cams:
-        H, W = res[cam]
-        writers = {}
-        for key, fmt, opts in (("rgb", "yuv420p", RGB_OPTIONS), ("depth", "yuv420p10le", DEPTH_OPTIONS),
-                               ("seg_instance_id", "yuv420p", RGB_OPTIONS)):
-            path = video_path(root, task_id, key, cam, episode_id)
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            options = dict(opts)
-            if preset:
-                options["preset"] = preset
-            writers[key] = create_video_writer(path, (H, W), codec_name="libx265", pix_fmt=fmt, stream_options=options)
-            ep.paths[f"{key}.{cam}"] = path
-        for i in range(0, frames, chunk):
-            depth, rgb, ids = render(poses[cam][i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], res[cam], device)
-            write_video(rgb, writers["rgb"], mode="rgb")
-            write_video(depth, writers["depth"], mode="depth")
-            write_video(ids, writers["seg_instance_id"], mode="seg", seg_ids=np.asarray(unique[cam]))
-            if bar is not None:
-                bar.update(len(ids))
-        for container, stream in writers.values():
-            for packet in stream.encode():
-                container.mux(packet)
-            container.close()
-    if bar is not None:
-        bar.close()
-    # parquet
-    rel = np.concatenate([poses[c] for c in cams], axis=1)  # (T, 21) in camera dict order
+        bar = tqdm(total=frames * len(cams), unit="frame", desc="synthetic episode (render, encode)", leave=False)
+    unique = {}
+    try:
+        for cam in cams:
+            unique[cam] = _write_camera_videos(ep, cam, poses[cam], device, preset, chunk, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    ep.paths["parquet"] = _write_parquet(paths.parquet, poses, episode_id, task_id, frames)
+    ep.paths["episode_meta"] = _write_meta(paths, unique, frames, task_id, episode_id)
+    return ep
+
+
+def _writer(ep: Episode, key: str, cam: str, pix_fmt: str, options: dict, preset: Optional[str]):
+    path = video_path(ep.root, ep.task_id, key, cam, ep.episode_id)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    options = dict(options, **({"preset": preset} if preset else {}))
+    ep.paths[f"{key}.{cam}"] = path
+    return create_video_writer(path, camera_resolution(cam), codec_name="libx265", pix_fmt=pix_fmt,
+                               stream_options=options)
+
+
+def _close(writer) -> None:
+    container, stream = writer
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+
+
+def _write_camera_videos(ep: Episode, cam: str, poses: np.ndarray, device: str, preset: Optional[str], chunk: int,
+                         bar) -> list:
+    """Render the camera once, chunk by chunk: rgb and depth are encoded at once; the instance
+    ids wait as uint8 codes (0.5 MB a 720 x 720 frame) because the seg video's palette is the
+    sorted set of ids the camera saw (the episode meta's unique_ins_ids), known only at the end.
+    Returns that list."""
+    ids_known = np.array(sorted({0, 1, *SCENE}), dtype=np.int32)
+    code_of = np.zeros(ids_known.max() + 1, dtype=np.uint8)
+    code_of[ids_known] = np.arange(len(ids_known), dtype=np.uint8)
+    rgb_w = _writer(ep, "rgb", cam, "yuv420p", RGB_OPTIONS, preset)
+    depth_w = _writer(ep, "depth", cam, "yuv420p10le", DEPTH_OPTIONS, preset)
+    codes, seen = [], np.zeros(len(ids_known), dtype=bool)
+    for i in range(0, len(poses), chunk):
+        depth, rgb, ids = render(poses[i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], camera_resolution(cam), device)
+        write_video(rgb, rgb_w, mode="rgb")
+        write_video(depth, depth_w, mode="depth")
+        codes.append(code_of[ids])
+        seen[np.unique(codes[-1])] = True
+        if bar is not None:
+            bar.update(len(ids))
+    _close(rgb_w)
+    _close(depth_w)
+    unique = ids_known[seen | np.isin(ids_known, (0, 1))]
+    seg_w = _writer(ep, "seg_instance_id", cam, "yuv420p", RGB_OPTIONS, preset)
+    for c in codes:
+        write_video(ids_known[c], seg_w, mode="seg", seg_ids=unique)
+    _close(seg_w)
+    return unique.tolist()
+
+
+def _write_parquet(path: str, poses: Dict[str, np.ndarray], episode_id: int, task_id: int, T: int) -> str:
+    rel = np.concatenate([poses[c] for c in ROBOT_CAMERA_NAMES["R1Pro"]], axis=1)  # (T, 21) in camera dict order
     g = np.random.default_rng(episode_id)
-    T = frames
     df = pd.DataFrame({
         "index": np.arange(T, dtype=np.int64),
         "episode_index": np.full(T, episode_id, dtype=np.int64),
@@ -220,21 +240,26 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
         "action": list(g.normal(size=(T, 23)).astype(np.float32)),
         "observation.task_info": list(g.normal(size=(T, 8)).astype(np.float32)),
     })
-    data = paths.parquet
-    os.makedirs(os.path.dirname(data), exist_ok=True)
-    df.to_parquet(data, index=False)
-    ep.paths["parquet"] = data
-    # meta
-    meta = os.path.join(root, "meta")
-    epmeta = paths.meta
-    os.makedirs(os.path.dirname(epmeta), exist_ok=True)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    df.to_parquet(path, index=False)
+    return path
+
+
+def _write_meta(paths: EpisodePaths, unique: Dict[str, list], T: int, task_id: int, episode_id: int) -> str:
+    """The episode's meta json (instance id mapping, unique_ins_ids per camera) and the dataset's
+    info.json, episodes.jsonl and tasks.jsonl. Returns the episode meta's path."""
+    cams = ROBOT_CAMERA_NAMES["R1Pro"]
+    os.makedirs(os.path.dirname(paths.meta), exist_ok=True)
     mapping = {str(0): "background", str(1): "unlabelled", **{str(k): v[0] for k, v in SCENE.items()}}
     info = {"ins_id_mapping": json.dumps(mapping), "task_name": TASK_NAME}
     for cam, cam_name in cams.items():
         info[f"{cam_name}::unique_ins_ids"] = unique[cam]
-    with open(epmeta, "w") as f:
+    with open(paths.meta, "w") as f:
         json.dump(info, f)
-    ep.paths["episode_meta"] = epmeta
+    meta = os.path.join(paths.root, "meta")
+    features = {f"observation.images.{k}.{c}": {"dtype": "video",
+                                                "shape": list(camera_resolution(c)) + ([3] if k != "depth" else [1])}
+                for c in cams for k in ("rgb", "depth", "seg_instance_id")}
     with open(os.path.join(meta, "info.json"), "w") as f:
         json.dump({
             "codebase_version": "v2.1", "robot_type": "R1Pro", "fps": 30, "total_episodes": 1, "total_frames": T,
@@ -244,13 +269,11 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
                 "observation.cam_rel_poses": {"dtype": "float32", "shape": [21]},
                 "observation.state": {"dtype": "float32", "shape": [256]},
                 "action": {"dtype": "float32", "shape": [23]},
-                **{f"observation.images.{k}.{c}": {"dtype": "video",
-                                                   "shape": list(res[c]) + ([3] if k != "depth" else [1])}
-                   for c in cams for k in ("rgb", "depth", "seg_instance_id")},
+                **features,
             },
         }, f, indent=1)
     with open(os.path.join(meta, "episodes.jsonl"), "w") as f:
         f.write(json.dumps({"episode_index": episode_id, "tasks": [TASK_NAME], "length": T}) + "\n")
     with open(os.path.join(meta, "tasks.jsonl"), "w") as f:
         f.write(json.dumps({"task_index": task_id, "task": TASK_NAME}) + "\n")
-    return ep
+    return paths.meta
