@@ -42,15 +42,19 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     t_ref = time.perf_counter() - t0
     lines = []
     for decoder in decoders:
+        # the headline run untimed (timing synchronises the device twice a batch), then a timed
+        # run for the split
         res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False, decoder=decoder,
                               out_dir=os.path.join(folder, f"out-{decoder}"))
-        t = res["timing"]
+        timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False, decoder=decoder,
+                                out_dir=os.path.join(folder, f"out-{decoder}"), timing=True)
+        t = timed["timing"]
         n = res["frames"]
-        share = {k: v / res["seconds"] for k, v in t.items()}
+        share = {k: v / timed["seconds"] for k, v in t.items()}
         line = (f"end-to-end {n} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}, "
                 f"{os.cpu_count()} CPUs), decoder {decoder}: seed path {n / t_ref:.1f} frames/s ({t_ref:.1f} s), "
                 f"warp-obs {res['frames_per_s']:.1f} frames/s ({res['seconds']:.1f} s), speed-up "
-                f"{t_ref / res['seconds']:.1f}x | warp-obs time: "
+                f"{t_ref / res['seconds']:.1f}x | timed run ({timed['frames_per_s']:.1f} frames/s): "
                 + ", ".join(f"{k} {v:.2f} s ({share[k]:.0%})" for k, v in t.items()))
         print(line, flush=True)
         lines.append(line)

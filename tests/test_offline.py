@@ -27,10 +27,13 @@ def _outputs(folder):
 def test_rgbd_vid_to_pcd_layout_and_values(episode, tmp_path, device):
     folder, ep = _copy(episode, tmp_path)
     res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, batch_size=5, device=device, progress=False,
-                             seed=0)
+                             seed=0, timing=True)
     assert res["path"] == os.path.join(folder, "pcd_vid", "task-0000", f"episode_{ep.episode_id:08d}.hdf5")
     assert res["frames"] == 12
-    assert set(res["timing"]) == {"decode_wait", "transfer", "kernels", "download", "hdf5_write"}
+    t = res["timing"]
+    assert set(t) == {"decode_wait", "transfer", "kernels", "download", "hdf5_write"}
+    assert all(v >= 0 for v in t.values()) and t["kernels"] > 0 and t["decode_wait"] > 0
+    assert sum(t.values()) <= res["seconds"]
     with h5py.File(res["path"]) as f:
         d = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"]
         assert d.shape == (12, 4096, 6) and d.dtype == np.float32 and d.compression == "lzf"
@@ -48,6 +51,7 @@ def test_fused_cloud_recovers_the_scene(episode, tmp_path, device):
     folder, ep = _copy(episode, tmp_path)
     res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, pcd_num_points=None, device=device,
                              progress=False)
+    assert res["timing"] is None, "timing is opt-in"
     with h5py.File(res["path"]) as f:
         cloud = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:]
     assert cloud.shape == (12, 61200, 6)

@@ -124,7 +124,7 @@ def _demo(args) -> int:
     t1 = time.perf_counter()
     print(f"wrote a synthetic episode of {args.frames} frames under {ep.root} in {t1 - t0:.1f} s")
     res = rgbd_vid_to_pcd(out, ep.task_id, ep.episode_id, ep.episode_id, device=dev,
-                          use_fps=args.farthest_point_sampling, progress=not args.quiet)
+                          use_fps=args.farthest_point_sampling, progress=not args.quiet, timing=True)
     t = res["timing"]
     print(f"converted to {res['path']}: {res['frames']} frames in {res['seconds']:.2f} s, "
           f"{res['frames_per_s']:.1f} frames/s on {res['device']} "

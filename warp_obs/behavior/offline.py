@@ -138,6 +138,31 @@ def _publish(tmp_path: str, out_path: str) -> None:
         os.close(fd)
 
 
+class _StepClock:
+    """The opt-in time split of ``rgbd_vid_to_pcd``: seconds a step, summed over batches."""
+
+    STEPS = ("decode_wait", "transfer", "kernels", "download", "hdf5_write")
+    # steps that end with device work in flight: timed to its end
+    SYNCED = ("transfer", "kernels")
+
+    def __init__(self, dev: torch.device):
+        self.dev = dev
+        self.totals = dict.fromkeys(self.STEPS, 0.0)
+        self.last = time.perf_counter()
+
+
+def _lap(clock: Optional[_StepClock], step: Optional[str]) -> None:
+    """Charge the time since the last lap to ``step`` (None: just restart)."""
+    if clock is None:
+        return
+    if step in clock.SYNCED:
+        _sync(clock.dev)
+    now = time.perf_counter()
+    if step is not None:
+        clock.totals[step] += now - clock.last
+    clock.last = now
+
+
 def rgbd_vid_to_pcd(
     data_folder: str,
     task_id: int,
@@ -158,6 +183,7 @@ def rgbd_vid_to_pcd(
     chunk_frames: int = 10,
     on_batch: Optional[Callable[[int], None]] = None,
     decoder: str = "cpu",
+    timing: bool = False,
 ) -> dict:
     """Convert one episode's RGB-D videos into fused point clouds, as the seed does, faster.
 
@@ -179,13 +205,15 @@ def rgbd_vid_to_pcd(
     after each written batch (progress, claim refresh). ``decoder="nvdec"`` decodes the rgb and
     depth videos on the GPU's video engines when ``device`` is CUDA and the hardware opens the
     stream (frames stay in GPU memory; Warp kernels convert them exactly as the CPU path does),
-    and on the CPU otherwise, with a one-line notice.
+    and on the CPU otherwise, with a one-line notice. ``timing=True`` splits the time by step;
+    on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
+    by default.
 
     Returns
     -------
-    dict with ``path``, ``frames``, ``seconds``, ``frames_per_s``, ``device`` and ``timing``
-    (seconds spent waiting for decoded frames, in host->device transfer, in kernels, in
-    device->host copies and waiting for the HDF5 writer).
+    dict with ``path``, ``frames``, ``seconds``, ``frames_per_s``, ``device`` and ``timing``:
+    None, or with ``timing=True`` the seconds spent waiting for decoded frames, in host->device
+    transfer, in kernels, in device->host copies and waiting for the HDF5 writer.
     """
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
@@ -200,7 +228,7 @@ def rgbd_vid_to_pcd(
     poses = torch.from_numpy(_read_poses(paths.parquet, len(robot_camera_names)))
     T = poses.shape[0]
     n_out = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
-    timing = dict(decode_wait=0.0, transfer=0.0, kernels=0.0, download=0.0, hdf5_write=0.0)
+    clock = _StepClock(dev) if timing else None
 
     with contextlib.ExitStack() as stack:
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
@@ -212,33 +240,33 @@ def rgbd_vid_to_pcd(
             from tqdm import tqdm
 
             bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False))
+
+        def convert(i: int, n: int) -> np.ndarray:
+            obs = _next_batch(loaders, i, n, T)
+            _lap(clock, "decode_wait")
+            obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
+            _lap(clock, "transfer")
+            pcd = process_fused_point_cloud(obs, intrinsics, pcd_range, pcd_num_points=pcd_num_points,
+                                            use_fps=use_fps, seed=None if seed is None else seed + i)
+            _lap(clock, "kernels")
+            host = pcd.cpu().numpy()
+            _lap(clock, "download")
+            return host
+
         try:
             with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
                                (max(1, min(chunk_frames, T)), n_out, 6)) as writer:
                 for i in range(0, T, batch_size):
                     n = min(batch_size, T - i)
-                    t0 = time.perf_counter()
-                    obs = _next_batch(loaders, i, n, T)
-                    t1 = time.perf_counter()
-                    obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
-                    _sync(dev)
-                    t2 = time.perf_counter()
-                    pcd = process_fused_point_cloud(obs, intrinsics, pcd_range, pcd_num_points=pcd_num_points,
-                                                    use_fps=use_fps, seed=None if seed is None else seed + i)
-                    _sync(dev)
-                    t3 = time.perf_counter()
-                    host = pcd.cpu().numpy()
-                    t4 = time.perf_counter()
-                    writer.write(i, host)
-                    t5 = time.perf_counter()
-                    for k, dt in zip(timing, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
-                        timing[k] += dt
+                    _lap(clock, None)
+                    writer.write(i, convert(i, n))
+                    _lap(clock, "hdf5_write")
                     if bar is not None:
                         bar.update(n)
                     if on_batch is not None:
                         on_batch(n)
-                t_close = time.perf_counter()
-            timing["hdf5_write"] += time.perf_counter() - t_close
+                _lap(clock, None)
+            _lap(clock, "hdf5_write")  # the writer's last batch and close
             _publish(tmp_path, paths.out)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
@@ -247,7 +275,7 @@ def rgbd_vid_to_pcd(
     seconds = time.perf_counter() - t_start
     logger.info("Point cloud data saved!")
     return dict(path=paths.out, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),
-                timing=timing, device=str(dev))
+                timing=None if clock is None else clock.totals, device=str(dev))
 
 
 @dataclass

@@ -165,6 +165,23 @@ def _notice_once(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
+def _check_options(loader: str, args: tuple, kwargs: dict, *, batch_size, stride, downsample_factor,
+                   decoder) -> None:
+    if batch_size is not None and batch_size < 1:
+        raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
+    if stride < 1:
+        raise ValueError(f"stride: expected a positive integer, got {stride}")
+    if downsample_factor < 1:
+        raise ValueError(f"downsample_factor: expected a positive integer, got {downsample_factor}")
+    # the seed swallows unknown options; a misspelt one (batchsize=...) would then be ignored
+    if args:
+        raise TypeError(f"{loader}: unexpected positional arguments {args!r} (options are keywords)")
+    if kwargs:
+        raise TypeError(f"{loader}: unexpected keyword arguments {sorted(kwargs)}")
+    if decoder not in DECODERS:
+        raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, got {decoder!r}")
+
+
 class VideoLoader:
     """Sequentially load a video in (possibly overlapping) batches.
 
@@ -188,35 +205,14 @@ class VideoLoader:
                  downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
                  tolerance_s: float = 1e-4, device=None, prefetch: Optional[int] = None, decoder: str = "cpu",
                  **kwargs):
-        if batch_size is not None and batch_size < 1:
-            raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
-        if stride < 1:
-            raise ValueError(f"stride: expected a positive integer, got {stride}")
-        if downsample_factor < 1:
-            raise ValueError(f"downsample_factor: expected a positive integer, got {downsample_factor}")
+        _check_options(type(self).__name__, args, kwargs, batch_size=batch_size, stride=stride,
+                       downsample_factor=downsample_factor, decoder=decoder)
         # as the seed: BEHAVIOR names its files with "+" where camera names hold ":"
         self.path = os.fspath(path).replace(":", "+")
         if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video not found: {self.path}")
-        # the seed swallows unknown options; a misspelt one (batchsize=...) would then be ignored
-        if args:
-            raise TypeError(f"{type(self).__name__}: unexpected positional arguments {args!r} (options are keywords)")
-        if kwargs:
-            raise TypeError(f"{type(self).__name__}: unexpected keyword arguments {sorted(kwargs)}")
-        if decoder not in DECODERS:
-            raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, got {decoder!r}")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.hw = False
-        try:
-            self.container = self._open_hw() if decoder != "cpu" else None
-            self.hw = self.container is not None
-            if not self.hw:
-                self.container = av.open(self.path)
-            self.stream = self.container.streams.video[0]
-        except (av.error.FFmpegError, IndexError) as exc:
-            raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
-        if not self.hw:  # FFmpeg's frame threads (the hardware decoder runs on its own)
-            self.stream.thread_type = "AUTO"
+        self._open(decoder)
         self.batch_size = batch_size
         self.stride = stride
         self.output_size = tuple(output_size) if output_size is not None else None
@@ -236,15 +232,35 @@ class VideoLoader:
         self._stop = threading.Event()
         self._frames: List[np.ndarray] = []
         self._done = False
-        H, W = self.stream.height, self.stream.width
-        oh, ow = self.output_size if self.output_size is not None else (H, W)
         try:
-            self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
+            self._plan_resize()
             self._check_stream()
             self.reset()
         except BaseException:
             self.close()  # a loader that fails its checks holds no file or thread
             raise
+
+    def _open(self, decoder: str) -> None:
+        """Open the container: on NVDEC when asked for and possible (else a notice), else on the
+        CPU with FFmpeg's frame threads."""
+        self.hw = False
+        try:
+            self.container = self._open_hw() if decoder != "cpu" else None
+            self.hw = self.container is not None
+            if not self.hw:
+                self.container = av.open(self.path)
+            self.stream = self.container.streams.video[0]
+        except (av.error.FFmpegError, IndexError) as exc:
+            raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
+        if not self.hw:  # the hardware decoder runs on its own
+            self.stream.thread_type = "AUTO"
+
+    def _plan_resize(self) -> None:
+        """The rows and columns nearest-exact resizing keeps (torch's own choice, see
+        ``nearest_exact_index``)."""
+        H, W = self.stream.height, self.stream.width
+        oh, ow = self.output_size if self.output_size is not None else (H, W)
+        self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
 
     # -- GPU decoding ---------------------------------------------------------------------
     _HW_FORMATS: Tuple[str, ...] = ()  # the NVDEC surface formats a subclass converts on the GPU
