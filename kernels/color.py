@@ -14,6 +14,8 @@ Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``)
 the decoder's planes in GPU memory (NVDEC). On the CPU, swscale itself is as fast.
 """
 
+from typing import Optional, Sequence
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -76,14 +78,17 @@ def p010_pick_depth_kernel(
     depth[frame, i, j] = table[wp.min(code, table.shape[0] - 1)]
 
 
-def launch_nv12_pick_rgb(y_plane, uv_plane, rows, cols, luts, frame, rgb, device, stream=None):
+def launch_nv12_pick_rgb(y_plane: wp.array, uv_plane: wp.array, rows: wp.array, cols: wp.array,
+                         luts: Sequence[wp.array], frame: int, rgb: wp.array, device: wp.DeviceLike,
+                         stream: Optional[wp.Stream] = None) -> None:
     """One NV12 frame's planes -> rgb[frame] (3, len(rows), len(cols)) uint8."""
     wp.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
               inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
 
-def launch_p010_pick_depth(y_plane, rows, cols, shift, table, frame, depth, device, stream=None):
+def launch_p010_pick_depth(y_plane: wp.array, rows: wp.array, cols: wp.array, shift: int, table: wp.array, frame: int,
+                           depth: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """One frame's 16-bit luma plane -> depth[frame] (len(rows), len(cols)) float32."""
     wp.launch(p010_pick_depth_kernel, dim=(rows.shape[0], cols.shape[0]),
               inputs=[y_plane, rows, cols, shift, table, frame], outputs=[depth], device=device, stream=stream,

@@ -7,6 +7,8 @@ the scaled value sits within float64 rounding of a half-integer.
 
 from typing import Any
 
+from typing import Optional
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -82,7 +84,8 @@ def _f64(*values):
     return [wp.float64(float(v)) for v in values]
 
 
-def launch_quantize(depth, log_min, log_max, shift, qmax, codes, device, stream=None):
+def launch_quantize(depth: wp.array, log_min: float, log_max: float, shift: float, qmax: int, codes: wp.array,
+                    device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """depth (N,) float -> codes (N,) integer."""
     wp.launch(
         quantize_kernel, dim=depth.shape[0],
@@ -91,7 +94,9 @@ def launch_quantize(depth, log_min, log_max, shift, qmax, codes, device, stream=
     )
 
 
-def launch_dequantize(codes, log_min, log_max, shift, qmax, min_depth, max_depth, depth, device, stream=None):
+def launch_dequantize(codes: wp.array, log_min: float, log_max: float, shift: float, qmax: int, min_depth: float,
+                      max_depth: float, depth: wp.array, device: wp.DeviceLike,
+                      stream: Optional[wp.Stream] = None) -> None:
     """codes (N,) integer -> depth (N,) float32, clipped to [min_depth, max_depth]."""
     wp.launch(
         dequantize_kernel, dim=codes.shape[0],
@@ -100,7 +105,8 @@ def launch_dequantize(codes, log_min, log_max, shift, qmax, min_depth, max_depth
     )
 
 
-def launch_lookup(codes, table, values, device, stream=None):
+def launch_lookup(codes: wp.array, table: wp.array, values: wp.array, device: wp.DeviceLike,
+                  stream: Optional[wp.Stream] = None) -> None:
     """values[i] = table[clamp(codes[i])]: decodes video codes with a per-code table."""
     wp.launch(
         lookup_kernel, dim=codes.shape[0], inputs=[codes, table], outputs=[values],

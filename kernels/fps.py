@@ -343,7 +343,8 @@ def fps_kernel(
             cur = int(key % wp.int64(4294967296))
 
 
-def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device, stream=None) -> None:
+def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device: wp.DeviceLike,
+                stream: Optional[wp.Stream] = None) -> None:
     """Morton-sort every cloud of xyz (B, N) vec3 into ``state``'s pd, orig, inv and start
     (the sorted position of start (B,) int64)."""
     wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[state.lo, state.hi],
@@ -358,7 +359,8 @@ def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device, stream=
               block_dim=BLOCK_DIM)
 
 
-def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device, stream=None) -> None:
+def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device: wp.DeviceLike,
+                         stream: Optional[wp.Stream] = None) -> None:
     """Boxes of ``bucket`` consecutive sorted points and of ``group`` consecutive buckets."""
     wp.launch(bucket_bounds_kernel, dim=state.box_lo.shape, inputs=[state.pd, bucket],
               outputs=[state.box_lo, state.box_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
@@ -367,7 +369,7 @@ def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device, strea
 
 
 def launch_fps(state: FpsState, num_points: int, bucket: int, group: int, out_idx: wp.array, out_dist: wp.array,
-               device, stream=None, block_dim: int = BLOCK_DIM) -> None:
+               device: wp.DeviceLike, stream: Optional[wp.Stream] = None, block_dim: int = BLOCK_DIM) -> None:
     """The greedy loop, a lane refreshing its own buckets. Updates ``state`` (pd, bmax, bkey,
     smax, skey) in place; writes out_idx (B, M) int64 original indices and out_dist (B, M)
     float32, the running distance of each chosen point (INF for the first)."""

@@ -18,6 +18,8 @@ Chosen points have key -1. Block-wide tile operations order the phases: each syn
 block, which makes the list and the atomics of one phase visible to the next.
 """
 
+from typing import Optional
+
 import warp as wp
 
 from . import fps
@@ -138,7 +140,8 @@ def fps_coop_kernel(
 
 
 def launch_fps_coop(state: FpsState, num_points: int, bucket: int, group: int, chunk: int, out_idx: wp.array,
-                    out_dist: wp.array, device, stream=None, block_dim: int = fps.BLOCK_DIM) -> None:
+                    out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
+                    block_dim: int = fps.BLOCK_DIM) -> None:
     """As ``fps.launch_fps``, the block refreshing the changed buckets together, ``chunk``
     points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys)."""
     s = state

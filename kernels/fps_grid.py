@@ -26,6 +26,8 @@ the kernel boundary orders the steps and no poll ever waits: that is how the tes
 this kernel's result against ``fps.py``'s, index for index.
 """
 
+from typing import Optional
+
 import warp as wp
 
 from .fps import INF, finite3, xyz_of
@@ -148,14 +150,16 @@ def fps_grid_kernel(
             wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
 
 
-def launch_init(xyz, pd, device, stream=None):
+def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """xyz (B, N) vec3 -> pd (B, N) vec4: each point with its starting running distance."""
     wp.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
 
-def launch_fps_grid(start, num_points, per_block, pd, slots, failed, out_idx, out_dist, device, stream=None,
-                    step_begin=0, step_end=None, spin_limit=1 << 22, block_dim=BLOCK_DIM):
+def launch_fps_grid(start: wp.array, num_points: int, per_block: int, pd: wp.array, slots: wp.array, failed: wp.array,
+                    out_idx: wp.array, out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
+                    step_begin: int = 0, step_end: Optional[int] = None, spin_limit: int = 1 << 22,
+                    block_dim: int = BLOCK_DIM) -> None:
     """Steps ``[step_begin, step_end)`` of the greedy loop on (B, P) blocks.
 
     start (B,) int64 first index of each cloud; pd (B, N) vec4 from ``launch_init`` (updated in

@@ -78,7 +78,7 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     return CUDA_PLAN
 
 
-def plan(device, clouds: int, points: int) -> FpsPlan:
+def plan(device: wp.DeviceLike, clouds: int, points: int) -> FpsPlan:
     """``choose`` for a Warp device."""
     dev = wp.get_device(device)
     return choose(0 if dev.is_cpu else dev.sm_count, clouds, points)

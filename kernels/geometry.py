@@ -7,6 +7,8 @@ M is built once per frame in float64 so the per-pixel kernels do 9 FMAs, and K m
 the device (no host round trip, capturable in a CUDA graph).
 """
 
+from typing import Optional
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -65,7 +67,8 @@ def camera_to_base_kernel(
     pos[b] = wp.vec3(poses[b, c + 0], poses[b, c + 1], poses[b, c + 2])
 
 
-def launch_camera_to_base(poses, column, K, rot, pos, device, stream=None):
+def launch_camera_to_base(poses: wp.array, column: int, K: wp.array, rot: wp.array, pos: wp.array,
+                          device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """poses (B, P) float32 with the 7-vector [x, y, z, qx, qy, qz, qw] at ``column``;
     K (3, 3) float32. Writes rot (B,) mat33 and pos (B,) vec3."""
     wp.launch(

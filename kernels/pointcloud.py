@@ -6,6 +6,8 @@ into its slice of the fused output, so no per-camera (B, H, W, 3) intermediate e
 
 from typing import Any
 
+from typing import Optional
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -242,7 +244,8 @@ def _run_length(device, width: int) -> int:
     return width if wp.get_device(device).is_cpu else 1
 
 
-def launch_depth_to_pcd(depth, rot, pos, points, device, stream=None):
+def launch_depth_to_pcd(depth: wp.array, rot: wp.array, pos: wp.array, points: wp.array, device: wp.DeviceLike,
+                        stream: Optional[wp.Stream] = None) -> None:
     """depth (B, H, W) float32, rot (B,) mat33, pos (B,) vec3 -> points (B, H, W) vec3."""
     B, H, W = depth.shape
     run = _run_length(device, W)
@@ -252,7 +255,9 @@ def launch_depth_to_pcd(depth, rot, pos, points, device, stream=None):
     )
 
 
-def launch_fuse_depth(depth, rgb, rot, pos, lo, hi, offset, unit, fused, device, stream=None):
+def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3, hi: wp.vec3,
+                      offset: int, unit: wp.array, fused: wp.array, device: wp.DeviceLike,
+                      stream: Optional[wp.Stream] = None) -> None:
     """One camera into columns [offset, offset + H*W) of fused (B, N) vec6.
 
     depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 or float32 on the 0-255 scale;
@@ -264,7 +269,8 @@ def launch_fuse_depth(depth, rgb, rot, pos, lo, hi, offset, unit, fused, device,
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_crop_xyz_depth(depth, rot, pos, lo, hi, offset, xyz, device, stream=None):
+def launch_crop_xyz_depth(depth: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int,
+                          xyz: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """One camera's cropped xyz into columns [offset, offset + H*W) of xyz (B, N) vec3."""
     B, H, W = depth.shape
     run = _run_length(device, W)
@@ -273,24 +279,29 @@ def launch_crop_xyz_depth(depth, rot, pos, lo, hi, offset, xyz, device, stream=N
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_gather_depth(idx, depth, rgb, rot, pos, lo, hi, offset, unit, out, device, stream=None):
+def launch_gather_depth(idx: wp.array, depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3,
+                        hi: wp.vec3, offset: int, unit: wp.array, out: wp.array, device: wp.DeviceLike,
+                        stream: Optional[wp.Stream] = None) -> None:
     """out[f, i] = the fused point idx[f, i] where it lies in this camera's columns
     [offset, offset + H*W); idx (B, M) int64, out (B, M) vec6."""
     wp.launch(gather_depth_kernel, dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
               outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_crop_xyz_points(pcd, lo, hi, offset, xyz, device, stream=None):
+def launch_crop_xyz_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, xyz: wp.array, device: wp.DeviceLike,
+                           stream: Optional[wp.Stream] = None) -> None:
     wp.launch(crop_xyz_points_kernel, dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_gather_points(idx, pcd, lo, hi, offset, out, device, stream=None):
+def launch_gather_points(idx: wp.array, pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, out: wp.array,
+                         device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     wp.launch(gather_points_kernel, dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_fuse_points(pcd, lo, hi, offset, fused, device, stream=None):
+def launch_fuse_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, fused: wp.array, device: wp.DeviceLike,
+                       stream: Optional[wp.Stream] = None) -> None:
     """A ready base-frame cloud pcd (B, M, 6) [r, g, b (0-255), x, y, z] into fused columns
     [offset, offset + M)."""
     wp.launch(

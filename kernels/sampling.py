@@ -2,6 +2,8 @@
 sampling without replacement. Every draw is a counter-based hash of (seed, cloud, counter),
 so results depend only on the seed, never on the device or the launch configuration."""
 
+from typing import Optional
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -67,12 +69,14 @@ def pad_indices_kernel(
     idx[b, i] = wp.int64(v)
 
 
-def launch_random_start(seed, n, start, device, stream=None):
+def launch_random_start(seed: int, n: int, start: wp.array, device: wp.DeviceLike,
+                        stream: Optional[wp.Stream] = None) -> None:
     wp.launch(random_start_kernel, dim=start.shape[0], inputs=[wp.uint32(seed), n], outputs=[start],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_pad_indices(seed, n, idx, device, stream=None):
+def launch_pad_indices(seed: int, n: int, idx: wp.array, device: wp.DeviceLike,
+                       stream: Optional[wp.Stream] = None) -> None:
     wp.launch(pad_indices_kernel, dim=idx.shape, inputs=[wp.uint32(seed), n], outputs=[idx],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
@@ -151,7 +155,8 @@ def sample_candidates_kernel(
         keys[base + s] = EMPTY_KEY
 
 
-def launch_sample_candidates(seed, n, k, keys, device, stream=None):
+def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: wp.DeviceLike,
+                             stream: Optional[wp.Stream] = None) -> None:
     """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
     k <= count <= CAP of them, then EMPTY_KEY padding."""
     B = keys.shape[0] // CAP
@@ -171,7 +176,7 @@ def point_keys_kernel(
     keys[b, j] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
 
 
-def launch_point_keys(seed, keys, device, stream=None):
+def launch_point_keys(seed: int, keys: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """keys (B, N) int64: every point's sampling key (the same keys the candidate pass uses)."""
     wp.launch(point_keys_kernel, dim=keys.shape, inputs=[wp.uint32(seed)], outputs=[keys],
               device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -3,6 +3,8 @@ palette colours back to ids."""
 
 from typing import Any
 
+from typing import Optional, Sequence
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -96,13 +98,15 @@ for _t in ID_DTYPES:
     wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=_t)})
 
 
-def launch_lookup_ids(ids, table, out, device, stream=None):
+def launch_lookup_ids(ids: wp.array, table: wp.array, out: wp.array, device: wp.DeviceLike,
+                      stream: Optional[wp.Stream] = None) -> None:
     """out[i] = table[ids[i]], or -1 where ids[i] is outside the table. ids (N,) integer."""
     wp.launch(lookup_ids_kernel, dim=ids.shape[0], inputs=[ids, table], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_bbox(ids, slot, boxes, device, stream=None):
+def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device: wp.DeviceLike,
+                stream: Optional[wp.Stream] = None) -> None:
     """ids (N, H, W) integer; slot (M,) int32 maps an id to its box column or -1;
     boxes (N, K, 4) int32, pre-filled with (EMPTY_MIN, EMPTY_MIN, EMPTY_MAX, EMPTY_MAX)."""
     N, H, W = ids.shape
@@ -111,7 +115,8 @@ def launch_bbox(ids, slot, boxes, device, stream=None):
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
-def launch_nearest_palette(rgb, palette, id_list, ids, device, stream=None):
+def launch_nearest_palette(rgb: wp.array, palette: wp.array, id_list: wp.array, ids: wp.array, device: wp.DeviceLike,
+                           stream: Optional[wp.Stream] = None) -> None:
     """rgb (N, H, W, C>=3) uint8 -> ids (N, H, W) int64 = id_list[nearest palette row]."""
     wp.launch(nearest_palette_kernel, dim=ids.shape, inputs=[rgb, palette, id_list], outputs=[ids],
               device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -4,6 +4,8 @@ Its own module: it needs a large shared-memory tile, and a device that cannot pr
 must not take the other sampling kernels down with it (the caller falls back to torch's sort).
 """
 
+from typing import Optional
+
 import warp as wp
 
 from .sampling import CAP
@@ -26,7 +28,8 @@ def sort_candidates_kernel(
     wp.tile_store(keys, kt, offset=b * CAP)
 
 
-def launch_sort_candidates(keys, order, device, stream=None):
+def launch_sort_candidates(keys: wp.array, order: wp.array, device: wp.DeviceLike,
+                           stream: Optional[wp.Stream] = None) -> None:
     """Sorts each CAP-slot row of keys (B * CAP,) int64 in shared memory (order (B * CAP,) int32
     is scratch). Afterwards the first k keys of a row, low 32 bits, are that cloud's sample."""
     B = keys.shape[0] // CAP

@@ -20,8 +20,9 @@ import math
 import os
 import sys
 import tempfile
-from typing import Iterable, Sequence
+from typing import Iterable, Optional, Sequence, Union
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -114,14 +115,14 @@ def wp_device(device: torch.device) -> str:
     raise ValueError(f"device {device} is not supported: warp-obs runs on CPU and CUDA tensors")
 
 
-def wp_stream(device: torch.device):
+def wp_stream(device: torch.device) -> Optional[wp.Stream]:
     """Warp view of torch's current stream on ``device`` (None on CPU)."""
     if device.type != "cuda":
         return None
     return wp.stream_from_torch(torch.cuda.current_stream(device))
 
 
-def as_warp(t: torch.Tensor, dtype=None, name: str = "tensor") -> wp.array:
+def as_warp(t: torch.Tensor, dtype: Optional[type] = None, name: str = "tensor") -> wp.array:
     """Zero-copy Warp view of ``t``; ``dtype`` may be a Warp vector/matrix type whose
     length matches the innermost (contiguous) dimension."""
     _init()
@@ -134,7 +135,7 @@ def as_warp(t: torch.Tensor, dtype=None, name: str = "tensor") -> wp.array:
         raise TypeError(f"{name}: cannot view dtype {t.dtype} with shape {tuple(t.shape)} in Warp: {exc}") from exc
 
 
-def warp_dtype(t: torch.Tensor):
+def warp_dtype(t: torch.Tensor) -> type:
     return _TORCH_TO_WARP[t.dtype]
 
 
@@ -144,7 +145,7 @@ def warp_dtype(t: torch.Tensor):
 
 def check_tensor(
     name: str,
-    t,
+    t: object,
     *,
     ndim: int | Sequence[int] | None = None,
     min_ndim: int | None = None,
@@ -178,7 +179,7 @@ def check_tensor(
     return t
 
 
-def check_same_device(reference_name: str, reference: torch.Tensor, **others: torch.Tensor):
+def check_same_device(reference_name: str, reference: torch.Tensor, **others: torch.Tensor) -> None:
     for name, t in others.items():
         if t.device != reference.device:
             raise ValueError(
@@ -186,7 +187,7 @@ def check_same_device(reference_name: str, reference: torch.Tensor, **others: to
             )
 
 
-def check_intrinsics(name: str, K, device: torch.device) -> torch.Tensor:
+def check_intrinsics(name: str, K: Union[torch.Tensor, np.ndarray], device: torch.device) -> torch.Tensor:
     """K as a (3, 3) float32 tensor on ``device``. numpy arrays are accepted too."""
     if not isinstance(K, torch.Tensor):
         try:
@@ -212,7 +213,7 @@ def host_checks_allowed(device: torch.device) -> bool:
     return device.type != "cuda" or not torch.cuda.is_current_stream_capturing()
 
 
-def check_range(name: str, pcd_range) -> tuple[float, ...]:
+def check_range(name: str, pcd_range: Sequence[float]) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in pcd_range)
     except Exception as exc:

@@ -8,6 +8,7 @@ import re
 import signal
 import sys
 import time
+from typing import NoReturn, Optional, Sequence
 
 EPISODE_FILE = re.compile(r"^episode_(\d{8})\.parquet$")
 
@@ -15,7 +16,7 @@ EPISODE_FILE = re.compile(r"^episode_(\d{8})\.parquet$")
 class _Parser(argparse.ArgumentParser):
     """argparse, with an error as one line (no usage block) and exit status 2."""
 
-    def error(self, message):
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -255,7 +256,7 @@ def _pcd_ray(args, episodes, job) -> int:
     return 1 if summary.failed else 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     from . import __version__
 
     parser = _Parser(prog="warp-obs", description="BEHAVIOR-1K observation utilities on NVIDIA Warp")

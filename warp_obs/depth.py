@@ -3,12 +3,16 @@ through a Warp kernel on the tensor's device."""
 
 from __future__ import annotations
 
+from typing import Union
+
 import numpy as np
 import torch
 
 from . import _torch as tb
 from .constants import DEPTH_BITS, DEPTH_SHIFT, MAX_DEPTH, MIN_DEPTH
 from .kernels import depth as kdepth
+
+ArrayLike = Union[np.ndarray, torch.Tensor]  # numpy in, numpy out; torch in, torch out
 
 _DEPTH_IN = (torch.float32, torch.float64, torch.float16)
 
@@ -28,8 +32,8 @@ def _np_log_bounds(min_depth, max_depth, shift):
     return np.log(min_depth + shift), np.log(max_depth + shift)
 
 
-def quantize_depth(depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
-                   shift: float = DEPTH_SHIFT, bits: int = DEPTH_BITS):
+def quantize_depth(depth: ArrayLike, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
+                   shift: float = DEPTH_SHIFT, bits: int = DEPTH_BITS) -> ArrayLike:
     """Log-quantize metric depth to ``bits``-bit codes (0 .. 2**bits - 1).
 
     Parameters
@@ -71,8 +75,8 @@ def quantize_depth(depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_D
     return codes.reshape(depth.shape)
 
 
-def dequantize_depth(quantized_depth, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
-                     shift: float = DEPTH_SHIFT, bits: int = DEPTH_BITS):
+def dequantize_depth(quantized_depth: ArrayLike, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH,
+                     shift: float = DEPTH_SHIFT, bits: int = DEPTH_BITS) -> ArrayLike:
     """Metric depth from ``bits``-bit log codes, clipped to [min_depth, max_depth].
 
     Parameters

@@ -27,7 +27,7 @@ def _seed(seed: Optional[int]) -> int:
     return int(seed) % (2**32)
 
 
-def check_num_points(num_points, name: str = "num_points") -> int:
+def check_num_points(num_points: int, name: str = "num_points") -> int:
     if isinstance(num_points, bool) or int(num_points) != num_points or num_points < 1:
         raise ValueError(f"{name}: expected a positive integer, got {num_points!r}")
     return int(num_points)
@@ -194,7 +194,7 @@ def downsample_pcd(
 
 
 def sample_indices(B: int, N: int, num_points: int, use_fps: bool, xyz: Callable[[], torch.Tensor],
-                   random_start: bool, seed: Optional[int], device) -> torch.Tensor:
+                   random_start: bool, seed: Optional[int], device: torch.device) -> torch.Tensor:
     """The (B, num_points) int64 indices ``downsample_pcd`` picks from B clouds of N points:
     exact FPS over ``xyz()`` ((B, N, 3) float32, asked for only then) when ``use_fps`` and
     N > num_points, else the seed's random rule. ``process_fused_point_cloud(pcd_num_points=)``

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, NamedTuple, Sequence, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -114,7 +114,7 @@ def _semantic_name(name: str) -> str:
 
 
 def instance_to_semantic(
-    obs, instance_mapping: Dict[int, str], unique_ins_ids: Sequence[int], is_instance_id: bool = True
+    obs: torch.Tensor, instance_mapping: Dict[int, str], unique_ins_ids: Sequence[int], is_instance_id: bool = True
 ) -> torch.Tensor:
     """Semantic segmentation from instance (or instance_id) segmentation.
 
@@ -210,7 +210,7 @@ def instance_to_bbox(
     return [[tuple(r) for r, ok in zip(frame, ok_row) if ok] for frame, ok_row in zip(rows, valid)]
 
 
-def palette_to_ids(rgb: torch.Tensor, id_list, palette=None) -> torch.Tensor:
+def palette_to_ids(rgb: torch.Tensor, id_list: Sequence[int], palette: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Decode segmentation colours: each pixel gets ``id_list[i]`` of its nearest palette
     colour (exact integer distance, lowest index on ties), one Warp kernel.
 

@@ -29,7 +29,7 @@ class SemanticClassIds(dict):
     def __contains__(self, name) -> bool:
         return isinstance(name, str)
 
-    def get(self, name, default=None):
+    def get(self, name: object, default: Optional[int] = None) -> Optional[int]:
         return self[name] if isinstance(name, str) else default
 
 

@@ -21,7 +21,7 @@ def _stable_hash(value) -> int:
     return int.from_bytes(hashlib.md5(str(value).encode()).digest()[:8], "little", signed=True)
 
 
-def get_consistent_color(instance_id) -> Tuple[int, int, int]:
+def get_consistent_color(instance_id: object) -> Tuple[int, int, int]:
     """An (r, g, b) colour for ``instance_id``: a base colour from a fixed 20-colour palette with
     small hue/saturation/value variations, all chosen by a hash of ``str(instance_id)``.
 
@@ -38,7 +38,9 @@ def get_consistent_color(instance_id) -> Tuple[int, int, int]:
     return int(r * 255), int(g * 255), int(b * 255)
 
 
-def find_non_overlapping_text_position(x1, y1, x2, y2, text_size, occupied_regions, img_height, img_width):
+def find_non_overlapping_text_position(x1: int, y1: int, x2: int, y2: int, text_size: Tuple[int, int],
+                                       occupied_regions: List[Tuple[int, int, int, int]], img_height: int,
+                                       img_width: int) -> Tuple[int, int, Tuple[int, int, int, int]]:
     """Where to put a box's label: the first of above, below, right, left, inside top-left and
     inside bottom-right that fits the image and overlaps no occupied region (padding 5), else
     above. Returns (text_x, text_y, text_rect) with text_rect = (x0, y0, x1, y1) padded."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import time
+from typing import Sequence
 
 import warp as wp
 
@@ -13,7 +14,7 @@ KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "f
                   "sampling", "tilesort")
 
 
-def warmup(devices=("cpu",)) -> float:
+def warmup(devices: Sequence[str] = ("cpu",)) -> float:
     """Load all warp-obs kernel modules on ``devices`` ("cpu", "cuda:0", ...).
 
     The first launch of a module in a process otherwise pays this cost (about 0.1-0.5 s a

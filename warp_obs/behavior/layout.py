@@ -52,8 +52,8 @@ class EpisodePaths:
     out: str
 
     @classmethod
-    def of(cls, data_folder: str, task_id: int, episode_id: int, camera_ids=ROBOT_CAMERA_NAMES["R1Pro"],
-           out_dir: Optional[str] = None) -> "EpisodePaths":
+    def of(cls, data_folder: str, task_id: int, episode_id: int,
+           camera_ids: Dict[str, str] = ROBOT_CAMERA_NAMES["R1Pro"], out_dir: Optional[str] = None) -> "EpisodePaths":
         data_folder = os.fspath(data_folder)
         root = os.path.join(data_folder, DATASET_DIR)
         task, name = task_folder(task_id), episode_name(episode_id)

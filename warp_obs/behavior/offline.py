@@ -13,7 +13,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import h5py
 import numpy as np
@@ -175,7 +175,7 @@ def rgbd_vid_to_pcd(
     batch_size: int = 500,
     use_fps: bool = False,
     *,
-    device=None,
+    device: Union[str, torch.device, None] = None,
     out_dir: Optional[str] = None,
     overwrite: bool = True,
     progress: bool = True,

@@ -13,7 +13,7 @@ import os
 import queue
 import sys
 import threading
-from typing import Dict, Generator, List, Optional, Sequence, Tuple
+from typing import Dict, Generator, List, Optional, Sequence, Tuple, Union
 
 import av
 import numpy as np
@@ -33,8 +33,9 @@ from .layout import video_path
 # ---------------------------------------------------------------------------------------
 
 
-def create_video_writer(fpath, resolution, codec_name="libx264", rate=30, pix_fmt="yuv420p",
-                        stream_options=None, context_options=None):
+def create_video_writer(fpath: str, resolution: Tuple[int, int], codec_name: str = "libx264", rate: int = 30,
+                        pix_fmt: str = "yuv420p", stream_options: Optional[dict] = None,
+                        context_options: Optional[dict] = None) -> Tuple[av.container.OutputContainer, av.VideoStream]:
     """Open a PyAV container and video stream to write to.
 
     Parameters
@@ -75,7 +76,8 @@ def _encode(container, stream, frames: np.ndarray, fmt: str):
             container.mux(packet)
 
 
-def write_video(obs, video_writer, mode="rgb", batch_size=None, **kwargs) -> None:
+def write_video(obs: Union[np.ndarray, torch.Tensor], video_writer: tuple, mode: str = "rgb",
+                batch_size: Optional[int] = None, **kwargs) -> None:
     """Encode frames into an open writer (``create_video_writer``); the caller closes it.
 
     Parameters
@@ -203,7 +205,8 @@ class VideoLoader:
                  output_size: Optional[Tuple[int, int]] = None, start_idx: int = 0,
                  end_idx: Optional[int] = None, start_idx_is_keyframe: bool = False, fps: int = 30,
                  downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
-                 tolerance_s: float = 1e-4, device=None, prefetch: Optional[int] = None, decoder: str = "cpu",
+                 tolerance_s: float = 1e-4, device: Union[str, torch.device, None] = None,
+                 prefetch: Optional[int] = None, decoder: str = "cpu",
                  **kwargs):
         _check_options(type(self).__name__, args, kwargs, batch_size=batch_size, stride=stride,
                        downsample_factor=downsample_factor, decoder=decoder)
@@ -419,7 +422,7 @@ class VideoLoader:
                     self._thread.join(timeout=0.01)
             self._thread = None
 
-    def reset(self):
+    def reset(self) -> None:
         """Seek back to ``start_idx`` (or the first query) and restart the decoding thread."""
         self._stop_thread()
         self._stop = threading.Event()
@@ -479,7 +482,7 @@ class VideoLoader:
             raise ValueError("Cannot get all frames at once when batch_size is set")
         return next(iter(self))
 
-    def close(self):
+    def close(self) -> None:
         """Stop the decoding thread and close the file (idempotent)."""
         self._stop_thread()
         self.container.close()

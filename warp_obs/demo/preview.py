@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from typing import Sequence, Tuple
 
 import numpy as np
 
@@ -55,7 +56,8 @@ _GLYPHS = {
 _FONT = {k: np.array([[c == "1" for c in row] for row in v.split()], dtype=bool) for k, v in _GLYPHS.items()}
 
 
-def draw_text(img: np.ndarray, x: int, y: int, text: str, color=(235, 235, 235), scale: int = 1) -> None:
+def draw_text(img: np.ndarray, x: int, y: int, text: str, color: Tuple[int, int, int] = (235, 235, 235),
+              scale: int = 1) -> None:
     """Write ``text`` (capitals, digits, .-:,()+/=) with its top-left corner at (x, y)."""
     for ch in text.upper():
         glyph = _FONT.get(ch, _FONT[" "])
@@ -118,7 +120,7 @@ def _panel(view: np.ndarray, name: str, h_axis: str, h_range, v_axis: str, v_ran
     return panel
 
 
-def render_preview(cloud: np.ndarray, path: str, pcd_range=DEFAULT_PCD_RANGE, size: int = 360,
+def render_preview(cloud: np.ndarray, path: str, pcd_range: Sequence[float] = DEFAULT_PCD_RANGE, size: int = 360,
                    title: str = "") -> None:
     """cloud (N, 6) [r, g, b (0-1), x, y, z] in the robot base frame -> a PNG of three views
     (top, front, side), each framed by the crop box ``pcd_range`` with axis ticks in metres

@@ -2,6 +2,8 @@
 spheres, Lambert shading. Writes linear depth (distance along the optical axis, what
 ``depth_linear`` holds), rgb and the instance id of every pixel of a pinhole camera."""
 
+from typing import Optional, Sequence
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -119,7 +121,9 @@ def render_kernel(
         rgb[f, v, u, c] = wp.uint8(wp.clamp(int(color[c] * shade * wp.float32(255.0)), 0, 255))
 
 
-def launch_render(rot, pos, boxes, spheres, floor_id, far_depth, depth, rgb, ids, device, stream=None):
+def launch_render(rot: wp.array, pos: wp.array, boxes: Sequence[wp.array], spheres: Sequence[wp.array], floor_id: int,
+                  far_depth: float, depth: wp.array, rgb: wp.array, ids: wp.array, device: wp.DeviceLike,
+                  stream: Optional[wp.Stream] = None) -> None:
     """rot (F,) mat33 = R_base_optical @ inv(K), pos (F,) vec3; boxes = (lo, hi, color, id) and
     spheres = (center, radius, color, id) arrays; outputs depth (F, H, W) float32, rgb
     (F, H, W, 3) uint8, ids (F, H, W) int32."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import pandas as pd
@@ -50,7 +50,7 @@ TASK_INDEX = 0
 TASK_NAME = "picking_up_trash"
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
     """OmniGibson camera orientation in the base frame: the camera looks along its -Z, +Y up."""
     f = np.asarray(target, float) - np.asarray(eye, float)
     f /= np.linalg.norm(f)
@@ -112,7 +112,8 @@ def _scene_arrays(device):
     )
 
 
-def render(poses: np.ndarray, K: np.ndarray, resolution, device: str = "cpu"):
+def render(poses: np.ndarray, K: np.ndarray, resolution: Tuple[int, int],
+           device: str = "cpu") -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast frames: poses (F, 7), K (3, 3) -> depth (F, H, W) float32 m, rgb (F, H, W, 3)
     uint8, ids (F, H, W) int32."""
     tb._init()
