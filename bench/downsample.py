@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 import warp_obs as wo
-from warp_obs.downsample import _sample_without_replacement
+from warp_obs.downsample import sample_without_replacement
 
 from . import reference as ref
 from .common import PCD_RANGE, best_device, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
@@ -95,10 +95,10 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     pcd = torch.zeros(B if dev.type == "cuda" else 20, N, 6, device=dev)
     t_ref = timeit(lambda: ref.downsample_pcd_random(pcd, M), dev, repeats)
     ours = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-    idx_only = timeit(lambda: _sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
+    idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
     extra = f" | indices alone {idx_only * 1e3:.3f} ms"
     if dev.type == "cuda":
-        torch_sort = timeit(lambda: _sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort="torch"), dev, repeats)
+        torch_sort = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort="torch"), dev, repeats)
         extra += f" (with torch's sort of the survivors instead of the shared-memory sort: {torch_sort * 1e3:.3f} ms)"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra + f", on {dev}"))
     return lines

@@ -19,7 +19,7 @@ import torch
 import warp as wp
 
 import warp_obs as wo
-from warp_obs.downsample import _fps, fps_plan
+from warp_obs.downsample import fps_plan, run_fps
 from warp_obs.kernels.fps_plan import FpsPlan
 
 from .common import best_device, device_name, timeit
@@ -57,20 +57,20 @@ def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, 
     xyz = (xyz + 1e-3 * torch.randn(xyz.shape, generator=g, device=dev)).contiguous()
     start = torch.zeros(B, dtype=torch.int64, device=dev)
     default = fps_plan(B, N, dev)
-    ref_idx = _fps(xyz, M, start)[0]
+    ref_idx = run_fps(xyz, M, start)[0]
     lines = [f"FPS {B} x {N} -> {M} on {device_name(dev)}: default plan {default}"]
     print(lines[0], flush=True)
     t_end = time.perf_counter() + budget_s
     for plan in sweep(dev, B):
         if time.perf_counter() > t_end:
             break
-        t = timeit(lambda: _fps(xyz, M, start, plan), dev, repeats, warmup=1)
-        same = torch.equal(_fps(xyz, M, start, plan)[0], ref_idx)
+        t = timeit(lambda: run_fps(xyz, M, start, plan), dev, repeats, warmup=1)
+        same = torch.equal(run_fps(xyz, M, start, plan)[0], ref_idx)
         line = f"  {plan}: {t * 1e3:.2f} ms, indices {'equal' if same else 'DIFFER'}"
         print(line, flush=True)
         lines.append(line)
     # set-up alone: everything but the greedy loop (num_points = 1 leaves one step)
-    t1 = timeit(lambda: _fps(xyz, 1, start, default), dev, repeats, warmup=1)
+    t1 = timeit(lambda: run_fps(xyz, 1, start, default), dev, repeats, warmup=1)
     line = f"FPS set-up + one step, default plan, {B} x {N}: {t1 * 1e3:.2f} ms"
     print(line, flush=True)
     return lines + [line]

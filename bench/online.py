@@ -15,7 +15,7 @@ import time
 import torch
 
 import warp_obs as wo
-from warp_obs.downsample import _fps, fps_plan
+from warp_obs.downsample import fps_plan, run_fps
 from warp_obs.kernels import fps_plan as kplan
 
 from . import reference as ref
@@ -47,7 +47,7 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
     note = f"; FPS kernel {plan.kernel}" + (f" ({plan.blocks} blocks a cloud)" if plan.kernel == "grid" else "")
     if plan.kernel == "grid":
         start = torch.zeros(B, dtype=torch.int64, device=dev)
-        one = timeit(lambda: _fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
+        one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note
 

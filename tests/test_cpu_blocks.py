@@ -13,7 +13,7 @@ import torch
 
 import warp_obs as wo
 from warp_obs import downsample as ds
-from warp_obs.downsample import _sample_without_replacement
+from warp_obs.downsample import sample_without_replacement
 
 import oracle
 
@@ -45,7 +45,7 @@ SCRIPT = """
 
     import warp_obs as wo
     from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
-    from warp_obs.downsample import _sample_without_replacement
+    from warp_obs.downsample import sample_without_replacement
 
     d = dict(np.load(sys.argv[1]))
     obs = synthetic_r1pro_obs(2, torch.device("cpu"), seed=3)
@@ -53,9 +53,9 @@ SCRIPT = """
     out = {
         "fps": wo.farthest_point_sampling(xyz, int(d["m"]), seed=4).numpy(),
         "fps0": wo.farthest_point_sampling(xyz, int(d["m"]), random_start=False).numpy(),
-        "grid": ds._fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
+        "grid": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
                         kplan.FpsPlan("grid", blocks=6, step_launches=True))[0].numpy(),
-        "tile": _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
+        "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
                                                   use_fps=True, seed=2).numpy(),
@@ -77,10 +77,10 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     t = torch.from_numpy(xyz)
     assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
     assert np.array_equal(got["fps0"], wo.farthest_point_sampling(t, m, random_start=False).numpy())
-    assert np.array_equal(got["grid"], ds._fps(t, m, torch.tensor([0, 1, 2]))[0].numpy())
+    assert np.array_equal(got["grid"], ds.run_fps(t, m, torch.tensor([0, 1, 2]))[0].numpy())
     for b in (0, 2):
         oracle.fps_check(xyz[b], got["fps0"][b])
-    assert np.array_equal(got["tile"], _sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
+    assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
                                                                    sort="torch").numpy())
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
     from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs

@@ -140,8 +140,8 @@ def test_downsample_bad_inputs():
 
 
 def test_shared_memory_sort_and_torch_sort_agree(device):
-    from warp_obs.downsample import _sample_without_replacement
+    from warp_obs.downsample import sample_without_replacement
 
-    a = _sample_without_replacement(3, 20000, 1500, 77, device, sort="tile")
-    b = _sample_without_replacement(3, 20000, 1500, 77, device, sort="torch")
+    a = sample_without_replacement(3, 20000, 1500, 77, device, sort="tile")
+    b = sample_without_replacement(3, 20000, 1500, 77, device, sort="torch")
     assert torch.equal(a, b) and len(a[0].unique()) == 1500

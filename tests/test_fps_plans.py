@@ -56,9 +56,9 @@ def test_every_plan_picks_the_same_points(device, rng, source):
     if source == "fused":
         zero = (xyz == 0).all(-1)
         assert zero.sum() > 1000, "the fused frame has many duplicate zero points"
-    ref_idx, ref_dist = ds._fps(xyz, m, start, kplan.CPU_PLAN)
+    ref_idx, ref_dist = ds.run_fps(xyz, m, start, kplan.CPU_PLAN)
     for plan in plans(device):
-        idx, dist = ds._fps(xyz, m, start, plan)
+        idx, dist = ds.run_fps(xyz, m, start, plan)
         assert torch.equal(idx, ref_idx), plan
         assert torch.equal(dist, ref_dist), plan
     idx = ref_idx.cpu().numpy()
@@ -75,7 +75,7 @@ def test_grid_kernel_orders_ties_by_index(device):
     pos = np.random.default_rng(1).uniform(-1, 1, (20, 3))
     xyz = torch.tensor(pos[np.arange(3000) % 20], dtype=torch.float32, device=device)[None]
     plan = FpsPlan("grid", blocks=7, step_launches=device.type == "cpu")
-    idx = ds._fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
+    idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
     assert set(idx[:20]) == set(range(20))
     assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580]
 
@@ -86,9 +86,9 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
     # block 1 in vain, gives up, and the call reruns on the one-block kernel with a warning
     xyz = torch.rand(2, 3000, 3)
     start = torch.tensor([5, 9])
-    want = ds._fps(xyz, 200, start, kplan.CPU_PLAN)
+    want = ds.run_fps(xyz, 200, start, kplan.CPU_PLAN)
     with pytest.warns(RuntimeWarning, match="not resident together"):
-        got = ds._fps(xyz, 200, start, FpsPlan("grid", blocks=3))
+        got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3))
     assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 

@@ -46,10 +46,13 @@ def fps_plan(B: int, N: int, device: torch.device) -> FpsPlan:
     return kplan.plan(tb.wp_device(device), B, N)
 
 
-def _fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
-         plan: Optional[FpsPlan] = None) -> Tuple[torch.Tensor, torch.Tensor]:
-    """xyz (B, N, 3) float32, start (B,) int64 -> (idx (B, M) int64, running distance of each
-    pick (B, M) float32). ``plan``: fps_plan's unless given (the tuner and tests vary it)."""
+def run_fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
+            plan: Optional[FpsPlan] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """FPS with no argument checks, for the tuner, benchmarks and tests.
+
+    xyz (B, N, 3) float32, start (B,) int64 -> (idx (B, M) int64, running distance of each pick
+    (B, M) float32, INF for the start). ``plan``: ``fps_plan``'s unless given.
+    """
     B, N, _ = xyz.shape
     xyz = xyz.contiguous()
     plan = plan or fps_plan(B, N, xyz.device)
@@ -155,7 +158,7 @@ def farthest_point_sampling(
         raise ValueError(f"num_points: expected at most N = {N} points (downsample_pcd pads), got {num_points}")
     xyz = xyz.float()
     start = _starts(B, N, random_start, _seed(seed), xyz.device)
-    return _fps(xyz, num_points, start)[0]
+    return run_fps(xyz, num_points, start)[0]
 
 
 def downsample_pcd(
@@ -201,7 +204,7 @@ def sample_indices(B: int, N: int, num_points: int, use_fps: bool, xyz: Callable
     asks the same, so both pick the same points for the same seed."""
     s = _seed(seed)
     if N > num_points and use_fps:
-        return _fps(xyz(), num_points, _starts(B, N, random_start, s, device))[0]
+        return run_fps(xyz(), num_points, _starts(B, N, random_start, s, device))[0]
     return _sample_indices(B, N, num_points, s, device)
 
 
@@ -209,7 +212,7 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch
     """The seed's non-FPS rule: N > num_points draws without replacement; otherwise all N
     points in order, then uniform draws with replacement."""
     if N > num_points:
-        return _sample_without_replacement(B, N, num_points, seed, device)
+        return sample_without_replacement(B, N, num_points, seed, device)
     idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
     if B and N:
         ksamp.launch_pad_indices(seed, N, tb.as_warp(idx), tb.wp_device(device), tb.wp_stream(device))
@@ -219,8 +222,8 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch
 _tile_sort_ok: dict = {}
 
 
-def _sample_without_replacement(B: int, N: int, num_points: int, seed: int, device,
-                                sort: str = "auto") -> torch.Tensor:
+def sample_without_replacement(B: int, N: int, num_points: int, seed: int, device: torch.device,
+                               sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
     The survivors of the candidate pass are sorted in shared memory on CUDA ("tile"); on the
