@@ -61,7 +61,9 @@ kernels)
     step "bench $b"
     timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
-  step "bench fps_tune"
+  step "bench fps_tune (the online cloud: grid widths against one block)"
+  timeout 45 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 20 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 clouds)"
   timeout 60 python -m warp_obs.bench.fps_tune --device cuda --budget 30 2>&1 | tee -a "$OUT/bench.log"
   ;;
 video)

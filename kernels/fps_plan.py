@@ -20,6 +20,9 @@ from . import fps, fps_grid
 
 # smallest slice of a cloud worth a block of its own in the grid kernel: 8 points a lane
 GRID_MIN_SLICE = 1024
+# largest slice the grid kernel relaxes whole every step (64 points a lane); past it the pruned
+# one-block kernel touches fewer points. An estimate until bench/fps_tune.py has run on a GPU
+GRID_MAX_SLICE = 8192
 
 
 @dataclass(frozen=True)
@@ -69,11 +72,11 @@ def grid_blocks(sms: int, clouds: int, points: int) -> int:
 def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
     CPU): CPU_PLAN on the CPU; on CUDA the grid kernel while it gives a cloud two blocks or
-    more, else CUDA_PLAN."""
+    more of at most GRID_MAX_SLICE points, else CUDA_PLAN."""
     if sms <= 0:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
-    if blocks >= 2 and points <= fps_grid.MAX_POINTS:
+    if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
         return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM)
     return CUDA_PLAN
 

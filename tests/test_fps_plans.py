@@ -98,14 +98,17 @@ def test_planner_choice():
     assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches
     eight = kplan.choose(132, 8, 61200)
     assert eight.kernel == "grid" and eight.blocks == 16
+    assert kplan.choose(132, 16, 61200).blocks == 8
+    assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
+    assert kplan.choose(132, 1, 10**6).blocks == 132  # 7,576 points a block
     assert kplan.choose(132, 500, 61200) == kplan.CUDA_PLAN  # a block a cloud fills the GPU
     assert kplan.choose(132, 100, 61200) == kplan.CUDA_PLAN  # one SM a cloud
     assert kplan.choose(132, 1, 3000).blocks == 3  # no slice under GRID_MIN_SLICE
     assert kplan.choose(132, 1, 900) == kplan.CUDA_PLAN
     assert kplan.choose(132, 1, fps_grid.MAX_POINTS + 1) == kplan.CUDA_PLAN  # past the key's index field
-    for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 10**6)]:
+    for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 10**5)]:
         p = kplan.choose(sms, b, n)
-        assert p.blocks * b <= sms, "every block of a grid launch must be resident"
+        assert p.kernel == "grid" and p.blocks * b <= sms, "every block of a grid launch must be resident"
     with pytest.raises(ValueError, match="kernel"):
         FpsPlan("warp")
     with pytest.raises(ValueError, match="chunk"):
