@@ -199,7 +199,7 @@ def _pcd(args) -> int:
             current = ep
             res = convert_episode(args.data, args.task, ep, progress=False, **job)
             summary.add(res)
-            _say(result_line(res), bar)
+            _say(result_line(res))
             if bar is not None:
                 wall = time.perf_counter() - t_start
                 bar.set_postfix_str(f"{summary.frames / wall:.0f} frames/s, {summary.failed} failed", refresh=False)
@@ -222,13 +222,14 @@ def _pcd(args) -> int:
     return 1 if summary.failed else 0
 
 
-def _say(line, bar=None):
+def _say(line: tuple) -> None:
+    """Print a result line above any progress bar (ours, or the Ray driver's), never through it."""
+    from tqdm import tqdm
+
     text, to_stderr = line
     out = sys.stderr if to_stderr else sys.stdout
-    if bar is not None:
-        bar.write(text, file=out)
-    else:
-        print(text, file=out, flush=True)
+    tqdm.write(text, file=out)
+    out.flush()  # one line an episode reaches a job's log as it happens
 
 
 def _pcd_ray(args, episodes, job) -> int:
