@@ -68,3 +68,25 @@ def test_fps_and_sampling_on_a_side_stream():
         got_r = wo.downsample_pcd(torch.cat([xyz2, xyz2], -1), 512, use_fps=False, seed=5)[1]
     torch.cuda.current_stream().wait_stream(s)
     assert torch.equal(got, want) and torch.equal(got_r, want_r)
+
+
+def test_online_step_with_fps_graph_captures():
+    # the online policy step (B = 1 -> the grid FPS kernel) captured once, replayed on new inputs
+    from warp_obs.bench.common import synthetic_r1pro_obs
+
+    obs, intr = _obs(frames=1)
+    static = {k: v.clone() for k, v in obs.items()}
+    kw = dict(pcd_num_points=4096, use_fps=True, seed=3)
+    wo.process_fused_point_cloud(static, intr, BOUNDS, **kw)  # eager first: checks the grid runs here
+    torch.cuda.synchronize()
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = wo.process_fused_point_cloud(static, intr, BOUNDS, **kw)
+    for seed in (1, 2):
+        new = synthetic_r1pro_obs(1, torch.device("cuda"), seed=seed)
+        for k in static:
+            static[k].copy_(new[k])
+        g.replay()
+        torch.cuda.synchronize()
+        want = wo.process_fused_point_cloud(static, intr, BOUNDS, **kw)
+        assert torch.equal(out, want)

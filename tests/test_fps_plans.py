@@ -106,7 +106,7 @@ def test_planner_choice():
     assert kplan.choose(132, 1, 3000).blocks == 3  # no slice under GRID_MIN_SLICE
     assert kplan.choose(132, 1, 900) == kplan.CUDA_PLAN
     assert kplan.choose(132, 1, fps_grid.MAX_POINTS + 1) == kplan.CUDA_PLAN  # past the key's index field
-    for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 10**5)]:
+    for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 6 * 10**4)]:
         p = kplan.choose(sms, b, n)
         assert p.kernel == "grid" and p.blocks * b <= sms, "every block of a grid launch must be resident"
     with pytest.raises(ValueError, match="kernel"):

@@ -59,19 +59,30 @@ def run_fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
     idx = torch.empty((B, num_points), dtype=torch.int64, device=xyz.device)
     picked = torch.empty((B, num_points), dtype=torch.float32, device=xyz.device)
     if plan.kernel == "grid":
-        if _fps_grid(xyz, num_points, start, plan, idx, picked):
+        ran = _fps_grid(xyz, num_points, start, plan, idx, picked)
+        if ran:
             return idx, picked
-        warnings.warn(f"FPS: the {plan.blocks} blocks a cloud were not resident together on {xyz.device}; "
-                      "ran again with one block a cloud", RuntimeWarning, stacklevel=3)
+        if ran is False:
+            warnings.warn(f"FPS: the {plan.blocks} blocks a cloud were not resident together on {xyz.device}; "
+                          "ran again with one block a cloud", RuntimeWarning, stacklevel=3)
         plan = kplan.CUDA_PLAN
     _fps_bucketed(xyz, num_points, start, plan, idx, picked)
     return idx, picked
 
 
-def _fps_grid(xyz, num_points, start, plan, idx, picked) -> bool:
-    """The grid kernel (several blocks a cloud); False when a block gave up waiting for the others."""
+# per CUDA device, the most blocks a grid launch had that ran through (blocks all resident)
+_grid_verified: dict = {}
+
+
+def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
+    """The grid kernel (several blocks a cloud). True: done; False: a block gave up waiting for
+    the others; None: not run, because a CUDA graph is being captured and this device has not
+    yet run a grid this wide outside one (the check reads a flag back, which a capture forbids)."""
     B, N, _ = xyz.shape
     device = xyz.device
+    capturing = device.type == "cuda" and torch.cuda.is_current_stream_capturing()
+    if capturing and _grid_verified.get(str(device), 0) < B * plan.blocks:
+        return None
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     per_block = math.ceil(N / plan.blocks)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
@@ -88,8 +99,13 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> bool:
             kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim)
     else:
         kgrid.launch_fps_grid(*args, block_dim=plan.block_dim)
+    if capturing:
+        return True
     # one small read back: a grid whose blocks could not all be resident must not pass silently
-    return not bool(failed.item())
+    ok = not bool(failed.item())
+    if ok and not plan.step_launches:
+        _grid_verified[str(device)] = max(_grid_verified.get(str(device), 0), B * plan.blocks)
+    return ok
 
 
 def _fps_bucketed(xyz, num_points, start, plan, idx, picked) -> None:
