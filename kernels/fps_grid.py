@@ -30,7 +30,7 @@ from typing import Optional
 
 import warp as wp
 
-from .fps import INF, finite3, xyz_of
+from .fps import INF, finite3, relax, xyz_of
 
 # fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
 # and on CUDA, so both choose the same points
@@ -133,18 +133,10 @@ def fps_grid_kernel(
             out_dist[b, i] = chosen
         c = xyz_of(pd[b, cur])
         c_ok = finite3(c)
-        # 2. relax this block's slice (the same arithmetic as fps.relax) and publish its best
+        # 2. relax this block's slice (fps.relax: the bucketed kernels' arithmetic) and publish its best
         mine = wp.int64(0)
         for j in range(j0 + lane, j1, width):
-            q4 = pd[b, j]
-            d = q4[3]
-            if j == cur:
-                d = wp.float32(-1.0)
-            elif d > wp.float32(0.0) and c_ok:
-                d = wp.min(d, wp.length_sq(xyz_of(q4) - c))
-            if d != q4[3]:
-                pd[b, j] = wp.vec4(q4[0], q4[1], q4[2], d)
-            mine = wp.max(mine, point_key(d, j))
+            mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
         top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
         if lane == 0:
             wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
