@@ -23,7 +23,8 @@ quick)
   # what matters most when little device time is left: CUDA tests, then the headline benchmarks
   step "pytest on CUDA (quick)"
   timeout 150 python -m pytest -q -p no:cacheprovider tests/test_pointcloud.py tests/test_downsample.py \
-    tests/test_segmentation.py tests/test_transforms_depth.py tests/test_cuda_streams.py -k "not cpu_and_cuda" \
+    tests/test_segmentation.py tests/test_transforms_depth.py tests/test_cuda_streams.py tests/test_fps_plans.py \
+    -k "not cpu_and_cuda" \
     2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   for b in fused downsample online; do
     step "bench $b"
