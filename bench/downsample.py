@@ -17,7 +17,7 @@ import warp_obs as wo
 from warp_obs.downsample import sample_without_replacement
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
 
 
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
@@ -78,7 +78,7 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
         t_ref = time.perf_counter() - t0
         a = wo.farthest_point_sampling(xyz, M, random_start=False)
         agree = (a == b).float().mean().item()
-        extra = f" | {B} x {N} -> {M} on {dev}, indices equal to torch FPS {agree:.1%}"
+        extra = f" | {B} x {N} -> {M} on {device_name(dev)}, indices equal to torch FPS {agree:.1%}"
         tc = _torch_cluster_fps()
         if tc is not None and dev.type == "cuda":
             flat = xyz.reshape(-1, 3)
@@ -100,7 +100,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     if dev.type == "cuda":
         torch_sort = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort="torch"), dev, repeats)
         extra += f" (with torch's sort of the survivors instead of the shared-memory sort: {torch_sort * 1e3:.3f} ms)"
-    lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra + f", on {dev}"))
+    extra += f", on {device_name(dev)}"
+    lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))
     return lines
 
 

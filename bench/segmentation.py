@@ -14,7 +14,7 @@ import torch
 import warp_obs as wo
 
 from . import reference as ref
-from .common import best_device, report, timeit
+from .common import best_device, device_name, report, timeit
 
 
 def _ids(frames, H, W, n_ids, device, seed=0):
@@ -37,7 +37,7 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     t_list = timeit(lambda: wo.instance_to_bbox(obs, mapping, unique), dev, repeats)
     t_tensor = timeit(lambda: wo.instance_to_bbox_tensor(obs, mapping, unique), dev, repeats)
     lines.append(report("instance_to_bbox 100x180x180, 40 ids", t_ref, t_list,
-                        f" | tensor variant {t_tensor * 1e3:.3f} ms ({t_ref / t_tensor:.0f}x), on {dev}"))
+                        f" | tensor variant {t_tensor * 1e3:.3f} ms ({t_ref / t_tensor:.0f}x), on {device_name(dev)}"))
     # semantic lookup: 500x180x180 ids
     n = frames or (500 if dev.type == "cuda" else 50)
     obs = _ids(n, 180, 180, 40, dev)
@@ -53,7 +53,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     moved = 2 * obs.numel() * 8
     copy_s = timeit(lambda: obs.clone(), dev, repeats)
     lines.append(report(f"instance_to_semantic {n}x180x180", t_ref, t_ours,
-                        f" | {moved / t_ours / 1e9:.0f} GB/s vs device copy {moved / copy_s / 1e9:.0f} GB/s, on {dev}"))
+                        f" | {moved / t_ours / 1e9:.0f} GB/s vs device copy {moved / copy_s / 1e9:.0f} GB/s, "
+                        f"on {device_name(dev)}"))
     return lines
 
 
