@@ -18,10 +18,9 @@ from typing import Optional, Sequence
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
 
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 @wp.func
 def yuv_to_rgb(

@@ -11,10 +11,9 @@ from typing import Optional
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
 
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 @wp.kernel
 def quantize_kernel(

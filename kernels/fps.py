@@ -19,19 +19,18 @@ remain, so indices are distinct whenever N >= num_points even with duplicated po
 Points with non-finite coordinates have distance 0: they come last, in index order.
 """
 
-
 from dataclasses import dataclass
 from typing import Optional
 
 import warp as wp
 
-# fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
-# and on CUDA, so both choose the same points
-wp.set_module_options({"enable_backward": False, "fuse_fp": False})
-
 # 128 lanes: the greedy kernels need about 96 registers a lane (ptxas, sm_90), so 256-lane blocks
 # fit 2 to an SM and 500 clouds take two waves on an H100's 132 SMs; 128-lane blocks fit 5
 BLOCK_DIM = 128
+
+# fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
+# and on CUDA, so both choose the same points
+wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
 
 INF = wp.constant(3.0e38)
 BIG_INDEX = wp.constant(wp.int64(9223372036854775807))

@@ -25,9 +25,11 @@ import warp as wp
 from . import fps
 from .fps import INF, FpsState, finite3, near, relax, xyz_of
 
+BLOCK_DIM = fps.BLOCK_DIM  # the bucketed kernels' width (register-bound, see fps.py)
+
 # fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
 # and on CUDA, so both choose the same points
-wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
 
 SHIFT = wp.constant(wp.int64(4294967296))
 LOW = wp.constant(wp.int64(4294967295))
@@ -141,7 +143,7 @@ def fps_coop_kernel(
 
 def launch_fps_coop(state: FpsState, num_points: int, bucket: int, group: int, chunk: int, out_idx: wp.array,
                     out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
-                    block_dim: int = fps.BLOCK_DIM) -> None:
+                    block_dim: int = BLOCK_DIM) -> None:
     """As ``fps.launch_fps``, the block refreshing the changed buckets together, ``chunk``
     points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys)."""
     s = state

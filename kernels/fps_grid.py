@@ -32,11 +32,12 @@ import warp as wp
 
 from .fps import INF, finite3, relax, xyz_of
 
+BLOCK_DIM = 128
+
 # fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
 # and on CUDA, so both choose the same points
-wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
 
-BLOCK_DIM = 128
 TAG_BITS = 12
 MAX_POINTS = 1 << 20  # points a cloud may have here: the index field of a key
 TAG_MASK = wp.constant(wp.int64((1 << TAG_BITS) - 1))

@@ -11,10 +11,9 @@ from typing import Optional
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
 
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 @wp.func
 def quat_xyzw_to_mat(qx: wp.float64, qy: wp.float64, qz: wp.float64, qw: wp.float64) -> wp.mat33d:

@@ -10,9 +10,9 @@ from typing import Optional
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
+
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 vec6 = wp.types.vector(length=6, dtype=wp.float32)
 

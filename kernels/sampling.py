@@ -6,10 +6,9 @@ from typing import Optional
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
 
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 # odd 32-bit multipliers, as typed constants (a bare literal above 2**31 would be an int32)
 M1 = wp.constant(wp.uint32(0x7FEB352D))

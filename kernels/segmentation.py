@@ -7,9 +7,9 @@ from typing import Optional, Sequence
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
+
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 # boxes start "empty": x_min/y_min above any pixel index, x_max/y_max below
 EMPTY_MIN = wp.constant(2147483647)

@@ -10,10 +10,9 @@ import warp as wp
 
 from .sampling import CAP
 
-wp.set_module_options({"enable_backward": False})
-
 BLOCK_DIM = 256
 
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 @wp.kernel
 def sort_candidates_kernel(

@@ -19,3 +19,16 @@ def test_kernel_module_compiles_for_sm90(name, tmp_path):
     module = importlib.import_module(name)
     out = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     assert out and all(p.exists() and p.stat().st_size > 1000 for p in out)
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_one_block_size_a_module(name):
+    # warmup() and the AOT build above load a module for its options' block_dim; a launch with
+    # another block size would build a second variant at first use (or inside a graph capture)
+    import inspect
+    import re
+
+    module = importlib.import_module(name)
+    assert wp.get_module(module.__name__).options["block_dim"] == module.BLOCK_DIM
+    sizes = set(re.findall(r"block_dim=([A-Za-z_.0-9]+)", inspect.getsource(module)))
+    assert sizes <= {"BLOCK_DIM", "block_dim"}, sizes
