@@ -34,7 +34,8 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     marker = EpisodePaths.of(folder, 0, ep_id).parquet
     if not os.path.exists(marker):
         t0 = time.perf_counter()
-        write_episode(folder, frames=frames, episode_id=ep_id)
+        # rendered on the GPU when there is one (Warp's CPU backend is one thread); encoded on the CPU
+        write_episode(folder, frames=frames, episode_id=ep_id, device="cuda:0" if dev.type == "cuda" else "cpu")
         print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
     out_ref = os.path.join(folder, "seed_reference.hdf5")
     t0 = time.perf_counter()
