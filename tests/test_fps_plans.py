@@ -53,6 +53,8 @@ def test_every_plan_picks_the_same_points(device, rng, source):
     B, N, _ = xyz.shape
     m = 400 if source == "surface" else 700
     start = torch.tensor(rng.integers(0, N, B), device=device)
+    if source == "surface":
+        start[1] = 5  # a non-finite start: no point is relaxed by it
     if source == "fused":
         zero = (xyz == 0).all(-1)
         assert zero.sum() > 1000, "the fused frame has many duplicate zero points"
