@@ -44,6 +44,8 @@ TAG_MASK = wp.constant(wp.int64((1 << TAG_BITS) - 1))
 MAX_INDEX = wp.constant(wp.int64(MAX_POINTS - 1))
 INDEX_SHIFT = wp.constant(wp.int64(1 << TAG_BITS))
 DIST_SHIFT = wp.constant(wp.int64(1 << 32))
+# above every key (a key's distance field is below 2**31): a poll gave up
+LOST = wp.constant(wp.int64(9223372036854775807))
 # initial slot values: buffer 0 carries even steps, buffer 1 odd ones, so an odd tag in
 # buffer 0 (an even one in buffer 1) never matches a step
 SLOT_INIT = (1, 0)
@@ -111,8 +113,6 @@ def fps_grid_kernel(
         cur = int(start[b])
         chosen = INF
         if i > 0:
-            if failed[0] != 0:
-                break  # the launch is void (see the module's note): stop waiting
             buf = (i - 1) % 2
             tag = wp.int64(i - 1) & TAG_MASK
             best = wp.int64(0)
@@ -123,9 +123,16 @@ def fps_grid_kernel(
                     v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
                     tries += 1
                 if (v & TAG_MASK) != tag:
-                    wp.atomic_max(failed, 0, 1)
-                best = wp.max(best, v - tag)
+                    best = LOST
+                else:
+                    best = wp.max(best, v - tag)
             top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+            if top == LOST:
+                # a block never came: the launch is void; leave at once, so that each block
+                # waits out spin_limit at most once
+                if lane == 0:
+                    wp.atomic_max(failed, 0, 1)
+                break
             if top > wp.int64(0):
                 cur = key_index(top)
                 chosen = key_dist(top)
