@@ -152,7 +152,10 @@ def farthest_point_sampling(
     """Exact greedy farthest point sampling of every cloud in one launch.
 
     After the start, each step takes the point with the largest squared distance to the chosen
-    set; ties go to the lowest index, so CPU and CUDA return the same indices.
+    set; ties go to the lowest index, so CPU and CUDA return the same indices. The kernel is
+    chosen from B, N and the device (``fps_plan``): on CUDA a batch that fills the GPU runs a
+    block a cloud, and a few large clouds (one observation of a policy) are each split over
+    several blocks.
 
     Parameters
     ----------
