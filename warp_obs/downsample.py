@@ -65,7 +65,7 @@ def run_fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
         if ran is False:
             warnings.warn(f"FPS: the {plan.blocks} blocks a cloud were not resident together on {xyz.device}; "
                           "ran again with one block a cloud", RuntimeWarning, stacklevel=3)
-        plan = kplan.CUDA_PLAN
+        plan = kplan.CPU_PLAN if xyz.device.type == "cpu" else kplan.CUDA_PLAN
     _fps_bucketed(xyz, num_points, start, plan, idx, picked)
     return idx, picked
 
