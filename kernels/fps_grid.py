@@ -89,7 +89,6 @@ def init_kernel(
 def fps_grid_kernel(
     # inputs
     start: wp.array(dtype=wp.int64),
-    num_points: int,
     step_begin: int,
     step_end: int,
     per_block: int,
@@ -156,20 +155,23 @@ def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Opti
               block_dim=BLOCK_DIM)
 
 
-def launch_fps_grid(start: wp.array, num_points: int, per_block: int, pd: wp.array, slots: wp.array, failed: wp.array,
-                    out_idx: wp.array, out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
+def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.array, out_idx: wp.array,
+                    out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
                     step_begin: int = 0, step_end: Optional[int] = None, spin_limit: int = 1 << 22,
                     block_dim: int = BLOCK_DIM) -> None:
-    """Steps ``[step_begin, step_end)`` of the greedy loop on (B, P) blocks.
+    """Steps ``[step_begin, step_end)`` (default: all M) of the greedy loop on (B, P) blocks,
+    block p owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
 
     start (B,) int64 first index of each cloud; pd (B, N) vec4 from ``launch_init`` (updated in
     place); slots (2, B, P) int64 filled with ``SLOT_INIT`` per buffer; failed (1,) int32, 0,
     raised when a poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as
-    ``fps.launch_fps``. N <= MAX_POINTS; per_block * P >= N.
+    ``fps.launch_fps``. N <= MAX_POINTS.
     """
     B, P = slots.shape[1], slots.shape[2]
+    per_block = (pd.shape[1] + P - 1) // P
+    step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
         fps_grid_kernel, dim=[B, P],
-        inputs=[start, num_points, step_begin, num_points if step_end is None else step_end, per_block, spin_limit],
+        inputs=[start, step_begin, step_end, per_block, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -84,7 +84,6 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
     if capturing and _grid_verified.get(str(device), 0) < B * plan.blocks:
         return None
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
-    per_block = math.ceil(N / plan.blocks)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
     slots = torch.empty((2, B, plan.blocks), dtype=torch.int64, device=device)
     for buf, value in enumerate(kgrid.SLOT_INIT):
@@ -92,8 +91,8 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
     failed = torch.zeros(1, dtype=torch.int32, device=device)
     pd_wp = tb.as_warp(pd, dtype=wp.vec4)
     kgrid.launch_init(tb.as_warp(xyz, dtype=wp.vec3), pd_wp, wdev, stream)
-    args = (tb.as_warp(start), num_points, per_block, pd_wp, tb.as_warp(slots), tb.as_warp(failed),
-            tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
+    args = (tb.as_warp(start), pd_wp, tb.as_warp(slots), tb.as_warp(failed), tb.as_warp(idx), tb.as_warp(picked),
+            wdev, stream)
     if plan.step_launches:
         for i in range(num_points):
             kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim)
