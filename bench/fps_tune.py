@@ -29,20 +29,16 @@ from .downsample import surface_cloud
 def sweep(dev: torch.device, B: int) -> list[FpsPlan]:
     if dev.type == "cpu":
         sizes = itertools.product((8, 16, 32), (16, 32, 64))
-        grid = [FpsPlan("lane", bucket=b, group=g, block_dim=256) for b, g in sizes]
-        return grid + [FpsPlan("block", bucket=32, group=8, chunk=4, block_dim=256)]
-    grid = [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
-    grid += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
-             for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
-    sms = wp.get_device(wo._torch.wp_device(dev)).sm_count
-    if B * 2 <= sms:
-        # the grid kernel (a cloud over several blocks) at a few widths
-        most = sms // B
-        for blocks in sorted({2, most // 4, most // 2, most}):
-            for k in (128, 256):
-                if blocks >= 2:
-                    grid.append(FpsPlan("grid", blocks=blocks, block_dim=k))
-    return grid
+        plans = [FpsPlan("lane", bucket=b, group=g, block_dim=256) for b, g in sizes]
+        return plans + [FpsPlan("block", bucket=32, group=8, chunk=4, block_dim=256)]
+    plans = [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
+    plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
+              for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
+    # the grid kernel (a cloud over several blocks) at a few widths, while a cloud can get two
+    most = wp.get_device(wo._torch.wp_device(dev)).sm_count // max(B, 1)
+    widths = sorted(w for w in {2, most // 4, most // 2, most} if 2 <= w <= most)
+    plans += [FpsPlan("grid", blocks=w, block_dim=k) for w in widths for k in (128, 256)]
+    return plans
 
 
 def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 45.0,
