@@ -20,24 +20,28 @@ import warp as wp
 
 import warp_obs as wo
 from warp_obs.downsample import fps_plan, run_fps
+from warp_obs.kernels import fps_grid
 from warp_obs.kernels.fps_plan import FpsPlan
 
 from .common import best_device, device_name, timeit
 from .downsample import surface_cloud
 
 
-def sweep(dev: torch.device, B: int) -> list[FpsPlan]:
+def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
     if dev.type == "cpu":
         sizes = itertools.product((8, 16, 32), (16, 32, 64))
         plans = [FpsPlan("lane", bucket=b, group=g, block_dim=256) for b, g in sizes]
         return plans + [FpsPlan("block", bucket=32, group=8, chunk=4, block_dim=256)]
-    plans = [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
-    plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
-              for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
-    # the grid kernel (a cloud over several blocks) at a few widths, while a cloud can get two
+    # the grid kernel (a cloud over several blocks) first, at a few widths while a cloud can
+    # get two blocks, with its slice in memory or, where it fits, in registers
     most = wp.get_device(wo._torch.wp_device(dev)).sm_count // max(B, 1)
     widths = sorted(w for w in {2, most // 4, most // 2, most} if 2 <= w <= most)
+    plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=True) for w in widths
+             if fps_grid.fits_registers(points, w)]
     plans += [FpsPlan("grid", blocks=w, block_dim=k) for w in widths for k in (128, 256)]
+    plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
+              for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
+    plans += [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
     return plans
 
 
@@ -57,7 +61,7 @@ def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, 
     lines = [f"FPS {B} x {N} -> {M} on {device_name(dev)}: default plan {default}"]
     print(lines[0], flush=True)
     t_end = time.perf_counter() + budget_s
-    for plan in sweep(dev, B):
+    for plan in sweep(dev, B, N):
         if time.perf_counter() > t_end:
             break
         t = timeit(lambda: run_fps(xyz, M, start, plan), dev, repeats, warmup=1)

@@ -11,9 +11,10 @@ import argparse
 import torch
 
 import warp_obs as wo
+from warp_obs import pointcloud as pc
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
 
 
 def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
@@ -25,14 +26,28 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     # same result first: the benchmark times equal work
     a = ref.process_fused_point_cloud(obs, intr, PCD_RANGE)
     b = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
-    err = (a - b).abs().max().item()
-    kept = (b.abs().sum(-1) > 0).float().mean().item()
+    # a point on a face of the box may be kept by one side only (float rounding of the box
+    # test): count those, and take the error over the points both keep
+    keep_a, keep_b = a.abs().sum(-1) > 0, b.abs().sum(-1) > 0
+    flips = int((keep_a != keep_b).sum())
+    both = keep_a & keep_b
+    err = (a - b)[both].abs().max().item() if both.any() else 0.0
+    kept = keep_b.float().mean().item()
     t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
     t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
     moved = sum(t.numel() * t.element_size() for t in obs.values()) + b.numel() * 4
-    extra = (f" | {frames} frames on {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}), "
-             f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e}, "
-             f"{moved / t_ours / 1e9:.0f} GB/s")
+    extra = (f" | {frames} frames on {device_name(dev)}, "
+             f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e} over the points both keep, "
+             f"{flips} of {keep_a.numel()} points kept by one side only, {moved / t_ours / 1e9:.0f} GB/s "
+             f"(memory floor {moved / 1e9:.2f} GB)")
+    if dev.type == "cuda":
+        # the other layout of the fuse kernel (a thread a point), for the record
+        pc.FUSE_LAYOUT = "point"
+        try:
+            t_point = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+        finally:
+            pc.FUSE_LAYOUT = "auto"
+        extra += f"; a thread a point instead of a float: {t_point * 1e3:.3f} ms"
     return [report("fuse+crop", t_ref, t_ours, extra)]
 
 

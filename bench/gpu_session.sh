@@ -17,6 +17,15 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 step() { echo "=== $(date +%T) $*" | tee -a "$OUT/summary.txt"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv | tee -a "$OUT/summary.txt"
+# On the node, `pip install -e .` left warp_obs importable from the work tree only, without
+# the kernels/ -> warp_obs.kernels and bench/ -> warp_obs.bench mapping of pyproject.toml
+# (its editable finder was not active there; session 5, 2026-12-15). This tree is a throwaway
+# copy: link the two in, and record why for the notes.
+if ! python -c "import warp_obs.kernels, warp_obs.bench" 2>/dev/null; then
+  { echo "editable mapping inactive: $(python -c 'import site, sys; print("user site", site.ENABLE_USER_SITE, "| prefix", sys.prefix)')";
+    python -m pip show -f warp-obs 2>/dev/null | grep -iE "^location|editable|finder|\.pth" | head -5; } | tee -a "$OUT/summary.txt"
+  ln -sfn ../kernels warp_obs/kernels && ln -sfn ../bench warp_obs/bench
+fi
 
 case "${1:-kernels}" in
 quick)
@@ -33,10 +42,11 @@ quick)
   ;;
 kernels)
   if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz && ! -d /tmp/tcsite/torch_cluster ]]; then
-    # torch_cluster (the seed's FPS) has no wheel for the node's torch: build it while the tests run
+    # torch_cluster (the seed's FPS) has no wheel for the node's torch: build it while the tests
+    # and the benchmarks that do not need it run (about 4 minutes on 16 cores)
     (mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz &&
       cd /tmp/tc/torch_cluster-1.6.3 &&
-      TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 MAX_JOBS=10 python3 -m pip install -q --no-build-isolation \
+      TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 MAX_JOBS=14 python3 -m pip install -q --no-build-isolation \
         --no-deps --target /tmp/tcsite . >"$OUT/torch_cluster_build.log" 2>&1
       echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
     TC_PID=$!
@@ -51,9 +61,23 @@ kernels)
     step "bench $b"
     timeout 60 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
+  step "bench fps_tune (the online cloud: grid widths against one block)"
+  timeout 45 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (8 clouds of 61,200)"
+  timeout 30 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 8 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 clouds)"
+  timeout 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  if command -v ncu >/dev/null; then
+    step "ncu: what bounds the batch kernels (fuse, random sampling, segmentation lookup, FPS)"
+    timeout 150 ncu --profile-from-start off --section SpeedOfLight --launch-count 16 \
+      -k "regex:fuse_depth|sample_candidates|sort_candidates|lookup_ids|fps_coop" \
+      python -m warp_obs.bench.profile_cuda >"$OUT/ncu.txt" 2>&1
+    grep -E "fuse_depth|sample_cand|sort_cand|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
+      "$OUT/ncu.txt" | head -80
+  fi
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for torch_cluster"
-    timeout 90 tail --pid="$TC_PID" -f /dev/null
+    timeout 150 tail --pid="$TC_PID" -f /dev/null
     tail -3 "$OUT/torch_cluster_build.log"
   fi
   export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
@@ -62,10 +86,6 @@ kernels)
     step "bench $b"
     timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
-  step "bench fps_tune (the online cloud: grid widths against one block)"
-  timeout 45 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 20 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fps_tune (500 clouds)"
-  timeout 60 python -m warp_obs.bench.fps_tune --device cuda --budget 30 2>&1 | tee -a "$OUT/bench.log"
   ;;
 video)
   site=/tmp/site

@@ -59,15 +59,22 @@ def _cpu_luma(path: str) -> tuple[list[np.ndarray], float]:
     return out, len(out) / (time.perf_counter() - t0)
 
 
-def _hw_decode(path: str, hw_owned: bool, keep: bool):
+def _hw_decode(path: str, hw_owned: bool, keep: bool, ctx: str = "current_ctx"):
     from av.codec.hwaccel import HWAccel
 
-    acc = HWAccel(device_type="cuda", allow_software_fallback=False, is_hw_owned=hw_owned)
+    from warp_obs.behavior.video import _open_on_device, hw_frame_planes
+
+    # the loaders' settings: FFmpeg on torch's (primary) CUDA context, made current here
+    def acc():
+        return HWAccel(device_type="cuda", device="0", allow_software_fallback=False, options={ctx: "1"},
+                       is_hw_owned=hw_owned)
+
     info = {}
     lumas = []
     n = 0
+    dev = torch.device("cuda")
     t0 = time.perf_counter()
-    with av.open(path, hwaccel=acc) as c:
+    with _open_on_device(path, acc, dev) as c:
         s = c.streams.video[0]
         for f in c.decode(s):
             if n == 0:
@@ -76,16 +83,21 @@ def _hw_decode(path: str, hw_owned: bool, keep: bool):
                 info["planes"] = len(f.planes)
                 info["codec"] = s.codec_context.name
                 if hw_owned:
-                    y = torch.from_dlpack(f.planes[0])
+                    try:
+                        torch.from_dlpack(f.planes[0])
+                        info["dlpack"] = "ok"
+                    except Exception as e:  # the loaders read the planes' pointers instead
+                        info["dlpack"] = f"{type(e).__name__}: {e}"
+                    y, uv = hw_frame_planes(f, dev)
                     info["plane0"] = (tuple(y.shape), str(y.dtype), str(y.device), y.stride())
-                    if len(f.planes) > 1:
-                        uv = torch.from_dlpack(f.planes[1])
-                        info["plane1"] = (tuple(uv.shape), str(uv.dtype), str(uv.device))
+                    info["plane1"] = (tuple(uv.shape), str(uv.dtype), str(uv.device))
             if keep:
                 if hw_owned:
-                    lumas.append(torch.from_dlpack(f.planes[0]).clone())
+                    torch.cuda.synchronize()
+                    y = hw_frame_planes(f, dev)[0]
+                    lumas.append(y.clone())
                 else:
-                    lumas.append(f.to_ndarray())
+                    lumas.append(f.to_ndarray() if f.format.name != "p010le" else None)
             n += 1
     if hw_owned:
         torch.cuda.synchronize()
@@ -97,6 +109,9 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=240)
     a = p.parse_args(argv)
     from av.codec.hwaccel import hwdevices_available
+
+    # as in a job: torch has made the device's primary context before any video is opened
+    torch.cuda.synchronize()
 
     print("av", av.__version__, "| hw devices:", hwdevices_available(), "| cuvid decoders:",
           sorted(c for c in av.codecs_available if "cuvid" in c or "nvdec" in c))
@@ -111,20 +126,22 @@ def main(argv=None):
     for kind, path in files.items():
         cpu, cpu_fps = _cpu_luma(path)
         print(f"[{kind}] CPU decode (threads AUTO): {cpu_fps:.0f} frames/s", flush=True)
-        for owned in (True, False):
+        for owned, ctx in ((True, "current_ctx"), (True, "primary_ctx"), (False, "current_ctx")):
             try:
-                info, lumas, fps = _hw_decode(path, owned, keep=True)
+                info, lumas, fps = _hw_decode(path, owned, keep=True, ctx=ctx)
             except Exception as e:  # the probe reports, whatever breaks
-                print(f"[{kind}] hwaccel cuda is_hw_owned={owned}: FAILED {type(e).__name__}: {e}", flush=True)
+                print(f"[{kind}] hwaccel cuda is_hw_owned={owned} {ctx}: FAILED {type(e).__name__}: {e}", flush=True)
                 continue
             same = None
             if owned and lumas:
                 shift = 6 if cpu[0].dtype == np.uint16 else 0
-                got = [(y[:, : cpu[0].shape[1]].cpu().numpy().astype(np.int64) >> shift) for y in lumas]
-                same = len(got) == len(cpu) and all(np.array_equal(g_, c_) for g_, c_ in zip(got, cpu))
-            print(f"[{kind}] hwaccel cuda is_hw_owned={owned}: {info}, {len(lumas)} frames, "
+                # P010 holds code << 6 (int16 views here: the same bits as uint16)
+                got = [(y[:, : cpu[0].shape[1]].cpu().numpy().view(cpu[0].dtype).astype(np.int64) >> shift)
+                       for y in lumas]
+                same = len(got) == len(cpu) and all(np.array_equal(g_, c_.astype(np.int64)) for g_, c_ in zip(got, cpu))
+            print(f"[{kind}] hwaccel cuda is_hw_owned={owned} {ctx}: {info}, {len(lumas)} frames, "
                   f"luma equal to CPU: {same}", flush=True)
-            _, _, fps = _hw_decode(path, owned, keep=False)
+            _, _, fps = _hw_decode(path, owned, keep=False, ctx=ctx)
             print(f"[{kind}]   decode alone: {fps:.0f} frames/s", flush=True)
     # an episode's six streams at once, in threads (as the loaders decode)
     six = [files["rgb"], files["depth"], files["rgb480"], files["depth480"], files["rgb480"], files["depth480"]]

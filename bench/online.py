@@ -10,6 +10,7 @@ seed's FPS) where importable, else the plain batched torch FPS of ``bench/refere
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import torch
@@ -44,9 +45,15 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
     """Which FPS kernel ran, and on CUDA the one-block-a-cloud kernel's time beside it."""
     B, N, _ = xyz.shape
     plan = fps_plan(B, N, dev)
-    note = f"; FPS kernel {plan.kernel}" + (f" ({plan.blocks} blocks a cloud)" if plan.kernel == "grid" else "")
+    note = f"; FPS kernel {plan.kernel}" + (f" ({plan.blocks} blocks a cloud"
+                                             f"{', slices in registers' if plan.resident else ''})"
+                                             if plan.kernel == "grid" else "")
     if plan.kernel == "grid":
         start = torch.zeros(B, dtype=torch.int64, device=dev)
+        if plan.resident:
+            in_memory = dataclasses.replace(plan, resident=False)
+            t = timeit(lambda: run_fps(xyz, M, start, in_memory), dev, repeats, warmup=1)
+            note += f", slices in memory {t * 1e3:.2f} ms"
         one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note

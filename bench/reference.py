@@ -126,6 +126,26 @@ def lookup_semantic(obs, lookup):
     return lookup[obs]
 
 
+def instance_to_semantic(obs, instance_mapping, unique_ins_ids, is_instance_id=True):
+    """The seed's whole instance_to_semantic: name parsing, a zeros_like it overwrites, the
+    table filled one device element at a time, then the lookup."""
+    from warp_obs.segmentation import semantic_class_name_to_id
+
+    instance_mapping = {k: v for k, v in instance_mapping.items() if k in unique_ins_ids}
+    instance_mapping.pop(0, None)
+    instance_mapping.pop(1, None)
+    if is_instance_id:
+        instance_mapping = {k: v.split("/")[3] for k, v in instance_mapping.items()}
+    names = {k: ("agent" if "robot" in v else v.rsplit("_", 2)[0]) for k, v in instance_mapping.items()}
+    names.update({0: "background", 1: "unlabelled"})
+    semantic_seg = th.zeros_like(obs)  # noqa: F841 (the seed's, overwritten below)
+    name_to_id = semantic_class_name_to_id()
+    lookup = th.full((max(unique_ins_ids) + 1,), -1, dtype=th.long, device=obs.device)
+    for instance_id in instance_mapping:
+        lookup[instance_id] = name_to_id[names[instance_id]]
+    return lookup[obs]
+
+
 # ---- the seed's offline job: PyAV decode on one thread, per-frame numpy + torch -------------
 
 def _seed_loader(path, kind, size, batch_size):

@@ -48,13 +48,17 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     for k, v in mapping.items():
         lookup[k] = ids[v.split("/")[3].rsplit("_", 2)[0]]
     assert torch.equal(ref.lookup_semantic(obs, lookup), got)
-    t_ref = timeit(lambda: ref.lookup_semantic(obs, lookup), dev, repeats)
+    assert torch.equal(ref.instance_to_semantic(obs, mapping, unique), got)
+    t_ref = timeit(lambda: ref.instance_to_semantic(obs, mapping, unique), dev, repeats)
     t_ours = timeit(lambda: wo.instance_to_semantic(obs, mapping, unique), dev, repeats)
+    # the seed's last step alone (a prebuilt table, indexed by torch) against our whole call
+    t_index = timeit(lambda: ref.lookup_semantic(obs, lookup), dev, repeats)
     moved = 2 * obs.numel() * 8
     copy_s = timeit(lambda: obs.clone(), dev, repeats)
-    lines.append(report(f"instance_to_semantic {n}x180x180", t_ref, t_ours,
-                        f" | {moved / t_ours / 1e9:.0f} GB/s vs device copy {moved / copy_s / 1e9:.0f} GB/s, "
-                        f"on {device_name(dev)}"))
+    lines.append(report(f"instance_to_semantic {n}x180x180, 40 ids (the seed's whole function)", t_ref, t_ours,
+                        f" | torch indexing a prebuilt table alone {t_index * 1e3:.3f} ms "
+                        f"(ours {t_index / t_ours:.2f}x faster than it); {moved / t_ours / 1e9:.0f} GB/s "
+                        f"vs device copy {moved / copy_s / 1e9:.0f} GB/s, on {device_name(dev)}"))
     return lines
 
 

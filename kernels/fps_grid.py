@@ -32,7 +32,9 @@ import warp as wp
 
 from .fps import INF, finite3, relax, xyz_of
 
-BLOCK_DIM = 128
+# 256 lanes: measured on an H100 (bench/fps_tune.py, 1 x 172,800 -> 4,096 on 132 blocks),
+# 14.7 ms against 16.9 ms with 128
+BLOCK_DIM = 256
 
 # fuse_fp off in every FPS module: the running distance is rounded the same way on the CPU
 # and on CUDA, so both choose the same points
@@ -49,6 +51,9 @@ LOST = wp.constant(wp.int64(9223372036854775807))
 # initial slot values: buffer 0 carries even steps, buffer 1 odd ones, so an odd tag in
 # buffer 0 (an even one in buffer 1) never matches a step
 SLOT_INIT = (1, 0)
+# resident variant: a lane keeps up to PER_LANE points of its block's slice in registers
+PER_LANE = 16
+lane_f32 = wp.types.vector(length=PER_LANE, dtype=wp.float32)
 
 
 @wp.func
@@ -67,6 +72,16 @@ def key_index(k: wp.int64) -> int:
 @wp.func
 def key_dist(k: wp.int64) -> wp.float32:
     return wp.cast(wp.int32(k // DIST_SHIFT - wp.int64(1)), wp.float32)
+
+
+@wp.func
+def relax_value(q: wp.vec3, d: wp.float32, j: int, cur: int, c: wp.vec3, c_ok: bool) -> wp.float32:
+    # fps.relax on a point held in registers: the same arithmetic, so the same bits
+    if j == cur:
+        return wp.float32(-1.0)
+    if d > wp.float32(0.0) and c_ok:
+        return wp.min(d, wp.length_sq(q - c))
+    return d
 
 
 @wp.kernel
@@ -155,23 +170,119 @@ def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Opti
               block_dim=BLOCK_DIM)
 
 
+@wp.kernel
+def fps_grid_resident_kernel(
+    # inputs
+    start: wp.array(dtype=wp.int64),
+    step_begin: int,
+    step_end: int,
+    per_block: int,
+    spin_limit: int,
+    # state
+    pd: wp.array2d(dtype=wp.vec4),
+    slots: wp.array3d(dtype=wp.int64),
+    failed: wp.array(dtype=wp.int32),
+    # outputs
+    out_idx: wp.array2d(dtype=wp.int64),
+    out_dist: wp.array2d(dtype=wp.float32),
+):
+    # fps_grid_kernel with the slice in registers (PER_LANE points a lane, loops unrolled): a
+    # step's relax then reads no memory, where the other kernel reads and writes pd, an L2
+    # round trip a step on top of the poll's. pd is read once and written back once a launch
+    # (the CPU's step launches carry the distances from one launch to the next through it).
+    b, p, lane = wp.tid()
+    n = pd.shape[1]
+    blocks = slots.shape[2]
+    width = wp.block_dim()
+    j0 = p * per_block
+    j1 = wp.min(n, j0 + per_block)
+    px = lane_f32()
+    py = lane_f32()
+    pz = lane_f32()
+    dist = lane_f32()
+    for k in range(PER_LANE):
+        j = j0 + lane + k * width
+        dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
+        if j < j1:
+            pt = pd[b, j]
+            px[k] = pt[0]
+            py[k] = pt[1]
+            pz[k] = pt[2]
+            dist[k] = pt[3]
+    for i in range(step_begin, step_end):
+        cur = int(start[b])
+        chosen = INF
+        if i > 0:
+            buf = (i - 1) % 2
+            tag = wp.int64(i - 1) & TAG_MASK
+            best = wp.int64(0)
+            for q in range(lane, blocks, width):
+                v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+                tries = int(0)
+                while (v & TAG_MASK) != tag and tries < spin_limit:
+                    v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+                    tries += 1
+                if (v & TAG_MASK) != tag:
+                    best = LOST
+                else:
+                    best = wp.max(best, v - tag)
+            top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+            if top == LOST:
+                if lane == 0:
+                    wp.atomic_max(failed, 0, 1)
+                break
+            if top > wp.int64(0):
+                cur = key_index(top)
+                chosen = key_dist(top)
+        if p == 0 and lane == 0:
+            out_idx[b, i] = wp.int64(cur)
+            out_dist[b, i] = chosen
+        c = xyz_of(pd[b, cur])  # pd's xyz never change
+        c_ok = finite3(c)
+        mine = wp.int64(0)
+        for k in range(PER_LANE):
+            j = j0 + lane + k * width
+            d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
+            dist[k] = d
+            mine = wp.max(mine, point_key(d, j))
+        top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
+        if lane == 0:
+            wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
+    for k in range(PER_LANE):
+        j = j0 + lane + k * width
+        if j < j1:
+            pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+
+
+def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
+    """Whether a block's slice of a cloud of ``points`` split ``blocks`` ways fits the resident
+    kernel's registers."""
+    return (points + blocks - 1) // blocks <= PER_LANE * block_dim
+
+
 def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.array, out_idx: wp.array,
                     out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
                     step_begin: int = 0, step_end: Optional[int] = None, spin_limit: int = 1 << 22,
-                    block_dim: int = BLOCK_DIM) -> None:
+                    block_dim: int = BLOCK_DIM, resident: bool = False) -> None:
     """Steps ``[step_begin, step_end)`` (default: all M) of the greedy loop on (B, P) blocks,
     block p owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
 
     start (B,) int64 first index of each cloud; pd (B, N) vec4 from ``launch_init`` (updated in
     place); slots (2, B, P) int64 filled with ``SLOT_INIT`` per buffer; failed (1,) int32, 0,
     raised when a poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as
-    ``fps.launch_fps``. N <= MAX_POINTS.
+    ``fps.launch_fps``. N <= MAX_POINTS. ``resident``: the kernel that keeps each slice in
+    registers (``fits_registers`` must hold); the same result.
     """
     B, P = slots.shape[1], slots.shape[2]
-    per_block = (pd.shape[1] + P - 1) // P
+    N = pd.shape[1]
+    per_block = (N + P - 1) // P
+    # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on
+    lanes = block_dim if wp.get_device(device).is_cuda or wp.config.enable_cpu_blocks else 1
+    if resident and not fits_registers(N, P, lanes):
+        raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        fps_grid_kernel, dim=[B, P],
+        fps_grid_resident_kernel if resident else fps_grid_kernel, dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -36,6 +36,8 @@ class FpsPlan:
     step_launches : grid only: launch the loop one step at a time (the CPU backend, where a
         launch's blocks run one after another and could not meet within a launch)
     block_dim : lanes a block
+    resident : grid only: the kernel that keeps each block's slice in registers
+        (``fps_grid.fits_registers``)
     """
 
     kernel: str
@@ -45,6 +47,7 @@ class FpsPlan:
     blocks: int = 1
     step_launches: bool = False
     block_dim: int = fps.BLOCK_DIM
+    resident: bool = False
 
     def __post_init__(self):
         if self.kernel not in ("lane", "block", "grid"):
@@ -55,12 +58,15 @@ class FpsPlan:
             raise ValueError("chunk: expected a positive size for the block kernel")
         if self.kernel == "grid" and self.blocks < 1:
             raise ValueError("blocks: expected at least one block a cloud for the grid kernel")
+        if self.resident and self.kernel != "grid":
+            raise ValueError("resident: only the grid kernel keeps its slice in registers")
 
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small
-# buckets in wide groups; on CUDA the block refreshes 4 points a lane in a row
+# buckets in wide groups; on CUDA the block refreshes 4 points a lane in a row (H100, 500 x
+# 61,200 -> 4,096: 54.0 ms with 64-point buckets in groups of 4, 57.4 ms with 32 x 8)
 CPU_PLAN = FpsPlan("lane", bucket=16, group=32)
-CUDA_PLAN = FpsPlan("block", bucket=32, group=8, chunk=4)
+CUDA_PLAN = FpsPlan("block", bucket=64, group=4, chunk=4)
 
 
 def grid_blocks(sms: int, clouds: int, points: int) -> int:
@@ -77,7 +83,8 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
-        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM)
+        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM,
+                       resident=fps_grid.fits_registers(points, blocks))
     return CUDA_PLAN
 
 

@@ -13,7 +13,9 @@ import warp as wp
 
 BLOCK_DIM = 256
 
-wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
+# fuse_fp off: no FMA contraction, so a point is rounded the same on the CPU and on CUDA and
+# the crop and FPS downstream make the same choices on both
+wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
 
 @wp.func
 def quat_xyzw_to_mat(qx: wp.float64, qy: wp.float64, qz: wp.float64, qw: wp.float64) -> wp.mat33d:

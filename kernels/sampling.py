@@ -29,9 +29,19 @@ def mix32(x: wp.uint32) -> wp.uint32:
 
 
 @wp.func
+def cloud_key(seed: wp.uint32, stream: wp.uint32, cloud: int) -> wp.uint32:
+    return mix32(seed ^ mix32(stream + GOLDEN * wp.uint32(cloud + 1)))
+
+
+@wp.func
+def draw_at(key: wp.uint32, counter: int) -> wp.uint32:
+    # draw() with the cloud's part computed once (a loop over a cloud's points hoists it)
+    return mix32(key + wp.uint32(counter) * M3)
+
+
+@wp.func
 def draw(seed: wp.uint32, stream: wp.uint32, cloud: int, counter: int) -> wp.uint32:
-    h = mix32(seed ^ mix32(stream + GOLDEN * wp.uint32(cloud + 1)))
-    return mix32(h + wp.uint32(counter) * M3)
+    return draw_at(cloud_key(seed, stream, cloud), counter)
 
 
 @wp.func
@@ -107,6 +117,7 @@ def sample_candidates_kernel(
 ):
     b, lane = wp.tid()
     width = wp.block_dim()
+    key = cloud_key(seed, wp.uint32(3), b)
     full = wp.float64(2147483648.0)
     # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
     target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
@@ -122,7 +133,7 @@ def sample_candidates_kernel(
         limit = wp.uint32(wp.int64(t))
         mine = int(0)
         for j in range(lane, n, width):
-            r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+            r = draw_at(key, j) >> wp.uint32(1)
             if r < limit:
                 if width == 1 and mine < CAP:
                     # one lane (the CPU): write while counting, saving the second pass
@@ -146,7 +157,7 @@ def sample_candidates_kernel(
     limit = wp.uint32(wp.int64(t))
     if not written:
         for j in range(lane, n, width):
-            r = draw(seed, wp.uint32(3), b, j) >> wp.uint32(1)
+            r = draw_at(key, j) >> wp.uint32(1)
             if r < limit:
                 keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
                 offset += 1

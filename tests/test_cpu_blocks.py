@@ -55,6 +55,9 @@ SCRIPT = """
         "fps0": wo.farthest_point_sampling(xyz, int(d["m"]), random_start=False).numpy(),
         "grid": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
                         kplan.FpsPlan("grid", blocks=6, step_launches=True))[0].numpy(),
+        "resident": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
+                               kplan.FpsPlan("grid", blocks=6, step_launches=True, resident=True,
+                                             block_dim=256))[0].numpy(),
         "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
@@ -78,6 +81,7 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
     assert np.array_equal(got["fps0"], wo.farthest_point_sampling(t, m, random_start=False).numpy())
     assert np.array_equal(got["grid"], ds.run_fps(t, m, torch.tensor([0, 1, 2]))[0].numpy())
+    assert np.array_equal(got["resident"], got["grid"])
     for b in (0, 2):
         oracle.fps_check(xyz[b], got["fps0"][b])
     assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),

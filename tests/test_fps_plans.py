@@ -20,15 +20,28 @@ import oracle
 from test_downsample import surface_cloud
 
 
-def plans(device):
-    """Every kernel in a few layouts; on the CPU the grid kernel runs a launch a step."""
+def _lanes(device):
+    return fps_grid.BLOCK_DIM if device.type == "cuda" or wp.config.enable_cpu_blocks else 1
+
+
+def plans(device, points):
+    """Every kernel in a few layouts for clouds of ``points`` points; on the CPU the grid
+    kernel runs a launch a step."""
     cpu = device.type == "cpu"
     out = [FpsPlan("lane", bucket=16, group=32), FpsPlan("lane", bucket=64, group=4),
            FpsPlan("block", bucket=32, group=8, chunk=4), FpsPlan("block", bucket=16, group=16, chunk=8)]
     for blocks in (1, 3, 8):
         out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, block_dim=fps_grid.BLOCK_DIM))
+    # the resident grid kernel wherever a slice fits its registers (on the CPU a block is one
+    # lane unless cooperative blocks are on: 16 points a slice, 250 blocks for 4,000 points)
+    lanes = _lanes(device)
+    for blocks in ((250,) if lanes == 1 else (2, 16, 40)):
+        if fps_grid.fits_registers(points, blocks, lanes):
+            out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, resident=True,
+                               block_dim=fps_grid.BLOCK_DIM))
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
+        out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
     return out
 
 
@@ -59,7 +72,7 @@ def test_every_plan_picks_the_same_points(device, rng, source):
         zero = (xyz == 0).all(-1)
         assert zero.sum() > 1000, "the fused frame has many duplicate zero points"
     ref_idx, ref_dist = ds.run_fps(xyz, m, start, kplan.CPU_PLAN)
-    for plan in plans(device):
+    for plan in plans(device, N):
         idx, dist = ds.run_fps(xyz, m, start, plan)
         assert torch.equal(idx, ref_idx), plan
         assert torch.equal(dist, ref_dist), plan
@@ -76,10 +89,14 @@ def test_grid_kernel_orders_ties_by_index(device):
     # every distance is 0 and the picks go in index order across the blocks' slices
     pos = np.random.default_rng(1).uniform(-1, 1, (20, 3))
     xyz = torch.tensor(pos[np.arange(3000) % 20], dtype=torch.float32, device=device)[None]
-    plan = FpsPlan("grid", blocks=7, step_launches=device.type == "cpu")
-    idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
-    assert set(idx[:20]) == set(range(20))
-    assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580]
+    cpu = device.type == "cpu"
+    # 7 blocks; the resident kernel (one lane a block on the CPU: 16-point slices) too
+    for plan in (FpsPlan("grid", blocks=7, step_launches=cpu),
+                 FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
+                         block_dim=fps_grid.BLOCK_DIM)):
+        idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
+        assert set(idx[:20]) == set(range(20)), plan
+        assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580], plan
 
 
 @pytest.mark.skipif(not wp.is_cpu_available(), reason="needs Warp's CPU backend")
@@ -97,10 +114,12 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)
-    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches
+    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches and online.resident
+    assert online.block_dim == fps_grid.BLOCK_DIM
     eight = kplan.choose(132, 8, 61200)
-    assert eight.kernel == "grid" and eight.blocks == 16
-    assert kplan.choose(132, 16, 61200).blocks == 8
+    assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
+    sixteen = kplan.choose(132, 16, 61200)
+    assert sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
     assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
     assert kplan.choose(132, 1, 10**6).blocks == 132  # 7,576 points a block
     assert kplan.choose(132, 500, 61200) == kplan.CUDA_PLAN  # a block a cloud fills the GPU
@@ -115,6 +134,8 @@ def test_planner_choice():
         FpsPlan("warp")
     with pytest.raises(ValueError, match="chunk"):
         FpsPlan("block", bucket=32, group=8)
+    with pytest.raises(ValueError, match="resident"):
+        FpsPlan("block", bucket=32, group=8, chunk=4, resident=True)
     assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
 
 
@@ -127,8 +148,27 @@ def test_online_step_on_cpu_and_cuda():
     K = r1pro_intrinsics(ratios)
     want = wo.process_fused_point_cloud(obs, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
     cuda = {k: v.cuda() for k, v in obs.items()}
+    # stage by stage, so that a failure says where CPU and CUDA part: the fused cloud, FPS on
+    # the same cloud, then the whole step
+    cloud = wo.process_fused_point_cloud(obs, K, PCD_RANGE)
+    cloud_cuda = wo.process_fused_point_cloud(cuda, K, PCD_RANGE)
+    assert torch.equal(cloud_cuda.cpu(), cloud), "fused clouds differ"
     assert ds.fps_plan(1, 172800, torch.device("cuda")).kernel == "grid"
+    start = torch.tensor([777])
+    xyz = cloud[..., 3:].contiguous()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no fallback
+        idx, dist = ds.run_fps(xyz.cuda(), 4096, start.cuda())
         got = wo.process_fused_point_cloud(cuda, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
+    want_idx, want_dist = ds.run_fps(xyz, 4096, start)
+    assert torch.equal(idx.cpu(), want_idx) and torch.equal(dist.cpu(), want_dist), "FPS differs"
     assert torch.equal(got.cpu(), want)
+
+
+def test_resident_grid_refuses_a_slice_past_its_registers(device):
+    xyz = torch.rand(1, 20000, 3, device=device)  # 10,000 points a block: past 16 x 256
+    start = torch.zeros(1, dtype=torch.int64, device=device)
+    plan = FpsPlan("grid", blocks=2, step_launches=device.type == "cpu", resident=True,
+                   block_dim=fps_grid.BLOCK_DIM)
+    with pytest.raises(ValueError, match="resident: a slice of 10000 points"):
+        ds.run_fps(xyz, 10, start, plan)

@@ -49,5 +49,6 @@ def test_cli_bench_runs(capsys):
     out = capsys.readouterr().out
     assert "fuse+crop: reference" in out and "speed-up" in out
     # the benchmark checks both paths agree before timing them
-    err = float(out.split("max |ref - ours| ")[1].split(",")[0])
-    assert err < 1e-5
+    err = float(out.split("max |ref - ours| ")[1].split(" ")[0])
+    flips = int(out.split("points both keep, ")[1].split(" ")[0])
+    assert err < 1e-5 and flips == 0

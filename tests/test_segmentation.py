@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -58,7 +59,7 @@ def test_instance_numbering_is_deterministic_across_processes():
             "6:'/W/s/apple_b_1/m', 7:'/W/s/fig_c_2/m', 9:'/W/s/apple_b_1/m2'}; "
             "print(wo.instance_id_to_instance(torch.zeros(1, 1, 1, dtype=torch.int64), m, [0, 1, 5, 6, 7, 9])[1])")
     outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                           env={"PYTHONHASHSEED": str(s), "PATH": ""}).stdout for s in (1, 2, 3)}
+                           env={**os.environ, "PYTHONHASHSEED": str(s)}).stdout for s in (1, 2, 3)}
     assert len(outs) == 1 and "apple_b_1" in outs.pop()
 
 
@@ -142,7 +143,7 @@ def test_find_non_overlapping_text_position():
 def test_get_consistent_color_stable_across_processes():
     code = "import warp_obs as wo; print([wo.get_consistent_color(i) for i in (3, 17, 'x')])"
     outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                           env={"PYTHONHASHSEED": str(s), "PATH": ""}).stdout for s in (0, 1, 2)}
+                           env={**os.environ, "PYTHONHASHSEED": str(s)}).stdout for s in (0, 1, 2)}
     assert len(outs) == 1
     colors = [wo.get_consistent_color(i) for i in range(200)]
     assert len(set(colors)) > 50 and all(0 <= c <= 255 for rgb in colors for c in rgb)
@@ -157,7 +158,8 @@ def test_overlay_bboxes_with_names():
     color = wo.get_consistent_color(5)
     assert tuple(out[65, 20]) == color and tuple(out[40, 40]) == color  # left and top edges
     assert (out[30, 100] == 30).all(), "a box not task-relevant is not drawn"
-    assert (out[20:40, 20:60] == 255).any(), "white label text above the box"
+    # white text, antialiased: OpenCV builds differ in the exact peak (255 here, 252 on the GPU node)
+    assert (out[20:40, 20:60].min(-1) >= 240).any(), "white label text above the box"
 
 
 def test_bad_inputs():
@@ -173,3 +175,25 @@ def test_bad_inputs():
         wo.instance_to_bbox(torch.zeros(2, 2, 2, 2, dtype=torch.int64), {1: "a"}, [1])
     with pytest.raises(TypeError, match="rgb"):
         wo.palette_to_ids(torch.zeros(1, 2, 2, 3), [1])
+
+
+def test_id_tables_are_cached_by_content(device):
+    from warp_obs import segmentation as seg
+
+    a = np.array([-1, -1, 5, 7], dtype=np.int64)
+    t1 = seg._device_table(a, device)
+    assert seg._device_table(a.copy(), device) is t1, "equal tables: one device copy"
+    b = a.copy()
+    b[3] = 8
+    t2 = seg._device_table(b, device)
+    assert t2 is not t1 and t2.cpu().tolist() == [-1, -1, 5, 8] and t1.cpu().tolist() == [-1, -1, 5, 7]
+    # the same ids through instance_to_semantic twice: equal results, both right
+    m = {2: "/W/s/apple_b_1/m", 3: "/W/s/robot_r1_0/m"}
+    obs = torch.tensor([[[0, 2, 3, 9]]], device=device)
+    first = wo.instance_to_semantic(obs, m, [0, 1, 2, 3])
+    again = wo.instance_to_semantic(obs, m, [0, 1, 2, 3])
+    ids = wo.semantic_class_name_to_id()
+    assert first.cpu().tolist() == [[[-1, ids["apple"], ids["agent"], -1]]] and torch.equal(first, again)
+    for _ in range(seg._TABLES_KEPT + 3):  # a bounded cache
+        seg._device_table(np.arange(_ + 10, dtype=np.int64), device)
+    assert len(seg._TABLES) <= seg._TABLES_KEPT

@@ -140,3 +140,42 @@ def test_unknown_loader_options_are_refused(episode):
         wo.DepthVideoLoader(ep.root, 0, "head", DEMO, 4)
     # what each loader knows is taken: depth quantization, seg ids
     wo.DepthVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, bits=14, shift=3.5).close()
+
+
+class _FakePlane:
+    def __init__(self, buf):
+        self.buf = buf  # keeps the memory alive
+        self.buffer_ptr = buf.ctypes.data
+        self.line_size = buf.strides[0]
+
+
+class _FakeHwFrame:
+    """What NVDEC hands over: a frame whose planes are device memory of known pitch (here host
+    memory, read through the same pointer path)."""
+
+    def __init__(self, fmt, planes, height, width):
+        self.sw_format = type("F", (), {"name": fmt})()
+        self.planes = [_FakePlane(p) for p in planes]
+        self.height, self.width = height, width
+
+
+@pytest.mark.parametrize("fmt", ["nv12", "p010le"])
+def test_hw_frame_planes_reads_pitched_planes_through_their_pointers(fmt):
+    from warp_obs.behavior.video import hw_frame_planes
+
+    rng = np.random.default_rng(5)
+    H, W, pitch = 7, 10, 32  # odd height: the chroma plane has ceil(H / 2) rows
+    item = 2 if fmt == "p010le" else 1
+    y = rng.integers(0, 256, (H, pitch), dtype=np.uint8)
+    uv = rng.integers(0, 256, ((H + 1) // 2, pitch), dtype=np.uint8)
+    got_y, got_uv = hw_frame_planes(_FakeHwFrame(fmt, [y, uv], H, W), torch.device("cpu"))
+    want_y = y[:, : W * item].copy()
+    want_uv = uv[:, : W * item].copy()
+    if item == 2:
+        want_y, want_uv = want_y.view(np.int16), want_uv.view(np.int16)
+    assert got_y.shape == (H, W) and got_uv.shape == ((H + 1) // 2, W)
+    assert np.array_equal(got_y.numpy(), want_y) and np.array_equal(got_uv.numpy(), want_uv)
+    assert got_y.data_ptr() == y.ctypes.data, "a view of the surface, not a copy"
+    with pytest.raises(ValueError, match="pitch"):
+        narrow = [np.ascontiguousarray(p[:, :8]) for p in (y, uv)]  # rows of 8 bytes: below a row
+        hw_frame_planes(_FakeHwFrame(fmt, narrow, H, W), torch.device("cpu"))

@@ -161,6 +161,62 @@ DECODERS = ("cpu", "nvdec")
 _NOTICES: set = set()
 
 
+def _hw_accels(device: torch.device):
+    """(label, HWAccel maker) to try in turn for NVDEC on ``device``. FFmpeg must decode in the
+    CUDA context torch and Warp use (the device's primary context), or their kernels cannot
+    read its surfaces: first on the calling thread's current context (``current_ctx``, with
+    the device's primary context made current), then on the primary context itself
+    (``primary_ctx``), which FFmpeg refuses with ENOTSUP ("Operation not supported") once
+    torch has made that context with other flags. A fresh HWAccel for every open: one is
+    bound to the codec it was created for."""
+    from av.codec.hwaccel import HWAccel
+
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    where = str(index)
+    return [(label, functools.partial(HWAccel, device_type="cuda", device=where, allow_software_fallback=False,
+                                      options={label: "1"}, is_hw_owned=True))
+            for label in ("current_ctx", "primary_ctx")]
+
+
+def _open_on_device(path: str, make_accel, device: torch.device):
+    """av.open on NVDEC with ``device``'s primary context current on this thread (what
+    FFmpeg's ``current_ctx`` takes)."""
+    with torch.cuda.device(device):
+        torch.cuda.synchronize(device)  # the primary context exists and is current here
+        return av.open(path, hwaccel=make_accel())
+
+
+def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
+    """[Y, UV] of an NVDEC frame (kept in GPU memory) as torch views, no copy: Y (H, W) uint8
+    (NV12) or int16 holding P010's ``code << 6`` (P010), UV (ceil(H/2), W) uint8 interleaved
+    pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works, else
+    through the planes' device pointers and pitches (PyAV 19.1's export fails on CUDA frames)."""
+    try:
+        planes = []
+        for p in frame.planes[:2]:
+            t = torch.from_dlpack(p)
+            planes.append(t.flatten(-2) if t.dim() == 3 else t)  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
+        if len(planes) == 2 and all(t.device == device for t in planes):
+            return planes
+    except Exception:  # noqa: S110 (the pointer path below reads the same memory)
+        pass
+    from av.video.plane import VideoPlane
+
+    item = 2 if getattr(frame.sw_format, "name", "") == "p010le" else 1
+    H, W = frame.height, frame.width
+    wdev = tb.wp_device(device)
+    planes = []
+    for i, rows in ((0, H), (1, (H + 1) // 2)):
+        plane = frame.planes[i] if i < len(frame.planes) else VideoPlane(frame, i)
+        pitch = plane.line_size
+        if pitch < W * item:
+            raise ValueError(f"NVDEC plane {i}: pitch {pitch} bytes is below a row of {W * item}")
+        raw = wp.to_torch(wp.array(ptr=plane.buffer_ptr, dtype=wp.uint8, shape=(rows, pitch), device=wdev))
+        row = raw[:, : W * item]  # a chroma row holds W / 2 (U, V) pairs: W samples, as a luma row
+        planes.append(row.view(torch.int16) if item == 2 else row)
+    return planes
+
+
 def _notice_once(line: str) -> None:
     if line not in _NOTICES:
         _NOTICES.add(line)
@@ -279,34 +335,35 @@ class VideoLoader:
         elif not self._HW_FORMATS:
             reason = f"{type(self).__name__} has no GPU plane kernel"
         else:
+            tried = []
             try:
-                from av.codec.hwaccel import HWAccel
-
-                index = self.device.index if self.device.index is not None else torch.cuda.current_device()
-                accel = HWAccel(device_type="cuda", device=str(index), allow_software_fallback=False, is_hw_owned=True)
-                with av.open(self.path, hwaccel=accel) as probe:
-                    first = next(probe.decode(video=0))
-                    fmt = getattr(first.sw_format, "name", None)
-                    if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
-                        raise ValueError(f"frames come as {first.format.name}/{fmt}, "
-                                         f"not cuda/{'|'.join(self._HW_FORMATS)}")
-                self._hw_stream = torch.cuda.Stream(self.device)
-                return av.open(self.path, hwaccel=accel)
-            except Exception as exc:  # any failure: decode on the CPU instead
-                reason = f"{type(exc).__name__}: {exc}"
+                makers = _hw_accels(self.device)
+            except ImportError as exc:  # a PyAV without hwaccel
+                makers = []
+                tried.append(f"ImportError: {exc}")
+            for label, accel in makers:
+                try:
+                    with _open_on_device(self.path, accel, self.device) as probe:
+                        first = next(probe.decode(video=0))
+                        fmt = getattr(first.sw_format, "name", None)
+                        if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
+                            raise ValueError(f"frames come as {first.format.name}/{fmt}, "
+                                             f"not cuda/{'|'.join(self._HW_FORMATS)}")
+                        hw_frame_planes(first, self.device)  # the planes can be read on the GPU
+                    self._hw_stream = torch.cuda.Stream(self.device)
+                    return _open_on_device(self.path, accel, self.device)
+                except Exception as exc:  # any failure: the next setting, then the CPU
+                    tried.append(f"{label}: {type(exc).__name__}: {exc}")
+            reason = "; ".join(dict.fromkeys(tried))
         _notice_once(f"warp-obs: decoding {os.path.basename(os.path.dirname(self.path)) or self.path} on the CPU "
                      f"({reason})")
         return None
 
     def _hw_planes(self, frame):
-        """The frame's planes as torch views of GPU memory (2-D, rows of pitch bytes). PyAV asks
-        for a synchronisation before export: the decoder's copy into the surface is done."""
+        """The frame's luma and chroma planes as torch views of GPU memory. The decoder's copy
+        into the surface must be done first: a synchronisation, as PyAV asks before export."""
         torch.cuda.synchronize(self.device)
-        planes = []
-        for p in frame.planes[:2]:
-            t = torch.from_dlpack(p)
-            planes.append(t.flatten(-2) if t.dim() == 3 else t)  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
-        return planes
+        return hw_frame_planes(frame, self.device)
 
     def _hw_indices(self):
         if not hasattr(self, "_hw_rows"):

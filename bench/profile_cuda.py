@@ -1,0 +1,57 @@
+"""One call of each batch kernel the H100 goals name, for Nsight Compute (``ncu``) to profile:
+fuse + crop (a thread a float, then a thread a point), random sampling (candidates, then the
+shared-memory sort), the segmentation lookup and block FPS. bench/gpu_session.sh runs
+
+    ncu --profile-from-start off --section SpeedOfLight -k "regex:fuse_depth|..." python -m warp_obs.bench.profile_cuda
+
+Only the calls between ``cudaProfilerStart`` and ``cudaProfilerStop`` are profiled: the
+first call of each, which compiles and allocates, runs before.
+"""
+
+from __future__ import annotations
+
+import torch
+
+import warp_obs as wo
+from warp_obs import pointcloud as pc
+from warp_obs.downsample import run_fps
+from warp_obs.kernels import fps_plan as kplan
+
+from .common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+from .segmentation import _ids
+
+
+def main() -> None:
+    dev = torch.device("cuda")
+    wo.warmup((wo._torch.wp_device(dev),))
+    obs = synthetic_r1pro_obs(500, dev)
+    intr = r1pro_intrinsics()
+    fused = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
+    ids = _ids(500, 180, 180, 40, dev)
+    mapping = {i: f"/World/scene_0/cat{i % 7}_model_{i}/visual_mesh_0" for i in range(2, 42)}
+    xyz = fused[:16, :, 3:].contiguous()  # FPS: 16 clouds, so that ncu's replays stay short
+    start = torch.zeros(16, dtype=torch.int64, device=dev)
+    ops = [
+        lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE),
+        lambda: wo.downsample_pcd(fused, 4096, use_fps=False, seed=0),
+        lambda: wo.instance_to_semantic(ids, mapping, list(range(42))),
+        lambda: run_fps(xyz, 4096, start, kplan.CUDA_PLAN),  # the 500-cloud kernel, as 500 clouds run
+    ]
+    for op in ops:  # compile, allocate, fill the table cache: not profiled
+        op()
+    torch.cuda.synchronize()
+    torch.cuda.profiler.start()
+    ops[0]()
+    pc.FUSE_LAYOUT = "point"
+    try:
+        ops[0]()
+    finally:
+        pc.FUSE_LAYOUT = "auto"
+    for op in ops[1:]:
+        op()
+    torch.cuda.synchronize()
+    torch.cuda.profiler.stop()
+
+
+if __name__ == "__main__":
+    main()
