@@ -69,7 +69,7 @@ kernels)
   timeout 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: what bounds the batch kernels (fuse, random sampling, segmentation lookup, FPS)"
-    timeout 150 ncu --profile-from-start off --section SpeedOfLight --launch-count 16 \
+    timeout 100 ncu --profile-from-start off --section SpeedOfLight --launch-count 16 \
       -k "regex:fuse_depth|sample_candidates|sort_candidates|lookup_ids|fps_coop" \
       python -m warp_obs.bench.profile_cuda >"$OUT/ncu.txt" 2>&1
     grep -E "fuse_depth|sample_cand|sort_cand|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
@@ -77,7 +77,7 @@ kernels)
   fi
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for torch_cluster"
-    timeout 150 tail --pid="$TC_PID" -f /dev/null
+    timeout 90 tail --pid="$TC_PID" -f /dev/null
     tail -3 "$OUT/torch_cluster_build.log"
   fi
   export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
