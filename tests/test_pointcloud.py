@@ -248,7 +248,7 @@ def test_fuse_layouts_write_the_same_bits(device, rng, rgb_dtype):
     depth = torch.tensor(random_depth(rng, (B, H, W)), dtype=torch.float32, device=device)
     rgb = torch.tensor(rng.integers(0, 256, (B, H, W, 4)), device=device).to(rgb_dtype)
     poses = torch.tensor(random_poses(rng, B), dtype=torch.float32, device=device)
-    rot, pos = _camera_to_base(poses, 0, torch.tensor(random_K(rng, H, W), dtype=torch.float32), device)
+    rot, pos = _camera_to_base(poses, 0, torch.tensor(random_K(rng, H, W), dtype=torch.float32, device=device), device)
     lo, hi = kpc.wp.vec3(-2.5, -3.0, -2.0), kpc.wp.vec3(3.0, 2.5, 2.0)
     outs = {}
     for layout in ("point", "channel"):
