@@ -11,7 +11,6 @@ import argparse
 import torch
 
 import warp_obs as wo
-from warp_obs import pointcloud as pc
 
 from . import reference as ref
 from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
@@ -40,14 +39,6 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
              f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e} over the points both keep, "
              f"{flips} of {keep_a.numel()} points kept by one side only, {moved / t_ours / 1e9:.0f} GB/s "
              f"(memory floor {moved / 1e9:.2f} GB)")
-    if dev.type == "cuda":
-        # the other layout of the fuse kernel (a thread a point), for the record
-        pc.FUSE_LAYOUT = "point"
-        try:
-            t_point = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
-        finally:
-            pc.FUSE_LAYOUT = "auto"
-        extra += f"; a thread a point instead of a float: {t_point * 1e3:.3f} ms"
     return [report("fuse+crop", t_ref, t_ours, extra)]
 
 

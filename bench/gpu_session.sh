@@ -7,7 +7,7 @@
 #            reference (torch_cluster built from its sdist in the background)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
-#            the NVDEC probe, the end-to-end benchmark
+#            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && pip install ... -e . && bash bench/gpu_session.sh kernels|video
 # Logs go to $OUT (what the call brings back).
@@ -100,6 +100,8 @@ video)
     tests/test_downsample.py::test_fps_same_indices_on_cpu_and_cuda \
     tests/test_downsample.py::test_cpu_and_cuda_draw_the_same_random_sample \
     2>&1 | tee "$OUT/pytest_video.log" | tail -25
+  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
+  timeout 60 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
   step "NVDEC probe"
   timeout 150 python -m warp_obs.bench.nvdec_probe 2>&1 | tee "$OUT/nvdec.log"
   step "bench e2e"

@@ -17,6 +17,7 @@ import torch
 
 import warp_obs as wo
 from warp_obs.downsample import fps_plan, run_fps
+from warp_obs.kernels import fps_grid as kgrid
 from warp_obs.kernels import fps_plan as kplan
 
 from . import reference as ref
@@ -50,10 +51,11 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
                                              if plan.kernel == "grid" else "")
     if plan.kernel == "grid":
         start = torch.zeros(B, dtype=torch.int64, device=dev)
-        if plan.resident:
-            in_memory = dataclasses.replace(plan, resident=False)
-            t = timeit(lambda: run_fps(xyz, M, start, in_memory), dev, repeats, warmup=1)
-            note += f", slices in memory {t * 1e3:.2f} ms"
+        # the grid kernel's other form, where it can run: slices in memory or in registers
+        if plan.resident or kgrid.fits_registers(N, plan.blocks):
+            other = dataclasses.replace(plan, resident=not plan.resident)
+            t = timeit(lambda: run_fps(xyz, M, start, other), dev, repeats, warmup=1)
+            note += f", slices in {'memory' if plan.resident else 'registers'} {t * 1e3:.2f} ms"
         one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note

@@ -1,5 +1,5 @@
 """One call of each batch kernel the H100 goals name, for Nsight Compute (``ncu``) to profile:
-fuse + crop (a thread a float, then a thread a point), random sampling (candidates, then the
+fuse + crop, random sampling (candidates, then the
 shared-memory sort), the segmentation lookup and block FPS. bench/gpu_session.sh runs
 
     ncu --profile-from-start off --section SpeedOfLight -k "regex:fuse_depth|..." python -m warp_obs.bench.profile_cuda
@@ -13,7 +13,6 @@ from __future__ import annotations
 import torch
 
 import warp_obs as wo
-from warp_obs import pointcloud as pc
 from warp_obs.downsample import run_fps
 from warp_obs.kernels import fps_plan as kplan
 
@@ -41,13 +40,7 @@ def main() -> None:
         op()
     torch.cuda.synchronize()
     torch.cuda.profiler.start()
-    ops[0]()
-    pc.FUSE_LAYOUT = "point"
-    try:
-        ops[0]()
-    finally:
-        pc.FUSE_LAYOUT = "auto"
-    for op in ops[1:]:
+    for op in ops:
         op()
     torch.cuda.synchronize()
     torch.cuda.profiler.stop()

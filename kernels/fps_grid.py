@@ -242,9 +242,10 @@ def fps_grid_resident_kernel(
         mine = wp.int64(0)
         for k in range(PER_LANE):
             j = j0 + lane + k * width
-            d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
-            dist[k] = d
-            mine = wp.max(mine, point_key(d, j))
+            if j < j1:  # a lane's last entries may lie past a short slice: skip their work
+                d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
+                dist[k] = d
+                mine = wp.max(mine, point_key(d, j))
         top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
         if lane == 0:
             wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))

@@ -21,8 +21,13 @@ from . import fps, fps_grid
 # smallest slice of a cloud worth a block of its own in the grid kernel: 8 points a lane
 GRID_MIN_SLICE = 1024
 # largest slice the grid kernel relaxes whole every step (64 points a lane); past it the pruned
-# one-block kernel touches fewer points. An estimate until bench/fps_tune.py has run on a GPU
+# one-block kernel touches fewer points
 GRID_MAX_SLICE = 8192
+# smallest slice for which the resident grid kernel (slices in registers) is taken. Measured on
+# an H100 (session 5, bench/fps_tune.py): 8 x 61,200 on 16 blocks a cloud (3,825-point
+# slices) 14.1 ms resident against 18.8 ms in memory; 1 x 172,800 on 132 blocks (1,309) 15.1
+# against 14.5 ms, and 1 x 61,200 on 60 blocks (1,020) 13.1 against 11.5 ms
+GRID_RESIDENT_MIN_SLICE = 2048
 
 
 @dataclass(frozen=True)
@@ -78,13 +83,15 @@ def grid_blocks(sms: int, clouds: int, points: int) -> int:
 def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
     CPU): CPU_PLAN on the CPU; on CUDA the grid kernel while it gives a cloud two blocks or
-    more of at most GRID_MAX_SLICE points, else CUDA_PLAN."""
+    more of at most GRID_MAX_SLICE points (its resident form for slices of
+    GRID_RESIDENT_MIN_SLICE points or more that fit its registers), else CUDA_PLAN."""
     if sms <= 0:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
+        slice_ = math.ceil(points / blocks)
         return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM,
-                       resident=fps_grid.fits_registers(points, blocks))
+                       resident=slice_ >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, blocks))
     return CUDA_PLAN
 
 

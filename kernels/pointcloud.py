@@ -123,40 +123,6 @@ def fuse_depth_kernel(
 
 
 @wp.kernel
-def fuse_depth_channels_kernel(
-    # inputs
-    depth: wp.array3d(dtype=wp.float32),
-    rgb: wp.array4d(dtype=Any),
-    rot: wp.array(dtype=wp.mat33),
-    pos: wp.array(dtype=wp.vec3),
-    lo: wp.vec3,
-    hi: wp.vec3,
-    offset: int,
-    unit: wp.array(dtype=wp.float32),
-    # outputs
-    fused: wp.array2d(dtype=wp.float32),  # (B, N * 6): the fused cloud's floats
-):
-    # fuse_depth_kernel with one thread an output float instead of a point (CUDA): a warp then
-    # stores 128 contiguous bytes, where a point's six floats 24 bytes apart made every store
-    # instruction touch six times the cache lines. The six threads of a point share its depth
-    # load and repeat its dozen flops, the same arithmetic as crop_row, so the same bits.
-    f, t = wp.tid()
-    W = depth.shape[2]
-    i = t // 6
-    c = t - i * 6
-    v = i // W
-    u = i - v * W
-    M = rot[f]
-    p = back_project(depth[f, v, u], row_ray(M, v), column(M), u, pos[f])
-    x = wp.float32(0.0)
-    if c < 3:
-        x = unit_color(rgb[f, v, u, c], unit)
-    else:
-        x = p[c - 3]
-    fused[f, offset * 6 + t] = wp.where(inside_box(p, lo, hi), x, wp.float32(0.0))
-
-
-@wp.kernel
 def crop_xyz_depth_kernel(
     # inputs
     depth: wp.array3d(dtype=wp.float32),
@@ -270,7 +236,6 @@ def gather_points_kernel(
 RGB_DTYPES = (wp.uint8, wp.float32)
 for _t in RGB_DTYPES:
     wp.overload(fuse_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
-    wp.overload(fuse_depth_channels_kernel, {"rgb": wp.array4d(dtype=_t)})
     wp.overload(gather_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
     wp.overload(fuse_points_kernel, {"pcd": wp.array3d(dtype=_t)})
     wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dtype=_t)})
@@ -294,26 +259,12 @@ def launch_depth_to_pcd(depth: wp.array, rot: wp.array, pos: wp.array, points: w
 
 def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3, hi: wp.vec3,
                       offset: int, unit: wp.array, fused: wp.array, device: wp.DeviceLike,
-                      stream: Optional[wp.Stream] = None, layout: str = "auto") -> None:
+                      stream: Optional[wp.Stream] = None) -> None:
     """One camera into columns [offset, offset + H*W) of fused (B, N) vec6.
 
     depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 or float32 on the 0-255 scale;
-    unit (256,) float32 holds c / 255 (read for uint8 colours). ``layout``: "point" (a thread
-    a point, runs of a row on the CPU), "channel" (a thread an output float) or "auto"
-    (channel on CUDA, point on the CPU); the same bits either way."""
+    unit (256,) float32 holds c / 255 (read for uint8 colours)."""
     B, H, W = depth.shape
-    if layout == "auto":
-        layout = "point" if wp.get_device(device).is_cpu else "channel"
-    if layout == "channel":
-        # the same memory as (B, N * 6) float32, rows as fused's
-        flat = wp.array(ptr=fused.ptr, dtype=wp.float32, shape=(B, fused.shape[1] * 6),
-                        strides=(fused.strides[0], 4), device=fused.device)
-        wp.launch(fuse_depth_channels_kernel, dim=(B, H * W * 6),
-                  inputs=[depth, rgb, rot, pos, lo, hi, offset, unit], outputs=[flat],
-                  device=device, stream=stream, block_dim=BLOCK_DIM)
-        return
-    if layout != "point":
-        raise ValueError(f"layout: expected 'auto', 'point' or 'channel', got {layout!r}")
     run = _run_length(device, W)
     wp.launch(fuse_depth_kernel, dim=(B, H, (W + run - 1) // run),
               inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],

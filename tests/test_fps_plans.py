@@ -114,10 +114,12 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)
-    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches and online.resident
+    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches
+    assert not online.resident  # 1,309-point slices: in memory (measured faster there)
     assert online.block_dim == fps_grid.BLOCK_DIM
     eight = kplan.choose(132, 8, 61200)
     assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
+    assert not kplan.choose(132, 1, 61200).resident  # 60 blocks of 1,020
     sixteen = kplan.choose(132, 16, 61200)
     assert sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
     assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
@@ -149,10 +151,19 @@ def test_online_step_on_cpu_and_cuda():
     want = wo.process_fused_point_cloud(obs, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
     cuda = {k: v.cuda() for k, v in obs.items()}
     # stage by stage, so that a failure says where CPU and CUDA part: the fused cloud, FPS on
-    # the same cloud, then the whole step
+    # the same cloud, then the whole step. Points are equal bit for bit; colours are each
+    # device's torch `rgb / 255.0`, as the seed's on that device (torch's CUDA division by a
+    # scalar multiplies by its reciprocal: 1 ulp off the CPU's for 126 of the 256 codes)
+    unit_cuda = (torch.arange(256, dtype=torch.float32, device="cuda") / 255.0).cpu()
+
+    def same(cuda_out, cpu_out, what):
+        assert torch.equal(cuda_out[..., 3:].cpu(), cpu_out[..., 3:]), f"{what}: points differ"
+        codes = (cpu_out[..., :3] * 255).round().long()
+        assert torch.equal(cuda_out[..., :3].cpu(), unit_cuda[codes]), f"{what}: colours differ"
+
     cloud = wo.process_fused_point_cloud(obs, K, PCD_RANGE)
     cloud_cuda = wo.process_fused_point_cloud(cuda, K, PCD_RANGE)
-    assert torch.equal(cloud_cuda.cpu(), cloud), "fused clouds differ"
+    same(cloud_cuda, cloud, "fused cloud")
     assert ds.fps_plan(1, 172800, torch.device("cuda")).kernel == "grid"
     start = torch.tensor([777])
     xyz = cloud[..., 3:].contiguous()
@@ -162,7 +173,7 @@ def test_online_step_on_cpu_and_cuda():
         got = wo.process_fused_point_cloud(cuda, K, PCD_RANGE, pcd_num_points=4096, use_fps=True, seed=1)
     want_idx, want_dist = ds.run_fps(xyz, 4096, start)
     assert torch.equal(idx.cpu(), want_idx) and torch.equal(dist.cpu(), want_dist), "FPS differs"
-    assert torch.equal(got.cpu(), want)
+    same(got, want, "online step")
 
 
 def test_resident_grid_refuses_a_slice_past_its_registers(device):

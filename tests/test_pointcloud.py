@@ -236,37 +236,17 @@ def test_pointcloud_only_inputs_need_no_poses(device, rng, capsys):
     np.testing.assert_allclose(got.cpu().numpy(), want, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("rgb_dtype", [torch.uint8, torch.float32])
-def test_fuse_layouts_write_the_same_bits(device, rng, rgb_dtype):
-    # CUDA fuses with a thread per output float, the CPU with a thread per point (runs of a
-    # row): both layouts, on either device, must write the same bits into the same columns
+def test_host_intrinsics_are_checked_once_and_cached_by_value(device):
     from warp_obs import _torch as tb
-    from warp_obs.kernels import pointcloud as kpc
-    from warp_obs.pointcloud import _camera_to_base, _unit_table
 
-    B, H, W, offset, total = 3, 13, 29, 7, 7 + 13 * 29 + 5
-    depth = torch.tensor(random_depth(rng, (B, H, W)), dtype=torch.float32, device=device)
-    rgb = torch.tensor(rng.integers(0, 256, (B, H, W, 4)), device=device).to(rgb_dtype)
-    poses = torch.tensor(random_poses(rng, B), dtype=torch.float32, device=device)
-    rot, pos = _camera_to_base(poses, 0, torch.tensor(random_K(rng, H, W), dtype=torch.float32, device=device), device)
-    lo, hi = kpc.wp.vec3(-2.5, -3.0, -2.0), kpc.wp.vec3(3.0, 2.5, 2.0)
-    outs = {}
-    for layout in ("point", "channel"):
-        fused = torch.full((B, total, 6), 7.0, device=device)  # columns outside the camera's stay 7
-        kpc.launch_fuse_depth(tb.as_warp(depth), tb.as_warp(rgb), tb.as_warp(rot, dtype=kpc.wp.mat33),
-                              tb.as_warp(pos, dtype=kpc.wp.vec3), lo, hi, offset, tb.as_warp(_unit_table(device)),
-                              tb.as_warp(fused, dtype=kpc.vec6), tb.wp_device(device), tb.wp_stream(device),
-                              layout=layout)
-        outs[layout] = fused.cpu()
-    assert torch.equal(outs["point"].view(torch.int32), outs["channel"].view(torch.int32))
-    got = outs["channel"]
-    assert (got[:, :offset] == 7).all() and (got[:, offset + H * W:] == 7).all()
-    body = got[:, offset:offset + H * W]
-    kept = body.abs().sum(-1) > 0
-    assert 0.05 < kept.float().mean() < 0.95, "the crop keeps some points and drops others"
-    want = rgb.cpu().float()[..., :3].reshape(B, H * W, 3) / 255.0
-    assert torch.equal(body[..., :3][kept], want[kept])
-    with pytest.raises(ValueError, match="layout"):
-        kpc.launch_fuse_depth(tb.as_warp(depth), tb.as_warp(rgb), tb.as_warp(rot, dtype=kpc.wp.mat33),
-                              tb.as_warp(pos, dtype=kpc.wp.vec3), lo, hi, offset, tb.as_warp(_unit_table(device)),
-                              tb.as_warp(fused, dtype=kpc.vec6), tb.wp_device(device), layout="rows")
+    K = torch.tensor([[300.0, 0, 60], [0, 300.0, 60], [0, 0, 1]])
+    a = tb.check_intrinsics("K", K, device)
+    assert tb.check_intrinsics("K", K.clone(), device) is a, "equal values: one device copy"
+    K[0, 0] = 250.0  # the caller changes its tensor in place: the cached copy does not follow
+    assert a[0, 0].item() == 300.0
+    b = tb.check_intrinsics("K", K, device)
+    assert b is not a and b[0, 0].item() == 250.0 and b.device.type == torch.device(device).type
+    with pytest.raises(ValueError, match="invertible"):
+        tb.check_intrinsics("K", torch.zeros(3, 3), device)
+    with pytest.raises(ValueError, match="invertible"):  # a bad K is never cached as good
+        tb.check_intrinsics("K", torch.zeros(3, 3), device)

@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
 import warp_obs as wo
 import oracle
@@ -54,6 +55,7 @@ def test_instance_id_to_instance(device, rng, dtype):
     assert (want >= 2).any() and (want == -1).any()
 
 
+@pytest.mark.skipif(not wp.is_cpu_available(), reason="needs Warp's CPU backend (the subprocess runs on the CPU)")
 def test_instance_numbering_is_deterministic_across_processes():
     code = ("import torch, warp_obs as wo; m = {0:'/W/s/background', 1:'/W/s/u', 5:'/W/s/pear_a_0/m', "
             "6:'/W/s/apple_b_1/m', 7:'/W/s/fig_c_2/m', 9:'/W/s/apple_b_1/m2'}; "

@@ -179,3 +179,16 @@ def test_hw_frame_planes_reads_pitched_planes_through_their_pointers(fmt):
     with pytest.raises(ValueError, match="pitch"):
         narrow = [np.ascontiguousarray(p[:, :8]) for p in (y, uv)]  # rows of 8 bytes: below a row
         hw_frame_planes(_FakeHwFrame(fmt, narrow, H, W), torch.device("cpu"))
+
+
+def test_nvdec_settings_try_torchs_context_first():
+    # measured on an H100 with PyAV 19.1: primary_ctx fails (ENOTSUP) once torch has made the
+    # primary context; current_ctx with that context bound on the thread goes first
+    pytest.importorskip("av.codec.hwaccel")
+    from warp_obs.behavior.video import _hw_accels
+
+    makers = _hw_accels(torch.device("cuda", 1))
+    assert [label for label, _ in makers] == ["current_ctx", "primary_ctx"]
+    for label, make in makers:
+        assert make.keywords["options"] == {label: "1"} and make.keywords["is_hw_owned"]
+        assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]

@@ -16,6 +16,7 @@ Every public function converts its tensors here and nowhere else. Conventions:
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import sys
@@ -198,13 +199,35 @@ def check_intrinsics(name: str, K: Union[torch.Tensor, np.ndarray], device: torc
         raise ValueError(f"{name}: expected shape (3, 3), got {tuple(K.shape)}")
     if not K.is_floating_point():
         K = K.to(torch.float32)
+    key = None
+    if K.device.type == "cpu":
+        # intrinsics rarely change between calls: a checked host K is copied to a device once
+        # (a copy from pageable memory per call waits for the stream's queued work)
+        key = (str(torch.device(device)), K.detach().to(torch.float64).numpy().tobytes())
+        hit = _INTRINSICS.get(key)
+        if hit is not None:
+            _INTRINSICS.move_to_end(key)
+            return hit
     if host_checks_allowed(K.device):
         k = K.detach().to("cpu", torch.float64)
         scale = float(k.abs().max()) if bool(torch.isfinite(k).all()) else float("nan")
         if not math.isfinite(scale) or abs(float(torch.linalg.det(k))) <= 1e-9 * max(scale, 1e-30) ** 3:
             raise ValueError(f"{name}: expected finite, invertible intrinsics, got {k.tolist()}")
     # a small host -> device copy when K lives on the host; all-device inputs stay sync-free
-    return K.to(device=device, dtype=torch.float32).contiguous()
+    out = K.to(device=device, dtype=torch.float32).contiguous()
+    if key is not None:
+        if out.data_ptr() == K.data_ptr():
+            out = out.clone()  # never keep the caller's own tensor: they may change it in place
+        if out.device.type == "cuda":
+            torch.cuda.current_stream(out.device).synchronize()  # any stream may read it later
+        _INTRINSICS[key] = out
+        if len(_INTRINSICS) > 64:
+            _INTRINSICS.popitem(last=False)
+    return out
+
+
+# checked host intrinsics on their devices, by value (see check_intrinsics); read-only
+_INTRINSICS: "collections.OrderedDict[tuple, torch.Tensor]" = collections.OrderedDict()
 
 
 def host_checks_allowed(device: torch.device) -> bool:

@@ -266,14 +266,8 @@ def process_fused_point_cloud(
                 kpc.launch_fuse_points(ctx.src, lo, hi, offset, fused_wp, ctx.wdev, ctx.stream)
             else:
                 kpc.launch_fuse_depth(ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit, fused_wp,
-                                      ctx.wdev, ctx.stream, layout=FUSE_LAYOUT)
+                                      ctx.wdev, ctx.stream)
     return fused.reshape(*lead, total, 6)
-
-
-# how the fuse kernel maps threads to the output (kernels.pointcloud.launch_fuse_depth):
-# "auto" is a float a thread on CUDA, a point a thread on the CPU; the benchmark sets "point"
-# to time the other layout on CUDA
-FUSE_LAYOUT = "auto"
 
 
 @dataclass

@@ -164,11 +164,13 @@ _NOTICES: set = set()
 def _hw_accels(device: torch.device):
     """(label, HWAccel maker) to try in turn for NVDEC on ``device``. FFmpeg must decode in the
     CUDA context torch and Warp use (the device's primary context), or their kernels cannot
-    read its surfaces: first on the calling thread's current context (``current_ctx``, with
-    the device's primary context made current), then on the primary context itself
-    (``primary_ctx``), which FFmpeg refuses with ENOTSUP ("Operation not supported") once
-    torch has made that context with other flags. A fresh HWAccel for every open: one is
-    bound to the codec it was created for."""
+    read its surfaces. Measured on an H100 node with PyAV 19.1 (session 5): ``primary_ctx``
+    fails with ENOTSUP ("Operation not supported": FFmpeg refuses a primary context already
+    made, by torch, with other flags than its own), and ``current_ctx`` with EINVAL when the
+    opening thread has no current context (the runtime API does not bind one there). So
+    ``current_ctx`` goes first, with the primary context made current by the driver API
+    (``_open_on_device``), then ``primary_ctx``. A fresh HWAccel for every open: one is bound
+    to the codec it was created for."""
     from av.codec.hwaccel import HWAccel
 
     index = device.index if device.index is not None else torch.cuda.current_device()
@@ -178,11 +180,27 @@ def _hw_accels(device: torch.device):
             for label in ("current_ctx", "primary_ctx")]
 
 
+def _bind_primary_context(index: int) -> None:
+    """Make device ``index``'s primary CUDA context (torch's) current on this thread, through
+    the driver API: what FFmpeg's ``current_ctx`` reads with cuCtxGetCurrent."""
+    import ctypes
+
+    cuda = ctypes.CDLL("libcuda.so.1")
+    dev, ctx = ctypes.c_int(), ctypes.c_void_p()
+    for name, call in (("cuDeviceGet", lambda: cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index))),
+                       ("cuDevicePrimaryCtxRetain", lambda: cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), dev)),
+                       ("cuCtxSetCurrent", lambda: cuda.cuCtxSetCurrent(ctx))):
+        err = call()
+        if err != 0:
+            raise RuntimeError(f"{name} returned CUDA error {err}")
+    # the retain is not released: torch holds the same context for the process's lifetime
+
+
 def _open_on_device(path: str, make_accel, device: torch.device):
-    """av.open on NVDEC with ``device``'s primary context current on this thread (what
-    FFmpeg's ``current_ctx`` takes)."""
+    """av.open on NVDEC with ``device``'s primary context current on this thread."""
     with torch.cuda.device(device):
-        torch.cuda.synchronize(device)  # the primary context exists and is current here
+        torch.cuda.synchronize(device)  # torch has made the primary context
+        _bind_primary_context(torch.cuda.current_device())
         return av.open(path, hwaccel=make_accel())
 
 
@@ -402,6 +420,9 @@ class VideoLoader:
 
     def _produce(self, q: "queue.Queue", stop: threading.Event):
         try:
+            if self.hw:  # FFmpeg and the plane kernels run in torch's context on this thread too
+                _bind_primary_context(self.device.index if self.device.index is not None
+                                      else torch.cuda.current_device())
             if self._query is not None:
                 self._produce_queries(q, stop)
                 return
