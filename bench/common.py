@@ -38,6 +38,18 @@ def timeit(fn, device: torch.device, repeats: int = 10, warmup: int = 2) -> floa
     return statistics.median(times)
 
 
+def graph_time(fn, device: torch.device, repeats: int = 10) -> float:
+    """Median seconds per replay of ``fn`` captured in a CUDA graph (after an eager warm-up,
+    which fills warp-obs's caches as a capture needs): the GPU's time without the call's host
+    work, what a policy loop that replays its step gets."""
+    fn()
+    torch.cuda.synchronize(device)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        fn()
+    return timeit(g.replay, device, repeats, warmup=1)
+
+
 def device_name(dev: torch.device) -> str:
     return f"{dev} ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else f"{dev} (cpu)"
 

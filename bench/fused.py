@@ -13,7 +13,8 @@ import torch
 import warp_obs as wo
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report,
+                     synthetic_r1pro_obs, timeit)
 
 
 def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
@@ -39,6 +40,12 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
              f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e} over the points both keep, "
              f"{flips} of {keep_a.numel()} points kept by one side only, {moved / t_ours / 1e9:.0f} GB/s "
              f"(memory floor {moved / 1e9:.2f} GB)")
+    if dev.type == "cuda":
+        try:
+            t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+            extra += f"; replayed as a CUDA graph {t_graph * 1e3:.3f} ms (no host work)"
+        except Exception as exc:  # the benchmark reports, whatever breaks
+            extra += f"; CUDA graph capture FAILED ({type(exc).__name__}: {exc})"
     return [report("fuse+crop", t_ref, t_ours, extra)]
 
 

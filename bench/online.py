@@ -21,7 +21,8 @@ from warp_obs.kernels import fps_grid as kgrid
 from warp_obs.kernels import fps_plan as kplan
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report,
+                     synthetic_r1pro_obs, timeit)
 from .downsample import _torch_cluster_fps
 
 
@@ -82,6 +83,13 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     if idx is not None:
         same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
         extra += f", indices {'equal' if same else 'DIFFER'}"
+    if dev.type == "cuda":
+        try:
+            t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, pcd_num_points=M,
+                                                                      use_fps=True, random_start=False), dev, repeats)
+            extra += f"; the step replayed as a CUDA graph {t_graph * 1e3:.2f} ms"
+        except Exception as exc:  # the benchmark reports, whatever breaks
+            extra += f"; CUDA graph capture FAILED ({type(exc).__name__}: {exc})"
     lines.append(report(f"online step (fuse + crop + FPS) vs {name}", t_ref, step, extra))
     # FPS alone on B = 1 and B = 8 fused R1Pro frames at 1/4 resolution
     for B in (1, 8):
