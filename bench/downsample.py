@@ -49,12 +49,9 @@ def _fpsample():
 
 
 def _torch_cluster_fps():
-    try:
-        from torch_cluster import fps
+    from .tc_fps import torch_cluster_fps
 
-        return fps
-    except ImportError:
-        return None
+    return torch_cluster_fps()
 
 
 def run(frames: int | None = None, device: str | None = None, repeats: int = 5) -> list[str]:

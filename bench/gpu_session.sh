@@ -4,12 +4,13 @@
 #
 #   kernels: carry .gpu/warp.tar.xz .gpu/setup.sh .gpu-extra/torch_cluster-1.6.3.tar.gz
 #            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
-#            reference (torch_cluster built from its sdist in the background)
+#            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
-# Usage there: . .gpu/setup.sh && pip install ... -e . && bash bench/gpu_session.sh kernels|video
+# Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
+#              bash bench/gpu_session.sh kernels|video
 # Logs go to $OUT (what the call brings back).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -18,9 +19,10 @@ mkdir -p "$OUT"
 step() { echo "=== $(date +%T) $*" | tee -a "$OUT/summary.txt"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv | tee -a "$OUT/summary.txt"
 # On the node, `pip install -e .` left warp_obs importable from the work tree only, without
-# the kernels/ -> warp_obs.kernels and bench/ -> warp_obs.bench mapping of pyproject.toml
-# (its editable finder was not active there; session 5, 2026-12-15). This tree is a throwaway
-# copy: link the two in, and record why for the notes.
+# the kernels/ -> warp_obs.kernels and bench/ -> warp_obs.bench mapping of pyproject.toml:
+# `pip` there is not the venv's (`python -m pip show warp-obs` found nothing; session 5,
+# 2026-12-15), so install with `python -m pip`. Should the mapping still be missing, this tree
+# is a throwaway copy: link the two in, and record why for the notes.
 if ! python -c "import warp_obs.kernels, warp_obs.bench" 2>/dev/null; then
   { echo "editable mapping inactive: $(python -c 'import site, sys; print("user site", site.ENABLE_USER_SITE, "| prefix", sys.prefix)')";
     python -m pip show -f warp-obs 2>/dev/null | grep -iE "^location|editable|finder|\.pth" | head -5; } | tee -a "$OUT/summary.txt"
@@ -41,13 +43,12 @@ quick)
   done
   ;;
 kernels)
-  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz && ! -d /tmp/tcsite/torch_cluster ]]; then
-    # torch_cluster (the seed's FPS) has no wheel for the node's torch: build it while the tests
-    # and the benchmarks that do not need it run (about 4 minutes on 16 cores)
-    (mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz &&
-      cd /tmp/tc/torch_cluster-1.6.3 &&
-      TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 MAX_JOBS=14 python3 -m pip install -q --no-build-isolation \
-        --no-deps --target /tmp/tcsite . >"$OUT/torch_cluster_build.log" 2>&1
+  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
+    # torch_cluster.fps (the seed's FPS): its full sdist build took over 4 minutes here (session
+    # 5); JIT-build the FPS operator alone (bench/tc_fps.py) while the tests run
+    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
+    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
+    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
       echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
     TC_PID=$!
   fi
@@ -76,12 +77,10 @@ kernels)
       "$OUT/ncu.txt" | head -80
   fi
   if [[ -n ${TC_PID:-} ]]; then
-    step "waiting for torch_cluster"
+    step "waiting for the torch_cluster FPS build"
     timeout 90 tail --pid="$TC_PID" -f /dev/null
-    tail -3 "$OUT/torch_cluster_build.log"
+    tail -3 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
   fi
-  export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
-  python -c "import torch_cluster; print('torch_cluster', torch_cluster.__version__)" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
   for b in downsample online; do
     step "bench $b"
     timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
@@ -93,7 +92,6 @@ video)
     xz -dc .gpu-extra/warp-clang.so.xz >"$site/warp/bin/warp-clang.so"
   fi
   python -c "import warp as wp; wp.init(); print('warp cpu backend:', wp.is_cpu_available())" | tee -a "$OUT/summary.txt"
-  export PYTHONPATH=/tmp/tcsite:${PYTHONPATH:-}
   step "pytest: CPU==CUDA, video, offline, CLI"
   timeout 240 python -m pytest -q -p no:cacheprovider tests/test_video.py tests/test_offline.py \
     tests/test_seed_parity.py tests/test_color_kernels.py tests/test_nvdec.py tests/test_fps_plans.py -k "not every_pair" \
