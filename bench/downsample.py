@@ -95,8 +95,13 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
     extra = f" | indices alone {idx_only * 1e3:.3f} ms"
     if dev.type == "cuda":
-        torch_sort = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort="torch"), dev, repeats)
-        extra += f" (with torch's sort of the survivors instead of the shared-memory sort: {torch_sort * 1e3:.3f} ms)"
+        # the candidates' other orderings (the default is the counting sort, "bucket")
+        others = []
+        for sort in ("tile", "torch"):
+            t = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort=sort), dev, repeats)
+            others.append(f"{sort} {t * 1e3:.3f} ms")
+        extra += f" (candidates ordered by the counting sort; shared-memory sort / torch.sort instead: " \
+                 f"{', '.join(others)})"
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))
     return lines

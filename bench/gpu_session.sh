@@ -70,10 +70,10 @@ kernels)
   timeout 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: what bounds the batch kernels (fuse, random sampling, segmentation lookup, FPS)"
-    timeout 100 ncu --profile-from-start off --section SpeedOfLight --launch-count 16 \
-      -k "regex:fuse_depth|sample_candidates|sort_candidates|lookup_ids|fps_coop" \
+    timeout 100 ncu --profile-from-start off --section SpeedOfLight --launch-count 20 \
+      -k "regex:fuse_depth|sample_candidates|sort_candidates|count_kernel|offsets_kernel|scatter_kernel|sort_buckets|lookup_ids|fps_coop" \
       python -m warp_obs.bench.profile_cuda >"$OUT/ncu.txt" 2>&1
-    grep -E "fuse_depth|sample_cand|sort_cand|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
+    grep -E "fuse_depth|sample_cand|sort_cand|count_k|offsets_k|scatter_k|sort_buckets|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
       "$OUT/ncu.txt" | head -80
   fi
   if [[ -n ${TC_PID:-} ]]; then

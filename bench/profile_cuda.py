@@ -1,6 +1,6 @@
 """One call of each batch kernel the H100 goals name, for Nsight Compute (``ncu``) to profile:
-fuse + crop, random sampling (candidates, then the
-shared-memory sort), the segmentation lookup and block FPS. bench/gpu_session.sh runs
+fuse + crop, random sampling (candidates, then the counting sort, and the shared-memory sort
+it replaced), the segmentation lookup and block FPS. bench/gpu_session.sh runs
 
     ncu --profile-from-start off --section SpeedOfLight -k "regex:fuse_depth|..." python -m warp_obs.bench.profile_cuda
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 import warp_obs as wo
-from warp_obs.downsample import run_fps
+from warp_obs.downsample import run_fps, sample_without_replacement
 from warp_obs.kernels import fps_plan as kplan
 
 from .common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
@@ -32,7 +32,8 @@ def main() -> None:
     start = torch.zeros(16, dtype=torch.int64, device=dev)
     ops = [
         lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE),
-        lambda: wo.downsample_pcd(fused, 4096, use_fps=False, seed=0),
+        lambda: wo.downsample_pcd(fused, 4096, use_fps=False, seed=0),  # candidates + counting sort
+        lambda: sample_without_replacement(500, 61200, 4096, 0, dev, sort="tile"),  # the shared-memory sort
         lambda: wo.instance_to_semantic(ids, mapping, list(range(42))),
         lambda: run_fps(xyz, 4096, start, kplan.CUDA_PLAN),  # the 500-cloud kernel, as 500 clouds run
     ]

@@ -75,6 +75,36 @@ def key_dist(k: wp.int64) -> wp.float32:
 
 
 @wp.func
+def poll_slots(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, tag: wp.int64, lane: int, width: int,
+               spin_limit: int) -> wp.int64:
+    # the best of the keys this lane reads (slots q = lane, lane + width, ...) once each carries
+    # the step's tag; LOST where one never did within spin_limit polls
+    best = wp.int64(0)
+    for q in range(lane, slots.shape[2], width):
+        v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+        tries = int(0)
+        while (v & TAG_MASK) != tag and tries < spin_limit:
+            v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
+            tries += 1
+        if (v & TAG_MASK) != tag:
+            best = LOST
+        else:
+            best = wp.max(best, v - tag)
+    return best
+
+
+@wp.func
+def step_key(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int, spin_limit: int) -> wp.int64:
+    # the winning key of step i - 1 over the cloud's blocks, the same in every lane; 0 for
+    # step 0 (the start) or when every point is chosen; LOST when a block never published
+    if i == 0:
+        return wp.int64(0)
+    tag = wp.int64(i - 1) & TAG_MASK
+    best = poll_slots(slots, (i - 1) % 2, b, tag, lane, width, spin_limit)
+    return wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+
+
+@wp.func
 def relax_value(q: wp.vec3, d: wp.float32, j: int, cur: int, c: wp.vec3, c_ok: bool) -> wp.float32:
     # fps.relax on a point held in registers: the same arithmetic, so the same bits
     if j == cur:
@@ -118,38 +148,23 @@ def fps_grid_kernel(
 ):
     b, p, lane = wp.tid()
     n = pd.shape[1]
-    blocks = slots.shape[2]
     width = wp.block_dim()
     j0 = p * per_block
     j1 = wp.min(n, j0 + per_block)
     for i in range(step_begin, step_end):
         # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
+        top = step_key(i, b, slots, lane, width, spin_limit)
+        if top == LOST:
+            # a block never came: the launch is void; leave at once, so that each block
+            # waits out spin_limit at most once
+            if lane == 0:
+                wp.atomic_max(failed, 0, 1)
+            break
         cur = int(start[b])
         chosen = INF
-        if i > 0:
-            buf = (i - 1) % 2
-            tag = wp.int64(i - 1) & TAG_MASK
-            best = wp.int64(0)
-            for q in range(lane, blocks, width):
-                v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-                tries = int(0)
-                while (v & TAG_MASK) != tag and tries < spin_limit:
-                    v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-                    tries += 1
-                if (v & TAG_MASK) != tag:
-                    best = LOST
-                else:
-                    best = wp.max(best, v - tag)
-            top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
-            if top == LOST:
-                # a block never came: the launch is void; leave at once, so that each block
-                # waits out spin_limit at most once
-                if lane == 0:
-                    wp.atomic_max(failed, 0, 1)
-                break
-            if top > wp.int64(0):
-                cur = key_index(top)
-                chosen = key_dist(top)
+        if top > wp.int64(0):
+            cur = key_index(top)
+            chosen = key_dist(top)
         if p == 0 and lane == 0:
             out_idx[b, i] = wp.int64(cur)
             out_dist[b, i] = chosen
@@ -192,7 +207,6 @@ def fps_grid_resident_kernel(
     # (the CPU's step launches carry the distances from one launch to the next through it).
     b, p, lane = wp.tid()
     n = pd.shape[1]
-    blocks = slots.shape[2]
     width = wp.block_dim()
     j0 = p * per_block
     j1 = wp.min(n, j0 + per_block)
@@ -210,30 +224,16 @@ def fps_grid_resident_kernel(
             pz[k] = pt[2]
             dist[k] = pt[3]
     for i in range(step_begin, step_end):
+        top = step_key(i, b, slots, lane, width, spin_limit)
+        if top == LOST:
+            if lane == 0:
+                wp.atomic_max(failed, 0, 1)
+            break
         cur = int(start[b])
         chosen = INF
-        if i > 0:
-            buf = (i - 1) % 2
-            tag = wp.int64(i - 1) & TAG_MASK
-            best = wp.int64(0)
-            for q in range(lane, blocks, width):
-                v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-                tries = int(0)
-                while (v & TAG_MASK) != tag and tries < spin_limit:
-                    v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-                    tries += 1
-                if (v & TAG_MASK) != tag:
-                    best = LOST
-                else:
-                    best = wp.max(best, v - tag)
-            top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
-            if top == LOST:
-                if lane == 0:
-                    wp.atomic_max(failed, 0, 1)
-                break
-            if top > wp.int64(0):
-                cur = key_index(top)
-                chosen = key_dist(top)
+        if top > wp.int64(0):
+            cur = key_index(top)
+            chosen = key_dist(top)
         if p == 0 and lane == 0:
             out_idx[b, i] = wp.int64(cur)
             out_dist[b, i] = chosen

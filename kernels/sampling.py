@@ -114,6 +114,7 @@ def sample_candidates_kernel(
     k: int,
     # outputs
     keys: wp.array(dtype=wp.int64),  # (B * CAP,)
+    limits: wp.array(dtype=wp.int64),  # (B,) the final threshold: every survivor's key is below it
 ):
     b, lane = wp.tid()
     width = wp.block_dim()
@@ -163,14 +164,19 @@ def sample_candidates_kernel(
                 offset += 1
     for s in range(total + lane, CAP, width):
         keys[base + s] = EMPTY_KEY
+    if lane == 0:
+        limits[b] = wp.int64(limit)
 
 
 def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: wp.DeviceLike,
-                             stream: Optional[wp.Stream] = None) -> None:
+                             stream: Optional[wp.Stream] = None, limits: Optional[wp.array] = None) -> None:
     """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
-    k <= count <= CAP of them, then EMPTY_KEY padding."""
+    k <= count <= CAP of them, then EMPTY_KEY padding. limits (B,) int64, when given: each
+    cloud's final threshold (its candidates' random keys are below it)."""
     B = keys.shape[0] // CAP
-    wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys],
+    if limits is None:
+        limits = wp.empty(B, dtype=wp.int64, device=device)
+    wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
                     device=device, stream=stream, block_dim=BLOCK_DIM)
 
 

@@ -196,3 +196,29 @@ def fps_check(xyz, idx, rtol=1e-6):
         chosen[j] = True
         d = np.minimum(d, ((xyz - xyz[j]) ** 2).sum(-1))
     return exact, np.array(seq)
+
+
+# ---- seeded sampling without replacement (kernels/sampling.py's hash, written again) -----
+
+_MASK = np.uint64(0xFFFFFFFF)
+
+
+def _mix32(x):
+    # lowbias32 on uint64 arrays holding 32-bit values
+    x = x ^ (x >> np.uint64(16))
+    x = (x * np.uint64(0x7FEB352D)) & _MASK
+    x = x ^ (x >> np.uint64(15))
+    x = (x * np.uint64(0x846CA68B)) & _MASK
+    return x ^ (x >> np.uint64(16))
+
+
+def sample_without_replacement(B, N, k, seed):
+    """(B, k): per cloud b, the indices j of the k smallest keys (r_j, j), where r_j is the
+    31-bit hash of (seed, stream 3, cloud b, counter j), in key order."""
+    out = np.empty((B, k), dtype=np.int64)
+    j = np.arange(N, dtype=np.uint64)
+    for b in range(B):
+        cloud = _mix32(np.uint64(seed) ^ _mix32((np.uint64(3) + np.uint64(0x9E3779B9) * np.uint64(b + 1)) & _MASK))
+        r = _mix32((cloud + j * np.uint64(0x85EBCA6B)) & _MASK) >> np.uint64(1)
+        out[b] = np.lexsort((j, r))[:k]
+    return out

@@ -32,3 +32,14 @@ def test_one_block_size_a_module(name):
     assert wp.get_module(module.__name__).options["block_dim"] == module.BLOCK_DIM
     sizes = set(re.findall(r"block_dim=([A-Za-z_.0-9]+)", inspect.getsource(module)))
     assert sizes <= {"BLOCK_DIM", "block_dim"}, sizes
+
+
+def test_every_kernel_module_is_warmed_and_compiled():
+    # a new kernel module must join KERNEL_MODULES, or warmup and these compile checks miss it
+    import pathlib
+
+    import warp_obs.kernels
+
+    here = pathlib.Path(warp_obs.kernels.__file__).parent
+    with_kernels = {p.stem for p in here.glob("*.py") if "@wp.kernel" in p.read_text()}
+    assert with_kernels == set(KERNEL_MODULES)

@@ -139,9 +139,13 @@ def test_downsample_bad_inputs():
         wo.farthest_point_sampling(torch.zeros(1, 10, 3), 11)
 
 
-def test_shared_memory_sort_and_torch_sort_agree(device):
+@pytest.mark.parametrize("sort", ["bucket", "tile", "torch"])
+@pytest.mark.parametrize("B,N,k", [(3, 20000, 1500), (2, 61200, 4096), (2, 5000, 4990), (1, 40000, 7168)])
+def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
     from warp_obs.downsample import sample_without_replacement
 
-    a = sample_without_replacement(3, 20000, 1500, 77, device, sort="tile")
-    b = sample_without_replacement(3, 20000, 1500, 77, device, sort="torch")
-    assert torch.equal(a, b) and len(a[0].unique()) == 1500
+    seed = 77 + k
+    got = sample_without_replacement(B, N, k, seed, device, sort=sort).cpu().numpy()
+    assert np.array_equal(got, oracle.sample_without_replacement(B, N, k, seed))
+    with pytest.raises(ValueError, match="sort"):
+        sample_without_replacement(B, N, k, seed, device, sort="radix")

@@ -245,18 +245,34 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                                sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
-    The survivors of the candidate pass are sorted in shared memory on CUDA ("tile"); on the
-    CPU, where a block is one lane, torch's sort of the (B, CAP) rows is faster ("torch")."""
+    The survivors of the candidate pass are put in key order by a counting sort on CUDA
+    ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
+    where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result."""
+    if sort not in ("auto", "bucket", "tile", "torch"):
+        raise ValueError(f"sort: expected 'auto', 'bucket', 'tile' or 'torch', got {sort!r}")
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
         keys = torch.empty(B * cap, dtype=torch.int64, device=device)
         if sort == "auto":
-            sort = "torch" if device.type == "cpu" else "tile"
+            sort = "torch" if device.type == "cpu" else "bucket"
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
-            ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream)
+            limits = torch.empty(B, dtype=torch.int64, device=device)
+            ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
+                                           limits=tb.as_warp(limits))
             if sort == "tile" and not _tile_sort_ok.get(wdev, True):
                 sort = "torch"
+            if sort == "bucket":
+                from .kernels import bucketsort
+
+                nb = int(bucketsort.NB)
+                counts = torch.zeros((B, nb), dtype=torch.int32, device=device)
+                cursor = torch.empty((B, nb), dtype=torch.int32, device=device)
+                ordered = torch.full((B, cap), int(ksamp.EMPTY_KEY), dtype=torch.int64, device=device)
+                bucketsort.launch_sort_candidates(tb.as_warp(keys.view(B, cap)), tb.as_warp(limits),
+                                                  tb.as_warp(counts), tb.as_warp(cursor), tb.as_warp(ordered),
+                                                  wdev, stream)
+                keys = ordered
             if sort == "tile":
                 try:
                     from .kernels import tilesort

@@ -1,0 +1,106 @@
+"""Ordering each cloud's sampling candidates by key with a counting sort (CUDA's default).
+
+The candidates of a cloud (``sampling.CAP`` slots, about k + 4 sqrt(k) of them filled) have
+random keys uniform below the cloud's threshold, so ``NB`` equal buckets of the key range hold
+one or two each: count them, scan the counts, scatter each key into its bucket, then sort each
+bucket (a lane, insertion sort) by the full key (random part, then index). Every step is a
+flat launch over the slots or the buckets, with kernel boundaries as the barriers; the result
+is the candidates in key order, exactly as sorting the whole row would give, where the
+shared-memory sort (``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic
+stages of 8,192 slots (877 us for 500 clouds on an H100, session 5).
+"""
+
+from typing import Optional
+
+import warp as wp
+
+from .sampling import CAP, EMPTY_KEY, KEY_SHIFT
+
+BLOCK_DIM = 256
+
+wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
+
+NB = wp.constant(4096)  # buckets a cloud
+
+
+@wp.func
+def bucket_of(key: wp.int64, limit: wp.int64) -> int:
+    # r * NB / limit for the key's random part r < limit: monotone in the key, below NB
+    r = key // KEY_SHIFT
+    return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
+
+
+@wp.kernel
+def count_kernel(
+    # inputs
+    keys: wp.array2d(dtype=wp.int64),  # (B, CAP)
+    limits: wp.array(dtype=wp.int64),
+    # outputs
+    counts: wp.array2d(dtype=wp.int32),  # (B, NB), zeroed
+):
+    b, i = wp.tid()
+    key = keys[b, i]
+    if key != EMPTY_KEY:
+        wp.atomic_add(counts, b, bucket_of(key, limits[b]), 1)
+
+
+@wp.kernel
+def offsets_kernel(
+    # inputs
+    counts: wp.array2d(dtype=wp.int32),
+    # outputs
+    cursor: wp.array2d(dtype=wp.int32),  # (B, NB): where each bucket starts
+):
+    b, lane = wp.tid()
+    t = wp.tile_load(counts[b], shape=NB)
+    wp.tile_store(cursor[b], wp.tile_scan_exclusive(t))
+
+
+@wp.kernel
+def scatter_kernel(
+    # inputs
+    keys: wp.array2d(dtype=wp.int64),
+    limits: wp.array(dtype=wp.int64),
+    # state
+    cursor: wp.array2d(dtype=wp.int32),  # advanced to each bucket's end
+    # outputs
+    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP), filled with EMPTY_KEY
+):
+    b, i = wp.tid()
+    key = keys[b, i]
+    if key != EMPTY_KEY:
+        ordered[b, int(wp.atomic_add(cursor, b, bucket_of(key, limits[b]), 1))] = key
+
+
+@wp.kernel
+def sort_buckets_kernel(
+    # inputs
+    counts: wp.array2d(dtype=wp.int32),
+    cursor: wp.array2d(dtype=wp.int32),  # each bucket's end, after the scatter
+    # outputs
+    ordered: wp.array2d(dtype=wp.int64),  # each bucket sorted in place
+):
+    b, k = wp.tid()
+    end = int(cursor[b, k])
+    begin = end - int(counts[b, k])
+    for i in range(begin + 1, end):
+        key = ordered[b, i]
+        j = i - 1
+        while j >= begin and ordered[b, j] > key:
+            ordered[b, j + 1] = ordered[b, j]
+            j -= 1
+        ordered[b, j + 1] = key
+
+
+def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, cursor: wp.array, ordered: wp.array,
+                           device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
+    """keys (B, CAP) int64 (``sampling.launch_sample_candidates``'s rows), limits (B,) int64 its
+    thresholds -> ordered (B, CAP) int64, each row's keys in increasing order, then EMPTY_KEY.
+    Scratch: counts and cursor (B, NB) int32; counts and ordered must come zeroed and filled
+    with EMPTY_KEY."""
+    B = keys.shape[0]
+    common = dict(device=device, stream=stream, block_dim=BLOCK_DIM)
+    wp.launch(count_kernel, dim=(B, CAP), inputs=[keys, limits], outputs=[counts], **common)
+    wp.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
+    wp.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
+    wp.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
