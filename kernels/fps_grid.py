@@ -18,6 +18,13 @@ tag is the step's, so no fence or barrier counter is needed; steps alternate bet
 buffers, and a block cannot publish step i + 2 before every block has read its step i + 1,
 so an entry is never overwritten before it is read.
 
+Two forms, the same result: ``fps_grid_kernel`` keeps the slice's points and running
+distances in ``pd`` (global memory, read and written every step), ``fps_grid_resident_kernel``
+keeps up to ``PER_LANE`` points a lane in registers (a slice of at most 16 x 256 = 4,096
+points). On an H100 the resident form won for 3,825-point slices and lost for 1,000-1,300
+(``fps_plan.GRID_RESIDENT_MIN_SLICE``): either way a step costs about 3 us, most of it the
+exchange between the blocks.
+
 Polling needs every block of the launch resident at once: the planner launches at most one
 block per SM. A poll that waits ``spin_limit`` times gives up and raises ``failed``; the
 caller then reruns on the one-block kernels. Warp's CPU backend runs blocks one after another,
