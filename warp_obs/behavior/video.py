@@ -173,11 +173,14 @@ def _hw_accels(device: torch.device):
     to the codec it was created for."""
     from av.codec.hwaccel import HWAccel
 
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    where = str(index)
+    where = str(_cuda_index(device))
     return [(label, functools.partial(HWAccel, device_type="cuda", device=where, allow_software_fallback=False,
                                       options={label: "1"}, is_hw_owned=True))
             for label in ("current_ctx", "primary_ctx")]
+
+
+def _cuda_index(device: torch.device) -> int:
+    return device.index if device.index is not None else torch.cuda.current_device()
 
 
 def _bind_primary_context(index: int) -> None:
@@ -214,7 +217,7 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
         for p in frame.planes[:2]:
             t = torch.from_dlpack(p)
             planes.append(t.flatten(-2) if t.dim() == 3 else t)  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
-        if len(planes) == 2 and all(t.device == device for t in planes):
+        if len(planes) == 2 and all(t.device.type == "cuda" and t.device.index == _cuda_index(device) for t in planes):
             return planes
     except Exception:  # noqa: S110 (the pointer path below reads the same memory)
         pass
@@ -421,8 +424,7 @@ class VideoLoader:
     def _produce(self, q: "queue.Queue", stop: threading.Event):
         try:
             if self.hw:  # FFmpeg and the plane kernels run in torch's context on this thread too
-                _bind_primary_context(self.device.index if self.device.index is not None
-                                      else torch.cuda.current_device())
+                _bind_primary_context(_cuda_index(self.device))
             if self._query is not None:
                 self._produce_queries(q, stop)
                 return
