@@ -71,12 +71,11 @@ def lookup_kernel(
 DEPTH_DTYPES = (wp.float32, wp.float64, wp.float16)
 CODE_OUT_DTYPES = (wp.uint16, wp.int32)
 CODE_IN_DTYPES = (wp.uint8, wp.int16, wp.uint16, wp.int32, wp.int64)
-for _d in DEPTH_DTYPES:
-    for _c in CODE_OUT_DTYPES:
-        wp.overload(quantize_kernel, {"depth": wp.array(dtype=_d), "codes": wp.array(dtype=_c)})
-for _c in CODE_IN_DTYPES:
-    wp.overload(dequantize_kernel, {"codes": wp.array(dtype=_c)})
-    wp.overload(lookup_kernel, {"codes": wp.array(dtype=_c)})
+# the overloads, declared up front and launched as such (a generic launch infers its types)
+QUANTIZE = {(d, c): wp.overload(quantize_kernel, {"depth": wp.array(dtype=d), "codes": wp.array(dtype=c)})
+            for d in DEPTH_DTYPES for c in CODE_OUT_DTYPES}
+DEQUANTIZE = {c: wp.overload(dequantize_kernel, {"codes": wp.array(dtype=c)}) for c in CODE_IN_DTYPES}
+LOOKUP = {c: wp.overload(lookup_kernel, {"codes": wp.array(dtype=c)}) for c in CODE_IN_DTYPES}
 
 
 def _f64(*values):
@@ -87,7 +86,7 @@ def launch_quantize(depth: wp.array, log_min: float, log_max: float, shift: floa
                     device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """depth (N,) float -> codes (N,) integer."""
     wp.launch(
-        quantize_kernel, dim=depth.shape[0],
+        QUANTIZE[depth.dtype, codes.dtype], dim=depth.shape[0],
         inputs=[depth, *_f64(log_min, float(log_max) - float(log_min), shift, qmax)],
         outputs=[codes], device=device, stream=stream, block_dim=BLOCK_DIM,
     )
@@ -98,7 +97,7 @@ def launch_dequantize(codes: wp.array, log_min: float, log_max: float, shift: fl
                       stream: Optional[wp.Stream] = None) -> None:
     """codes (N,) integer -> depth (N,) float32, clipped to [min_depth, max_depth]."""
     wp.launch(
-        dequantize_kernel, dim=codes.shape[0],
+        DEQUANTIZE[codes.dtype], dim=codes.shape[0],
         inputs=[codes, *_f64(log_min, float(log_max) - float(log_min), shift, qmax, min_depth, max_depth)],
         outputs=[depth], device=device, stream=stream, block_dim=BLOCK_DIM,
     )
@@ -108,6 +107,6 @@ def launch_lookup(codes: wp.array, table: wp.array, values: wp.array, device: wp
                   stream: Optional[wp.Stream] = None) -> None:
     """values[i] = table[clamp(codes[i])]: decodes video codes with a per-code table."""
     wp.launch(
-        lookup_kernel, dim=codes.shape[0], inputs=[codes, table], outputs=[values],
+        LOOKUP[codes.dtype], dim=codes.shape[0], inputs=[codes, table], outputs=[values],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

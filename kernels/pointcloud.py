@@ -233,13 +233,14 @@ def gather_points_kernel(
         out[f, i] = cloud_row(pcd, f, g, lo, hi)
 
 
+# the overloads, declared up front and launched as such: a generic kernel's launch infers and
+# looks up its argument types every time (twice the host time of a launch)
 RGB_DTYPES = (wp.uint8, wp.float32)
-for _t in RGB_DTYPES:
-    wp.overload(fuse_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
-    wp.overload(gather_depth_kernel, {"rgb": wp.array4d(dtype=_t)})
-    wp.overload(fuse_points_kernel, {"pcd": wp.array3d(dtype=_t)})
-    wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dtype=_t)})
-    wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=_t)})
+FUSE_DEPTH = {t: wp.overload(fuse_depth_kernel, {"rgb": wp.array4d(dtype=t)}) for t in RGB_DTYPES}
+GATHER_DEPTH = {t: wp.overload(gather_depth_kernel, {"rgb": wp.array4d(dtype=t)}) for t in RGB_DTYPES}
+FUSE_POINTS = {t: wp.overload(fuse_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
+CROP_XYZ_POINTS = {t: wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
+GATHER_POINTS = {t: wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
 
 
 def _run_length(device, width: int) -> int:
@@ -266,7 +267,7 @@ def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.arr
     unit (256,) float32 holds c / 255 (read for uint8 colours)."""
     B, H, W = depth.shape
     run = _run_length(device, W)
-    wp.launch(fuse_depth_kernel, dim=(B, H, (W + run - 1) // run),
+    wp.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, (W + run - 1) // run),
               inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
@@ -286,19 +287,19 @@ def launch_gather_depth(idx: wp.array, depth: wp.array, rgb: wp.array, rot: wp.a
                         stream: Optional[wp.Stream] = None) -> None:
     """out[f, i] = the fused point idx[f, i] where it lies in this camera's columns
     [offset, offset + H*W); idx (B, M) int64, out (B, M) vec6."""
-    wp.launch(gather_depth_kernel, dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
+    wp.launch(GATHER_DEPTH[rgb.dtype], dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
               outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_crop_xyz_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, xyz: wp.array, device: wp.DeviceLike,
                            stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(crop_xyz_points_kernel, dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
+    wp.launch(CROP_XYZ_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_gather_points(idx: wp.array, pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, out: wp.array,
                          device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(gather_points_kernel, dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
+    wp.launch(GATHER_POINTS[pcd.dtype], dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -307,6 +308,6 @@ def launch_fuse_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, fus
     """A ready base-frame cloud pcd (B, M, 6) [r, g, b (0-255), x, y, z] into fused columns
     [offset, offset + M)."""
     wp.launch(
-        fuse_points_kernel, dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[fused],
+        FUSE_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[fused],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

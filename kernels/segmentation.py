@@ -92,16 +92,16 @@ def nearest_palette_kernel(
     ids[f, y, x] = id_list[arg]
 
 
+# the overloads, declared up front and launched as such (a generic launch infers its types)
 ID_DTYPES = (wp.uint8, wp.int16, wp.int32, wp.int64)
-for _t in ID_DTYPES:
-    wp.overload(lookup_ids_kernel, {"ids": wp.array(dtype=_t)})
-    wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=_t)})
+LOOKUP_IDS = {t: wp.overload(lookup_ids_kernel, {"ids": wp.array(dtype=t)}) for t in ID_DTYPES}
+BBOX = {t: wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=t)}) for t in ID_DTYPES}
 
 
 def launch_lookup_ids(ids: wp.array, table: wp.array, out: wp.array, device: wp.DeviceLike,
                       stream: Optional[wp.Stream] = None) -> None:
     """out[i] = table[ids[i]], or -1 where ids[i] is outside the table. ids (N,) integer."""
-    wp.launch(lookup_ids_kernel, dim=ids.shape[0], inputs=[ids, table], outputs=[out],
+    wp.launch(LOOKUP_IDS[ids.dtype], dim=ids.shape[0], inputs=[ids, table], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -111,7 +111,7 @@ def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device
     boxes (N, K, 4) int32, pre-filled with (EMPTY_MIN, EMPTY_MIN, EMPTY_MAX, EMPTY_MAX)."""
     N, H, W = ids.shape
     run = W if wp.get_device(device).is_cpu else 32
-    wp.launch(bbox_kernel, dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
+    wp.launch(BBOX[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
