@@ -90,3 +90,27 @@ def test_online_step_with_fps_graph_captures():
         torch.cuda.synchronize()
         want = wo.process_fused_point_cloud(static, intr, BOUNDS, **kw)
         assert torch.equal(out, want)
+
+
+def test_one_warp_view_per_torch_stream():
+    # a view per call would unregister the stream when collected (Warp frees its event and its
+    # radix-sort scratch), under any other view of it: one view per stream, kept
+    from warp_obs import _torch as tb
+
+    dev = torch.device("cuda")
+    a = tb.wp_stream(dev)
+    assert tb.wp_stream(dev) is a and tb.warp_stream(torch.cuda.current_stream(dev)) is a
+    side = torch.cuda.Stream(dev)
+    with torch.cuda.stream(side):
+        b = tb.wp_stream(dev)
+    assert b is not a and b.cuda_stream == side.cuda_stream
+    assert a.cuda_stream == torch.cuda.current_stream(dev).cuda_stream
+    # FPS (Warp's radix sort inside) on both streams, twice: the same result each time
+    xyz = torch.rand(2, 5000, 3, device=dev)
+    want = wo.farthest_point_sampling(xyz, 300, random_start=False)
+    side.wait_stream(torch.cuda.current_stream(dev))
+    for s in (side, torch.cuda.current_stream(dev), side):
+        with torch.cuda.stream(s):
+            got = wo.farthest_point_sampling(xyz, 300, random_start=False)
+        s.synchronize()
+        assert torch.equal(got, want)

@@ -120,7 +120,29 @@ def wp_stream(device: torch.device) -> Optional[wp.Stream]:
     """Warp view of torch's current stream on ``device`` (None on CPU)."""
     if device.type != "cuda":
         return None
-    return wp.stream_from_torch(torch.cuda.current_stream(device))
+    return warp_stream(torch.cuda.current_stream(device))
+
+
+# one Warp view per torch stream, kept: Warp registers a stream when a view is made and, when
+# a view is collected, unregisters it (its event destroyed, its radix-sort scratch freed, for
+# every view of that stream). A view per call would free and reallocate FPS's sort scratch on
+# every call, and one collected view would unregister the stream under the others.
+_STREAMS: "collections.OrderedDict[tuple, wp.Stream]" = collections.OrderedDict()
+_STREAMS_KEPT = 16
+
+
+def warp_stream(stream: "torch.cuda.Stream") -> wp.Stream:
+    """The Warp view of a torch CUDA stream (the same object for the same stream)."""
+    key = (stream.device_index, stream.cuda_stream)
+    view = _STREAMS.get(key)
+    if view is None:
+        view = wp.stream_from_torch(stream)  # holds the torch stream, so its handle stays its own
+        _STREAMS[key] = view
+        if len(_STREAMS) > _STREAMS_KEPT:
+            _STREAMS.popitem(last=False)
+    else:
+        _STREAMS.move_to_end(key)
+    return view
 
 
 def as_warp(t: torch.Tensor, dtype: Optional[type] = None, name: str = "tensor") -> wp.array:

@@ -612,7 +612,7 @@ class RGBVideoLoader(VideoLoader):
         rows, cols = self._hw_indices()
         kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
                                     0, tb.as_warp(out), tb.wp_device(self.device),
-                                    wp.stream_from_torch(self._hw_stream))
+                                    tb.warp_stream(self._hw_stream))
         self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
         return out
 
@@ -747,7 +747,7 @@ class DepthVideoLoader(VideoLoader):
             rows, cols = self._hw_indices()
             kcolor.launch_p010_pick_depth(tb.as_warp(y.view(torch.int16), dtype=wp.uint16), rows, cols, 6,
                                           tb.as_warp(self._table), 0, tb.as_warp(out), tb.wp_device(self.device),
-                                          wp.stream_from_torch(self._hw_stream))
+                                          tb.warp_stream(self._hw_stream))
             self._hw_stream.synchronize()
             return out
         plane = frame.planes[0]
