@@ -179,16 +179,16 @@ def test_bad_inputs():
         wo.palette_to_ids(torch.zeros(1, 2, 2, 3), [1])
 
 
-def test_id_tables_are_cached_by_content(device):
-    from warp_obs import segmentation as seg
+def test_id_tables_are_copied_once_by_value(device):
+    from warp_obs import _torch as tb
 
     a = np.array([-1, -1, 5, 7], dtype=np.int64)
-    t1 = seg._device_table(a, device)
-    assert seg._device_table(a.copy(), device) is t1, "equal tables: one device copy"
-    b = a.copy()
-    b[3] = 8
-    t2 = seg._device_table(b, device)
+    t1 = tb.device_copy(a, device)
+    assert tb.device_copy(a.copy(), device) is t1, "equal tables: one device copy"
+    a[3] = 8  # the caller changes its array: the kept copy does not follow, a new value gets its own
+    t2 = tb.device_copy(a, device)
     assert t2 is not t1 and t2.cpu().tolist() == [-1, -1, 5, 8] and t1.cpu().tolist() == [-1, -1, 5, 7]
+    assert tb.device_copy(a.astype(np.int32), device) is not t2, "the dtype is part of the value"
     # the same ids through instance_to_semantic twice: equal results, both right
     m = {2: "/W/s/apple_b_1/m", 3: "/W/s/robot_r1_0/m"}
     obs = torch.tensor([[[0, 2, 3, 9]]], device=device)
@@ -196,6 +196,6 @@ def test_id_tables_are_cached_by_content(device):
     again = wo.instance_to_semantic(obs, m, [0, 1, 2, 3])
     ids = wo.semantic_class_name_to_id()
     assert first.cpu().tolist() == [[[-1, ids["apple"], ids["agent"], -1]]] and torch.equal(first, again)
-    for _ in range(seg._TABLES_KEPT + 3):  # a bounded cache
-        seg._device_table(np.arange(_ + 10, dtype=np.int64), device)
-    assert len(seg._TABLES) <= seg._TABLES_KEPT
+    for i in range(tb._HOST_COPIES.size + 3):  # a bounded cache
+        tb.device_copy(np.arange(i + 10, dtype=np.int64), device)
+    assert len(tb._HOST_COPIES) == tb._HOST_COPIES.size

@@ -116,6 +116,52 @@ def wp_device(device: torch.device) -> str:
     raise ValueError(f"device {device} is not supported: warp-obs runs on CPU and CUDA tensors")
 
 
+class Kept:
+    """At most ``size`` values by key, the least recently used dropped first."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.items: "collections.OrderedDict" = collections.OrderedDict()
+
+    def get(self, key, make):
+        """The value kept for ``key``, made by ``make()`` (and kept) the first time; nothing is
+        kept when ``make`` raises."""
+        value = self.items.get(key)
+        if value is None:
+            value = self.items[key] = make()
+            if len(self.items) > self.size:
+                self.items.popitem(last=False)
+        else:
+            self.items.move_to_end(key)
+        return value
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+# host arrays copied to a device, by value (intrinsics, id tables: the same every call of a
+# policy loop); read-only
+_HOST_COPIES = Kept(64)
+
+
+def device_copy(array: np.ndarray, device: torch.device, check=None) -> torch.Tensor:
+    """``array`` on ``device``, copied once per value and shared (never write to it). A copy
+    from pageable memory per call would wait for the stream's queued work each time; the one
+    copy is waited for, so any stream may read it. ``check(array)`` runs before a first copy."""
+    device = torch.device(device)
+    array = np.ascontiguousarray(array)
+
+    def make():
+        if check is not None:
+            check(array)
+        out = torch.from_numpy(array.copy()).to(device)  # never the caller's memory
+        if out.device.type == "cuda":
+            torch.cuda.current_stream(out.device).synchronize()
+        return out
+
+    return _HOST_COPIES.get((str(device), array.dtype.str, array.shape, array.tobytes()), make)
+
+
 def wp_stream(device: torch.device) -> Optional[wp.Stream]:
     """Warp view of torch's current stream on ``device`` (None on CPU)."""
     if device.type != "cuda":
@@ -127,22 +173,13 @@ def wp_stream(device: torch.device) -> Optional[wp.Stream]:
 # a view is collected, unregisters it (its event destroyed, its radix-sort scratch freed, for
 # every view of that stream). A view per call would free and reallocate FPS's sort scratch on
 # every call, and one collected view would unregister the stream under the others.
-_STREAMS: "collections.OrderedDict[tuple, wp.Stream]" = collections.OrderedDict()
-_STREAMS_KEPT = 16
+_STREAMS = Kept(16)
 
 
 def warp_stream(stream: "torch.cuda.Stream") -> wp.Stream:
-    """The Warp view of a torch CUDA stream (the same object for the same stream)."""
-    key = (stream.device_index, stream.cuda_stream)
-    view = _STREAMS.get(key)
-    if view is None:
-        view = wp.stream_from_torch(stream)  # holds the torch stream, so its handle stays its own
-        _STREAMS[key] = view
-        if len(_STREAMS) > _STREAMS_KEPT:
-            _STREAMS.popitem(last=False)
-    else:
-        _STREAMS.move_to_end(key)
-    return view
+    """The Warp view of a torch CUDA stream (the same object for the same stream); it holds
+    the torch stream, so the handle stays that stream's."""
+    return _STREAMS.get((stream.device_index, stream.cuda_stream), lambda: wp.stream_from_torch(stream))
 
 
 def as_warp(t: torch.Tensor, dtype: Optional[type] = None, name: str = "tensor") -> wp.array:
@@ -211,7 +248,8 @@ def check_same_device(reference_name: str, reference: torch.Tensor, **others: to
 
 
 def check_intrinsics(name: str, K: Union[torch.Tensor, np.ndarray], device: torch.device) -> torch.Tensor:
-    """K as a (3, 3) float32 tensor on ``device``. numpy arrays are accepted too."""
+    """K as a (3, 3) float32 tensor on ``device``. numpy arrays are accepted too. A host K is
+    checked and copied once per value (``device_copy``)."""
     if not isinstance(K, torch.Tensor):
         try:
             K = torch.as_tensor(K)
@@ -221,35 +259,19 @@ def check_intrinsics(name: str, K: Union[torch.Tensor, np.ndarray], device: torc
         raise ValueError(f"{name}: expected shape (3, 3), got {tuple(K.shape)}")
     if not K.is_floating_point():
         K = K.to(torch.float32)
-    key = None
-    if K.device.type == "cpu":
-        # intrinsics rarely change between calls: a checked host K is copied to a device once
-        # (a copy from pageable memory per call waits for the stream's queued work)
-        key = (str(torch.device(device)), K.detach().to(torch.float64).numpy().tobytes())
-        hit = _INTRINSICS.get(key)
-        if hit is not None:
-            _INTRINSICS.move_to_end(key)
-            return hit
-    if host_checks_allowed(K.device):
-        k = K.detach().to("cpu", torch.float64)
-        scale = float(k.abs().max()) if bool(torch.isfinite(k).all()) else float("nan")
-        if not math.isfinite(scale) or abs(float(torch.linalg.det(k))) <= 1e-9 * max(scale, 1e-30) ** 3:
+
+    def check(k: np.ndarray) -> None:
+        k = k.astype(np.float64)
+        scale = float(np.abs(k).max()) if np.isfinite(k).all() else float("nan")
+        if not math.isfinite(scale) or abs(float(np.linalg.det(k))) <= 1e-9 * max(scale, 1e-30) ** 3:
             raise ValueError(f"{name}: expected finite, invertible intrinsics, got {k.tolist()}")
-    # a small host -> device copy when K lives on the host; all-device inputs stay sync-free
-    out = K.to(device=device, dtype=torch.float32).contiguous()
-    if key is not None:
-        if out.data_ptr() == K.data_ptr():
-            out = out.clone()  # never keep the caller's own tensor: they may change it in place
-        if out.device.type == "cuda":
-            torch.cuda.current_stream(out.device).synchronize()  # any stream may read it later
-        _INTRINSICS[key] = out
-        if len(_INTRINSICS) > 64:
-            _INTRINSICS.popitem(last=False)
-    return out
 
-
-# checked host intrinsics on their devices, by value (see check_intrinsics); read-only
-_INTRINSICS: "collections.OrderedDict[tuple, torch.Tensor]" = collections.OrderedDict()
+    if K.device.type == "cpu":
+        return device_copy(K.detach().to(torch.float32).numpy(), device, check)
+    if host_checks_allowed(K.device):
+        check(K.detach().to("cpu", torch.float64).numpy())
+    # all-device inputs stay sync-free while a graph is captured
+    return K.to(device=device, dtype=torch.float32).contiguous()
 
 
 def host_checks_allowed(device: torch.device) -> bool:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import collections
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
@@ -49,35 +48,12 @@ def _unique_ids(unique_ins_ids) -> List[int]:
     return ids
 
 
-_TABLES: "collections.OrderedDict[tuple, torch.Tensor]" = collections.OrderedDict()
-_TABLES_KEPT = 32
-
-
-def _device_table(table: np.ndarray, device: torch.device) -> torch.Tensor:
-    """The id table on ``device``, cached by content (a policy asks the same mapping every
-    step): a copy from pageable memory per call waits for the stream's earlier work, a host
-    sync that left the GPU idle while the next call's Python ran. A new table is copied once
-    and waited for, so any stream may read it afterwards."""
-    key = (str(device), table.dtype.str, table.tobytes())
-    hit = _TABLES.get(key)
-    if hit is not None:
-        _TABLES.move_to_end(key)
-        return hit
-    out = torch.from_numpy(table).to(device)
-    if device.type == "cuda":
-        torch.cuda.current_stream(device).synchronize()
-    _TABLES[key] = out
-    if len(_TABLES) > _TABLES_KEPT:
-        _TABLES.popitem(last=False)
-    return out
-
-
 def _apply_table(name: str, obs: torch.Tensor, table: np.ndarray) -> torch.Tensor:
     """out = table[obs] (int64), -1 for ids outside the table. One kernel over all pixels."""
     flat = obs.reshape(-1)
     out = torch.empty(flat.shape, dtype=torch.int64, device=obs.device)
     if flat.numel():
-        table_t = _device_table(table, obs.device)
+        table_t = tb.device_copy(table, obs.device)
         kseg.launch_lookup_ids(tb.as_warp(flat, name=name), tb.as_warp(table_t), tb.as_warp(out),
                                tb.wp_device(obs.device), tb.wp_stream(obs.device))
     return out.reshape(obs.shape)
