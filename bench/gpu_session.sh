@@ -58,7 +58,7 @@ kernels)
     --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py --ignore=tests/test_cluster_job.py \
     --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py \
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
-  for b in fused segmentation; do
+  for b in fused host_overhead segmentation; do
     step "bench $b"
     timeout 60 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
