@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("fused", "segmentation", "downsample", "online", "e2e", "ray_job")
+BENCHMARKS = ("fused", "host_overhead", "segmentation", "downsample", "online", "e2e", "ray_job")
 # e2e and ray_job write and convert synthetic episodes (minutes on a small CPU): only on request
-DEFAULT = ("fused", "segmentation", "downsample", "online")
+DEFAULT = ("fused", "host_overhead", "segmentation", "downsample", "online")
 
 
 def run_all(device=None, frames=None, only=None) -> list[str]:

@@ -37,7 +37,8 @@ def _per_call(fn, dev: torch.device, calls: int) -> float:
     return statistics.median(runs)
 
 
-def run(device: str | None = None, calls: int = 200) -> list[str]:
+def run(frames: int | None = None, device: str | None = None, calls: int = 200) -> list[str]:
+    # frames: unused (one tiny frame is the point), accepted as every benchmark's run()
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     obs = synthetic_r1pro_obs(1, dev, downsample_ratio=RATIOS)
@@ -56,7 +57,7 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--calls", type=int, default=200)
     a = p.parse_args(argv)
-    run(a.device, a.calls)
+    run(None, a.device, a.calls)
 
 
 if __name__ == "__main__":
