@@ -1,0 +1,20 @@
+"""The benchmark tools that carry results between machines: parity_dump's stage-by-stage
+comparison must report equal stages as equal and name a 1-ulp change."""
+
+import numpy as np
+import torch
+
+from warp_obs.bench import parity_dump
+
+
+def test_parity_dump_finds_a_one_ulp_change(tmp_path):
+    got = parity_dump.stages(torch.device("cpu"))
+    assert got["fps_idx"].shape == (1, 4096) and got["step"].shape == (1, 4096, 6)
+    assert all(": 0 of " in line for line in parity_dump.compare(got, got))
+    theirs = {k: v.copy() for k, v in got.items()}
+    kept = np.argwhere(np.abs(theirs["cloud"][0]).sum(-1) > 0)[0, 0]
+    theirs["cloud"][0, kept, 4] = np.nextafter(theirs["cloud"][0, kept, 4], np.float32(np.inf))
+    lines = {line.split(":")[0]: line for line in parity_dump.compare(got, theirs)}
+    assert lines["cloud"].startswith(f"cloud: 1 of {got['cloud'].size} differ, max 1 ulp")
+    assert f"points [{kept}]" in lines["cloud"]
+    assert lines["step"].startswith("step: 0 of")
