@@ -1,6 +1,7 @@
 """Host work per call: ``process_fused_point_cloud`` on one tiny frame (three cameras of 12 x 12
 or 9 x 9 pixels, where the kernels take next to nothing), the seed's torch path against
-warp-obs, medians of timed loops. On CUDA each call is synchronised, so the figure is a
+warp-obs, medians of ``common.timeit``'s per-call timings. On CUDA each call is timed with
+events around it and synchronised, so the Python before its launches counts: the figure is a
 policy step's fixed cost; the CUDA-graph line is the same call replayed.
 
     python -m warp_obs.bench.host_overhead [--device D] [--calls N]
@@ -9,32 +10,16 @@ policy step's fixed cost; the CUDA-graph line is the same call replayed.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
 
 import warp_obs as wo
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, device_name, graph_time, report, synthetic_r1pro_obs, r1pro_intrinsics
+from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report,
+                     synthetic_r1pro_obs, timeit)
 
 RATIOS = {"head": 80, "left_wrist": 40, "right_wrist": 40}
-
-
-def _per_call(fn, dev: torch.device, calls: int) -> float:
-    fn()
-    runs = []
-    for _ in range(5):
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-            if dev.type == "cuda":
-                torch.cuda.synchronize(dev)
-        runs.append((time.perf_counter() - t0) / calls)
-    return statistics.median(runs)
 
 
 def run(frames: int | None = None, device: str | None = None, calls: int = 200) -> list[str]:
@@ -43,8 +28,8 @@ def run(frames: int | None = None, device: str | None = None, calls: int = 200) 
     wo.warmup((wo._torch.wp_device(dev),))
     obs = synthetic_r1pro_obs(1, dev, downsample_ratio=RATIOS)
     intr = r1pro_intrinsics(RATIOS)
-    t_ref = _per_call(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    t_ours = _per_call(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
+    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
+    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
     extra = f" | 1 frame of {sum(v.numel() for k, v in obs.items() if 'depth' in k)} pixels on {device_name(dev)}"
     if dev.type == "cuda":
         t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, 20)
