@@ -57,6 +57,11 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
             other = dataclasses.replace(plan, resident=not plan.resident)
             t = timeit(lambda: run_fps(xyz, M, start, other), dev, repeats, warmup=1)
             note += f", slices in {'memory' if plan.resident else 'registers'} {t * 1e3:.2f} ms"
+        # the same plan with the slots polled the other way (atomics or volatile loads)
+        for poll in kgrid.POLLS:
+            if poll != plan.poll:
+                t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, poll=poll)), dev, repeats, warmup=1)
+                note += f", slots polled {poll} {t * 1e3:.2f} ms"
         one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note

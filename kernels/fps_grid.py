@@ -25,6 +25,10 @@ points). On an H100 the resident form won for 3,825-point slices and lost for 1,
 (``fps_plan.GRID_RESIDENT_MIN_SLICE``): either way a step costs about 3 us, most of it the
 exchange between the blocks.
 
+How a block reads and writes the slots is a kernel parameter (``POLLS``): atomics (an
+atomic add of 0 to read, an exchange to write) or plain volatile 8-byte loads and stores; both
+reach L2 and never a stale L1 line, and a word carries its tag, so both give the same result.
+
 Polling needs every block of the launch resident at once: the planner launches at most one
 block per SM. A poll that waits ``spin_limit`` times gives up and raises ``failed``; the
 caller then reruns on the one-block kernels. Warp's CPU backend runs blocks one after another,
@@ -82,33 +86,63 @@ def key_dist(k: wp.int64) -> wp.float32:
 
 
 @wp.func
-def poll_slots(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, tag: wp.int64, lane: int, width: int,
-               spin_limit: int) -> wp.int64:
-    # the best of the keys this lane reads (slots q = lane, lane + width, ...) once each carries
-    # the step's tag; LOST where one never did within spin_limit polls
-    best = wp.int64(0)
-    for q in range(lane, slots.shape[2], width):
-        v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-        tries = int(0)
-        while (v & TAG_MASK) != tag and tries < spin_limit:
-            v = wp.atomic_add(slots, buf, b, q, wp.int64(0))
-            tries += 1
-        if (v & TAG_MASK) != tag:
-            best = LOST
-        else:
-            best = wp.max(best, v - tag)
-    return best
+def load_atomic(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int) -> wp.int64:
+    return wp.atomic_add(slots, buf, b, q, wp.int64(0))
 
 
 @wp.func
-def step_key(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int, spin_limit: int) -> wp.int64:
-    # the winning key of step i - 1 over the cloud's blocks, the same in every lane; 0 for
-    # step 0 (the start) or when every point is chosen; LOST when a block never published
-    if i == 0:
-        return wp.int64(0)
-    tag = wp.int64(i - 1) & TAG_MASK
-    best = poll_slots(slots, (i - 1) % 2, b, tag, lane, width, spin_limit)
-    return wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+def store_atomic(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int, v: wp.int64):
+    wp.atomic_exch(slots, buf, b, q, v)
+
+
+# A volatile access is one plain 8-byte load or store that the compiler neither caches nor
+# elides: on CUDA it goes to L2 (coherent across SMs) like the atomics above, without their
+# read-modify-write in L2's atomic units, which every block of a cloud hammers on the same few
+# lines each step. A key and its tag share the word, so a reader never sees half an update.
+@wp.func_native("return *((volatile wp::int64*)wp::address(slots, buf, b, q));")
+def load_volatile(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int) -> wp.int64: ...
+
+
+@wp.func_native("*((volatile wp::int64*)wp::address(slots, buf, b, q)) = v;")
+def store_volatile(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int, v: wp.int64): ...
+
+
+POLLS = {"atomic": (load_atomic, store_atomic), "volatile": (load_volatile, store_volatile)}
+
+
+def make_step_key(load):
+    """``step_key`` reading the slots with ``load``."""
+
+    @wp.func
+    def poll_slots(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, tag: wp.int64, lane: int, width: int,
+                   spin_limit: int) -> wp.int64:
+        # the best of the keys this lane reads (slots q = lane, lane + width, ...) once each
+        # carries the step's tag; LOST where one never did within spin_limit polls
+        best = wp.int64(0)
+        for q in range(lane, slots.shape[2], width):
+            v = load(slots, buf, b, q)
+            tries = int(0)
+            while (v & TAG_MASK) != tag and tries < spin_limit:
+                v = load(slots, buf, b, q)
+                tries += 1
+            if (v & TAG_MASK) != tag:
+                best = LOST
+            else:
+                best = wp.max(best, v - tag)
+        return best
+
+    @wp.func
+    def step_key(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int,
+                 spin_limit: int) -> wp.int64:
+        # the winning key of step i - 1 over the cloud's blocks, the same in every lane; 0 for
+        # step 0 (the start) or when every point is chosen; LOST when a block never published
+        if i == 0:
+            return wp.int64(0)
+        tag = wp.int64(i - 1) & TAG_MASK
+        best = poll_slots(slots, (i - 1) % 2, b, tag, lane, width, spin_limit)
+        return wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
+
+    return step_key
 
 
 @wp.func
@@ -137,129 +171,140 @@ def init_kernel(
     pd[b, j] = wp.vec4(p[0], p[1], p[2], d)
 
 
-@wp.kernel
-def fps_grid_kernel(
-    # inputs
-    start: wp.array(dtype=wp.int64),
-    step_begin: int,
-    step_end: int,
-    per_block: int,
-    spin_limit: int,
-    # state
-    pd: wp.array2d(dtype=wp.vec4),
-    slots: wp.array3d(dtype=wp.int64),
-    failed: wp.array(dtype=wp.int32),
-    # outputs
-    out_idx: wp.array2d(dtype=wp.int64),
-    out_dist: wp.array2d(dtype=wp.float32),
-):
-    b, p, lane = wp.tid()
-    n = pd.shape[1]
-    width = wp.block_dim()
-    j0 = p * per_block
-    j1 = wp.min(n, j0 + per_block)
-    for i in range(step_begin, step_end):
-        # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
-        top = step_key(i, b, slots, lane, width, spin_limit)
-        if top == LOST:
-            # a block never came: the launch is void; leave at once, so that each block
-            # waits out spin_limit at most once
-            if lane == 0:
-                wp.atomic_max(failed, 0, 1)
-            break
-        cur = int(start[b])
-        chosen = INF
-        if top > wp.int64(0):
-            cur = key_index(top)
-            chosen = key_dist(top)
-        if p == 0 and lane == 0:
-            out_idx[b, i] = wp.int64(cur)
-            out_dist[b, i] = chosen
-        c = xyz_of(pd[b, cur])
-        c_ok = finite3(c)
-        # 2. relax this block's slice (fps.relax: the bucketed kernels' arithmetic) and publish its best
-        mine = wp.int64(0)
-        for j in range(j0 + lane, j1, width):
-            mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
-        top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
-        if lane == 0:
-            wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
-
-
 def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """xyz (B, N) vec3 -> pd (B, N) vec4: each point with its starting running distance."""
     wp.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
 
-@wp.kernel
-def fps_grid_resident_kernel(
-    # inputs
-    start: wp.array(dtype=wp.int64),
-    step_begin: int,
-    step_end: int,
-    per_block: int,
-    spin_limit: int,
-    # state
-    pd: wp.array2d(dtype=wp.vec4),
-    slots: wp.array3d(dtype=wp.int64),
-    failed: wp.array(dtype=wp.int32),
-    # outputs
-    out_idx: wp.array2d(dtype=wp.int64),
-    out_dist: wp.array2d(dtype=wp.float32),
-):
-    # fps_grid_kernel with the slice in registers (PER_LANE points a lane, loops unrolled): a
-    # step's relax then reads no memory, where the other kernel reads and writes pd, an L2
-    # round trip a step on top of the poll's. pd is read once and written back once a launch
-    # (the CPU's step launches carry the distances from one launch to the next through it).
-    b, p, lane = wp.tid()
-    n = pd.shape[1]
-    width = wp.block_dim()
-    j0 = p * per_block
-    j1 = wp.min(n, j0 + per_block)
-    px = lane_f32()
-    py = lane_f32()
-    pz = lane_f32()
-    dist = lane_f32()
-    for k in range(PER_LANE):
-        j = j0 + lane + k * width
-        dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
-        if j < j1:
-            pt = pd[b, j]
-            px[k] = pt[0]
-            py[k] = pt[1]
-            pz[k] = pt[2]
-            dist[k] = pt[3]
-    for i in range(step_begin, step_end):
-        top = step_key(i, b, slots, lane, width, spin_limit)
-        if top == LOST:
+def make_grid_kernels(poll: str):
+    """The two forms of the grid kernel, their slots read and written the ``poll`` way
+    (``POLLS``): (slices in memory, slices in registers)."""
+    load, store = POLLS[poll]
+    step_key = make_step_key(load)
+
+    @wp.kernel
+    def fps_grid_kernel(
+        # inputs
+        start: wp.array(dtype=wp.int64),
+        step_begin: int,
+        step_end: int,
+        per_block: int,
+        spin_limit: int,
+        # state
+        pd: wp.array2d(dtype=wp.vec4),
+        slots: wp.array3d(dtype=wp.int64),
+        failed: wp.array(dtype=wp.int32),
+        # outputs
+        out_idx: wp.array2d(dtype=wp.int64),
+        out_dist: wp.array2d(dtype=wp.float32),
+    ):
+        b, p, lane = wp.tid()
+        n = pd.shape[1]
+        width = wp.block_dim()
+        j0 = p * per_block
+        j1 = wp.min(n, j0 + per_block)
+        for i in range(step_begin, step_end):
+            # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
+            top = step_key(i, b, slots, lane, width, spin_limit)
+            if top == LOST:
+                # a block never came: the launch is void; leave at once, so that each block
+                # waits out spin_limit at most once
+                if lane == 0:
+                    wp.atomic_max(failed, 0, 1)
+                break
+            cur = int(start[b])
+            chosen = INF
+            if top > wp.int64(0):
+                cur = key_index(top)
+                chosen = key_dist(top)
+            if p == 0 and lane == 0:
+                out_idx[b, i] = wp.int64(cur)
+                out_dist[b, i] = chosen
+            c = xyz_of(pd[b, cur])
+            c_ok = finite3(c)
+            # 2. relax this block's slice (fps.relax: the bucketed kernels' arithmetic) and publish its best
+            mine = wp.int64(0)
+            for j in range(j0 + lane, j1, width):
+                mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
+            top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
             if lane == 0:
-                wp.atomic_max(failed, 0, 1)
-            break
-        cur = int(start[b])
-        chosen = INF
-        if top > wp.int64(0):
-            cur = key_index(top)
-            chosen = key_dist(top)
-        if p == 0 and lane == 0:
-            out_idx[b, i] = wp.int64(cur)
-            out_dist[b, i] = chosen
-        c = xyz_of(pd[b, cur])  # pd's xyz never change
-        c_ok = finite3(c)
-        mine = wp.int64(0)
+                store(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
+
+    @wp.kernel
+    def fps_grid_resident_kernel(
+        # inputs
+        start: wp.array(dtype=wp.int64),
+        step_begin: int,
+        step_end: int,
+        per_block: int,
+        spin_limit: int,
+        # state
+        pd: wp.array2d(dtype=wp.vec4),
+        slots: wp.array3d(dtype=wp.int64),
+        failed: wp.array(dtype=wp.int32),
+        # outputs
+        out_idx: wp.array2d(dtype=wp.int64),
+        out_dist: wp.array2d(dtype=wp.float32),
+    ):
+        # fps_grid_kernel with the slice in registers (PER_LANE points a lane, loops unrolled): a
+        # step's relax then reads no memory, where the other kernel reads and writes pd, an L2
+        # round trip a step on top of the poll's. pd is read once and written back once a launch
+        # (the CPU's step launches carry the distances from one launch to the next through it).
+        b, p, lane = wp.tid()
+        n = pd.shape[1]
+        width = wp.block_dim()
+        j0 = p * per_block
+        j1 = wp.min(n, j0 + per_block)
+        px = lane_f32()
+        py = lane_f32()
+        pz = lane_f32()
+        dist = lane_f32()
         for k in range(PER_LANE):
             j = j0 + lane + k * width
-            if j < j1:  # a lane's last entries may lie past a short slice: skip their work
-                d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
-                dist[k] = d
-                mine = wp.max(mine, point_key(d, j))
-        top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
-        if lane == 0:
-            wp.atomic_exch(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
-    for k in range(PER_LANE):
-        j = j0 + lane + k * width
-        if j < j1:
-            pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+            dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
+            if j < j1:
+                pt = pd[b, j]
+                px[k] = pt[0]
+                py[k] = pt[1]
+                pz[k] = pt[2]
+                dist[k] = pt[3]
+        for i in range(step_begin, step_end):
+            top = step_key(i, b, slots, lane, width, spin_limit)
+            if top == LOST:
+                if lane == 0:
+                    wp.atomic_max(failed, 0, 1)
+                break
+            cur = int(start[b])
+            chosen = INF
+            if top > wp.int64(0):
+                cur = key_index(top)
+                chosen = key_dist(top)
+            if p == 0 and lane == 0:
+                out_idx[b, i] = wp.int64(cur)
+                out_dist[b, i] = chosen
+            c = xyz_of(pd[b, cur])  # pd's xyz never change
+            c_ok = finite3(c)
+            mine = wp.int64(0)
+            for k in range(PER_LANE):
+                j = j0 + lane + k * width
+                if j < j1:  # a lane's last entries may lie past a short slice: skip their work
+                    d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
+                    dist[k] = d
+                    mine = wp.max(mine, point_key(d, j))
+            top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
+            if lane == 0:
+                store(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
+        for k in range(PER_LANE):
+            j = j0 + lane + k * width
+            if j < j1:
+                pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+
+    return fps_grid_kernel, fps_grid_resident_kernel
+
+
+# declared up front, every (poll, form): a launch never builds a kernel the warm-up missed
+GRID_KERNELS = {poll: make_grid_kernels(poll) for poll in POLLS}
 
 
 def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
@@ -271,7 +316,7 @@ def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool
 def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.array, out_idx: wp.array,
                     out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
                     step_begin: int = 0, step_end: Optional[int] = None, spin_limit: int = 1 << 22,
-                    block_dim: int = BLOCK_DIM, resident: bool = False) -> None:
+                    block_dim: int = BLOCK_DIM, resident: bool = False, poll: str = "atomic") -> None:
     """Steps ``[step_begin, step_end)`` (default: all M) of the greedy loop on (B, P) blocks,
     block p owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
 
@@ -279,8 +324,11 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
     place); slots (2, B, P) int64 filled with ``SLOT_INIT`` per buffer; failed (1,) int32, 0,
     raised when a poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as
     ``fps.launch_fps``. N <= MAX_POINTS. ``resident``: the kernel that keeps each slice in
-    registers (``fits_registers`` must hold); the same result.
+    registers (``fits_registers`` must hold); ``poll``: how the slots are read and written
+    (``POLLS``); the same result either way.
     """
+    if poll not in POLLS:
+        raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
     B, P = slots.shape[1], slots.shape[2]
     N = pd.shape[1]
     per_block = (N + P - 1) // P
@@ -290,7 +338,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        fps_grid_resident_kernel if resident else fps_grid_kernel, dim=[B, P],
+        GRID_KERNELS[poll][1 if resident else 0], dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

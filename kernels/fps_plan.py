@@ -43,6 +43,8 @@ class FpsPlan:
     block_dim : lanes a block
     resident : grid only: the kernel that keeps each block's slice in registers
         (``fps_grid.fits_registers``)
+    poll : grid only: how the blocks read and write their slots, "atomic" or "volatile"
+        (``fps_grid.POLLS``)
     """
 
     kernel: str
@@ -53,6 +55,7 @@ class FpsPlan:
     step_launches: bool = False
     block_dim: int = fps.BLOCK_DIM
     resident: bool = False
+    poll: str = "atomic"
 
     def __post_init__(self):
         if self.kernel not in ("lane", "block", "grid"):
@@ -65,6 +68,10 @@ class FpsPlan:
             raise ValueError("blocks: expected at least one block a cloud for the grid kernel")
         if self.resident and self.kernel != "grid":
             raise ValueError("resident: only the grid kernel keeps its slice in registers")
+        if self.poll not in fps_grid.POLLS:
+            raise ValueError(f"poll: expected one of {sorted(fps_grid.POLLS)}, got {self.poll!r}")
+        if self.poll != "atomic" and self.kernel != "grid":
+            raise ValueError("poll: only the grid kernel's blocks meet through slots")
 
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small

@@ -2,6 +2,7 @@
 for index and distance for distance, on every device; and the planner picks the grid kernel
 for a few large clouds on a GPU."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -39,6 +40,9 @@ def plans(device, points):
         if fps_grid.fits_registers(points, blocks, lanes):
             out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, resident=True,
                                block_dim=fps_grid.BLOCK_DIM))
+    # the slots read and written by volatile loads and stores instead of atomics, both forms
+    grids = [p for p in out if p.kernel == "grid" and p.blocks == 3 or p.resident][:2]
+    out += [dataclasses.replace(p, poll="volatile") for p in grids]
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
         out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
@@ -92,8 +96,9 @@ def test_grid_kernel_orders_ties_by_index(device):
     cpu = device.type == "cpu"
     # 7 blocks; the resident kernel (one lane a block on the CPU: 16-point slices) too
     for plan in (FpsPlan("grid", blocks=7, step_launches=cpu),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, poll="volatile"),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
-                         block_dim=fps_grid.BLOCK_DIM)):
+                         block_dim=fps_grid.BLOCK_DIM, poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
         assert set(idx[:20]) == set(range(20)), plan
         assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580], plan
@@ -138,6 +143,10 @@ def test_planner_choice():
         FpsPlan("block", bucket=32, group=8)
     with pytest.raises(ValueError, match="resident"):
         FpsPlan("block", bucket=32, group=8, chunk=4, resident=True)
+    with pytest.raises(ValueError, match="poll: expected one of"):
+        FpsPlan("grid", blocks=4, poll="spin")
+    with pytest.raises(ValueError, match="poll: only the grid kernel"):
+        FpsPlan("block", bucket=32, group=8, chunk=4, poll="volatile")
     assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
 
 

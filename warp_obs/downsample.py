@@ -96,9 +96,9 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
     if plan.step_launches:
         for i in range(num_points):
             kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim,
-                                  resident=plan.resident)
+                                  resident=plan.resident, poll=plan.poll)
     else:
-        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim, resident=plan.resident)
+        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
     if capturing:
         return True
     # one small read back: a grid whose blocks could not all be resident must not pass silently
