@@ -31,10 +31,11 @@ def stages(device: torch.device) -> dict:
     obs = {k: v.to(device) for k, v in obs.items()}
     K = r1pro_intrinsics(RATIOS)
     out = {}
-    for i, (cam, k) in enumerate(K.items()):
-        rot, pos = _camera_to_base(obs["cam_rel_poses"].reshape(1, -1).float(), 7 * i,
-                                   torch.as_tensor(k, dtype=torch.float32, device=device), device)
-        out[f"rot.{cam}"], out[f"pos.{cam}"] = rot.cpu().numpy(), pos.cpu().numpy()
+    rot, pos = _camera_to_base(obs["cam_rel_poses"].reshape(1, -1).float(),
+                               torch.stack([torch.as_tensor(k, dtype=torch.float32) for k in K.values()]).to(device),
+                               device)
+    for i, cam in enumerate(K):
+        out[f"rot.{cam}"], out[f"pos.{cam}"] = rot[i].cpu().numpy(), pos[i].cpu().numpy()
     cloud = wo.process_fused_point_cloud(obs, K, PCD_RANGE)
     out["cloud"] = cloud.cpu().numpy()
     # FPS on the CPU's cloud when comparing is the fair FPS check; here, on this device's own

@@ -41,22 +41,22 @@ def quat_xyzw_to_mat(qx: wp.float64, qy: wp.float64, qz: wp.float64, qw: wp.floa
 def camera_to_base_kernel(
     # inputs
     poses: wp.array2d(dtype=wp.float32),
-    column: int,
-    K: wp.array2d(dtype=wp.float32),
+    K: wp.array3d(dtype=wp.float32),
     # outputs
-    rot: wp.array(dtype=wp.mat33),
-    pos: wp.array(dtype=wp.vec3),
+    rot: wp.array2d(dtype=wp.mat33),
+    pos: wp.array2d(dtype=wp.vec3),
 ):
-    b = wp.tid()
-    c = column
+    # camera i's pose is poses[b, 7 i : 7 i + 7]: every camera of a call in one launch
+    i, b = wp.tid()
+    c = 7 * i
     R = quat_xyzw_to_mat(
         wp.float64(poses[b, c + 3]), wp.float64(poses[b, c + 4]),
         wp.float64(poses[b, c + 5]), wp.float64(poses[b, c + 6]),
     )
     Kd = wp.mat33d(
-        wp.float64(K[0, 0]), wp.float64(K[0, 1]), wp.float64(K[0, 2]),
-        wp.float64(K[1, 0]), wp.float64(K[1, 1]), wp.float64(K[1, 2]),
-        wp.float64(K[2, 0]), wp.float64(K[2, 1]), wp.float64(K[2, 2]),
+        wp.float64(K[i, 0, 0]), wp.float64(K[i, 0, 1]), wp.float64(K[i, 0, 2]),
+        wp.float64(K[i, 1, 0]), wp.float64(K[i, 1, 1]), wp.float64(K[i, 1, 2]),
+        wp.float64(K[i, 2, 0]), wp.float64(K[i, 2, 1]), wp.float64(K[i, 2, 2]),
     )
     flip = wp.mat33d(
         wp.float64(1.0), wp.float64(0.0), wp.float64(0.0),
@@ -64,15 +64,17 @@ def camera_to_base_kernel(
         wp.float64(0.0), wp.float64(0.0), wp.float64(-1.0),
     )
     M = R * flip * wp.inverse(Kd)
-    rot[b] = wp.mat33(M)
-    pos[b] = wp.vec3(poses[b, c + 0], poses[b, c + 1], poses[b, c + 2])
+    rot[i, b] = wp.mat33(M)
+    pos[i, b] = wp.vec3(poses[b, c + 0], poses[b, c + 1], poses[b, c + 2])
 
 
-def launch_camera_to_base(poses: wp.array, column: int, K: wp.array, rot: wp.array, pos: wp.array,
+def launch_camera_to_base(poses: wp.array, K: wp.array, rot: wp.array, pos: wp.array,
                           device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
-    """poses (B, P) float32 with the 7-vector [x, y, z, qx, qy, qz, qw] at ``column``;
-    K (3, 3) float32. Writes rot (B,) mat33 and pos (B,) vec3."""
+    """poses (B, P) float32 holding camera i's [x, y, z, qx, qy, qz, qw] at columns 7 i .. 7 i + 6
+    (P >= 7 C); K (C, 3, 3) float32, camera i's intrinsics. Writes rot (C, B) mat33 and pos
+    (C, B) vec3."""
+    C, B = rot.shape
     wp.launch(
-        camera_to_base_kernel, dim=poses.shape[0], inputs=[poses, column, K], outputs=[rot, pos],
+        camera_to_base_kernel, dim=(C, B), inputs=[poses, K], outputs=[rot, pos],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

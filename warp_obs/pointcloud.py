@@ -7,6 +7,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -28,14 +29,16 @@ def _unit_table(device: torch.device) -> torch.Tensor:
     return table
 
 
-def _camera_to_base(poses: torch.Tensor, column: int, K: torch.Tensor, device: torch.device):
-    """Per-frame folded transforms: rot (B, 3, 3) = R diag(1,-1,-1) inv(K), pos (B, 3)."""
-    B = poses.shape[0]
-    rot = torch.empty((B, 3, 3), dtype=torch.float32, device=device)
-    pos = torch.empty((B, 3), dtype=torch.float32, device=device)
-    if B:
+def _camera_to_base(poses: torch.Tensor, K: torch.Tensor, device: torch.device):
+    """Per-frame folded transforms of every camera in one launch: rot (C, B, 3, 3) =
+    R diag(1,-1,-1) inv(K), pos (C, B, 3), camera i's pose at ``poses[:, 7 i : 7 i + 7]`` and its
+    intrinsics ``K[i]`` (C, 3, 3)."""
+    C, B = K.shape[0], poses.shape[0]
+    rot = torch.empty((C, B, 3, 3), dtype=torch.float32, device=device)
+    pos = torch.empty((C, B, 3), dtype=torch.float32, device=device)
+    if B and C:
         kgeo.launch_camera_to_base(
-            tb.as_warp(poses, name="rel_pose"), column, tb.as_warp(K, name="K"),
+            tb.as_warp(poses, name="rel_pose"), tb.as_warp(K, name="K"),
             tb.as_warp(rot, dtype=wp.mat33, name="rot"), tb.as_warp(pos, dtype=wp.vec3, name="pos"),
             tb.wp_device(device), tb.wp_stream(device),
         )
@@ -87,11 +90,11 @@ def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -
     device = depth.device
     poses = _poses_2d("rel_pose", rel_pose, frames_d.shape[0], device)
     K = tb.check_intrinsics("K", K, device)
-    rot, pos = _camera_to_base(poses, 0, K, device)
+    rot, pos = _camera_to_base(poses, K[None], device)
     points = torch.empty((*frames_d.shape, 3), dtype=torch.float32, device=device)
     if points.numel():
         kpc.launch_depth_to_pcd(
-            tb.as_warp(frames_d, name="depth"), tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3),
+            tb.as_warp(frames_d, name="depth"), tb.as_warp(rot[0], dtype=wp.mat33), tb.as_warp(pos[0], dtype=wp.vec3),
             tb.as_warp(points, dtype=wp.vec3, name="points"), tb.wp_device(device), tb.wp_stream(device),
         )
     return points.reshape(*depth.shape, 3)
@@ -179,8 +182,12 @@ def _check_poses_finite(poses: torch.Tensor, cameras) -> None:
     # a NaN pose would silently zero the camera's whole cloud (NaN fails every crop bound)
     if not poses.numel() or not tb.host_checks_allowed(poses.device):
         return
+    if bool(torch.isfinite(poses[:, :7 * (cameras[-1].index + 1)]).all()):  # one host sync
+        return
+    # a non-finite value somewhere: name the first depth camera and frame it is in (the
+    # columns of a camera read from a ready cloud may hold anything)
     per_cam = torch.stack([torch.isfinite(poses[:, 7 * c.index:7 * c.index + 7]).all(dim=1) for c in cameras])
-    bad = (~per_cam).nonzero()[:1].tolist()  # one host sync
+    bad = (~per_cam).nonzero()[:1].tolist()
     if bad:
         cam, frame = cameras[bad[0][0]], bad[0][1]
         raise ValueError(f"obs['cam_rel_poses']: non-finite pose for camera '{cam.name}' "
@@ -287,15 +294,23 @@ def _launch_plan(cameras, poses, device):
     """(camera, column offset in the fused cloud, warp views) in fusion order."""
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     unit = tb.as_warp(_unit_table(device))
+    depth_cams = [c for c in cameras if c.depth is not None]
+    if depth_cams:
+        # cameras are in pose-column order; one from a ready cloud has no K and its transform
+        # goes unused: any invertible K stands in
+        eye = tb.device_copy(np.eye(3, dtype=np.float32), device)
+        Ks = [eye] * (depth_cams[-1].index + 1)
+        for c in depth_cams:
+            Ks[c.index] = c.K
+        rot, pos = _camera_to_base(poses, torch.stack(Ks), device)
     offset = 0
     for c in cameras:
         if c.pcd is not None:
             ctx = _Launch(wdev, stream, tb.as_warp(c.pcd, name=f"{c.name}::pointcloud"))
         else:
-            rot, pos = _camera_to_base(poses, 7 * c.index, c.K, device)
             ctx = _Launch(wdev, stream, tb.as_warp(c.rgb, name=f"{c.name}::rgb"),
                           tb.as_warp(c.depth, name=f"{c.name}::depth_linear"),
-                          tb.as_warp(rot, dtype=wp.mat33), tb.as_warp(pos, dtype=wp.vec3), unit)
+                          tb.as_warp(rot[c.index], dtype=wp.mat33), tb.as_warp(pos[c.index], dtype=wp.vec3), unit)
         yield c, offset, ctx
         offset += c.n_points
 
