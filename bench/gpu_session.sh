@@ -17,6 +17,14 @@ export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 step() { echo "=== $(date +%T) $*" | tee -a "$OUT/summary.txt"; }
+# BUDGET seconds for the whole mode (the call's limit, less a margin for the files to come back):
+# `within T cmd` runs cmd for at most T seconds and never past the budget; past it, skips
+DEADLINE=$((SECONDS + ${BUDGET:-540}))
+within() {
+  local t=$1 left=$((DEADLINE - SECONDS)); shift
+  if ((left < 10)); then echo "skipped (budget spent): $*" | tee -a "$OUT/summary.txt"; return 0; fi
+  timeout $((t < left ? t : left)) "$@"
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv | tee -a "$OUT/summary.txt"
 # On the node, `pip install -e .` left warp_obs importable from the work tree only, without
 # the kernels/ -> warp_obs.kernels and bench/ -> warp_obs.bench mapping of pyproject.toml:
@@ -43,6 +51,7 @@ quick)
   done
   ;;
 kernels)
+  # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
   if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
     # torch_cluster.fps (the seed's FPS): its full sdist build took over 4 minutes here (session
     # 5); JIT-build the FPS operator alone (bench/tc_fps.py) while the tests run
@@ -53,38 +62,40 @@ kernels)
     TC_PID=$!
   fi
   step "pytest on CUDA (video, offline and CPU-backend tests run in the video call)"
-  timeout 200 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
+  within 170 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
     --ignore=tests/test_cpu_blocks.py --ignore=tests/test_video.py --ignore=tests/test_offline.py \
     --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py --ignore=tests/test_cluster_job.py \
     --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py \
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
-  for b in fused host_overhead segmentation; do
+  for b in fused host_overhead; do
     step "bench $b"
-    timeout 60 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+    within 45 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
-  step "bench fps_tune (the online cloud: grid widths against one block)"
-  timeout 45 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (the online cloud: grid widths, forms and polls against one block)"
+  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
+  if [[ -n ${TC_PID:-} ]]; then
+    step "waiting for the torch_cluster FPS build"
+    within 60 tail --pid="$TC_PID" -f /dev/null
+    tail -3 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
+  fi
+  for b in online downsample; do
+    step "bench $b"
+    within 100 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  done
+  step "bench segmentation"
+  within 40 python -m warp_obs.bench.segmentation --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (8 clouds of 61,200)"
-  timeout 30 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 8 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fps_tune (500 clouds)"
-  timeout 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  within 30 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 8 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: what bounds the batch kernels (fuse, random sampling, segmentation lookup, FPS)"
-    timeout 100 ncu --profile-from-start off --section SpeedOfLight --launch-count 20 \
+    within 100 ncu --profile-from-start off --section SpeedOfLight --launch-count 20 \
       -k "regex:fuse_depth|sample_candidates|sort_candidates|count_kernel|offsets_kernel|scatter_kernel|sort_buckets|lookup_ids|fps_coop" \
       python -m warp_obs.bench.profile_cuda >"$OUT/ncu.txt" 2>&1
     grep -E "fuse_depth|sample_cand|sort_cand|count_k|offsets_k|scatter_k|sort_buckets|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
       "$OUT/ncu.txt" | head -80
   fi
-  if [[ -n ${TC_PID:-} ]]; then
-    step "waiting for the torch_cluster FPS build"
-    timeout 90 tail --pid="$TC_PID" -f /dev/null
-    tail -3 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
-  fi
-  for b in downsample online; do
-    step "bench $b"
-    timeout 120 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  done
+  step "bench fps_tune (500 clouds)"
+  within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   ;;
 video)
   site=/tmp/site
@@ -92,18 +103,18 @@ video)
     xz -dc .gpu-extra/warp-clang.so.xz >"$site/warp/bin/warp-clang.so"
   fi
   python -c "import warp as wp; wp.init(); print('warp cpu backend:', wp.is_cpu_available())" | tee -a "$OUT/summary.txt"
-  step "pytest: CPU==CUDA, video, offline, CLI"
-  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_video.py tests/test_offline.py \
-    tests/test_seed_parity.py tests/test_color_kernels.py tests/test_nvdec.py tests/test_fps_plans.py -k "not every_pair" \
+  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
+  within 60 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
+  step "pytest: NVDEC, video, offline, CPU==CUDA"
+  within 200 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py tests/test_video.py tests/test_offline.py \
+    tests/test_seed_parity.py tests/test_color_kernels.py tests/test_fps_plans.py -k "not every_pair" \
     tests/test_downsample.py::test_fps_same_indices_on_cpu_and_cuda \
     tests/test_downsample.py::test_cpu_and_cuda_draw_the_same_random_sample \
     2>&1 | tee "$OUT/pytest_video.log" | tail -25
-  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
-  timeout 60 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
-  step "NVDEC probe"
-  timeout 150 python -m warp_obs.bench.nvdec_probe 2>&1 | tee "$OUT/nvdec.log"
   step "bench e2e"
-  timeout 280 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders cpu nvdec 2>&1 | tee -a "$OUT/bench.log"
+  within 220 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders cpu nvdec 2>&1 | tee -a "$OUT/bench.log"
+  step "NVDEC probe"
+  within 120 python -m warp_obs.bench.nvdec_probe 2>&1 | tee "$OUT/nvdec.log"
   ;;
 esac
 step "done"
