@@ -18,8 +18,8 @@ tag is the step's, so no fence or barrier counter is needed; steps alternate bet
 buffers, and a block cannot publish step i + 2 before every block has read its step i + 1,
 so an entry is never overwritten before it is read.
 
-Two forms, the same result: ``fps_grid_kernel`` keeps the slice's points and running
-distances in ``pd`` (global memory, read and written every step), ``fps_grid_resident_kernel``
+Two forms of ``make_grid_kernel``, the same result: one keeps the slice's points and running
+distances in ``pd`` (global memory, read and written every step), the resident one
 keeps up to ``PER_LANE`` points a lane in registers (a slice of at most 16 x 256 = 4,096
 points). On an H100 the resident form won for 3,825-point slices and lost for 1,000-1,300
 (``fps_plan.GRID_RESIDENT_MIN_SLICE``): either way a step costs about 3 us, most of it the
@@ -177,9 +177,9 @@ def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Opti
               block_dim=BLOCK_DIM)
 
 
-def make_grid_kernels(poll: str):
-    """The two forms of the grid kernel, their slots read and written the ``poll`` way
-    (``POLLS``): (slices in memory, slices in registers)."""
+def make_grid_kernel(poll: str, resident: bool):
+    """The grid kernel with its slots read and written the ``poll`` way (``POLLS``), each
+    block's slice in registers (``resident``) or in ``pd``."""
     load, store = POLLS[poll]
     step_key = make_step_key(load)
 
@@ -204,6 +204,24 @@ def make_grid_kernels(poll: str):
         width = wp.block_dim()
         j0 = p * per_block
         j1 = wp.min(n, j0 + per_block)
+        # resident: PER_LANE points a lane in registers (loops unrolled), so a step's relax reads
+        # no memory, where the other form reads and writes pd, an L2 round trip a step on top of
+        # the poll's. pd is read once and written back once a launch (the CPU's step launches
+        # carry the distances from one launch to the next through it).
+        px = lane_f32()
+        py = lane_f32()
+        pz = lane_f32()
+        dist = lane_f32()
+        if wp.static(resident):
+            for k in range(PER_LANE):
+                j = j0 + lane + k * width
+                dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
+                if j < j1:
+                    pt = pd[b, j]
+                    px[k] = pt[0]
+                    py[k] = pt[1]
+                    pz[k] = pt[2]
+                    dist[k] = pt[3]
         for i in range(step_begin, step_end):
             # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
             top = step_key(i, b, slots, lane, width, spin_limit)
@@ -221,90 +239,35 @@ def make_grid_kernels(poll: str):
             if p == 0 and lane == 0:
                 out_idx[b, i] = wp.int64(cur)
                 out_dist[b, i] = chosen
-            c = xyz_of(pd[b, cur])
-            c_ok = finite3(c)
-            # 2. relax this block's slice (fps.relax: the bucketed kernels' arithmetic) and publish its best
-            mine = wp.int64(0)
-            for j in range(j0 + lane, j1, width):
-                mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
-            top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
-            if lane == 0:
-                store(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
-
-    @wp.kernel
-    def fps_grid_resident_kernel(
-        # inputs
-        start: wp.array(dtype=wp.int64),
-        step_begin: int,
-        step_end: int,
-        per_block: int,
-        spin_limit: int,
-        # state
-        pd: wp.array2d(dtype=wp.vec4),
-        slots: wp.array3d(dtype=wp.int64),
-        failed: wp.array(dtype=wp.int32),
-        # outputs
-        out_idx: wp.array2d(dtype=wp.int64),
-        out_dist: wp.array2d(dtype=wp.float32),
-    ):
-        # fps_grid_kernel with the slice in registers (PER_LANE points a lane, loops unrolled): a
-        # step's relax then reads no memory, where the other kernel reads and writes pd, an L2
-        # round trip a step on top of the poll's. pd is read once and written back once a launch
-        # (the CPU's step launches carry the distances from one launch to the next through it).
-        b, p, lane = wp.tid()
-        n = pd.shape[1]
-        width = wp.block_dim()
-        j0 = p * per_block
-        j1 = wp.min(n, j0 + per_block)
-        px = lane_f32()
-        py = lane_f32()
-        pz = lane_f32()
-        dist = lane_f32()
-        for k in range(PER_LANE):
-            j = j0 + lane + k * width
-            dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
-            if j < j1:
-                pt = pd[b, j]
-                px[k] = pt[0]
-                py[k] = pt[1]
-                pz[k] = pt[2]
-                dist[k] = pt[3]
-        for i in range(step_begin, step_end):
-            top = step_key(i, b, slots, lane, width, spin_limit)
-            if top == LOST:
-                if lane == 0:
-                    wp.atomic_max(failed, 0, 1)
-                break
-            cur = int(start[b])
-            chosen = INF
-            if top > wp.int64(0):
-                cur = key_index(top)
-                chosen = key_dist(top)
-            if p == 0 and lane == 0:
-                out_idx[b, i] = wp.int64(cur)
-                out_dist[b, i] = chosen
             c = xyz_of(pd[b, cur])  # pd's xyz never change
             c_ok = finite3(c)
+            # 2. relax this block's slice (fps.relax's arithmetic, so the same bits as the
+            # bucketed kernels) and publish its best
             mine = wp.int64(0)
-            for k in range(PER_LANE):
-                j = j0 + lane + k * width
-                if j < j1:  # a lane's last entries may lie past a short slice: skip their work
-                    d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
-                    dist[k] = d
-                    mine = wp.max(mine, point_key(d, j))
+            if wp.static(resident):
+                for k in range(PER_LANE):
+                    j = j0 + lane + k * width
+                    if j < j1:  # a lane's last entries may lie past a short slice: skip their work
+                        d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
+                        dist[k] = d
+                        mine = wp.max(mine, point_key(d, j))
+            else:
+                for j in range(j0 + lane, j1, width):
+                    mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
             top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
             if lane == 0:
                 store(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
-        for k in range(PER_LANE):
-            j = j0 + lane + k * width
-            if j < j1:
-                pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+        if wp.static(resident):
+            for k in range(PER_LANE):
+                j = j0 + lane + k * width
+                if j < j1:
+                    pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
 
-    return fps_grid_kernel, fps_grid_resident_kernel
+    return fps_grid_kernel
 
 
 # declared up front, every (poll, form): a launch never builds a kernel the warm-up missed
-GRID_KERNELS = {poll: make_grid_kernels(poll) for poll in POLLS}
+GRID_KERNELS = {(poll, resident): make_grid_kernel(poll, resident) for poll in POLLS for resident in (False, True)}
 
 
 def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
@@ -338,7 +301,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        GRID_KERNELS[poll][1 if resident else 0], dim=[B, P],
+        GRID_KERNELS[poll, resident], dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )
