@@ -73,6 +73,8 @@ kernels)
   done
   step "bench fps_tune (the online cloud: grid widths, forms and polls against one block)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (one fused frame, 61,200 points)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 8 2>&1 | tee -a "$OUT/bench.log"
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for the torch_cluster FPS build"
     within 60 tail --pid="$TC_PID" -f /dev/null
