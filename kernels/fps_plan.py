@@ -91,11 +91,20 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
     CPU): CPU_PLAN on the CPU; on CUDA the grid kernel while it gives a cloud two blocks or
     more of at most GRID_MAX_SLICE points (its resident form for slices of
-    GRID_RESIDENT_MIN_SLICE points or more that fit its registers), else CUDA_PLAN."""
+    GRID_RESIDENT_MIN_SLICE points or more that fit its registers; where slices that small
+    come of a block an SM, half as many blocks in that form if their slices reach
+    GRID_RESIDENT_MIN_SLICE), else CUDA_PLAN."""
     if sms <= 0:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
+        half = blocks // 2
+        if (math.ceil(points / blocks) < GRID_RESIDENT_MIN_SLICE and half >= 2
+                and math.ceil(points / half) >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, half)):
+            # half the blocks, slices in registers: fewer blocks meet each step. H100, session 5
+            # (bench/fps_tune.py, 1 x 172,800): 66 blocks resident 13.6 ms against 14.5 ms on
+            # 132 in memory; 1 x 61,200 keeps its 60 blocks (halved: 2,040-point slices)
+            return FpsPlan("grid", blocks=half, block_dim=fps_grid.BLOCK_DIM, resident=True)
         slice_ = math.ceil(points / blocks)
         return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM,
                        resident=slice_ >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, blocks))

@@ -119,12 +119,14 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)
-    assert online.kernel == "grid" and online.blocks == 132 and not online.step_launches
-    assert not online.resident  # 1,309-point slices: in memory (measured faster there)
+    assert online.kernel == "grid" and online.blocks == 66 and not online.step_launches
+    assert online.resident  # 1,309-point slices on 132 blocks: half as many, 2,619 points in registers
     assert online.block_dim == fps_grid.BLOCK_DIM
     eight = kplan.choose(132, 8, 61200)
     assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
-    assert not kplan.choose(132, 1, 61200).resident  # 60 blocks of 1,020
+    one = kplan.choose(132, 1, 61200)
+    assert one.blocks == 60 and not one.resident  # 1,020 points: halved, 2,040 is still under 2,048
+    assert kplan.choose(132, 2, 172800).blocks == 66 and kplan.choose(132, 2, 172800).resident
     sixteen = kplan.choose(132, 16, 61200)
     assert sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
     assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
