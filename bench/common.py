@@ -38,6 +38,31 @@ def timeit(fn, device: torch.device, repeats: int = 10, warmup: int = 2) -> floa
     return statistics.median(times)
 
 
+def back_to_back_time(fn, device: torch.device, calls: int = 10, repeats: int = 3) -> float:
+    """Median seconds a call over ``repeats`` runs of ``calls`` calls issued back to back and timed
+    as one (CUDA events around the run): a batch job's rate, where a call's host work overlaps
+    the previous call's kernels; ``timeit`` synchronises after every call (a call's latency)."""
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            for _ in range(calls):
+                fn()
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end) / 1e3 / calls)
+        else:
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            times.append((time.perf_counter() - t0) / calls)
+    return statistics.median(times)
+
+
 def graph_time(fn, device: torch.device, repeats: int = 10) -> float:
     """Median seconds per replay of ``fn`` captured in a CUDA graph (after an eager warm-up,
     which fills warp-obs's caches as a capture needs): the GPU's time without the call's host

@@ -13,7 +13,7 @@ import torch
 import warp_obs as wo
 
 from . import reference as ref
-from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report,
+from .common import (PCD_RANGE, back_to_back_time, best_device, device_name, graph_time, r1pro_intrinsics, report,
                      synthetic_r1pro_obs, timeit)
 
 
@@ -41,6 +41,9 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
              f"{flips} of {keep_a.numel()} points kept by one side only, {moved / t_ours / 1e9:.0f} GB/s "
              f"(memory floor {moved / 1e9:.2f} GB)")
     if dev.type == "cuda":
+        # a batch job's rate: the next call's host work overlaps this call's kernels
+        t_b2b = back_to_back_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev)
+        extra += f"; back to back {t_b2b * 1e3:.3f} ms a call"
         try:
             t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
             extra += f"; replayed as a CUDA graph {t_graph * 1e3:.3f} ms (no host work)"

@@ -18,3 +18,14 @@ def test_parity_dump_finds_a_one_ulp_change(tmp_path):
     assert lines["cloud"].startswith(f"cloud: 1 of {got['cloud'].size} differ, max 1 ulp")
     assert f"points [{kept}]" in lines["cloud"]
     assert lines["step"].startswith("step: 0 of")
+
+
+def test_back_to_back_time_is_the_time_a_call():
+    import time
+
+    from warp_obs.bench.common import back_to_back_time
+
+    calls = []
+    t = back_to_back_time(lambda: (calls.append(1), time.sleep(0.004)), torch.device("cpu"), calls=5, repeats=3)
+    assert len(calls) == 1 + 5 * 3  # one warm-up call, then the timed runs
+    assert 0.004 <= t < 0.04

@@ -250,3 +250,27 @@ def test_host_intrinsics_are_checked_once_and_cached_by_value(device):
         tb.check_intrinsics("K", torch.zeros(3, 3), device)
     with pytest.raises(ValueError, match="invertible"):  # a bad K is never cached as good
         tb.check_intrinsics("K", torch.zeros(3, 3), device)
+
+
+@pytest.mark.parametrize("num_points", [None, 8])
+@pytest.mark.parametrize("use_fps", [False, True])
+def test_non_finite_pose_raises_after_launch(device, num_points, use_fps):
+    # camera 0 comes as a ready cloud (its pose columns are never read: NaN there is no error),
+    # camera 1 as depth + rgb; the check runs once the kernels are queued, and raises before
+    # anything is returned
+    g = torch.Generator().manual_seed(3)
+    obs = {"a::pointcloud": torch.rand(2, 10, 6, generator=g).to(device),
+           "b::depth_linear": (1 + torch.rand(2, 4, 5, generator=g)).to(device),
+           "b::rgb": torch.randint(0, 256, (2, 4, 5, 3), generator=g, dtype=torch.uint8).to(device)}
+    poses = torch.rand(2, 14, generator=g)
+    poses[:, 3:7] = float("nan")
+    obs["cam_rel_poses"] = poses.to(device)
+    intr = {"a": torch.eye(3), "b": torch.tensor([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]])}
+    kw = dict(pcd_num_points=num_points, use_fps=use_fps, seed=0)
+    out = wo.process_fused_point_cloud(obs, intr, (-9, 9, -9, 9, -9, 9), **kw)
+    assert torch.isfinite(out).all() and out.abs().sum() > 0
+    bad = poses.clone()
+    bad[1, 7 + 4] = float("inf")
+    obs["cam_rel_poses"] = bad.to(device)
+    with pytest.raises(ValueError, match=r"'b' \(columns 7:14\) in frame 1"):
+        wo.process_fused_point_cloud(obs, intr, (-9, 9, -9, 9, -9, 9), **kw)

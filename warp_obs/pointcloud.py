@@ -174,18 +174,37 @@ def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
         if tuple(raw.shape[:-1]) != lead:
             raise ValueError(f"obs['cam_rel_poses']: expected batch dims {lead}, got {tuple(raw.shape[:-1])}")
         poses = _poses_2d("obs['cam_rel_poses']", raw, frames, device)
-        _check_poses_finite(poses, [c for c in cameras if c.depth is not None])
     return cameras, device, lead, frames, poses
 
 
-def _check_poses_finite(poses: torch.Tensor, cameras) -> None:
+def _pose_check(poses: torch.Tensor, cameras):
+    """A callable that raises if a depth camera's pose is non-finite, to call once the call's
+    kernels are launched: on CUDA it waits for the check alone (an event after one reduction),
+    not for the kernels, so back-to-back calls keep the GPU busy. None when nothing is checked."""
     # a NaN pose would silently zero the camera's whole cloud (NaN fails every crop bound)
     if not poses.numel() or not tb.host_checks_allowed(poses.device):
-        return
-    if bool(torch.isfinite(poses[:, :7 * (cameras[-1].index + 1)]).all()):  # one host sync
-        return
-    # a non-finite value somewhere: name the first depth camera and frame it is in (the
-    # columns of a camera read from a ready cloud may hold anything)
+        return None
+    ok = torch.isfinite(poses[:, :7 * (cameras[-1].index + 1)]).all()
+    if poses.device.type == "cuda":
+        flag = torch.empty((), dtype=torch.bool, pin_memory=True)
+        flag.copy_(ok, non_blocking=True)
+        done = torch.cuda.Event()
+        done.record(torch.cuda.current_stream(poses.device))
+    else:
+        flag, done = ok, None
+
+    def check() -> None:
+        if done is not None:
+            done.synchronize()
+        if not bool(flag):
+            _raise_bad_pose(poses, cameras)
+
+    return check
+
+
+def _raise_bad_pose(poses: torch.Tensor, cameras) -> None:
+    # something non-finite: name the first depth camera and frame it is in (the columns of a
+    # camera read from a ready cloud may hold anything)
     per_cam = torch.stack([torch.isfinite(poses[:, 7 * c.index:7 * c.index + 7]).all(dim=1) for c in cameras])
     bad = (~per_cam).nonzero()[:1].tolist()
     if bad:
@@ -253,6 +272,8 @@ def process_fused_point_cloud(
     _warn_camera_order(camera_intrinsics)
     cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
     bounds = tb.check_range("pcd_range", pcd_range)
+    depth_cams = [c for c in cameras if c.depth is not None]
+    pose_check = _pose_check(poses, depth_cams) if depth_cams else None
     lo = wp.vec3(bounds[0], bounds[2], bounds[4])
     hi = wp.vec3(bounds[1], bounds[3], bounds[5])
     total = sum(c.n_points for c in cameras)
@@ -263,6 +284,8 @@ def process_fused_point_cloud(
         if verbose:
             print(f"Downsampling point cloud to {n} points using {'FPS' if use_fps else 'random sampling'}")
         out = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed)
+        if pose_check is not None:
+            pose_check()
         return out.reshape(*lead, n, 6)
 
     fused = torch.empty((frames, total, 6), dtype=torch.float32, device=device)
@@ -274,6 +297,8 @@ def process_fused_point_cloud(
             else:
                 kpc.launch_fuse_depth(ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit, fused_wp,
                                       ctx.wdev, ctx.stream)
+    if pose_check is not None:
+        pose_check()
     return fused.reshape(*lead, total, 6)
 
 
