@@ -10,7 +10,9 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              bash bench/gpu_session.sh kernels|video
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick
+# BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
+# a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
