@@ -79,6 +79,8 @@ kernels)
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (one fused frame, 61,200 points)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 8 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --budget 4 2>&1 | tee -a "$OUT/bench.log"
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for the torch_cluster FPS build"
     within 60 tail --pid="$TC_PID" -f /dev/null
@@ -100,7 +102,7 @@ kernels)
     grep -E "fuse_depth|sample_cand|sort_cand|count_k|offsets_k|scatter_k|sort_buckets|lookup_ids|fps_coop|Duration|Memory Throughput|DRAM Through|Compute \(SM\)|ERR" \
       "$OUT/ncu.txt" | head -80
   fi
-  step "bench fps_tune (500 clouds)"
+  step "bench fps_tune (500 clouds, the rest of the sweep)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   ;;
 video)

@@ -62,6 +62,17 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
             if poll != plan.poll:
                 t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, poll=poll)), dev, repeats, warmup=1)
                 note += f", slots polled {poll} {t * 1e3:.2f} ms"
+        # the same plan with the blocks exchanging their points or their keys alone
+        for exchange in kgrid.WORDS:
+            if exchange != plan.exchange:
+                t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, exchange=exchange)), dev, repeats,
+                           warmup=1)
+                note += f", exchange {exchange} {t * 1e3:.2f} ms"
+                for poll in kgrid.POLLS:
+                    if poll != plan.poll:
+                        alt = dataclasses.replace(plan, exchange=exchange, poll=poll)
+                        t = timeit(lambda: run_fps(xyz, M, start, alt), dev, repeats, warmup=1)
+                        note += f" (polled {poll} {t * 1e3:.2f} ms)"
         one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note

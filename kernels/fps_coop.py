@@ -22,6 +22,7 @@ from typing import Optional
 
 import warp as wp
 
+from . import blockreduce as br
 from . import fps
 from .fps import INF, FpsState, finite3, near, relax, xyz_of
 
@@ -55,100 +56,134 @@ def packed_index(p: wp.int64) -> wp.int32:
     return wp.int32(LOW - (p - (p // SHIFT) * SHIFT))
 
 
-@wp.kernel
-def fps_coop_kernel(
-    # inputs
-    orig: wp.array2d(dtype=wp.int32),
-    inv: wp.array2d(dtype=wp.int32),
-    box_lo: wp.array2d(dtype=wp.vec3),
-    box_hi: wp.array2d(dtype=wp.vec3),
-    sbox_lo: wp.array2d(dtype=wp.vec3),
-    sbox_hi: wp.array2d(dtype=wp.vec3),
-    start: wp.array(dtype=wp.int32),
-    num_points: int,
-    bucket: int,
-    group: int,
-    chunk: int,
-    # state
-    pd: wp.array2d(dtype=wp.vec4),
-    bkey: wp.array2d(dtype=wp.int64),
-    skey: wp.array2d(dtype=wp.int64),
-    stamp: wp.array2d(dtype=wp.int32),
-    todo: wp.array2d(dtype=wp.int32),
-    # outputs
-    out_idx: wp.array2d(dtype=wp.int64),
-    out_dist: wp.array2d(dtype=wp.float32),
-):
-    b, lane = wp.tid()
-    n = pd.shape[1]
-    nb = box_lo.shape[1]
-    ns = sbox_lo.shape[1]
-    width = wp.block_dim()
-    units = (bucket + chunk - 1) // chunk
-    cur = start[b]
-    chosen_dist = INF
-    for i in range(num_points):
-        if lane == 0:
-            out_idx[b, i] = wp.int64(orig[b, cur])
-            out_dist[b, i] = chosen_dist
-        c = xyz_of(pd[b, cur])
-        c_ok = finite3(c)
-        cur_bucket = cur // bucket
-        cur_group = cur_bucket // group
-        # 1. which buckets change: count, scan, then list them (same tests both times)
-        count = int(0)
-        for g in range(lane, ns, width):
-            if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
-                for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k], packed_dist(bkey[b, k])):
-                        count += 1
-        scan = wp.tile_scan_inclusive(wp.tile(count))
-        total = wp.tile_extract(scan, width - 1)
-        slot = wp.untile(scan) - count
-        for g in range(lane, ns, width):
-            if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
-                stamp[b, g] = i
-                for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k], packed_dist(bkey[b, k])):
-                        todo[b, slot] = k
-                        bkey[b, k] = NONE
-                        slot += 1
-        wp.tile_sum(wp.tile(slot))  # block barrier: the list and the resets are written
-        # 2. refresh the listed buckets, a chunk of points a lane
-        for t in range(lane, total * units, width):
-            k = todo[b, t // units]
-            j0 = k * bucket + (t % units) * chunk
-            j1 = wp.min(wp.min(j0 + chunk, (k + 1) * bucket), n)
+def make_coop_kernel(native_sync: bool):
+    """The kernel with its block scans, barriers and max as Warp's tile operations, or as
+    ``blockreduce``'s (``native_sync``: one barrier each on CUDA, the same result)."""
+
+    @wp.func
+    def scan(x: int) -> wp.vec2i:
+        if wp.static(native_sync):
+            if br.native_reduce():
+                return br.block_scan(x, 0)
+        s = wp.tile_scan_inclusive(wp.tile(x))
+        return wp.vec2i(wp.untile(s) - x, wp.tile_extract(s, wp.block_dim() - 1))
+
+    @wp.func
+    def sync(x: int):
+        if wp.static(native_sync):
+            br.barrier()
+        else:
+            wp.tile_sum(wp.tile(x))
+
+    @wp.func
+    def top_key(x: wp.int64) -> wp.int64:
+        if wp.static(native_sync):
+            return br.block_max(x, 1)
+        return wp.tile_extract(wp.tile_max(wp.tile(x)), 0)
+
+    @wp.kernel
+    def fps_coop_kernel(
+        # inputs
+        orig: wp.array2d(dtype=wp.int32),
+        inv: wp.array2d(dtype=wp.int32),
+        box_lo: wp.array2d(dtype=wp.vec3),
+        box_hi: wp.array2d(dtype=wp.vec3),
+        sbox_lo: wp.array2d(dtype=wp.vec3),
+        sbox_hi: wp.array2d(dtype=wp.vec3),
+        start: wp.array(dtype=wp.int32),
+        num_points: int,
+        bucket: int,
+        group: int,
+        chunk: int,
+        # state
+        pd: wp.array2d(dtype=wp.vec4),
+        bkey: wp.array2d(dtype=wp.int64),
+        skey: wp.array2d(dtype=wp.int64),
+        stamp: wp.array2d(dtype=wp.int32),
+        todo: wp.array2d(dtype=wp.int32),
+        # outputs
+        out_idx: wp.array2d(dtype=wp.int64),
+        out_dist: wp.array2d(dtype=wp.float32),
+    ):
+        b, lane = wp.tid()
+        n = pd.shape[1]
+        nb = box_lo.shape[1]
+        ns = sbox_lo.shape[1]
+        width = wp.block_dim()
+        units = (bucket + chunk - 1) // chunk
+        cur = start[b]
+        chosen_dist = INF
+        for i in range(num_points):
+            if lane == 0:
+                out_idx[b, i] = wp.int64(orig[b, cur])
+                out_dist[b, i] = chosen_dist
+            c = xyz_of(pd[b, cur])
+            c_ok = finite3(c)
+            cur_bucket = cur // bucket
+            cur_group = cur_bucket // group
+            # 1. which buckets change: count, scan, then list them (same tests both times)
+            count = int(0)
+            for g in range(lane, ns, width):
+                if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
+                    for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                        if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k],
+                                packed_dist(bkey[b, k])):
+                            count += 1
+            prefix = scan(count)
+            slot = prefix[0]
+            total = prefix[1]
+            for g in range(lane, ns, width):
+                if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
+                    stamp[b, g] = i
+                    for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                        if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k],
+                                packed_dist(bkey[b, k])):
+                            todo[b, slot] = k
+                            bkey[b, k] = NONE
+                            slot += 1
+            sync(slot)  # block barrier: the list and the resets are written
+            # 2. refresh the listed buckets, a chunk of points a lane
+            for t in range(lane, total * units, width):
+                k = todo[b, t // units]
+                j0 = k * bucket + (t % units) * chunk
+                j1 = wp.min(wp.min(j0 + chunk, (k + 1) * bucket), n)
+                best = NONE
+                for j in range(j0, j1):
+                    best = wp.max(best, pack(relax(b, j, cur, c, c_ok, pd), orig[b, j]))
+                if best > NONE:
+                    wp.atomic_max(bkey, b, k, best)
+            sync(total)  # block barrier: the buckets' keys are final
+            # 3. super-buckets visited this step; 4. the block's best
             best = NONE
-            for j in range(j0, j1):
-                best = wp.max(best, pack(relax(b, j, cur, c, c_ok, pd), orig[b, j]))
-            if best > NONE:
-                wp.atomic_max(bkey, b, k, best)
-        wp.tile_sum(wp.tile(total))  # block barrier: the buckets' keys are final
-        # 3. super-buckets visited this step; 4. the block's best
-        best = NONE
-        for g in range(lane, ns, width):
-            key = skey[b, g]
-            if stamp[b, g] == i:
-                key = NONE
-                for k in range(g * group, wp.min(nb, (g + 1) * group)):
-                    key = wp.max(key, bkey[b, k])
-                skey[b, g] = key
-            best = wp.max(best, key)
-        top = wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
-        if top > NONE:
-            chosen_dist = packed_dist(top)
-            cur = inv[b, packed_index(top)]
+            for g in range(lane, ns, width):
+                key = skey[b, g]
+                if stamp[b, g] == i:
+                    key = NONE
+                    for k in range(g * group, wp.min(nb, (g + 1) * group)):
+                        key = wp.max(key, bkey[b, k])
+                    skey[b, g] = key
+                best = wp.max(best, key)
+            top = top_key(best)
+            if top > NONE:
+                chosen_dist = packed_dist(top)
+                cur = inv[b, packed_index(top)]
+
+    return fps_coop_kernel
+
+
+# declared up front, both forms
+COOP_KERNELS = {native: make_coop_kernel(native) for native in (False, True)}
 
 
 def launch_fps_coop(state: FpsState, num_points: int, bucket: int, group: int, chunk: int, out_idx: wp.array,
                     out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
-                    block_dim: int = BLOCK_DIM) -> None:
+                    block_dim: int = BLOCK_DIM, native_sync: bool = False) -> None:
     """As ``fps.launch_fps``, the block refreshing the changed buckets together, ``chunk``
-    points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys)."""
+    points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys).
+    ``native_sync``: the kernel whose block scans, barriers and max are ``blockreduce``'s."""
     s = state
     wp.launch_tiled(
-        fps_coop_kernel, dim=[s.pd.shape[0]],
+        COOP_KERNELS[bool(native_sync)], dim=[s.pd.shape[0]],
         inputs=[s.orig, s.inv, s.box_lo, s.box_hi, s.sbox_lo, s.sbox_hi, s.start, num_points, bucket, group, chunk],
         outputs=[s.pd, s.bkey, s.skey, s.stamp, s.todo, out_idx, out_dist], device=device, stream=stream,
         block_dim=block_dim,

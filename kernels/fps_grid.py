@@ -41,6 +41,7 @@ from typing import Optional
 
 import warp as wp
 
+from . import blockreduce as br
 from .fps import INF, finite3, relax, xyz_of
 
 # 256 lanes: measured on an H100 (bench/fps_tune.py, 1 x 172,800 -> 4,096 on 132 blocks),
@@ -145,6 +146,56 @@ def make_step_key(load):
     return step_key
 
 
+# The "point" exchange: a block publishes its best key with the point's coordinates, four
+# words (key, x, y, z), each carrying the step's tag (a coordinate's 32 float bits above it), so
+# the next step's point arrives with the poll instead of a dependent read of pd, and the two
+# reductions a step are blockreduce's (one barrier each, not Warp's four).
+WORDS = {"key": 1, "point": 4}
+
+
+def make_step_point(load):
+    """``step_point`` reading the slots with ``load``."""
+
+    @wp.func
+    def all_tagged(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> bool:
+        return ((k & TAG_MASK) == tag and (x & TAG_MASK) == tag and (y & TAG_MASK) == tag
+                and (z & TAG_MASK) == tag)
+
+    @wp.func
+    def step_point(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int,
+                   spin_limit: int) -> br.vec4l:
+        # the winning (key, x, y, z bits) of step i - 1 over the cloud's blocks, the same in
+        # every lane; key 0 for step 0 or when every point is chosen; LOST when a block never
+        # published
+        best = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
+        if i > 0:
+            tag = wp.int64(i - 1) & TAG_MASK
+            buf = (i - 1) % 2
+            for q in range(lane, slots.shape[2] // 4, width):
+                # the four words in one round trip (independent loads), again until all carry
+                # the step's tag
+                k = load(slots, buf, b, 4 * q)
+                x = load(slots, buf, b, 4 * q + 1)
+                y = load(slots, buf, b, 4 * q + 2)
+                z = load(slots, buf, b, 4 * q + 3)
+                tries = int(0)
+                while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
+                    k = load(slots, buf, b, 4 * q)
+                    x = load(slots, buf, b, 4 * q + 1)
+                    y = load(slots, buf, b, 4 * q + 2)
+                    z = load(slots, buf, b, 4 * q + 3)
+                    tries += 1
+                if not all_tagged(k, x, y, z, tag):
+                    best[0] = LOST
+                elif k - tag > best[0]:
+                    best = br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT,
+                                    (z - tag) // INDEX_SHIFT)
+            best = br.max_point(best, 0)
+        return best
+
+    return step_point
+
+
 @wp.func
 def relax_value(q: wp.vec3, d: wp.float32, j: int, cur: int, c: wp.vec3, c_ok: bool) -> wp.float32:
     # fps.relax on a point held in registers: the same arithmetic, so the same bits
@@ -177,11 +228,14 @@ def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Opti
               block_dim=BLOCK_DIM)
 
 
-def make_grid_kernel(poll: str, resident: bool):
+def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
     """The grid kernel with its slots read and written the ``poll`` way (``POLLS``), each
-    block's slice in registers (``resident``) or in ``pd``."""
+    block's slice in registers (``resident``) or in ``pd``, the blocks exchanging their best
+    key alone (``exchange`` "key": the point is then read from pd) or with its point ("point")."""
     load, store = POLLS[poll]
     step_key = make_step_key(load)
+    step_point = make_step_point(load)
+    point = exchange == "point"
 
     @wp.kernel
     def fps_grid_kernel(
@@ -224,7 +278,12 @@ def make_grid_kernel(poll: str, resident: bool):
                     dist[k] = pt[3]
         for i in range(step_begin, step_end):
             # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
-            top = step_key(i, b, slots, lane, width, spin_limit)
+            won = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
+            if wp.static(point):
+                won = step_point(i, b, slots, lane, width, spin_limit)
+            else:
+                won[0] = step_key(i, b, slots, lane, width, spin_limit)
+            top = won[0]
             if top == LOST:
                 # a block never came: the launch is void; leave at once, so that each block
                 # waits out spin_limit at most once
@@ -239,24 +298,53 @@ def make_grid_kernel(poll: str, resident: bool):
             if p == 0 and lane == 0:
                 out_idx[b, i] = wp.int64(cur)
                 out_dist[b, i] = chosen
-            c = xyz_of(pd[b, cur])  # pd's xyz never change
+            c = wp.vec3()
+            if wp.static(point) and top > wp.int64(0):
+                c = br.value_point(won)  # the winner's coordinates came with its key
+            else:
+                c = xyz_of(pd[b, cur])  # pd's xyz never change
             c_ok = finite3(c)
             # 2. relax this block's slice (fps.relax's arithmetic, so the same bits as the
             # bucketed kernels) and publish its best
-            mine = wp.int64(0)
+            mine = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
             if wp.static(resident):
                 for k in range(PER_LANE):
                     j = j0 + lane + k * width
                     if j < j1:  # a lane's last entries may lie past a short slice: skip their work
-                        d = relax_value(wp.vec3(px[k], py[k], pz[k]), dist[k], j, cur, c, c_ok)
+                        q = wp.vec3(px[k], py[k], pz[k])
+                        d = relax_value(q, dist[k], j, cur, c, c_ok)
                         dist[k] = d
-                        mine = wp.max(mine, point_key(d, j))
+                        key = point_key(d, j)
+                        if key > mine[0]:
+                            if wp.static(point):
+                                mine = br.point_value(key, q)
+                            else:
+                                mine[0] = key
+            elif wp.static(point):
+                for j in range(j0 + lane, j1, width):
+                    pt = pd[b, j]
+                    q = xyz_of(pt)
+                    d = relax_value(q, pt[3], j, cur, c, c_ok)
+                    if d != pt[3]:
+                        pd[b, j] = wp.vec4(pt[0], pt[1], pt[2], d)
+                    key = point_key(d, j)
+                    if key > mine[0]:
+                        mine = br.point_value(key, q)
             else:
                 for j in range(j0 + lane, j1, width):
-                    mine = wp.max(mine, point_key(relax(b, j, cur, c, c_ok, pd), j))
-            top = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
-            if lane == 0:
-                store(slots, i % 2, b, p, top + (wp.int64(i) & TAG_MASK))
+                    mine[0] = wp.max(mine[0], point_key(relax(b, j, cur, c, c_ok, pd), j))
+            tag = wp.int64(i) & TAG_MASK
+            if wp.static(point):
+                best = br.max_point(mine, 1)
+                if lane == 0:
+                    # the coordinates first: a reader then mostly finds them tagged with the key
+                    for w in range(1, 4):
+                        store(slots, i % 2, b, 4 * p + w, best[w] * INDEX_SHIFT + tag)
+                    store(slots, i % 2, b, 4 * p, best[0] + tag)
+            else:
+                top = wp.tile_extract(wp.tile_max(wp.tile(mine[0])), 0)
+                if lane == 0:
+                    store(slots, i % 2, b, p, top + tag)
         if wp.static(resident):
             for k in range(PER_LANE):
                 j = j0 + lane + k * width
@@ -266,8 +354,9 @@ def make_grid_kernel(poll: str, resident: bool):
     return fps_grid_kernel
 
 
-# declared up front, every (poll, form): a launch never builds a kernel the warm-up missed
-GRID_KERNELS = {(poll, resident): make_grid_kernel(poll, resident) for poll in POLLS for resident in (False, True)}
+# declared up front, every (poll, form, exchange): a launch never builds a kernel the warm-up missed
+GRID_KERNELS = {(poll, resident, exchange): make_grid_kernel(poll, resident, exchange)
+                for poll in POLLS for resident in (False, True) for exchange in WORDS}
 
 
 def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
@@ -279,20 +368,25 @@ def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool
 def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.array, out_idx: wp.array,
                     out_dist: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None,
                     step_begin: int = 0, step_end: Optional[int] = None, spin_limit: int = 1 << 22,
-                    block_dim: int = BLOCK_DIM, resident: bool = False, poll: str = "atomic") -> None:
+                    block_dim: int = BLOCK_DIM, resident: bool = False, poll: str = "atomic",
+                    exchange: str = "key") -> None:
     """Steps ``[step_begin, step_end)`` (default: all M) of the greedy loop on (B, P) blocks,
     block p owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
 
     start (B,) int64 first index of each cloud; pd (B, N) vec4 from ``launch_init`` (updated in
-    place); slots (2, B, P) int64 filled with ``SLOT_INIT`` per buffer; failed (1,) int32, 0,
+    place); slots (2, B, P * WORDS[exchange]) int64 filled with ``SLOT_INIT`` per buffer
+    (``new_slots``); failed (1,) int32, 0,
     raised when a poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as
     ``fps.launch_fps``. N <= MAX_POINTS. ``resident``: the kernel that keeps each slice in
     registers (``fits_registers`` must hold); ``poll``: how the slots are read and written
-    (``POLLS``); the same result either way.
+    (``POLLS``); ``exchange``: what a block publishes each step (``WORDS``); the same result
+    every way.
     """
     if poll not in POLLS:
         raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
-    B, P = slots.shape[1], slots.shape[2]
+    if exchange not in WORDS:
+        raise ValueError(f"exchange: expected one of {sorted(WORDS)}, got {exchange!r}")
+    B, P = slots.shape[1], slots.shape[2] // WORDS[exchange]
     N = pd.shape[1]
     per_block = (N + P - 1) // P
     # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on
@@ -301,7 +395,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        GRID_KERNELS[poll, resident], dim=[B, P],
+        GRID_KERNELS[poll, resident, exchange], dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -45,6 +45,10 @@ class FpsPlan:
         (``fps_grid.fits_registers``)
     poll : grid only: how the blocks read and write their slots, "atomic" or "volatile"
         (``fps_grid.POLLS``)
+    exchange : grid only: what a block publishes each step, its best "key" alone (the point is
+        then read from memory) or the key with its "point" (``fps_grid.WORDS``)
+    native_sync : block only: block scans, barriers and max as ``blockreduce``'s (one barrier
+        each on CUDA) instead of Warp's tile operations
     """
 
     kernel: str
@@ -56,6 +60,8 @@ class FpsPlan:
     block_dim: int = fps.BLOCK_DIM
     resident: bool = False
     poll: str = "atomic"
+    exchange: str = "key"
+    native_sync: bool = False
 
     def __post_init__(self):
         if self.kernel not in ("lane", "block", "grid"):
@@ -72,6 +78,12 @@ class FpsPlan:
             raise ValueError(f"poll: expected one of {sorted(fps_grid.POLLS)}, got {self.poll!r}")
         if self.poll != "atomic" and self.kernel != "grid":
             raise ValueError("poll: only the grid kernel's blocks meet through slots")
+        if self.exchange not in fps_grid.WORDS:
+            raise ValueError(f"exchange: expected one of {sorted(fps_grid.WORDS)}, got {self.exchange!r}")
+        if self.exchange != "key" and self.kernel != "grid":
+            raise ValueError("exchange: only the grid kernel's blocks exchange their points")
+        if self.native_sync and self.kernel != "block":
+            raise ValueError("native_sync: only the block kernel has that choice")
 
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small

@@ -30,7 +30,8 @@ def plans(device, points):
     kernel runs a launch a step."""
     cpu = device.type == "cpu"
     out = [FpsPlan("lane", bucket=16, group=32), FpsPlan("lane", bucket=64, group=4),
-           FpsPlan("block", bucket=32, group=8, chunk=4), FpsPlan("block", bucket=16, group=16, chunk=8)]
+           FpsPlan("block", bucket=32, group=8, chunk=4), FpsPlan("block", bucket=16, group=16, chunk=8),
+           FpsPlan("block", bucket=64, group=4, chunk=4, native_sync=True)]
     for blocks in (1, 3, 8):
         out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, block_dim=fps_grid.BLOCK_DIM))
     # the resident grid kernel wherever a slice fits its registers (on the CPU a block is one
@@ -43,6 +44,9 @@ def plans(device, points):
     # the slots read and written by volatile loads and stores instead of atomics, both forms
     grids = [p for p in out if p.kernel == "grid" and p.blocks == 3 or p.resident][:2]
     out += [dataclasses.replace(p, poll="volatile") for p in grids]
+    # the blocks exchanging their best points (one-barrier reductions on CUDA), both forms, both polls
+    out += [dataclasses.replace(p, exchange="point") for p in grids]
+    out += [dataclasses.replace(p, exchange="point", poll="volatile") for p in grids]
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
         out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
@@ -98,7 +102,10 @@ def test_grid_kernel_orders_ties_by_index(device):
     for plan in (FpsPlan("grid", blocks=7, step_launches=cpu),
                  FpsPlan("grid", blocks=7, step_launches=cpu, poll="volatile"),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
-                         block_dim=fps_grid.BLOCK_DIM, poll="volatile")):
+                         block_dim=fps_grid.BLOCK_DIM, poll="volatile"),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="point"),
+                 FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
+                         block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
         assert set(idx[:20]) == set(range(20)), plan
         assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580], plan
@@ -149,6 +156,12 @@ def test_planner_choice():
         FpsPlan("grid", blocks=4, poll="spin")
     with pytest.raises(ValueError, match="poll: only the grid kernel"):
         FpsPlan("block", bucket=32, group=8, chunk=4, poll="volatile")
+    with pytest.raises(ValueError, match="native_sync"):
+        FpsPlan("grid", blocks=4, native_sync=True)
+    with pytest.raises(ValueError, match="exchange: expected one of"):
+        FpsPlan("grid", blocks=4, exchange="coords")
+    with pytest.raises(ValueError, match="exchange: only the grid kernel"):
+        FpsPlan("lane", bucket=16, group=32, exchange="point")
     assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
 
 

@@ -85,7 +85,7 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
         return None
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
-    slots = torch.empty((2, B, plan.blocks), dtype=torch.int64, device=device)
+    slots = torch.empty((2, B, plan.blocks * kgrid.WORDS[plan.exchange]), dtype=torch.int64, device=device)
     for buf, value in enumerate(kgrid.SLOT_INIT):
         slots[buf] = value
     failed = torch.zeros(1, dtype=torch.int32, device=device)
@@ -96,9 +96,10 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
     if plan.step_launches:
         for i in range(num_points):
             kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim,
-                                  resident=plan.resident, poll=plan.poll)
+                                  resident=plan.resident, poll=plan.poll, exchange=plan.exchange)
     else:
-        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
+        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll,
+                              exchange=plan.exchange)
     if capturing:
         return True
     # one small read back: a grid whose blocks could not all be resident must not pass silently
@@ -141,7 +142,7 @@ def _fps_bucketed(xyz, num_points, start, plan, idx, picked) -> None:
     out = (tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
     if block:
         kfps_coop.launch_fps_coop(state, num_points, plan.bucket, plan.group, plan.chunk, *out,
-                                  block_dim=plan.block_dim)
+                                  block_dim=plan.block_dim, native_sync=plan.native_sync)
     else:
         kfps.launch_fps(state, num_points, plan.bucket, plan.group, *out, block_dim=plan.block_dim)
 
