@@ -10,7 +10,7 @@ order, keeps their running distances, and a step is
    one 172,800-point cloud on 132 SMs, to relax whole every step);
 2. relax the slice against the new point, reduce it to the block's best key and publish it.
 
-The blocks of a cloud meet through ``slots`` (2, B, P) int64: a key holds the running
+The blocks of a cloud meet through ``slots`` (2, B, P * WORDS[exchange]) int64: a key holds the running
 distance's float bits (non-negative floats order as their bits) plus one, then
 ``MAX_INDEX - index`` (ties go to the lowest index, as in ``fps.py``), then the step's low
 ``TAG_BITS`` bits. A reader polls a slot with an atomic (L2, never a stale L1 line) until its
@@ -28,6 +28,11 @@ exchange between the blocks.
 How a block reads and writes the slots is a kernel parameter (``POLLS``): atomics (an
 atomic add of 0 to read, an exchange to write) or plain volatile 8-byte loads and stores; both
 reach L2 and never a stale L1 line, and a word carries its tag, so both give the same result.
+
+What a block publishes is another (``WORDS``): its key alone ("key"; the winner's point is then
+read from ``pd``, a dependent L2 round trip a step, and the reductions are Warp's tile max), or
+its key with its point ("point": four words, each tagged, so the poll brings the point and the
+reductions are ``blockreduce``'s, one barrier each), packed or a 128-byte line a block ("line").
 
 Polling needs every block of the launch resident at once: the planner launches at most one
 block per SM. A poll that waits ``spin_limit`` times gives up and raises ``failed``; the
@@ -116,15 +121,15 @@ def make_step_key(load):
 
     @wp.func
     def poll_slots(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, tag: wp.int64, lane: int, width: int,
-                   spin_limit: int) -> wp.int64:
+                   stride: int, spin_limit: int) -> wp.int64:
         # the best of the keys this lane reads (slots q = lane, lane + width, ...) once each
         # carries the step's tag; LOST where one never did within spin_limit polls
         best = wp.int64(0)
-        for q in range(lane, slots.shape[2], width):
-            v = load(slots, buf, b, q)
+        for q in range(lane, slots.shape[2] // stride, width):
+            v = load(slots, buf, b, q * stride)
             tries = int(0)
             while (v & TAG_MASK) != tag and tries < spin_limit:
-                v = load(slots, buf, b, q)
+                v = load(slots, buf, b, q * stride)
                 tries += 1
             if (v & TAG_MASK) != tag:
                 best = LOST
@@ -134,13 +139,13 @@ def make_step_key(load):
 
     @wp.func
     def step_key(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int,
-                 spin_limit: int) -> wp.int64:
+                 stride: int, spin_limit: int) -> wp.int64:
         # the winning key of step i - 1 over the cloud's blocks, the same in every lane; 0 for
         # step 0 (the start) or when every point is chosen; LOST when a block never published
         if i == 0:
             return wp.int64(0)
         tag = wp.int64(i - 1) & TAG_MASK
-        best = poll_slots(slots, (i - 1) % 2, b, tag, lane, width, spin_limit)
+        best = poll_slots(slots, (i - 1) % 2, b, tag, lane, width, stride, spin_limit)
         return wp.tile_extract(wp.tile_max(wp.tile(best)), 0)
 
     return step_key
@@ -150,7 +155,11 @@ def make_step_key(load):
 # words (key, x, y, z), each carrying the step's tag (a coordinate's 32 float bits above it), so
 # the next step's point arrives with the poll instead of a dependent read of pd, and the two
 # reductions a step are blockreduce's (one barrier each, not Warp's four).
-WORDS = {"key": 1, "point": 4}
+# words a block's slot takes (its stride in ``slots``): "line" is "point" with each block's
+# words on a 128-byte line of their own, so that the blocks' polls spread over L2's slices
+# instead of all landing on the few lines that hold every block's words
+WORDS = {"key": 1, "point": 4, "line": 16}
+KERNEL_OF = {"key": "key", "point": "point", "line": "point"}
 
 
 def make_step_point(load):
@@ -163,7 +172,7 @@ def make_step_point(load):
 
     @wp.func
     def step_point(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int,
-                   spin_limit: int) -> br.vec4l:
+                   stride: int, spin_limit: int) -> br.vec4l:
         # the winning (key, x, y, z bits) of step i - 1 over the cloud's blocks, the same in
         # every lane; key 0 for step 0 or when every point is chosen; LOST when a block never
         # published
@@ -171,19 +180,19 @@ def make_step_point(load):
         if i > 0:
             tag = wp.int64(i - 1) & TAG_MASK
             buf = (i - 1) % 2
-            for q in range(lane, slots.shape[2] // 4, width):
+            for q in range(lane, slots.shape[2] // stride, width):
                 # the four words in one round trip (independent loads), again until all carry
                 # the step's tag
-                k = load(slots, buf, b, 4 * q)
-                x = load(slots, buf, b, 4 * q + 1)
-                y = load(slots, buf, b, 4 * q + 2)
-                z = load(slots, buf, b, 4 * q + 3)
+                k = load(slots, buf, b, stride * q)
+                x = load(slots, buf, b, stride * q + 1)
+                y = load(slots, buf, b, stride * q + 2)
+                z = load(slots, buf, b, stride * q + 3)
                 tries = int(0)
                 while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
-                    k = load(slots, buf, b, 4 * q)
-                    x = load(slots, buf, b, 4 * q + 1)
-                    y = load(slots, buf, b, 4 * q + 2)
-                    z = load(slots, buf, b, 4 * q + 3)
+                    k = load(slots, buf, b, stride * q)
+                    x = load(slots, buf, b, stride * q + 1)
+                    y = load(slots, buf, b, stride * q + 2)
+                    z = load(slots, buf, b, stride * q + 3)
                     tries += 1
                 if not all_tagged(k, x, y, z, tag):
                     best[0] = LOST
@@ -244,6 +253,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
         step_begin: int,
         step_end: int,
         per_block: int,
+        stride: int,
         spin_limit: int,
         # state
         pd: wp.array2d(dtype=wp.vec4),
@@ -280,9 +290,9 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
             # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
             won = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
             if wp.static(point):
-                won = step_point(i, b, slots, lane, width, spin_limit)
+                won = step_point(i, b, slots, lane, width, stride, spin_limit)
             else:
-                won[0] = step_key(i, b, slots, lane, width, spin_limit)
+                won[0] = step_key(i, b, slots, lane, width, stride, spin_limit)
             top = won[0]
             if top == LOST:
                 # a block never came: the launch is void; leave at once, so that each block
@@ -339,12 +349,12 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
                 if lane == 0:
                     # the coordinates first: a reader then mostly finds them tagged with the key
                     for w in range(1, 4):
-                        store(slots, i % 2, b, 4 * p + w, best[w] * INDEX_SHIFT + tag)
-                    store(slots, i % 2, b, 4 * p, best[0] + tag)
+                        store(slots, i % 2, b, stride * p + w, best[w] * INDEX_SHIFT + tag)
+                    store(slots, i % 2, b, stride * p, best[0] + tag)
             else:
                 top = wp.tile_extract(wp.tile_max(wp.tile(mine[0])), 0)
                 if lane == 0:
-                    store(slots, i % 2, b, p, top + tag)
+                    store(slots, i % 2, b, stride * p, top + tag)
         if wp.static(resident):
             for k in range(PER_LANE):
                 j = j0 + lane + k * width
@@ -356,7 +366,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
 
 # declared up front, every (poll, form, exchange): a launch never builds a kernel the warm-up missed
 GRID_KERNELS = {(poll, resident, exchange): make_grid_kernel(poll, resident, exchange)
-                for poll in POLLS for resident in (False, True) for exchange in WORDS}
+                for poll in POLLS for resident in (False, True) for exchange in ("key", "point")}
 
 
 def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
@@ -386,7 +396,8 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
     if exchange not in WORDS:
         raise ValueError(f"exchange: expected one of {sorted(WORDS)}, got {exchange!r}")
-    B, P = slots.shape[1], slots.shape[2] // WORDS[exchange]
+    stride = WORDS[exchange]
+    B, P = slots.shape[1], slots.shape[2] // stride
     N = pd.shape[1]
     per_block = (N + P - 1) // P
     # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on
@@ -395,7 +406,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        GRID_KERNELS[poll, resident, exchange], dim=[B, P],
-        inputs=[start, step_begin, step_end, per_block, spin_limit],
+        GRID_KERNELS[poll, resident, KERNEL_OF[exchange]], dim=[B, P],
+        inputs=[start, step_begin, step_end, per_block, stride, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -46,7 +46,8 @@ class FpsPlan:
     poll : grid only: how the blocks read and write their slots, "atomic" or "volatile"
         (``fps_grid.POLLS``)
     exchange : grid only: what a block publishes each step, its best "key" alone (the point is
-        then read from memory) or the key with its "point" (``fps_grid.WORDS``)
+        then read from memory), the key with its "point", or the same on a 128-byte "line" of
+        its own (``fps_grid.WORDS``)
     native_sync : block only: block scans, barriers and max as ``blockreduce``'s (one barrier
         each on CUDA) instead of Warp's tile operations
     """

@@ -46,7 +46,7 @@ def plans(device, points):
     out += [dataclasses.replace(p, poll="volatile") for p in grids]
     # the blocks exchanging their best points (one-barrier reductions on CUDA), both forms, both polls
     out += [dataclasses.replace(p, exchange="point") for p in grids]
-    out += [dataclasses.replace(p, exchange="point", poll="volatile") for p in grids]
+    out += [dataclasses.replace(p, exchange="line", poll="volatile") for p in grids]
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
         out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
@@ -104,6 +104,7 @@ def test_grid_kernel_orders_ties_by_index(device):
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, poll="volatile"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="point"),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
