@@ -43,7 +43,7 @@ case "${1:-kernels}" in
 quick)
   # a short lease (BUDGET of 3 minutes or so): the changed kernels on CUDA, then the headline figures
   step "pytest on CUDA (quick: FPS plans, point clouds, transforms)"
-  within 80 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_pointcloud.py \
+  within 80 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py tests/test_pointcloud.py \
     tests/test_transforms_depth.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fused"
   within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
