@@ -36,9 +36,12 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
     # get two blocks, with its slice in memory or, where it fits, in registers
     most = wp.get_device(wo._torch.wp_device(dev)).sm_count // max(B, 1)
     widths = sorted(w for w in {2, most // 4, most // 2, most} if 2 <= w <= most)
-    # (the blocks exchanging their best points, a line each or packed, then their keys alone;
-    # the slots polled by atomics, then by volatile loads)
-    plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=True, poll=poll, exchange=x)
+    # (several proven picks a round first; then the blocks exchanging their best points, a line
+    # each or packed, then their keys alone; the slots polled by atomics, then by volatile loads)
+    plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=res, poll=poll, exchange="rounds")
+             for w in widths for res in (True, False) if fps_grid.fits_registers(points, w) or not res
+             for poll in ("volatile", "atomic")]
+    plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=True, poll=poll, exchange=x)
              for x in ("line", "point", "key") for w in widths if fps_grid.fits_registers(points, w)
              for poll in fps_grid.POLLS]
     plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, poll=poll, exchange=x)

@@ -63,7 +63,7 @@ def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> st
                 t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, poll=poll)), dev, repeats, warmup=1)
                 note += f", slots polled {poll} {t * 1e3:.2f} ms"
         # the same plan with the blocks exchanging their points or their keys alone
-        for exchange in kgrid.WORDS:
+        for exchange in kplan.EXCHANGES:
             if exchange != plan.exchange:
                 t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, exchange=exchange)), dev, repeats,
                            warmup=1)

@@ -30,6 +30,10 @@ GRID_MAX_SLICE = 8192
 GRID_RESIDENT_MIN_SLICE = 2048
 
 
+# what the grid kernel's blocks exchange (FpsPlan.exchange): fps_grid's, then fps_rounds'
+EXCHANGES = (*fps_grid.WORDS, "rounds")
+
+
 @dataclass(frozen=True)
 class FpsPlan:
     """Launch parameters of one FPS run.
@@ -47,7 +51,8 @@ class FpsPlan:
         (``fps_grid.POLLS``)
     exchange : grid only: what a block publishes each step, its best "key" alone (the point is
         then read from memory), the key with its "point", or the same on a 128-byte "line" of
-        its own (``fps_grid.WORDS``)
+        its own (``fps_grid.WORDS``), or "rounds": the blocks publish their two best and
+        make every pick that proves exact between two meetings (``fps_rounds.py``)
     native_sync : block only: block scans, barriers and max as ``blockreduce``'s (one barrier
         each on CUDA) instead of Warp's tile operations
     """
@@ -79,8 +84,8 @@ class FpsPlan:
             raise ValueError(f"poll: expected one of {sorted(fps_grid.POLLS)}, got {self.poll!r}")
         if self.poll != "atomic" and self.kernel != "grid":
             raise ValueError("poll: only the grid kernel's blocks meet through slots")
-        if self.exchange not in fps_grid.WORDS:
-            raise ValueError(f"exchange: expected one of {sorted(fps_grid.WORDS)}, got {self.exchange!r}")
+        if self.exchange not in EXCHANGES:
+            raise ValueError(f"exchange: expected one of {sorted(EXCHANGES)}, got {self.exchange!r}")
         if self.exchange != "key" and self.kernel != "grid":
             raise ValueError("exchange: only the grid kernel's blocks exchange their points")
         if self.native_sync and self.kernel != "block":

@@ -47,6 +47,14 @@ def plans(device, points):
     # the blocks exchanging their best points (one-barrier reductions on CUDA), both forms, both polls
     out += [dataclasses.replace(p, exchange="point") for p in grids]
     out += [dataclasses.replace(p, exchange="line", poll="volatile") for p in grids]
+    # several proven picks a round (fps_rounds.py): at most 8 blocks a lane, slices in memory,
+    # and where a block has many lanes in registers too
+    out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds"),
+            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile")]
+    if lanes > 1:
+        out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
+                        block_dim=fps_grid.BLOCK_DIM) for w, poll in ((16, "atomic"), (40, "volatile"))
+                if fps_grid.fits_registers(points, w, lanes)]
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
         out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
@@ -105,6 +113,7 @@ def test_grid_kernel_orders_ties_by_index(device):
                          block_dim=fps_grid.BLOCK_DIM, poll="volatile"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="point"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds"),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
@@ -119,9 +128,10 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
     xyz = torch.rand(2, 3000, 3)
     start = torch.tensor([5, 9])
     want = ds.run_fps(xyz, 200, start, kplan.CPU_PLAN)
-    with pytest.warns(RuntimeWarning, match="not resident together"):
-        got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3))
-    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    for exchange in ("key", "rounds"):
+        with pytest.warns(RuntimeWarning, match="not resident together"):
+            got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3, exchange=exchange, poll="volatile"))
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
 def test_planner_choice():

@@ -14,6 +14,7 @@ from .kernels import fps as kfps
 from .kernels import fps_coop as kfps_coop
 from .kernels import fps_grid as kgrid
 from .kernels import fps_plan as kplan
+from .kernels import fps_rounds as krounds
 from .kernels.fps_plan import FpsPlan
 from .kernels import sampling as ksamp
 
@@ -85,7 +86,9 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
         return None
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
-    slots = torch.empty((2, B, plan.blocks * kgrid.WORDS[plan.exchange]), dtype=torch.int64, device=device)
+    rounds = plan.exchange == "rounds"
+    words = krounds.WORDS if rounds else kgrid.WORDS[plan.exchange]
+    slots = torch.empty((2, B, plan.blocks * words), dtype=torch.int64, device=device)
     for buf, value in enumerate(kgrid.SLOT_INIT):
         slots[buf] = value
     failed = torch.zeros(1, dtype=torch.int32, device=device)
@@ -93,13 +96,24 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
     kgrid.launch_init(tb.as_warp(xyz, dtype=wp.vec3), pd_wp, wdev, stream)
     args = (tb.as_warp(start), pd_wp, tb.as_warp(slots), tb.as_warp(failed), tb.as_warp(idx), tb.as_warp(picked),
             wdev, stream)
-    if plan.step_launches:
+    kw = dict(block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
+    if rounds:
+        state = torch.zeros((B, plan.blocks, 2), dtype=torch.int32, device=device)
+        args = args[:3] + (tb.as_warp(state),) + args[3:]
+        if plan.step_launches:
+            # a round a launch until every pick is made (at least one a round); the host reads
+            # the progress back each time, which only the tests' step launches do
+            for _ in range(num_points):
+                krounds.launch_fps_rounds(*args, max_rounds=1, **kw)
+                if int(state[..., 0].min()) >= num_points or failed.item():
+                    break
+        else:
+            krounds.launch_fps_rounds(*args, **kw)
+    elif plan.step_launches:
         for i in range(num_points):
-            kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, block_dim=plan.block_dim,
-                                  resident=plan.resident, poll=plan.poll, exchange=plan.exchange)
+            kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, exchange=plan.exchange, **kw)
     else:
-        kgrid.launch_fps_grid(*args, block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll,
-                              exchange=plan.exchange)
+        kgrid.launch_fps_grid(*args, exchange=plan.exchange, **kw)
     if capturing:
         return True
     # one small read back: a grid whose blocks could not all be resident must not pass silently

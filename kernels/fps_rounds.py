@@ -1,0 +1,321 @@
+"""Farthest point sampling of a few large clouds (CUDA), several exact picks per exchange.
+
+``fps_grid.py`` splits a cloud over ``P`` blocks that meet once per pick: 4,096 exchanges for
+4,096 points, each an L2 round trip plus the slowest block, about 3 us on an H100. Here the
+blocks meet once per *round*, and a round makes as many greedy picks as can be proven exact:
+
+1. every block publishes its two best keys, with their points (``WORDS`` = 16 words a block);
+2. every block reads all ``2 P`` candidates and ``bound``, the largest of the blocks' second
+   keys. A point that is no block's candidate has a key below its block's second key, so
+   below ``bound``; relaxing only lowers keys. So the best candidate is the next pick, and
+   after relaxing the candidates against it, the next best candidate is the pick after that
+   as long as its key is at least ``bound``: up to ``PICKS`` picks a round, the first always;
+3. every block relaxes its slice against the round's picks in order (the arithmetic of
+   ``fps.relax``: a running distance is a min, the same bits whatever the grouping), and
+   publishes its new two best.
+
+Every block computes the same picks from the same words, so the result is ``fps.py``'s, index
+for index and distance for distance (keys as ``fps_grid``: the distance's bits, then the
+lowest index first on ties). On fused R1Pro frames a round makes about five picks (a numpy
+model, 66 blocks: 4,096 picks in 674 rounds): fewer exchanges, a little more arithmetic.
+
+Blocks meet through ``slots`` (2, B, 16 P) int64 as in ``fps_grid`` (each word tagged with
+the round, the key written after its point, buffers alternating by round) and keep their
+progress in ``state`` (B, P, 2) int32, picks made and rounds done: on the CPU, where a launch's
+blocks run one after another, the loop is launched a round at a time (``max_rounds`` = 1)
+until every pick is made.
+"""
+
+from typing import Optional
+
+import warp as wp
+
+from . import blockreduce as br
+from .fps import INF, finite3, xyz_of
+from .fps_grid import (BLOCK_DIM, INDEX_SHIFT, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index,
+                       lane_f32, point_key, relax_value)
+
+# fuse_fp off as in every FPS module: the same rounding on the CPU and on CUDA
+wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
+
+WORDS = 16  # a block's two (key, x, y, z) on a 128-byte line of their own
+PICKS = 8  # most picks a round: the picks live in registers (loops over them unrolled)
+pick_f32 = wp.types.vector(length=PICKS, dtype=wp.float32)
+pick_i32 = wp.types.vector(length=PICKS, dtype=wp.int32)
+
+
+@wp.func
+def candidate_after(v: br.vec4l, cur: int, c: wp.vec3, c_ok: bool) -> br.vec4l:
+    # a candidate's key once the point at cur (at c) is picked, as its block will relax it
+    if v[0] <= wp.int64(0):
+        return v
+    j = key_index(v[0])
+    d = relax_value(br.value_point(v), key_dist(v[0]), j, cur, c, c_ok)
+    return br.vec4l(point_key(d, j), v[1], v[2], v[3])
+
+
+def make_rounds_kernel(poll: str, resident: bool, cpl: int):
+    """The rounds kernel, slots read and written the ``poll`` way (``fps_grid.POLLS``), each
+    block's slice in registers (``resident``) or in ``pd``, a lane reading the candidates of
+    ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks)."""
+    load, store = POLLS[poll]
+    CPL = cpl
+    cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
+
+    @wp.func
+    def tagged4(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
+                spin_limit: int) -> br.vec4l:
+        # the four words at w once all carry tag (one round trip a try); key LOST if never
+        k = load(slots, buf, b, w)
+        x = load(slots, buf, b, w + 1)
+        y = load(slots, buf, b, w + 2)
+        z = load(slots, buf, b, w + 3)
+        tries = int(0)
+        while ((k & TAG_MASK) != tag or (x & TAG_MASK) != tag or (y & TAG_MASK) != tag
+               or (z & TAG_MASK) != tag) and tries < spin_limit:
+            k = load(slots, buf, b, w)
+            x = load(slots, buf, b, w + 1)
+            y = load(slots, buf, b, w + 2)
+            z = load(slots, buf, b, w + 3)
+            tries += 1
+        if (k & TAG_MASK) != tag or (x & TAG_MASK) != tag or (y & TAG_MASK) != tag or (z & TAG_MASK) != tag:
+            return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
+        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
+
+    @wp.func
+    def publish(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, v: br.vec4l, tag: wp.int64):
+        # the point first, then the key: a reader mostly finds all four tagged at once
+        for k in range(1, 4):
+            store(slots, buf, b, w + k, v[k] * INDEX_SHIFT + tag)
+        store(slots, buf, b, w, v[0] + tag)
+
+    @wp.kernel
+    def fps_rounds_kernel(
+        # inputs
+        start: wp.array(dtype=wp.int64),
+        num_points: int,
+        max_rounds: int,
+        per_block: int,
+        spin_limit: int,
+        # state
+        pd: wp.array2d(dtype=wp.vec4),
+        slots: wp.array3d(dtype=wp.int64),
+        state: wp.array3d(dtype=wp.int32),
+        failed: wp.array(dtype=wp.int32),
+        # outputs
+        out_idx: wp.array2d(dtype=wp.int64),
+        out_dist: wp.array2d(dtype=wp.float32),
+    ):
+        b, p, lane = wp.tid()
+        n = pd.shape[1]
+        width = wp.block_dim()
+        blocks = slots.shape[2] // WORDS
+        j0 = p * per_block
+        j1 = wp.min(n, j0 + per_block)
+        i = int(state[b, p, 0])  # picks made
+        r = int(state[b, p, 1])  # rounds done
+        px = lane_f32()
+        py = lane_f32()
+        pz = lane_f32()
+        dist = lane_f32()
+        if wp.static(resident):
+            for k in range(PER_LANE):
+                j = j0 + lane + k * width
+                dist[k] = wp.float32(-1.0)
+                if j < j1:
+                    pt = pd[b, j]
+                    px[k] = pt[0]
+                    py[k] = pt[1]
+                    pz[k] = pt[2]
+                    dist[k] = pt[3]
+        par = int(0)  # alternates between consecutive block reductions (blockreduce's partials)
+        rounds = int(0)
+        while i < num_points and rounds < max_rounds:
+            # 1. the round's picks: the start in round 0, else proven picks among the candidates
+            pick_j = pick_i32()
+            pick_x = pick_f32()
+            pick_y = pick_f32()
+            pick_z = pick_f32()
+            count = int(0)
+            if r == 0:
+                cur = int(start[b])
+                c = xyz_of(pd[b, cur])
+                if p == 0 and lane == 0:
+                    out_idx[b, i] = wp.int64(cur)
+                    out_dist[b, i] = INF
+                pick_j[0] = cur
+                pick_x[0] = c[0]
+                pick_y[0] = c[1]
+                pick_z[0] = c[2]
+                count = 1
+                i += 1
+            else:
+                tag = wp.int64(r - 1) & TAG_MASK
+                buf = (r - 1) % 2
+                # the candidates this lane reads: blocks lane, lane + width, ... (one on CUDA,
+                # where a block has more lanes than a cloud has blocks), first and second each
+                ck = cand_i64()
+                cx = cand_i64()
+                cy = cand_i64()
+                cz = cand_i64()
+                lost = bool(False)
+                for e in range(2 * CPL):
+                    qb = lane + (e // 2) * width
+                    if qb < blocks:
+                        v = tagged4(slots, buf, b, qb * WORDS + (e % 2) * 4, tag, spin_limit)
+                        if v[0] == LOST:
+                            lost = True
+                        ck[e] = v[0]
+                        cx[e] = v[1]
+                        cy[e] = v[2]
+                        cz[e] = v[3]
+                # the largest second key of all blocks
+                mine2 = wp.int64(0)
+                for e in range(2 * CPL):
+                    if e % 2 == 1:
+                        mine2 = wp.max(mine2, ck[e])
+                bound = br.max_point(br.vec4l(mine2, wp.int64(0), wp.int64(0), wp.int64(0)), par)[0]
+                par = 1 - par
+                go = bool(True)
+                for s in range(PICKS):
+                    if go and i < num_points:
+                        mine = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
+                        for e in range(2 * CPL):
+                            if ck[e] > mine[0]:
+                                mine = br.vec4l(ck[e], cx[e], cy[e], cz[e])
+                        if lost:
+                            mine[0] = LOST
+                        top = br.max_point(mine, par)
+                        par = 1 - par
+                        if top[0] == LOST:
+                            if lane == 0:
+                                wp.atomic_max(failed, 0, 1)
+                            go = False
+                            i = num_points + 1  # leaves the round loop: the launch is void
+                        elif s > 0 and (top[0] < bound or top[0] == wp.int64(0)):
+                            go = False  # not provably the next pick: the next round finds it
+                        else:
+                            cur = int(start[b])
+                            chosen = INF
+                            c = wp.vec3()
+                            if top[0] > wp.int64(0):
+                                cur = key_index(top[0])
+                                chosen = key_dist(top[0])
+                                c = br.value_point(top)
+                            else:
+                                c = xyz_of(pd[b, cur])  # every point chosen: the start again, as fps.py
+                            if p == 0 and lane == 0:
+                                out_idx[b, i] = wp.int64(cur)
+                                out_dist[b, i] = chosen
+                            pick_j[s] = cur
+                            pick_x[s] = c[0]
+                            pick_y[s] = c[1]
+                            pick_z[s] = c[2]
+                            c_ok = finite3(c)
+                            for e in range(2 * CPL):
+                                ck[e] = candidate_after(br.vec4l(ck[e], cx[e], cy[e], cz[e]), cur, c, c_ok)[0]
+                            i += 1
+                            count += 1
+            if i >= num_points:
+                break
+            # 2. relax the slice against the round's picks in order; each lane's two best
+            one = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
+            two = one
+            if wp.static(resident):
+                for k in range(PER_LANE):
+                    j = j0 + lane + k * width
+                    if j < j1:
+                        q = wp.vec3(px[k], py[k], pz[k])
+                        d = dist[k]
+                        for s in range(PICKS):
+                            if s < count:
+                                c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
+                                d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+                        dist[k] = d
+                        key = point_key(d, j)
+                        if key > one[0]:
+                            two = one
+                            one = br.point_value(key, q)
+                        elif key > two[0]:
+                            two = br.point_value(key, q)
+            else:
+                for j in range(j0 + lane, j1, width):
+                    pt = pd[b, j]
+                    q = xyz_of(pt)
+                    d = pt[3]
+                    for s in range(PICKS):
+                        if s < count:
+                            c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
+                            d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+                    if d != pt[3]:
+                        pd[b, j] = wp.vec4(pt[0], pt[1], pt[2], d)
+                    key = point_key(d, j)
+                    if key > one[0]:
+                        two = one
+                        one = br.point_value(key, q)
+                    elif key > two[0]:
+                        two = br.point_value(key, q)
+            # 3. the block's two best (the winner's lane offers its second), published
+            best = br.max_point(one, par)
+            par = 1 - par
+            other = one
+            if one[0] == best[0]:
+                other = two
+            runner = br.max_point(other, par)
+            par = 1 - par
+            if lane == 0:
+                tag = wp.int64(r) & TAG_MASK
+                publish(slots, r % 2, b, p * WORDS, best, tag)
+                publish(slots, r % 2, b, p * WORDS + 4, runner, tag)
+            r += 1
+            rounds += 1
+        if wp.static(resident):
+            for k in range(PER_LANE):
+                j = j0 + lane + k * width
+                if j < j1:
+                    pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+        if lane == 0:
+            state[b, p, 0] = wp.min(i, num_points)
+            state[b, p, 1] = r
+
+    return fps_rounds_kernel
+
+
+# blocks a lane reads at most: 1 (CUDA), or up to LANE_BLOCKS (a block of one lane: the CPU)
+LANE_BLOCKS = 8
+# declared up front, every (poll, form, blocks a lane)
+ROUNDS_KERNELS = {(poll, resident, cpl): make_rounds_kernel(poll, resident, cpl)
+                  for poll in POLLS for resident in (False, True) for cpl in (1, LANE_BLOCKS)}
+
+
+def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.array, failed: wp.array,
+                      out_idx: wp.array, out_dist: wp.array, device: wp.DeviceLike,
+                      stream: Optional[wp.Stream] = None, max_rounds: Optional[int] = None,
+                      spin_limit: int = 1 << 22, block_dim: int = BLOCK_DIM, resident: bool = False,
+                      poll: str = "atomic") -> None:
+    """Rounds of the greedy loop on (B, P) blocks (all of them, or ``max_rounds``), block p
+    owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
+
+    start (B,) int64; pd (B, N) vec4 from ``fps_grid.launch_init`` (updated in place); slots
+    (2, B, P * WORDS) int64 filled with ``fps_grid.SLOT_INIT`` per buffer; state (B, P, 2) int32,
+    zeros before the first launch (picks made, rounds done); failed (1,) int32, 0, raised when a
+    poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as ``fps.launch_fps``.
+    ``resident``: slices in registers (``fps_grid.fits_registers``); ``poll``: as ``fps_grid``.
+    """
+    if poll not in POLLS:
+        raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
+    B, P = slots.shape[1], slots.shape[2] // WORDS
+    M = out_idx.shape[1]
+    # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on
+    lanes = block_dim if wp.get_device(device).is_cuda or wp.config.enable_cpu_blocks else 1
+    per_lane = (P + lanes - 1) // lanes
+    if per_lane > LANE_BLOCKS:
+        raise ValueError(f"slots: {P} blocks a cloud exceed {LANE_BLOCKS} blocks x {lanes} lanes")
+    if resident and not fits_registers(pd.shape[1], P, lanes):
+        raise ValueError(f"resident: a slice of {(pd.shape[1] + P - 1) // P} points exceeds {PER_LANE} points x "
+                         f"{lanes} lanes")
+    wp.launch_tiled(
+        ROUNDS_KERNELS[poll, resident, 1 if per_lane == 1 else LANE_BLOCKS], dim=[B, P],
+        inputs=[start, M, M if max_rounds is None else max_rounds, (pd.shape[1] + P - 1) // P, spin_limit],
+        outputs=[pd, slots, state, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
+    )
