@@ -32,6 +32,9 @@ GRID_RESIDENT_MIN_SLICE = 2048
 
 # what the grid kernel's blocks exchange (FpsPlan.exchange): fps_grid's, then fps_rounds'
 EXCHANGES = (*fps_grid.WORDS, "rounds")
+# the planner's: the one measured on a GPU ("key", session 5). "point", "line" and "rounds"
+# are exact on every test here (CPU, and CPU cooperative blocks) and wait for a GPU run
+GRID_EXCHANGE = "key"
 
 
 @dataclass(frozen=True)
@@ -122,9 +125,9 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
             # half the blocks, slices in registers: fewer blocks meet each step. H100, session 5
             # (bench/fps_tune.py, 1 x 172,800): 66 blocks resident 13.6 ms against 14.5 ms on
             # 132 in memory; 1 x 61,200 keeps its 60 blocks (halved: 2,040-point slices)
-            return FpsPlan("grid", blocks=half, block_dim=fps_grid.BLOCK_DIM, resident=True)
+            return FpsPlan("grid", blocks=half, block_dim=fps_grid.BLOCK_DIM, resident=True, exchange=GRID_EXCHANGE)
         slice_ = math.ceil(points / blocks)
-        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM,
+        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange=GRID_EXCHANGE,
                        resident=slice_ >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, blocks))
     return CUDA_PLAN
 
