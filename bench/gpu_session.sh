@@ -71,25 +71,25 @@ kernels)
     --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py --ignore=tests/test_cluster_job.py \
     --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py \
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
-  for b in fused host_overhead; do
-    step "bench $b"
-    within 45 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  done
-  step "bench fps_tune (the online cloud: grid widths, forms and polls against one block)"
+  step "bench fps_tune (the online cloud: rounds, exchanges, widths, forms and polls against one block)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fps_tune (one fused frame, 61,200 points)"
-  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 8 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
-  within 25 python -m warp_obs.bench.fps_tune --device cuda --budget 4 2>&1 | tee -a "$OUT/bench.log"
   if [[ -n ${TC_PID:-} ]]; then
     step "waiting for the torch_cluster FPS build"
     within 60 tail --pid="$TC_PID" -f /dev/null
     tail -3 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
   fi
-  for b in online downsample; do
+  step "bench online"
+  within 80 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  for b in fused host_overhead; do
     step "bench $b"
-    within 100 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
+    within 45 python -m warp_obs.bench.$b --device cuda 2>&1 | tee -a "$OUT/bench.log"
   done
+  step "bench fps_tune (one fused frame, 61,200 points)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 8 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --budget 4 2>&1 | tee -a "$OUT/bench.log"
+  step "bench downsample"
+  within 100 python -m warp_obs.bench.downsample --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench segmentation"
   within 40 python -m warp_obs.bench.segmentation --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (8 clouds of 61,200)"
