@@ -41,18 +41,18 @@ fi
 
 case "${1:-kernels}" in
 quick)
-  # a short lease (BUDGET of 3 minutes or so): the changed kernels on CUDA, then the headline figures
-  step "pytest on CUDA (quick: FPS plans, point clouds, transforms)"
-  within 80 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py tests/test_pointcloud.py \
-    tests/test_transforms_depth.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
-  step "bench fused"
-  within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  # a short lease (BUDGET of 4 minutes or so): the new CUDA code's tests, then the headline figures
+  step "pytest on CUDA (quick: block reductions, FPS plans, point clouds, transforms)"
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
+    tests/test_pointcloud.py tests/test_transforms_depth.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 30 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 10 2>&1 | tee -a "$OUT/bench.log"
+  step "bench online"
+  within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fused"
+  within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench host_overhead"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  step "bench online"
-  within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   ;;
 kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
