@@ -215,6 +215,37 @@ def relax_value(q: wp.vec3, d: wp.float32, j: int, cur: int, c: wp.vec3, c_ok: b
     return d
 
 
+@wp.func
+def load_slice(pd: wp.array2d(dtype=wp.vec4), b: int, j0: int, j1: int, lane: int, width: int):
+    # a lane's PER_LANE points of the slice [j0, j1) and their running distances, for the
+    # resident forms (loops unrolled: registers); -1 past the slice, below every candidate
+    px = lane_f32()
+    py = lane_f32()
+    pz = lane_f32()
+    dist = lane_f32()
+    for k in range(PER_LANE):
+        j = j0 + lane + k * width
+        dist[k] = wp.float32(-1.0)
+        if j < j1:
+            pt = pd[b, j]
+            px[k] = pt[0]
+            py[k] = pt[1]
+            pz[k] = pt[2]
+            dist[k] = pt[3]
+    return px, py, pz, dist
+
+
+@wp.func
+def store_slice(pd: wp.array2d(dtype=wp.vec4), b: int, j0: int, j1: int, lane: int, width: int, px: lane_f32,
+                py: lane_f32, pz: lane_f32, dist: lane_f32):
+    # load_slice's points back, with their distances: the next launch (the CPU's step launches)
+    # carries on from pd
+    for k in range(PER_LANE):
+        j = j0 + lane + k * width
+        if j < j1:
+            pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+
+
 @wp.kernel
 def init_kernel(
     # inputs
@@ -277,15 +308,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
         pz = lane_f32()
         dist = lane_f32()
         if wp.static(resident):
-            for k in range(PER_LANE):
-                j = j0 + lane + k * width
-                dist[k] = wp.float32(-1.0)  # past the slice: below every candidate, never chosen
-                if j < j1:
-                    pt = pd[b, j]
-                    px[k] = pt[0]
-                    py[k] = pt[1]
-                    pz[k] = pt[2]
-                    dist[k] = pt[3]
+            px, py, pz, dist = load_slice(pd, b, j0, j1, lane, width)
         for i in range(step_begin, step_end):
             # 1. the point of step i: the start, or the best of the blocks' keys of step i - 1
             won = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
@@ -356,10 +379,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
                 if lane == 0:
                     store(slots, i % 2, b, stride * p, top + tag)
         if wp.static(resident):
-            for k in range(PER_LANE):
-                j = j0 + lane + k * width
-                if j < j1:
-                    pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+            store_slice(pd, b, j0, j1, lane, width, px, py, pz, dist)
 
     return fps_grid_kernel
 

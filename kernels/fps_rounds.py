@@ -33,7 +33,7 @@ import warp as wp
 from . import blockreduce as br
 from .fps import INF, finite3, xyz_of
 from .fps_grid import (BLOCK_DIM, INDEX_SHIFT, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index,
-                       lane_f32, point_key, relax_value)
+                       lane_f32, load_slice, point_key, relax_value, store_slice)
 
 # fuse_fp off as in every FPS module: the same rounding on the CPU and on CUDA
 wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
@@ -52,6 +52,28 @@ def candidate_after(v: br.vec4l, cur: int, c: wp.vec3, c_ok: bool) -> br.vec4l:
     j = key_index(v[0])
     d = relax_value(br.value_point(v), key_dist(v[0]), j, cur, c, c_ok)
     return br.vec4l(point_key(d, j), v[1], v[2], v[3])
+
+
+@wp.func
+def relax_picks(q: wp.vec3, d: wp.float32, j: int, count: int, pick_j: pick_i32, pick_x: pick_f32,
+                pick_y: pick_f32, pick_z: pick_f32) -> wp.float32:
+    # a point's running distance after the round's picks 0..count-1, in order (as count steps
+    # of fps.relax would leave it)
+    for s in range(PICKS):
+        if s < count:
+            c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
+            d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+    return d
+
+
+@wp.func
+def keep_two(one: br.vec4l, two: br.vec4l, key: wp.int64, q: wp.vec3):
+    # a lane's two best (key, point) once it has seen key at q
+    if key > one[0]:
+        return br.point_value(key, q), one
+    if key > two[0]:
+        return one, br.point_value(key, q)
+    return one, two
 
 
 def make_rounds_kernel(poll: str, resident: bool, cpl: int):
@@ -119,15 +141,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
         pz = lane_f32()
         dist = lane_f32()
         if wp.static(resident):
-            for k in range(PER_LANE):
-                j = j0 + lane + k * width
-                dist[k] = wp.float32(-1.0)
-                if j < j1:
-                    pt = pd[b, j]
-                    px[k] = pt[0]
-                    py[k] = pt[1]
-                    pz[k] = pt[2]
-                    dist[k] = pt[3]
+            px, py, pz, dist = load_slice(pd, b, j0, j1, lane, width)
         par = int(0)  # alternates between consecutive block reductions (blockreduce's partials)
         rounds = int(0)
         while i < num_points and rounds < max_rounds:
@@ -226,35 +240,17 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                     j = j0 + lane + k * width
                     if j < j1:
                         q = wp.vec3(px[k], py[k], pz[k])
-                        d = dist[k]
-                        for s in range(PICKS):
-                            if s < count:
-                                c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
-                                d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+                        d = relax_picks(q, dist[k], j, count, pick_j, pick_x, pick_y, pick_z)
                         dist[k] = d
-                        key = point_key(d, j)
-                        if key > one[0]:
-                            two = one
-                            one = br.point_value(key, q)
-                        elif key > two[0]:
-                            two = br.point_value(key, q)
+                        one, two = keep_two(one, two, point_key(d, j), q)
             else:
                 for j in range(j0 + lane, j1, width):
                     pt = pd[b, j]
                     q = xyz_of(pt)
-                    d = pt[3]
-                    for s in range(PICKS):
-                        if s < count:
-                            c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
-                            d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+                    d = relax_picks(q, pt[3], j, count, pick_j, pick_x, pick_y, pick_z)
                     if d != pt[3]:
                         pd[b, j] = wp.vec4(pt[0], pt[1], pt[2], d)
-                    key = point_key(d, j)
-                    if key > one[0]:
-                        two = one
-                        one = br.point_value(key, q)
-                    elif key > two[0]:
-                        two = br.point_value(key, q)
+                    one, two = keep_two(one, two, point_key(d, j), q)
             # 3. the block's two best (the winner's lane offers its second), published
             best = br.max_point(one, par)
             par = 1 - par
@@ -270,10 +266,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
             r += 1
             rounds += 1
         if wp.static(resident):
-            for k in range(PER_LANE):
-                j = j0 + lane + k * width
-                if j < j1:
-                    pd[b, j] = wp.vec4(px[k], py[k], pz[k], dist[k])
+            store_slice(pd, b, j0, j1, lane, width, px, py, pz, dist)
         if lane == 0:
             state[b, p, 0] = wp.min(i, num_points)
             state[b, p, 1] = r
