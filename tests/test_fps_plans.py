@@ -134,6 +134,15 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
+@pytest.mark.skipif(not wp.is_cpu_available() or wp.config.enable_cpu_blocks, reason="needs one-lane CPU blocks")
+def test_rounds_kernel_names_too_many_blocks_a_lane():
+    # a one-lane block reads the candidates of at most fps_rounds.LANE_BLOCKS blocks
+    xyz = torch.rand(1, 400, 3)
+    with pytest.raises(ValueError, match="9 blocks a cloud exceed 8 blocks x 1 lanes"):
+        ds.run_fps(xyz, 20, torch.zeros(1, dtype=torch.int64), FpsPlan("grid", blocks=9, step_launches=True,
+                                                                       exchange="rounds"))
+
+
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)
