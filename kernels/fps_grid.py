@@ -162,13 +162,47 @@ WORDS = {"key": 1, "point": 4, "line": 16}
 KERNEL_OF = {"key": "key", "point": "point", "line": "point"}
 
 
-def make_step_point(load):
-    """``step_point`` reading the slots with ``load``."""
+def make_point_io(load, store):
+    """``read_point`` and ``write_point``: a block's (key, x, y, z) in four tagged words at w,
+    read with ``load`` and written with ``store``."""
 
     @wp.func
     def all_tagged(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> bool:
         return ((k & TAG_MASK) == tag and (x & TAG_MASK) == tag and (y & TAG_MASK) == tag
                 and (z & TAG_MASK) == tag)
+
+    @wp.func
+    def read_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
+                   spin_limit: int) -> br.vec4l:
+        # the four words in one round trip (independent loads), again until all carry tag;
+        # key LOST where they never did within spin_limit tries
+        k = load(slots, buf, b, w)
+        x = load(slots, buf, b, w + 1)
+        y = load(slots, buf, b, w + 2)
+        z = load(slots, buf, b, w + 3)
+        tries = int(0)
+        while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
+            k = load(slots, buf, b, w)
+            x = load(slots, buf, b, w + 1)
+            y = load(slots, buf, b, w + 2)
+            z = load(slots, buf, b, w + 3)
+            tries += 1
+        if not all_tagged(k, x, y, z, tag):
+            return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
+        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
+
+    @wp.func
+    def write_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, v: br.vec4l, tag: wp.int64):
+        # the point first, then the key: a reader mostly finds all four tagged at once
+        for k in range(1, 4):
+            store(slots, buf, b, w + k, v[k] * INDEX_SHIFT + tag)
+        store(slots, buf, b, w, v[0] + tag)
+
+    return read_point, write_point
+
+
+def make_step_point(read_point):
+    """``step_point`` reading the blocks' words with ``read_point``."""
 
     @wp.func
     def step_point(i: int, b: int, slots: wp.array3d(dtype=wp.int64), lane: int, width: int,
@@ -179,26 +213,12 @@ def make_step_point(load):
         best = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
         if i > 0:
             tag = wp.int64(i - 1) & TAG_MASK
-            buf = (i - 1) % 2
             for q in range(lane, slots.shape[2] // stride, width):
-                # the four words in one round trip (independent loads), again until all carry
-                # the step's tag
-                k = load(slots, buf, b, stride * q)
-                x = load(slots, buf, b, stride * q + 1)
-                y = load(slots, buf, b, stride * q + 2)
-                z = load(slots, buf, b, stride * q + 3)
-                tries = int(0)
-                while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
-                    k = load(slots, buf, b, stride * q)
-                    x = load(slots, buf, b, stride * q + 1)
-                    y = load(slots, buf, b, stride * q + 2)
-                    z = load(slots, buf, b, stride * q + 3)
-                    tries += 1
-                if not all_tagged(k, x, y, z, tag):
+                v = read_point(slots, (i - 1) % 2, b, stride * q, tag, spin_limit)
+                if v[0] == LOST:
                     best[0] = LOST
-                elif k - tag > best[0]:
-                    best = br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT,
-                                    (z - tag) // INDEX_SHIFT)
+                elif v[0] > best[0]:
+                    best = v
             best = br.max_point(best, 0)
         return best
 
@@ -273,8 +293,9 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
     block's slice in registers (``resident``) or in ``pd``, the blocks exchanging their best
     key alone (``exchange`` "key": the point is then read from pd) or with its point ("point")."""
     load, store = POLLS[poll]
+    read_point, write_point = make_point_io(load, store)
     step_key = make_step_key(load)
-    step_point = make_step_point(load)
+    step_point = make_step_point(read_point)
     point = exchange == "point"
 
     @wp.kernel
@@ -370,10 +391,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
             if wp.static(point):
                 best = br.max_point(mine, 1)
                 if lane == 0:
-                    # the coordinates first: a reader then mostly finds them tagged with the key
-                    for w in range(1, 4):
-                        store(slots, i % 2, b, stride * p + w, best[w] * INDEX_SHIFT + tag)
-                    store(slots, i % 2, b, stride * p, best[0] + tag)
+                    write_point(slots, i % 2, b, stride * p, best, tag)
             else:
                 top = wp.tile_extract(wp.tile_max(wp.tile(mine[0])), 0)
                 if lane == 0:

@@ -32,8 +32,8 @@ import warp as wp
 
 from . import blockreduce as br
 from .fps import INF, finite3, xyz_of
-from .fps_grid import (BLOCK_DIM, INDEX_SHIFT, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index,
-                       lane_f32, load_slice, point_key, relax_value, store_slice)
+from .fps_grid import (BLOCK_DIM, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index, lane_f32,
+                       load_slice, make_point_io, point_key, relax_value, store_slice)
 
 # fuse_fp off as in every FPS module: the same rounding on the CPU and on CUDA
 wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
@@ -80,36 +80,9 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
     """The rounds kernel, slots read and written the ``poll`` way (``fps_grid.POLLS``), each
     block's slice in registers (``resident``) or in ``pd``, a lane reading the candidates of
     ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks)."""
-    load, store = POLLS[poll]
+    read_point, write_point = make_point_io(*POLLS[poll])
     CPL = cpl
     cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
-
-    @wp.func
-    def tagged4(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
-                spin_limit: int) -> br.vec4l:
-        # the four words at w once all carry tag (one round trip a try); key LOST if never
-        k = load(slots, buf, b, w)
-        x = load(slots, buf, b, w + 1)
-        y = load(slots, buf, b, w + 2)
-        z = load(slots, buf, b, w + 3)
-        tries = int(0)
-        while ((k & TAG_MASK) != tag or (x & TAG_MASK) != tag or (y & TAG_MASK) != tag
-               or (z & TAG_MASK) != tag) and tries < spin_limit:
-            k = load(slots, buf, b, w)
-            x = load(slots, buf, b, w + 1)
-            y = load(slots, buf, b, w + 2)
-            z = load(slots, buf, b, w + 3)
-            tries += 1
-        if (k & TAG_MASK) != tag or (x & TAG_MASK) != tag or (y & TAG_MASK) != tag or (z & TAG_MASK) != tag:
-            return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
-        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
-
-    @wp.func
-    def publish(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, v: br.vec4l, tag: wp.int64):
-        # the point first, then the key: a reader mostly finds all four tagged at once
-        for k in range(1, 4):
-            store(slots, buf, b, w + k, v[k] * INDEX_SHIFT + tag)
-        store(slots, buf, b, w, v[0] + tag)
 
     @wp.kernel
     def fps_rounds_kernel(
@@ -176,7 +149,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                 for e in range(2 * CPL):
                     qb = lane + (e // 2) * width
                     if qb < blocks:
-                        v = tagged4(slots, buf, b, qb * WORDS + (e % 2) * 4, tag, spin_limit)
+                        v = read_point(slots, buf, b, qb * WORDS + (e % 2) * 4, tag, spin_limit)
                         if v[0] == LOST:
                             lost = True
                         ck[e] = v[0]
@@ -261,8 +234,8 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
             par = 1 - par
             if lane == 0:
                 tag = wp.int64(r) & TAG_MASK
-                publish(slots, r % 2, b, p * WORDS, best, tag)
-                publish(slots, r % 2, b, p * WORDS + 4, runner, tag)
+                write_point(slots, r % 2, b, p * WORDS, best, tag)
+                write_point(slots, r % 2, b, p * WORDS + 4, runner, tag)
             r += 1
             rounds += 1
         if wp.static(resident):
