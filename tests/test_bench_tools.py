@@ -29,3 +29,20 @@ def test_back_to_back_time_is_the_time_a_call():
     t = back_to_back_time(lambda: (calls.append(1), time.sleep(0.004)), torch.device("cpu"), calls=5, repeats=3)
     assert len(calls) == 1 + 5 * 3  # one warm-up call, then the timed runs
     assert 0.004 <= t < 0.04
+
+
+def test_rounds_model_makes_the_greedy_picks_in_fewer_rounds(rng):
+    # bench/rounds_model.py (the rounds kernel's rule, float64) against a plain float64 greedy
+    # loop (ties to the lowest index): the same sequence, in fewer exchanges than picks
+    from warp_obs.bench.rounds_model import rounds
+
+    xyz = rng.normal(size=(2000, 3))
+    seq, n = rounds(xyz, 200, blocks=8, picks=8, start=0)
+    d = np.full(len(xyz), np.inf)
+    want = [0]
+    for _ in range(199):
+        d = np.minimum(d, ((xyz - xyz[want[-1]]) ** 2).sum(1))
+        d[want] = -1.0
+        want.append(int(np.argmax(d)))
+    assert np.array_equal(seq, want)
+    assert 200 / 8 <= n < 150
