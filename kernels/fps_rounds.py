@@ -16,8 +16,9 @@ blocks meet once per *round*, and a round makes as many greedy picks as can be p
 
 Every block computes the same picks from the same words, so the result is ``fps.py``'s, index
 for index and distance for distance (keys as ``fps_grid``: the distance's bits, then the
-lowest index first on ties). On fused R1Pro frames a round makes about five picks (a numpy
-model, 66 blocks: 4,096 picks in 674 rounds): fewer exchanges, a little more arithmetic.
+lowest index first on ties). A round makes about six picks (``bench/rounds_model.py``: the
+online cloud, 1 x 172,800 on 66 blocks, 4,096 picks in 674 rounds; one fused frame, 1 x 61,200
+on 60 blocks, 633): fewer exchanges, a little more arithmetic.
 
 Blocks meet through ``slots`` (2, B, 16 P) int64 as in ``fps_grid`` (each word tagged with
 the round, the key written after its point, buffers alternating by round) and keep their
