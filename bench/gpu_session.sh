@@ -41,7 +41,7 @@ fi
 
 case "${1:-kernels}" in
 quick)
-  # a short lease (BUDGET of 4 minutes or so): the new CUDA code's tests, then the headline figures
+  # a short lease (BUDGET of 4 to 5 minutes): the new CUDA code's tests, then the headline figures
   step "pytest on CUDA (quick: block reductions, FPS plans, point clouds, transforms)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
     tests/test_pointcloud.py tests/test_transforms_depth.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
@@ -53,6 +53,8 @@ quick)
   within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench host_overhead"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --budget 4 2>&1 | tee -a "$OUT/bench.log"
   ;;
 kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
