@@ -19,6 +19,9 @@ import av
 import numpy as np
 import torch
 
+# PyAV turns primary_ctx on for hardware-owned CUDA frames; FFmpeg refuses both (EINVAL)
+OTHER = {"current_ctx": "primary_ctx", "primary_ctx": "current_ctx"}
+
 
 def _write(path: str, depth: bool, n: int = 24, size: int = 240) -> None:
     g = np.random.default_rng(0)
@@ -82,7 +85,8 @@ def check(path: str, ctx: str, thread: bool) -> str:
     def run():
         try:
             _bind()
-            acc = HWAccel(device_type="cuda", device="0", allow_software_fallback=False, options={ctx: "1"},
+            acc = HWAccel(device_type="cuda", device="0", allow_software_fallback=False,
+                          options={ctx: "1", OTHER[ctx]: "0"},
                           is_hw_owned=True)
             got, how = [], None
             with av.open(path, hwaccel=acc) as c:

@@ -18,6 +18,9 @@ import av
 import numpy as np
 import torch
 
+# PyAV turns primary_ctx on for hardware-owned CUDA frames; FFmpeg refuses both (EINVAL)
+OTHER = {"current_ctx": "primary_ctx", "primary_ctx": "current_ctx"}
+
 
 def _write(path: str, kind: str, frames: int, size: int) -> None:
     g = np.random.default_rng(0)
@@ -66,7 +69,8 @@ def _hw_decode(path: str, hw_owned: bool, keep: bool, ctx: str = "current_ctx"):
 
     # the loaders' settings: FFmpeg on torch's (primary) CUDA context, made current here
     def acc():
-        return HWAccel(device_type="cuda", device="0", allow_software_fallback=False, options={ctx: "1"},
+        return HWAccel(device_type="cuda", device="0", allow_software_fallback=False,
+                       options={ctx: "1", OTHER[ctx]: "0"},
                        is_hw_owned=hw_owned)
 
     info = {}

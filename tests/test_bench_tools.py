@@ -2,11 +2,14 @@
 comparison must report equal stages as equal and name a 1-ulp change."""
 
 import numpy as np
+import pytest
 import torch
+import warp as wp
 
 from warp_obs.bench import parity_dump
 
 
+@pytest.mark.skipif(not wp.is_cpu_available(), reason="needs Warp's CPU backend (the dump runs on the CPU)")
 def test_parity_dump_finds_a_one_ulp_change(tmp_path):
     got = parity_dump.stages(torch.device("cpu"))
     assert got["fps_idx"].shape == (1, 4096) and got["step"].shape == (1, 4096, 6)

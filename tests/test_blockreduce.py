@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warp_obs import _torch as wo_torch
 from warp_obs.kernels import blockreduce as br
 
 ROUNDS = 6
@@ -40,7 +41,7 @@ def _lanes(device):
 
 def test_block_max_and_scan_equal_numpy(device, rng):
     lanes = _lanes(device)
-    wdev = wp.device_from_torch(device)
+    wdev = wo_torch.wp_device(device)  # torch.device('cuda') has no index
     shape = (ROUNDS, BLOCKS, lanes)
     # distinct keys (as the FPS keys, which carry a point's index), negative ones too, and
     # points with any float bits (negative zero, huge, tiny)
@@ -71,7 +72,7 @@ def test_block_max_and_scan_equal_numpy(device, rng):
 def test_block_max_tie_keeps_the_lowest_lane(device):
     if device.type != "cuda":
         pytest.skip("a block of one lane has no ties")
-    wdev = wp.device_from_torch(device)
+    wdev = wo_torch.wp_device(device)  # torch.device('cuda') has no index
     shape = (2, 1, 256)
     keys = np.zeros(shape, np.int64)
     keys[:, 0, [37, 70, 200]] = 99  # three lanes, three warps, one key

@@ -183,12 +183,14 @@ def test_hw_frame_planes_reads_pitched_planes_through_their_pointers(fmt):
 
 def test_nvdec_settings_try_torchs_context_first():
     # measured on an H100 with PyAV 19.1: primary_ctx fails (ENOTSUP) once torch has made the
-    # primary context; current_ctx with that context bound on the thread goes first
+    # primary context; current_ctx with that context bound on the thread goes first, with
+    # primary_ctx named off (PyAV turns it on for hardware-owned frames; both: EINVAL)
     pytest.importorskip("av.codec.hwaccel")
     from warp_obs.behavior.video import _hw_accels
 
     makers = _hw_accels(torch.device("cuda", 1))
     assert [label for label, _ in makers] == ["current_ctx", "primary_ctx"]
     for label, make in makers:
-        assert make.keywords["options"] == {label: "1"} and make.keywords["is_hw_owned"]
+        other = "primary_ctx" if label == "current_ctx" else "current_ctx"
+        assert make.keywords["options"] == {label: "1", other: "0"} and make.keywords["is_hw_owned"]
         assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]

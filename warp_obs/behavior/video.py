@@ -164,19 +164,21 @@ _NOTICES: set = set()
 def _hw_accels(device: torch.device):
     """(label, HWAccel maker) to try in turn for NVDEC on ``device``. FFmpeg must decode in the
     CUDA context torch and Warp use (the device's primary context), or their kernels cannot
-    read its surfaces. Measured on an H100 node with PyAV 19.1 (session 5): ``primary_ctx``
-    fails with ENOTSUP ("Operation not supported": FFmpeg refuses a primary context already
-    made, by torch, with other flags than its own), and ``current_ctx`` with EINVAL when the
-    opening thread has no current context (the runtime API does not bind one there). So
-    ``current_ctx`` goes first, with the primary context made current by the driver API
-    (``_open_on_device``), then ``primary_ctx``. A fresh HWAccel for every open: one is bound
-    to the codec it was created for."""
+    read its surfaces. ``current_ctx`` goes first, with the primary context made current by the
+    driver API (``_open_on_device``), then ``primary_ctx``. Each names the other off: PyAV
+    (19.1) adds ``primary_ctx=1`` to a hardware-owned CUDA HWAccel's options, and FFmpeg
+    refuses both at once with EINVAL ("Requested both primary and current CUDA context"), what
+    an H100 node gave in sessions 5 and 8 while ``current_ctx`` alone was asked for. FFmpeg's
+    ``primary_ctx`` fails with ENOTSUP once torch has made that context (its flags are not
+    FFmpeg's CU_CTX_SCHED_BLOCKING_SYNC). A fresh HWAccel for every open: one is bound to the
+    codec it was created for."""
     from av.codec.hwaccel import HWAccel
 
     where = str(_cuda_index(device))
     return [(label, functools.partial(HWAccel, device_type="cuda", device=where, allow_software_fallback=False,
-                                      options={label: "1"}, is_hw_owned=True))
-            for label in ("current_ctx", "primary_ctx")]
+                                      options=options, is_hw_owned=True))
+            for label, options in (("current_ctx", {"current_ctx": "1", "primary_ctx": "0"}),
+                                   ("primary_ctx", {"primary_ctx": "1", "current_ctx": "0"}))]
 
 
 def _cuda_index(device: torch.device) -> int:
