@@ -37,15 +37,18 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
     most = wp.get_device(wo._torch.wp_device(dev)).sm_count // max(B, 1)
     widths = sorted(w for w in {2, most // 4, most // 2, most} if 2 <= w <= most)
     # (several proven picks a round first; then the blocks exchanging their best points, a line
-    # each or packed, then their keys alone; the slots polled by atomics, then by volatile loads)
+    # each or packed, then their keys alone; the keys polled first, then every word by volatile
+    # loads, then by atomics)
     plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=res, poll=poll, exchange="rounds")
-             for w in widths for res in (True, False) if fps_grid.fits_registers(points, w) or not res
-             for poll in ("volatile", "atomic")]
+             for w in sorted(widths, reverse=True) for res in (False, True)
+             if fps_grid.fits_registers(points, w) or not res
+             for poll in ("key_first", "volatile", "atomic")]
     plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=True, poll=poll, exchange=x)
              for x in ("line", "point", "key") for w in widths if fps_grid.fits_registers(points, w)
-             for poll in fps_grid.POLLS]
+             for poll in fps_grid.POLLS if x != "key" or poll not in fps_grid.KEY_FIRST]
     plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, poll=poll, exchange=x)
-              for x in ("line", "point", "key") for w in widths for poll in fps_grid.POLLS]
+              for x in ("line", "point", "key") for w in widths for poll in fps_grid.POLLS
+              if x != "key" or poll not in fps_grid.KEY_FIRST]
     plans += [FpsPlan("grid", blocks=w, block_dim=128) for w in widths]
     # the block kernel with one-barrier block operations, then Warp's tile operations
     plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k, native_sync=True)

@@ -5,12 +5,14 @@
 #   kernels: carry .gpu/warp.tar.xz .gpu/setup.sh .gpu-extra/torch_cluster-1.6.3.tar.gz
 #            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
+#   fps:     the same carry as kernels: the FPS tests and planner sweeps alone (a short lease)
+#   nvdec:   carry .gpu/av .gpu/setup.sh after fps: NVDEC's tests, e2e, probe (a short lease)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|fps|nvdec
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -106,6 +108,35 @@ kernels)
   fi
   step "bench fps_tune (500 clouds, the rest of the sweep)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+fps)
+  # a short lease for the FPS planner: the CUDA FPS tests, then the online cloud's sweep and
+  # bench, one fused frame and 8 of them (the rounds kernel's polls against the key exchange)
+  step "pytest on CUDA (FPS plans, block reductions, FPS)"
+  within 120 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
+    tests/test_downsample.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  step "bench fps_tune (the online cloud)"
+  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  step "bench online"
+  within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (one fused frame, then 8)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+nvdec)
+  # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
+  # .gpu-extra/warp-clang.so.xz too: the CPU-decoding side of the comparison runs Warp on the CPU
+  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
+    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
+  fi
+  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
+  within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
+  step "pytest: NVDEC against CPU decoding"
+  within 60 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
+  step "bench e2e (1000 frames, CPU decoding then NVDEC)"
+  within 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders cpu nvdec 2>&1 | tee -a "$OUT/bench.log"
+  step "NVDEC probe"
+  within 60 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
   ;;
 video)
   site=/tmp/site

@@ -113,7 +113,13 @@ def load_volatile(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int) -
 def store_volatile(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, q: int, v: wp.int64): ...
 
 
-POLLS = {"atomic": (load_atomic, store_atomic), "volatile": (load_volatile, store_volatile)}
+POLLS = {"atomic": (load_atomic, store_atomic), "volatile": (load_volatile, store_volatile),
+         "key_first": (load_volatile, store_volatile)}
+# polls that wait on the key words alone and read the points once the keys carry the step's
+# tag: while blocks wait, every block's lanes poll one word a block instead of four (eight in
+# the rounds kernel), the traffic that made the point exchange slower than the key one on an
+# H100 (session 8). For the key exchange the same as "volatile"
+KEY_FIRST = ("key_first",)
 
 
 def make_step_key(load):
@@ -162,34 +168,77 @@ WORDS = {"key": 1, "point": 4, "line": 16}
 KERNEL_OF = {"key": "key", "point": "point", "line": "point"}
 
 
-def make_point_io(load, store):
-    """``read_point`` and ``write_point``: a block's (key, x, y, z) in four tagged words at w,
-    read with ``load`` and written with ``store``."""
+def make_point_io(load, store, key_first: bool = False):
+    """``read_point``, ``read_pair`` and ``write_point``: a block's (key, x, y, z) in four
+    tagged words at w, read with ``load`` (``key_first``: waiting on the key word alone before
+    the point's words are read) and written with ``store``."""
+
+    @wp.func
+    def tagged(v: wp.int64, tag: wp.int64) -> bool:
+        return (v & TAG_MASK) == tag
 
     @wp.func
     def all_tagged(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> bool:
-        return ((k & TAG_MASK) == tag and (x & TAG_MASK) == tag and (y & TAG_MASK) == tag
-                and (z & TAG_MASK) == tag)
+        return tagged(k, tag) and tagged(x, tag) and tagged(y, tag) and tagged(z, tag)
+
+    @wp.func
+    def untag(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> br.vec4l:
+        if not all_tagged(k, x, y, z, tag):
+            return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
+        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
 
     @wp.func
     def read_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
                    spin_limit: int) -> br.vec4l:
         # the four words in one round trip (independent loads), again until all carry tag;
         # key LOST where they never did within spin_limit tries
+        tries = int(0)
         k = load(slots, buf, b, w)
+        if wp.static(key_first):
+            while not tagged(k, tag) and tries < spin_limit:
+                k = load(slots, buf, b, w)
+                tries += 1
         x = load(slots, buf, b, w + 1)
         y = load(slots, buf, b, w + 2)
         z = load(slots, buf, b, w + 3)
-        tries = int(0)
         while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
             k = load(slots, buf, b, w)
             x = load(slots, buf, b, w + 1)
             y = load(slots, buf, b, w + 2)
             z = load(slots, buf, b, w + 3)
             tries += 1
-        if not all_tagged(k, x, y, z, tag):
-            return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
-        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
+        return untag(k, x, y, z, tag)
+
+    @wp.func
+    def read_pair(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
+                  spin_limit: int):
+        # two points at w and w + 4 (a block's first and second, fps_rounds), all eight words
+        # in one round trip; key_first: both keys first
+        tries = int(0)
+        k0 = load(slots, buf, b, w)
+        k1 = load(slots, buf, b, w + 4)
+        if wp.static(key_first):
+            while not (tagged(k0, tag) and tagged(k1, tag)) and tries < spin_limit:
+                k0 = load(slots, buf, b, w)
+                k1 = load(slots, buf, b, w + 4)
+                tries += 1
+        x0 = load(slots, buf, b, w + 1)
+        y0 = load(slots, buf, b, w + 2)
+        z0 = load(slots, buf, b, w + 3)
+        x1 = load(slots, buf, b, w + 5)
+        y1 = load(slots, buf, b, w + 6)
+        z1 = load(slots, buf, b, w + 7)
+        while not (all_tagged(k0, x0, y0, z0, tag) and all_tagged(k1, x1, y1, z1, tag)) and tries < spin_limit:
+            k0 = load(slots, buf, b, w)
+            x0 = load(slots, buf, b, w + 1)
+            y0 = load(slots, buf, b, w + 2)
+            z0 = load(slots, buf, b, w + 3)
+            k1 = load(slots, buf, b, w + 4)
+            x1 = load(slots, buf, b, w + 5)
+            y1 = load(slots, buf, b, w + 6)
+            z1 = load(slots, buf, b, w + 7)
+            tries += 1
+        return untag(k0, x0, y0, z0, tag), untag(k1, x1, y1, z1, tag)
 
     @wp.func
     def write_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, v: br.vec4l, tag: wp.int64):
@@ -198,7 +247,7 @@ def make_point_io(load, store):
             store(slots, buf, b, w + k, v[k] * INDEX_SHIFT + tag)
         store(slots, buf, b, w, v[0] + tag)
 
-    return read_point, write_point
+    return read_point, read_pair, write_point
 
 
 def make_step_point(read_point):
@@ -293,7 +342,7 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
     block's slice in registers (``resident``) or in ``pd``, the blocks exchanging their best
     key alone (``exchange`` "key": the point is then read from pd) or with its point ("point")."""
     load, store = POLLS[poll]
-    read_point, write_point = make_point_io(load, store)
+    read_point, _, write_point = make_point_io(load, store, poll in KEY_FIRST)
     step_key = make_step_key(load)
     step_point = make_step_point(read_point)
     point = exchange == "point"
@@ -404,7 +453,14 @@ def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):
 
 # declared up front, every (poll, form, exchange): a launch never builds a kernel the warm-up missed
 GRID_KERNELS = {(poll, resident, exchange): make_grid_kernel(poll, resident, exchange)
-                for poll in POLLS for resident in (False, True) for exchange in ("key", "point")}
+                for poll in POLLS for resident in (False, True) for exchange in ("key", "point")
+                if not (exchange == "key" and poll in KEY_FIRST)}
+
+
+def grid_kernel(poll: str, resident: bool, exchange: str):
+    """The declared kernel for a (poll, form, exchange)."""
+    form = KERNEL_OF[exchange]
+    return GRID_KERNELS["volatile" if form == "key" and poll in KEY_FIRST else poll, resident, form]
 
 
 def fits_registers(points: int, blocks: int, block_dim: int = BLOCK_DIM) -> bool:
@@ -444,7 +500,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
     wp.launch_tiled(
-        GRID_KERNELS[poll, resident, KERNEL_OF[exchange]], dim=[B, P],
+        grid_kernel(poll, resident, exchange), dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, stride, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -32,9 +32,16 @@ GRID_RESIDENT_MIN_SLICE = 2048
 
 # what the grid kernel's blocks exchange (FpsPlan.exchange): fps_grid's, then fps_rounds'
 EXCHANGES = (*fps_grid.WORDS, "rounds")
-# the planner's: the one measured on a GPU ("key", session 5). "point", "line" and "rounds"
-# are exact on every test here (CPU, and CPU cooperative blocks) and wait for a GPU run
+# the planner's, measured on an H100 (session 8, bench/fps_tune.py): where a cloud gets
+# ROUNDS_MIN_BLOCKS blocks or more, several proven picks a round, slices in memory (1 x 172,800
+# on 132 blocks 11.3 ms, against 11.5 ms for the best key exchange and 14.1 ms for session 5's
+# plan; 1 x 61,200 on 66 blocks 9.2 ms against 10.9 ms; 33 blocks 11.1 against 11.9 ms); with
+# fewer, the key alone, polled by volatile loads (8 x 61,200 on 16 blocks: 14.1 ms, atomics
+# 15.2 ms, rounds 16.3 ms). The point and line exchanges lost everywhere (20-50 ms)
+ROUNDS_MIN_BLOCKS = 32
+ROUNDS_POLL = "atomic"
 GRID_EXCHANGE = "key"
+GRID_POLL = "volatile"
 
 
 @dataclass(frozen=True)
@@ -50,8 +57,9 @@ class FpsPlan:
     block_dim : lanes a block
     resident : grid only: the kernel that keeps each block's slice in registers
         (``fps_grid.fits_registers``)
-    poll : grid only: how the blocks read and write their slots, "atomic" or "volatile"
-        (``fps_grid.POLLS``)
+    poll : grid only: how the blocks read and write their slots, "atomic", "volatile" or
+        "key_first" (volatile, the blocks' keys waited on alone before their points are read;
+        ``fps_grid.POLLS``)
     exchange : grid only: what a block publishes each step, its best "key" alone (the point is
         then read from memory), the key with its "point", or the same on a 128-byte "line" of
         its own (``fps_grid.WORDS``), or "rounds": the blocks publish their two best and
@@ -110,7 +118,8 @@ def grid_blocks(sms: int, clouds: int, points: int) -> int:
 
 def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
-    CPU): CPU_PLAN on the CPU; on CUDA the grid kernel while it gives a cloud two blocks or
+    CPU): CPU_PLAN on the CPU; on CUDA the rounds kernel where a cloud gets ROUNDS_MIN_BLOCKS
+    blocks or more, else the grid kernel while it gives a cloud two blocks or
     more of at most GRID_MAX_SLICE points (its resident form for slices of
     GRID_RESIDENT_MIN_SLICE points or more that fit its registers; where slices that small
     come of a block an SM, half as many blocks in that form if their slices reach
@@ -118,6 +127,8 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     if sms <= 0:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
+    if blocks >= ROUNDS_MIN_BLOCKS and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
+        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
         half = blocks // 2
         if (math.ceil(points / blocks) < GRID_RESIDENT_MIN_SLICE and half >= 2
@@ -125,9 +136,10 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
             # half the blocks, slices in registers: fewer blocks meet each step. H100, session 5
             # (bench/fps_tune.py, 1 x 172,800): 66 blocks resident 13.6 ms against 14.5 ms on
             # 132 in memory; 1 x 61,200 keeps its 60 blocks (halved: 2,040-point slices)
-            return FpsPlan("grid", blocks=half, block_dim=fps_grid.BLOCK_DIM, resident=True, exchange=GRID_EXCHANGE)
+            return FpsPlan("grid", blocks=half, block_dim=fps_grid.BLOCK_DIM, resident=True, exchange=GRID_EXCHANGE,
+                           poll=GRID_POLL)
         slice_ = math.ceil(points / blocks)
-        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange=GRID_EXCHANGE,
+        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange=GRID_EXCHANGE, poll=GRID_POLL,
                        resident=slice_ >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, blocks))
     return CUDA_PLAN
 

@@ -33,8 +33,8 @@ import warp as wp
 
 from . import blockreduce as br
 from .fps import INF, finite3, xyz_of
-from .fps_grid import (BLOCK_DIM, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index, lane_f32,
-                       load_slice, make_point_io, point_key, relax_value, store_slice)
+from .fps_grid import (BLOCK_DIM, KEY_FIRST, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index,
+                       lane_f32, load_slice, make_point_io, point_key, relax_value, store_slice)
 
 # fuse_fp off as in every FPS module: the same rounding on the CPU and on CUDA
 wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
@@ -81,7 +81,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
     """The rounds kernel, slots read and written the ``poll`` way (``fps_grid.POLLS``), each
     block's slice in registers (``resident``) or in ``pd``, a lane reading the candidates of
     ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks)."""
-    read_point, write_point = make_point_io(*POLLS[poll])
+    _, read_pair, write_point = make_point_io(*POLLS[poll], poll in KEY_FIRST)
     CPL = cpl
     cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
 
@@ -147,16 +147,20 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                 cy = cand_i64()
                 cz = cand_i64()
                 lost = bool(False)
-                for e in range(2 * CPL):
-                    qb = lane + (e // 2) * width
+                for e in range(CPL):
+                    qb = lane + e * width
                     if qb < blocks:
-                        v = read_point(slots, buf, b, qb * WORDS + (e % 2) * 4, tag, spin_limit)
-                        if v[0] == LOST:
+                        v0, v1 = read_pair(slots, buf, b, qb * WORDS, tag, spin_limit)
+                        if v0[0] == LOST or v1[0] == LOST:
                             lost = True
-                        ck[e] = v[0]
-                        cx[e] = v[1]
-                        cy[e] = v[2]
-                        cz[e] = v[3]
+                        ck[2 * e] = v0[0]
+                        cx[2 * e] = v0[1]
+                        cy[2 * e] = v0[2]
+                        cz[2 * e] = v0[3]
+                        ck[2 * e + 1] = v1[0]
+                        cx[2 * e + 1] = v1[1]
+                        cy[2 * e + 1] = v1[2]
+                        cz[2 * e + 1] = v1[3]
                 # the largest second key of all blocks
                 mine2 = wp.int64(0)
                 for e in range(2 * CPL):

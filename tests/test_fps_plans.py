@@ -47,13 +47,17 @@ def plans(device, points):
     # the blocks exchanging their best points (one-barrier reductions on CUDA), both forms, both polls
     out += [dataclasses.replace(p, exchange="point") for p in grids]
     out += [dataclasses.replace(p, exchange="line", poll="volatile") for p in grids]
+    # the keys polled alone first, the points read once they carry the step's tag
+    out += [dataclasses.replace(p, exchange="point", poll="key_first") for p in grids[:1]]
     # several proven picks a round (fps_rounds.py): at most 8 blocks a lane, slices in memory,
     # and where a block has many lanes in registers too
     out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds"),
-            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile")]
+            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile"),
+            FpsPlan("grid", blocks=5, step_launches=cpu, exchange="rounds", poll="key_first")]
     if lanes > 1:
         out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
-                        block_dim=fps_grid.BLOCK_DIM) for w, poll in ((16, "atomic"), (40, "volatile"))
+                        block_dim=fps_grid.BLOCK_DIM)
+                for w, poll in ((16, "atomic"), (40, "volatile"), (7, "key_first"))
                 if fps_grid.fits_registers(points, w, lanes)]
     if not cpu:
         out.append(FpsPlan("grid", blocks=5, step_launches=True))
@@ -145,15 +149,19 @@ def test_rounds_kernel_names_too_many_blocks_a_lane():
 
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
-    online = kplan.choose(132, 1, 172800)
-    assert online.kernel == "grid" and online.blocks == 66 and not online.step_launches
-    assert online.resident  # 1,309-point slices on 132 blocks: half as many, 2,619 points in registers
+    online = kplan.choose(132, 1, 172800)  # the online step: several proven picks a round, 132 blocks
+    assert online.kernel == "grid" and online.exchange == "rounds" and online.blocks == 132
+    assert not online.resident and not online.step_launches and online.poll == kplan.ROUNDS_POLL
     assert online.block_dim == fps_grid.BLOCK_DIM
-    eight = kplan.choose(132, 8, 61200)
+    eight = kplan.choose(132, 8, 61200)  # 16 blocks a cloud: the key exchange, polled volatile
     assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
+    assert eight.exchange == "key" and eight.poll == "volatile"
     one = kplan.choose(132, 1, 61200)
-    assert one.blocks == 60 and not one.resident  # 1,020 points: halved, 2,040 is still under 2,048
-    assert kplan.choose(132, 2, 172800).blocks == 66 and kplan.choose(132, 2, 172800).resident
+    assert one.blocks == 60 and one.exchange == "rounds" and not one.resident  # no slice under 1,024
+    assert kplan.choose(132, 4, 61200).exchange == "rounds"  # 33 blocks
+    two = kplan.choose(132, 2, 172800)
+    assert two.blocks == 66 and two.exchange == "rounds" and not two.resident
+    assert kplan.choose(132, 5, 172800).blocks == 26 and kplan.choose(132, 5, 172800).exchange == "key"
     sixteen = kplan.choose(132, 16, 61200)
     assert sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
     assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
