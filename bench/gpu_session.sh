@@ -122,6 +122,12 @@ fps)
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
+  if command -v ncu >/dev/null; then
+    step "ncu: a rounds round against a key step (the online cloud)"
+    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
+      -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
+    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
+  fi
   ;;
 nvdec)
   # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
