@@ -212,17 +212,25 @@ def _open_on_device(path: str, make_accel, device: torch.device):
 def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
     """[Y, UV] of an NVDEC frame (kept in GPU memory) as torch views, no copy: Y (H, W) uint8
     (NV12) or int16 holding P010's ``code << 6`` (P010), UV (ceil(H/2), W) uint8 interleaved
-    pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works, else
-    through the planes' device pointers and pitches (PyAV 19.1's export fails on CUDA frames)."""
-    try:
-        planes = []
-        for p in frame.planes[:2]:
-            t = torch.from_dlpack(p)
-            planes.append(t.flatten(-2) if t.dim() == 3 else t)  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
-        if len(planes) == 2 and all(t.device.type == "cuda" and t.device.index == _cuda_index(device) for t in planes):
-            return planes
-    except Exception:  # noqa: S110 (the pointer path below reads the same memory)
-        pass
+    pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works (torch's
+    protocol, else PyAV's capsule with no stream: PyAV refuses a stream and asks the caller to
+    synchronise first, as ``_hw_planes`` does), else through the planes' device pointers and
+    pitches (PyAV 19.1's export failed on CUDA frames in session 5)."""
+    from torch.utils import dlpack
+
+    for export in (torch.from_dlpack, lambda p: dlpack.from_dlpack(p.__dlpack__(stream=None))):
+        try:
+            planes = []
+            for p in frame.planes[:2]:
+                t = export(p)
+                t = t.flatten(-2) if t.dim() == 3 else t  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
+                planes.append(t.view(torch.int16) if t.dtype == torch.uint16 else t)
+            H, W = frame.height, frame.width  # PyAV gives chroma floor(H / 2) rows: odd H reads the pointers
+            if (len(planes) == 2 and planes[0].shape == (H, W) and planes[1].shape == ((H + 1) // 2, W)
+                    and all(t.device.type == "cuda" and t.device.index == _cuda_index(device) for t in planes)):
+                return planes
+        except Exception:  # noqa: S110 (the next way reads the same memory)
+            pass
     from av.video.plane import VideoPlane
 
     item = 2 if getattr(frame.sw_format, "name", "") == "p010le" else 1
