@@ -178,36 +178,37 @@ def make_point_io(load, store, key_first: bool = False):
         return (v & TAG_MASK) == tag
 
     @wp.func
-    def all_tagged(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> bool:
-        return tagged(k, tag) and tagged(x, tag) and tagged(y, tag) and tagged(z, tag)
+    def all_tagged(v: br.vec4l, tag: wp.int64) -> bool:
+        return tagged(v[0], tag) and tagged(v[1], tag) and tagged(v[2], tag) and tagged(v[3], tag)
 
     @wp.func
-    def untag(k: wp.int64, x: wp.int64, y: wp.int64, z: wp.int64, tag: wp.int64) -> br.vec4l:
-        if not all_tagged(k, x, y, z, tag):
+    def untag(v: br.vec4l, tag: wp.int64) -> br.vec4l:
+        if not all_tagged(v, tag):
             return br.vec4l(LOST, wp.int64(0), wp.int64(0), wp.int64(0))
-        return br.vec4l(k - tag, (x - tag) // INDEX_SHIFT, (y - tag) // INDEX_SHIFT, (z - tag) // INDEX_SHIFT)
+        return br.vec4l(v[0] - tag, (v[1] - tag) // INDEX_SHIFT, (v[2] - tag) // INDEX_SHIFT,
+                        (v[3] - tag) // INDEX_SHIFT)
+
+    @wp.func
+    def load_rest(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, k: wp.int64) -> br.vec4l:
+        # the point's three words beside its key k (independent loads: one round trip)
+        return br.vec4l(k, load(slots, buf, b, w + 1), load(slots, buf, b, w + 2), load(slots, buf, b, w + 3))
 
     @wp.func
     def read_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
                    spin_limit: int) -> br.vec4l:
-        # the four words in one round trip (independent loads), again until all carry tag;
-        # key LOST where they never did within spin_limit tries
+        # the four words in one round trip, again until all carry tag (key_first: the key
+        # alone until it does); key LOST where they never did within spin_limit tries
         tries = int(0)
         k = load(slots, buf, b, w)
         if wp.static(key_first):
             while not tagged(k, tag) and tries < spin_limit:
                 k = load(slots, buf, b, w)
                 tries += 1
-        x = load(slots, buf, b, w + 1)
-        y = load(slots, buf, b, w + 2)
-        z = load(slots, buf, b, w + 3)
-        while not all_tagged(k, x, y, z, tag) and tries < spin_limit:
-            k = load(slots, buf, b, w)
-            x = load(slots, buf, b, w + 1)
-            y = load(slots, buf, b, w + 2)
-            z = load(slots, buf, b, w + 3)
+        v = load_rest(slots, buf, b, w, k)
+        while not all_tagged(v, tag) and tries < spin_limit:
+            v = load_rest(slots, buf, b, w, load(slots, buf, b, w))
             tries += 1
-        return untag(k, x, y, z, tag)
+        return untag(v, tag)
 
     @wp.func
     def read_pair(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, tag: wp.int64,
@@ -222,23 +223,13 @@ def make_point_io(load, store, key_first: bool = False):
                 k0 = load(slots, buf, b, w)
                 k1 = load(slots, buf, b, w + 4)
                 tries += 1
-        x0 = load(slots, buf, b, w + 1)
-        y0 = load(slots, buf, b, w + 2)
-        z0 = load(slots, buf, b, w + 3)
-        x1 = load(slots, buf, b, w + 5)
-        y1 = load(slots, buf, b, w + 6)
-        z1 = load(slots, buf, b, w + 7)
-        while not (all_tagged(k0, x0, y0, z0, tag) and all_tagged(k1, x1, y1, z1, tag)) and tries < spin_limit:
-            k0 = load(slots, buf, b, w)
-            x0 = load(slots, buf, b, w + 1)
-            y0 = load(slots, buf, b, w + 2)
-            z0 = load(slots, buf, b, w + 3)
-            k1 = load(slots, buf, b, w + 4)
-            x1 = load(slots, buf, b, w + 5)
-            y1 = load(slots, buf, b, w + 6)
-            z1 = load(slots, buf, b, w + 7)
+        v0 = load_rest(slots, buf, b, w, k0)
+        v1 = load_rest(slots, buf, b, w + 4, k1)
+        while not (all_tagged(v0, tag) and all_tagged(v1, tag)) and tries < spin_limit:
+            v0 = load_rest(slots, buf, b, w, load(slots, buf, b, w))
+            v1 = load_rest(slots, buf, b, w + 4, load(slots, buf, b, w + 4))
             tries += 1
-        return untag(k0, x0, y0, z0, tag), untag(k1, x1, y1, z1, tag)
+        return untag(v0, tag), untag(v1, tag)
 
     @wp.func
     def write_point(slots: wp.array3d(dtype=wp.int64), buf: int, b: int, w: int, v: br.vec4l, tag: wp.int64):
