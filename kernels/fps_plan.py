@@ -127,9 +127,9 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     if sms <= 0:
         return CPU_PLAN
     blocks = grid_blocks(sms, clouds, points)
-    if blocks >= ROUNDS_MIN_BLOCKS and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
-        return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
+        if blocks >= ROUNDS_MIN_BLOCKS:
+            return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL)
         half = blocks // 2
         if (math.ceil(points / blocks) < GRID_RESIDENT_MIN_SLICE and half >= 2
                 and math.ceil(points / half) >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, half)):

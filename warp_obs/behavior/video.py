@@ -218,6 +218,7 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
     pitches (PyAV 19.1's export failed on CUDA frames in session 5)."""
     from torch.utils import dlpack
 
+    H, W = frame.height, frame.width
     for export in (torch.from_dlpack, lambda p: dlpack.from_dlpack(p.__dlpack__(stream=None))):
         try:
             planes = []
@@ -225,7 +226,7 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
                 t = export(p)
                 t = t.flatten(-2) if t.dim() == 3 else t  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
                 planes.append(t.view(torch.int16) if t.dtype == torch.uint16 else t)
-            H, W = frame.height, frame.width  # PyAV gives chroma floor(H / 2) rows: odd H reads the pointers
+            # PyAV's export gives chroma floor(H / 2) rows: an odd H reads the pointers below
             if (len(planes) == 2 and planes[0].shape == (H, W) and planes[1].shape == ((H + 1) // 2, W)
                     and all(t.device.type == "cuda" and t.device.index == _cuda_index(device) for t in planes)):
                 return planes
@@ -234,7 +235,6 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
     from av.video.plane import VideoPlane
 
     item = 2 if getattr(frame.sw_format, "name", "") == "p010le" else 1
-    H, W = frame.height, frame.width
     wdev = tb.wp_device(device)
     planes = []
     for i, rows in ((0, H), (1, (H + 1) // 2)):
