@@ -187,7 +187,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                         elif s > 0 and (top[0] < bound or top[0] == wp.int64(0)):
                             go = False  # not provably the next pick: the next round finds it
                         else:
-                            cur = int(start[b])
+                            cur = int(0)
                             chosen = INF
                             c = wp.vec3()
                             if top[0] > wp.int64(0):
@@ -195,7 +195,8 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                                 chosen = key_dist(top[0])
                                 c = br.value_point(top)
                             else:
-                                c = xyz_of(pd[b, cur])  # every point chosen: the start again, as fps.py
+                                cur = int(start[b])  # every point chosen: the start again, as fps.py
+                                c = xyz_of(pd[b, cur])
                             if p == 0 and lane == 0:
                                 out_idx[b, i] = wp.int64(cur)
                                 out_dist[b, i] = chosen
