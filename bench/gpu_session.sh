@@ -6,6 +6,7 @@
 #            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
 #   fps:     the same carry as kernels: the FPS tests and planner sweeps alone (a short lease)
+#   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
 #   nvdec:   carry .gpu/av .gpu/setup.sh after fps: NVDEC's tests, e2e, probe (a short lease)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
@@ -40,6 +41,16 @@ if ! python -c "import warp_obs.kernels, warp_obs.bench" 2>/dev/null; then
     python -m pip show -f warp-obs 2>/dev/null | grep -iE "^location|editable|finder|\.pth" | head -5; } | tee -a "$OUT/summary.txt"
   ln -sfn ../kernels warp_obs/kernels && ln -sfn ../bench warp_obs/bench
 fi
+
+# cubins built off the node (python -m warp_obs.bench.cuda_cache): Warp loads them instead of
+# compiling every module at first use; a module whose hash differs is compiled as before
+if [[ -f .gpu-extra/cuda-cache.tar.xz ]]; then
+  cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
+  mkdir -p "$cache" && tar -C "$cache" -xJf .gpu-extra/cuda-cache.tar.xz &&
+    echo "kernel cache: $(tar -tJf .gpu-extra/cuda-cache.tar.xz | grep -c cubin) prebuilt modules in $cache" | tee -a "$OUT/summary.txt"
+fi
+step "warm-up (kernel cache)"
+within 200 python -c "import time, warp_obs as wo; t = time.perf_counter(); wo.warmup(('cuda:0',)); print(f'warmup {time.perf_counter() - t:.1f} s')" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
 
 case "${1:-kernels}" in
 quick)

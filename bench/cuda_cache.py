@@ -1,0 +1,71 @@
+"""Warp's compiled CUDA kernels (sm_90 cubins) for the GPU node, built here without a GPU.
+
+A fresh device machine compiles every kernel module before its first launch (about a minute of
+a 10-minute call). Warp names a module's cache entry by a hash of its source and options, not by
+the machine, so cubins built here through Warp's bundled NVRTC are the node's own: unpacked into
+its kernel cache they are loaded instead of compiled; a module whose hash differs (another Warp
+build) is compiled there as before.
+
+    python -m warp_obs.bench.cuda_cache [--out .gpu-extra/cuda-cache.tar.xz]
+
+On the node ``bench/gpu_session.sh`` unpacks it into ``${WARP_CACHE_PATH:-~/.cache/warp}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import pathlib
+import tarfile
+import tempfile
+
+
+# module -> block sizes bench/fps_tune.py launches it with besides its own
+EXTRA_BLOCK_DIMS = {"fps_rounds": (128,)}
+
+
+def build(out: pathlib.Path, arch: int = 90) -> list[str]:
+    with tempfile.TemporaryDirectory() as cache:
+        import warp as wp
+
+        wp.config.kernel_cache_dir = os.path.join(cache, wp.config.version)
+        wp.init()
+        from warp_obs.warmup import KERNEL_MODULES
+
+        built = []
+        for name in KERNEL_MODULES:
+            module = importlib.import_module(f"warp_obs.kernels.{name}")
+            built += [p for p in wp.compile_aot_module(module, arch=arch, use_ptx=False)]
+        # the block sizes fps_tune sweeps besides a module's own (a module builds per block size)
+        for name, sizes in EXTRA_BLOCK_DIMS.items():
+            options = wp.get_module(f"warp_obs.kernels.{name}").options
+            own = options["block_dim"]
+            try:
+                for size in sizes:
+                    options["block_dim"] = size
+                    module = importlib.import_module(f"warp_obs.kernels.{name}")
+                    built += [p for p in wp.compile_aot_module(module, arch=arch, use_ptx=False)]
+            finally:
+                options["block_dim"] = own
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(out, "w:xz") as tar:
+            for binary in built:
+                entry = binary.parent
+                # the cubin and its meta file are what a load reads (the generated source is not)
+                for f in (binary, entry / f"{entry.name}.meta"):
+                    # laid out as the node's cache: <version>/<module identifier>/<file>
+                    tar.add(f, arcname=f"{wp.config.version}/{entry.name}/{f.name}")
+        return [p.parent.name for p in built]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default=".gpu-extra/cuda-cache.tar.xz")
+    a = p.parse_args(argv)
+    names = build(pathlib.Path(a.out))
+    print(f"{a.out}: {len(names)} modules ({pathlib.Path(a.out).stat().st_size / 1e6:.2f} MB): {' '.join(names)}")
+
+
+if __name__ == "__main__":
+    main()
