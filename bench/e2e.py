@@ -42,13 +42,22 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     ref.rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, out_ref, device=str(dev))
     t_ref = time.perf_counter() - t0
     lines = []
+    from warp_obs.behavior.video import VideoLoader
+
     for decoder in decoders:
-        # the headline run untimed (timing synchronises the device twice a batch), then a timed
-        # run for the split
-        res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False, decoder=decoder,
-                              out_dir=os.path.join(folder, f"out-{decoder}"))
-        timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, device=dev, progress=False, decoder=decoder,
-                                out_dir=os.path.join(folder, f"out-{decoder}"), timing=True)
+        # "nvdec-device": NVDEC with a device-wide synchronise before each frame's kernel instead
+        # of an event on FFmpeg's stream (VideoLoader.hw_wait)
+        wait = "device" if decoder == "nvdec-device" else VideoLoader.hw_wait
+        saved, VideoLoader.hw_wait = VideoLoader.hw_wait, wait
+        try:
+            # the headline run untimed (timing synchronises the device twice a batch), then a
+            # timed run for the split
+            kw = dict(device=dev, progress=False, decoder=decoder.split("-")[0],
+                      out_dir=os.path.join(folder, f"out-{decoder}"))
+            res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, **kw)
+            timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, timing=True, **kw)
+        finally:
+            VideoLoader.hw_wait = saved
         t = timed["timing"]
         n = res["frames"]
         share = {k: v / timed["seconds"] for k, v in t.items()}
@@ -71,7 +80,7 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=1000)
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
-    p.add_argument("--decoders", nargs="+", default=["cpu"], choices=["cpu", "nvdec"],
+    p.add_argument("--decoders", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "nvdec-device"],
                    help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
     run(a.frames, a.device, a.data, decoders=a.decoders)

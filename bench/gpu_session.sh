@@ -152,9 +152,9 @@ nvdec)
   step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
   within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
   step "pytest: NVDEC against CPU decoding"
-  within 60 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
-  step "bench e2e (1000 frames, NVDEC)"
-  within 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec} 2>&1 | tee -a "$OUT/bench.log"
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
+  step "bench e2e (1000 frames: NVDEC waiting on FFmpeg's stream by an event, by a device synchronise; CPU decoding)"
+  within 240 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec nvdec-device cpu} 2>&1 | tee -a "$OUT/bench.log"
   step "NVDEC probe"
   within 60 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
   ;;

@@ -9,11 +9,13 @@ import warp_obs as wo
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
 
+@pytest.mark.parametrize("wait", ["event", "device"])
 @pytest.mark.parametrize("kind,cam,size", [("rgb", "head", (180, 180)), ("depth", "head", (180, 180)),
                                            ("rgb", "left_wrist", (120, 120)), ("depth", "right_wrist", (53, 53))])
-def test_nvdec_equals_cpu_decoding(episode, kind, cam, size):
+def test_nvdec_equals_cpu_decoding(episode, kind, cam, size, wait, monkeypatch):
     root, ep = episode
     cls = wo.RGBVideoLoader if kind == "rgb" else wo.DepthVideoLoader
+    monkeypatch.setattr(cls, "hw_wait", wait)
     kw = dict(data_path="", task_id=0, camera_id=cam, demo_id="", path=ep.paths[f"{kind}.{cam}"], output_size=size,
               batch_size=5, stride=5, device="cuda")
     hw = cls(decoder="nvdec", **kw)

@@ -390,10 +390,24 @@ class VideoLoader:
                      f"({reason})")
         return None
 
+    # How a decoding thread orders its kernel after FFmpeg's copy of the decoded picture into the
+    # frame's surface. "event": FFmpeg copies on the context's legacy default stream (its CUDA
+    # device context has no stream of its own), so the loader's stream waits on an event
+    # recorded there, on the GPU; "device": a device-wide synchronise, which also waits for every
+    # other thread's and the job's kernels (six decoding threads and the job's FPS contending).
+    # WARP_OBS_NVDEC_WAIT overrides it.
+    HW_WAITS = ("event", "device")
+    hw_wait = os.environ.get("WARP_OBS_NVDEC_WAIT", "event")
+
     def _hw_planes(self, frame):
-        """The frame's luma and chroma planes as torch views of GPU memory. The decoder's copy
-        into the surface must be done first: a synchronisation, as PyAV asks before export."""
-        torch.cuda.synchronize(self.device)
+        """The frame's luma and chroma planes as torch views of GPU memory, once the decoder's
+        copy into the surface is ordered before ``self._hw_stream``'s next work."""
+        if self.hw_wait not in self.HW_WAITS:
+            raise ValueError(f"hw_wait: expected one of {self.HW_WAITS}, got {self.hw_wait!r}")
+        if self.hw_wait == "device":
+            torch.cuda.synchronize(self.device)
+        else:
+            self._hw_stream.wait_stream(torch.cuda.default_stream(self.device))
         return hw_frame_planes(frame, self.device)
 
     def _hw_indices(self):
