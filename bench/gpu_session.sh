@@ -123,9 +123,10 @@ kernels)
 fps)
   # a short lease for the FPS planner: the CUDA FPS tests, then the online cloud's sweep and
   # bench, one fused frame and 8 of them (the rounds kernel's polls against the key exchange)
-  step "pytest on CUDA (FPS plans, block reductions, FPS)"
-  within 120 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
-    tests/test_downsample.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  step "pytest on CUDA (FPS plans, block reductions, FPS, views, streams and graphs, point clouds)"
+  within 150 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
+    tests/test_downsample.py tests/test_views.py tests/test_cuda_streams.py tests/test_pointcloud.py \
+    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 12 2>&1 | tee -a "$OUT/bench.log"
   step "bench online"
