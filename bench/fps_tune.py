@@ -20,7 +20,7 @@ import warp as wp
 
 import warp_obs as wo
 from warp_obs.downsample import fps_plan, run_fps
-from warp_obs.kernels import fps_grid
+from warp_obs.kernels import fps_grid, fps_rounds
 from warp_obs.kernels.fps_plan import ROUNDS_MIN_BLOCKS, FpsPlan
 
 from .common import best_device, device_name, timeit
@@ -43,10 +43,15 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
              for w in sorted(widths, reverse=True) for res in (False, True)
              if fps_grid.fits_registers(points, w) or not res
              for poll in ("key_first", "volatile", "atomic")]
+    # up to LOOP_PICKS picks a round (fewer rounds, the loops over the picks not unrolled)
+    plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, poll=poll, exchange="rounds",
+                      picks=fps_rounds.LOOP_PICKS)
+              for w in sorted(widths, reverse=True)[:2] for poll in ("atomic", "volatile")]
     # rounds on half-size blocks: at 255 registers a lane (sm_90) two of them fit an SM, so a
     # cloud gets twice the blocks, each block reduction a round waits on spans 4 warps, not 8
-    plans += [FpsPlan("grid", blocks=w, block_dim=128, poll=poll, exchange="rounds")
-              for w in (2 * most, most) if w >= ROUNDS_MIN_BLOCKS for poll in ("atomic", "volatile")]
+    plans += [FpsPlan("grid", blocks=w, block_dim=128, poll=poll, exchange="rounds", picks=picks)
+              for w in (2 * most, most) if w >= ROUNDS_MIN_BLOCKS for poll in ("atomic", "volatile")
+              for picks in fps_rounds.PICK_FORMS]
     plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=True, poll=poll, exchange=x)
              for x in ("line", "point", "key") for w in widths if fps_grid.fits_registers(points, w)
              for poll in fps_grid.POLLS if x != "key" or poll not in fps_grid.KEY_FIRST]

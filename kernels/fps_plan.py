@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from . import fps, fps_grid
+from . import fps, fps_grid, fps_rounds
 
 # smallest slice of a cloud worth a block of its own in the grid kernel: 8 points a lane
 GRID_MIN_SLICE = 1024
@@ -66,6 +66,8 @@ class FpsPlan:
         make every pick that proves exact between two meetings (``fps_rounds.py``)
     native_sync : block only: block scans, barriers and max as ``blockreduce``'s (one barrier
         each on CUDA) instead of Warp's tile operations
+    picks : rounds only: most picks a round, ``fps_rounds.PICKS`` (its loops unrolled) or
+        ``fps_rounds.LOOP_PICKS`` (loops, slices in memory; ``fps_rounds.PICK_FORMS``)
     """
 
     kernel: str
@@ -79,6 +81,7 @@ class FpsPlan:
     poll: str = "atomic"
     exchange: str = "key"
     native_sync: bool = False
+    picks: int = fps_rounds.PICKS
 
     def __post_init__(self):
         if self.kernel not in ("lane", "block", "grid"):
@@ -101,6 +104,12 @@ class FpsPlan:
             raise ValueError("exchange: only the grid kernel's blocks exchange their points")
         if self.native_sync and self.kernel != "block":
             raise ValueError("native_sync: only the block kernel has that choice")
+        if self.picks not in fps_rounds.PICK_FORMS:
+            raise ValueError(f"picks: expected one of {fps_rounds.PICK_FORMS}, got {self.picks!r}")
+        if self.picks != fps_rounds.PICKS and (self.exchange != "rounds" or self.resident
+                                                or self.poll not in ("atomic", "volatile")):
+            raise ValueError(f"picks: {self.picks} picks a round only for the rounds exchange, slices in memory, "
+                             "polled by atomics or volatile loads")
 
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small

@@ -27,6 +27,7 @@ blocks run one after another, the loop is launched a round at a time (``max_roun
 until every pick is made.
 """
 
+import functools
 from typing import Optional
 
 import warp as wp
@@ -40,9 +41,14 @@ from .fps_grid import (BLOCK_DIM, KEY_FIRST, LOST, PER_LANE, POLLS, TAG_MASK, fi
 wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
 
 WORDS = 16  # a block's two (key, x, y, z) on a 128-byte line of their own
-PICKS = 8  # most picks a round: the picks live in registers (loops over them unrolled)
-pick_f32 = wp.types.vector(length=PICKS, dtype=wp.float32)
-pick_i32 = wp.types.vector(length=PICKS, dtype=wp.int32)
+# most picks a round, as each kernel is built: PICKS with the loops over a round's picks
+# unrolled (the picks in registers; the kernel reaches sm_90's 255 registers), or LOOP_PICKS,
+# past Warp's max_unroll (16), so those loops stay loops (the picks on the stack) and a round
+# may make more picks: fewer rounds (bench/rounds_model.py, 1 x 172,800 on 132 blocks: 580
+# rounds with 8, 350 with 32)
+PICKS = 8
+LOOP_PICKS = 32
+PICK_FORMS = (PICKS, LOOP_PICKS)
 
 
 @wp.func
@@ -55,16 +61,24 @@ def candidate_after(v: br.vec4l, cur: int, c: wp.vec3, c_ok: bool) -> br.vec4l:
     return br.vec4l(point_key(d, j), v[1], v[2], v[3])
 
 
-@wp.func
-def relax_picks(q: wp.vec3, d: wp.float32, j: int, count: int, pick_j: pick_i32, pick_x: pick_f32,
-                pick_y: pick_f32, pick_z: pick_f32) -> wp.float32:
-    # a point's running distance after the round's picks 0..count-1, in order (as count steps
-    # of fps.relax would leave it)
-    for s in range(PICKS):
-        if s < count:
-            c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
-            d = relax_value(q, d, j, pick_j[s], c, finite3(c))
-    return d
+@functools.cache
+def make_relax_picks(picks: int):
+    """relax_picks for a round of at most ``picks`` picks: a point's running distance after the
+    round's picks 0..count-1, in order (as count steps of fps.relax would leave it)."""
+    NP = picks
+    pick_f32 = wp.types.vector(length=NP, dtype=wp.float32)
+    pick_i32 = wp.types.vector(length=NP, dtype=wp.int32)
+
+    @wp.func
+    def relax_picks(q: wp.vec3, d: wp.float32, j: int, count: int, pick_j: pick_i32, pick_x: pick_f32,
+                    pick_y: pick_f32, pick_z: pick_f32) -> wp.float32:
+        for s in range(NP):
+            if s < count:
+                c = wp.vec3(pick_x[s], pick_y[s], pick_z[s])
+                d = relax_value(q, d, j, pick_j[s], c, finite3(c))
+        return d
+
+    return relax_picks, pick_f32, pick_i32
 
 
 @wp.func
@@ -77,11 +91,14 @@ def keep_two(one: br.vec4l, two: br.vec4l, key: wp.int64, q: wp.vec3):
     return one, two
 
 
-def make_rounds_kernel(poll: str, resident: bool, cpl: int):
+def make_rounds_kernel(poll: str, resident: bool, cpl: int, picks: int = PICKS):
     """The rounds kernel, slots read and written the ``poll`` way (``fps_grid.POLLS``), each
     block's slice in registers (``resident``) or in ``pd``, a lane reading the candidates of
-    ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks)."""
+    ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks),
+    at most ``picks`` picks a round (``PICK_FORMS``)."""
     _, read_pair, write_point = make_point_io(*POLLS[poll], poll in KEY_FIRST)
+    relax_picks, pick_f32, pick_i32 = make_relax_picks(picks)
+    NP = picks
     CPL = cpl
     cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
 
@@ -169,7 +186,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
                 bound = br.max_point(br.vec4l(mine2, wp.int64(0), wp.int64(0), wp.int64(0)), par)[0]
                 par = 1 - par
                 go = bool(True)
-                for s in range(PICKS):
+                for s in range(NP):
                     if go and i < num_points:
                         mine = br.vec4l(wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0))
                         for e in range(2 * CPL):
@@ -255,16 +272,19 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int):
 
 # blocks a lane reads at most: 1 (CUDA), or up to LANE_BLOCKS (a block of one lane: the CPU)
 LANE_BLOCKS = 8
-# declared up front, every (poll, form, blocks a lane)
-ROUNDS_KERNELS = {(poll, resident, cpl): make_rounds_kernel(poll, resident, cpl)
+# declared up front, every (poll, form, blocks a lane) with PICKS; LOOP_PICKS for slices in
+# memory, polled by atomics or volatile loads
+ROUNDS_KERNELS = {(poll, resident, cpl, PICKS): make_rounds_kernel(poll, resident, cpl)
                   for poll in POLLS for resident in (False, True) for cpl in (1, LANE_BLOCKS)}
+ROUNDS_KERNELS.update({(poll, False, cpl, LOOP_PICKS): make_rounds_kernel(poll, False, cpl, LOOP_PICKS)
+                       for poll in ("atomic", "volatile") for cpl in (1, LANE_BLOCKS)})
 
 
 def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.array, failed: wp.array,
                       out_idx: wp.array, out_dist: wp.array, device: wp.DeviceLike,
                       stream: Optional[wp.Stream] = None, max_rounds: Optional[int] = None,
                       spin_limit: int = 1 << 22, block_dim: int = BLOCK_DIM, resident: bool = False,
-                      poll: str = "atomic") -> None:
+                      poll: str = "atomic", picks: int = PICKS) -> None:
     """Rounds of the greedy loop on (B, P) blocks (all of them, or ``max_rounds``), block p
     owning points ``[p * ceil(N / P), (p + 1) * ceil(N / P))``.
 
@@ -272,10 +292,15 @@ def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.
     (2, B, P * WORDS) int64 filled with ``fps_grid.SLOT_INIT`` per buffer; state (B, P, 2) int32,
     zeros before the first launch (picks made, rounds done); failed (1,) int32, 0, raised when a
     poll gave up. Writes out_idx (B, M) int64 and out_dist (B, M) float32 as ``fps.launch_fps``.
-    ``resident``: slices in registers (``fps_grid.fits_registers``); ``poll``: as ``fps_grid``.
+    ``resident``: slices in registers (``fps_grid.fits_registers``); ``poll``: as ``fps_grid``;
+    ``picks``: most picks a round, PICKS or LOOP_PICKS (slices in memory, atomic or volatile).
     """
     if poll not in POLLS:
         raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
+    if (poll, resident, 1, picks) not in ROUNDS_KERNELS:
+        forms = sorted({k[3] for k in ROUNDS_KERNELS})
+        raise ValueError(f"picks: {picks} picks a round with resident={resident}, poll={poll!r} is not built "
+                         f"(forms: {forms}; {LOOP_PICKS} only in memory with atomic or volatile polls)")
     B, P = slots.shape[1], slots.shape[2] // WORDS
     M = out_idx.shape[1]
     # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on
@@ -287,7 +312,7 @@ def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.
         raise ValueError(f"resident: a slice of {(pd.shape[1] + P - 1) // P} points exceeds {PER_LANE} points x "
                          f"{lanes} lanes")
     wp.launch_tiled(
-        ROUNDS_KERNELS[poll, resident, 1 if per_lane == 1 else LANE_BLOCKS], dim=[B, P],
+        ROUNDS_KERNELS[poll, resident, 1 if per_lane == 1 else LANE_BLOCKS, picks], dim=[B, P],
         inputs=[start, M, M if max_rounds is None else max_rounds, (pd.shape[1] + P - 1) // P, spin_limit],
         outputs=[pd, slots, state, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,
     )

@@ -13,7 +13,7 @@ import warp as wp
 import warp_obs as wo
 from warp_obs import downsample as ds
 from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
-from warp_obs.kernels import fps_grid
+from warp_obs.kernels import fps_grid, fps_rounds
 from warp_obs.kernels import fps_plan as kplan
 from warp_obs.kernels.fps_plan import FpsPlan
 
@@ -53,7 +53,11 @@ def plans(device, points):
     # and where a block has many lanes in registers too
     out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds"),
             FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile"),
-            FpsPlan("grid", blocks=5, step_launches=cpu, exchange="rounds", poll="key_first")]
+            FpsPlan("grid", blocks=5, step_launches=cpu, exchange="rounds", poll="key_first"),
+            # up to LOOP_PICKS picks a round, its loops not unrolled
+            FpsPlan("grid", blocks=4, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
+            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile",
+                    picks=fps_rounds.LOOP_PICKS)]
     if lanes > 1:
         out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
                         block_dim=fps_grid.BLOCK_DIM)
@@ -118,6 +122,7 @@ def test_grid_kernel_orders_ties_by_index(device):
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="point"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds"),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()

@@ -98,6 +98,7 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
             wdev, stream)
     kw = dict(block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
     if rounds:
+        kw["picks"] = plan.picks
         state = torch.zeros((B, plan.blocks, 2), dtype=torch.int32, device=device)
         args = args[:3] + (tb.as_warp(state),) + args[3:]
         if plan.step_launches:
