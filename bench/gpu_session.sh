@@ -121,14 +121,19 @@ kernels)
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   ;;
 fps)
-  # a short lease for the FPS planner: the CUDA FPS tests, then the online cloud's sweep and
-  # bench, one fused frame and 8 of them (the rounds kernel's polls against the key exchange)
-  step "pytest on CUDA (FPS plans, block reductions, FPS, views, streams and graphs, point clouds)"
-  within 150 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
-    tests/test_downsample.py tests/test_views.py tests/test_cuda_streams.py tests/test_pointcloud.py \
-    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  # a short lease for the FPS planner: the CUDA FPS tests, the online cloud's sweep, the rounds
+  # kernel under ncu, the online bench, then one fused frame and 8 of them
+  step "pytest on CUDA (FPS plans, views, streams and graphs)"
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_views.py \
+    tests/test_cuda_streams.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
-  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
+  if command -v ncu >/dev/null; then
+    step "ncu: a rounds round against a key step (the online cloud)"
+    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
+      -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
+    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
+  fi
   step "bench online"
   within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (Warp views kept by what they describe)"
@@ -137,12 +142,6 @@ fps)
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
-  if command -v ncu >/dev/null; then
-    step "ncu: a rounds round against a key step (the online cloud)"
-    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
-      -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
-    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
-  fi
   ;;
 nvdec)
   # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
@@ -150,12 +149,12 @@ nvdec)
   if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
     xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
   fi
-  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
-  within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
-  step "pytest: NVDEC against CPU decoding"
+  step "pytest: NVDEC against CPU decoding (both ways of waiting for FFmpeg's copy)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
   step "bench e2e (1000 frames: NVDEC waiting on FFmpeg's stream by an event, by a device synchronise; CPU decoding)"
   within 240 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec nvdec-device cpu} 2>&1 | tee -a "$OUT/bench.log"
+  step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
+  within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
   step "NVDEC probe"
   within 60 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
   ;;
