@@ -16,6 +16,7 @@ import torch
 
 import warp_obs as wo
 from warp_obs.downsample import fps_plan, run_fps
+from warp_obs.kernels import fps_rounds
 
 from .common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 
@@ -29,8 +30,8 @@ def main() -> None:
     B, N, _ = xyz.shape
     plan = fps_plan(B, N, dev)
     start = torch.zeros(B, dtype=torch.int64, device=dev)
-    plans = [plan, dataclasses.replace(plan, poll="key_first"),
-             dataclasses.replace(plan, exchange="key", poll="volatile")]
+    plans = [plan, dataclasses.replace(plan, picks=fps_rounds.LOOP_PICKS),
+             dataclasses.replace(plan, poll="key_first"), dataclasses.replace(plan, exchange="key", poll="volatile")]
     for p in plans:  # compile and allocate: not profiled
         run_fps(xyz, 4096, start, p)
     torch.cuda.synchronize()
