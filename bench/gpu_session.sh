@@ -121,21 +121,21 @@ kernels)
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   ;;
 fps)
-  # a short lease for the FPS planner: the CUDA FPS tests, the online cloud's sweep, the rounds
-  # kernel under ncu, the online bench, then one fused frame and 8 of them
-  step "pytest on CUDA (FPS plans, views, streams and graphs)"
-  within 90 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_views.py \
-    tests/test_cuda_streams.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
+  # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8
+  step "pytest on CUDA (views, streams and graphs, FPS plans)"
+  within 60 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
+    tests/test_fps_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
+  step "bench online"
+  within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: a rounds round against a key step (the online cloud)"
     within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
       -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
     grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
   fi
-  step "bench online"
-  within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (Warp views kept by what they describe)"
   within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
