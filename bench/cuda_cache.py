@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import pathlib
 import tarfile
 import tempfile
@@ -25,36 +24,46 @@ import tempfile
 EXTRA_BLOCK_DIMS = {"fps_rounds": (128,)}
 
 
-def build(out: pathlib.Path, arch: int = 90) -> list[str]:
+def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[str]:
+    """Compile ``modules`` (names under warp_obs.kernels; all of them by default) and ``extra``
+    (module -> other block sizes; EXTRA_BLOCK_DIMS by default) for ``arch`` into a scratch cache
+    and pack their cubins and meta files into the tar.xz ``out``; returns the entries' names.
+    Warp's own kernel cache setting is left as it was."""
+    import warp as wp
+
+    from warp_obs.warmup import KERNEL_MODULES
+
+    modules = KERNEL_MODULES if modules is None else modules
+    extra = EXTRA_BLOCK_DIMS if extra is None else extra
+    saved = wp.config.kernel_cache_dir
     with tempfile.TemporaryDirectory() as cache:
-        import warp as wp
-
-        wp.config.kernel_cache_dir = os.path.join(cache, wp.config.version)
-        wp.init()
-        from warp_obs.warmup import KERNEL_MODULES
-
-        built = []
-        for name in KERNEL_MODULES:
-            module = importlib.import_module(f"warp_obs.kernels.{name}")
-            built += [p for p in wp.compile_aot_module(module, arch=arch, use_ptx=False)]
-        # the block sizes fps_tune sweeps besides a module's own (a module builds per block size)
-        for name, sizes in EXTRA_BLOCK_DIMS.items():
-            options = wp.get_module(f"warp_obs.kernels.{name}").options
-            own = options["block_dim"]
-            try:
-                for size in sizes:
-                    options["block_dim"] = size
-                    module = importlib.import_module(f"warp_obs.kernels.{name}")
-                    built += [p for p in wp.compile_aot_module(module, arch=arch, use_ptx=False)]
-            finally:
-                options["block_dim"] = own
+        wp.config.kernel_cache_dir = cache
+        try:
+            wp.init()
+            built = []
+            for name in modules:
+                module = importlib.import_module(f"warp_obs.kernels.{name}")
+                built += wp.compile_aot_module(module, arch=arch, use_ptx=False)
+            # the block sizes fps_tune sweeps besides a module's own (a module builds per size)
+            for name, sizes in extra.items():
+                module = importlib.import_module(f"warp_obs.kernels.{name}")
+                options = wp.get_module(module.__name__).options
+                own = options["block_dim"]
+                try:
+                    for size in sizes:
+                        options["block_dim"] = size
+                        built += wp.compile_aot_module(module, arch=arch, use_ptx=False)
+                finally:
+                    options["block_dim"] = own
+        finally:
+            wp.config.kernel_cache_dir = saved
         out.parent.mkdir(parents=True, exist_ok=True)
         with tarfile.open(out, "w:xz") as tar:
             for binary in built:
                 entry = binary.parent
-                # the cubin and its meta file are what a load reads (the generated source is not)
+                # the cubin and its meta file are what a load reads (the generated source is not),
+                # laid out as the node's cache: <version>/<module identifier>/<file>
                 for f in (binary, entry / f"{entry.name}.meta"):
-                    # laid out as the node's cache: <version>/<module identifier>/<file>
                     tar.add(f, arcname=f"{wp.config.version}/{entry.name}/{f.name}")
         return [p.parent.name for p in built]
 

@@ -49,3 +49,22 @@ def test_rounds_model_makes_the_greedy_picks_in_fewer_rounds(rng):
         want.append(int(np.argmax(d)))
     assert np.array_equal(seq, want)
     assert 200 / 8 <= n < 150
+
+
+def test_cuda_cache_lays_cubins_out_as_warps_cache(tmp_path):
+    # the node loads a prebuilt module only where the entry is named as its own cache names it
+    import tarfile
+
+    from warp_obs.bench import cuda_cache
+    from warp_obs.kernels import geometry
+
+    saved = wp.config.kernel_cache_dir
+    names = cuda_cache.build(tmp_path / "c.tar.xz", modules=("geometry",), extra={})
+    assert wp.config.kernel_cache_dir == saved  # this process's cache untouched
+    ident = wp.get_module(geometry.__name__).get_module_identifier()
+    assert names == [ident]
+    with tarfile.open(tmp_path / "c.tar.xz") as tar:
+        members = {m.name: m.size for m in tar.getmembers() if m.isfile()}
+    root = f"{wp.config.version}/{ident}/{ident}"
+    assert set(members) == {f"{root}.sm90.cubin", f"{root}.meta"}
+    assert members[f"{root}.sm90.cubin"] > 1000
