@@ -106,8 +106,8 @@ class FpsPlan:
             raise ValueError("native_sync: only the block kernel has that choice")
         if self.picks not in fps_rounds.PICK_FORMS:
             raise ValueError(f"picks: expected one of {fps_rounds.PICK_FORMS}, got {self.picks!r}")
-        if self.picks != fps_rounds.PICKS and (self.exchange != "rounds" or self.resident
-                                                or self.poll not in ("atomic", "volatile")):
+        if self.picks != fps_rounds.PICKS and (self.exchange != "rounds"
+                                                or not fps_rounds.built(self.poll, self.resident, self.picks)):
             raise ValueError(f"picks: {self.picks} picks a round only for the rounds exchange, slices in memory, "
                              "polled by atomics or volatile loads")
 

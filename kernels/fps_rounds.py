@@ -280,6 +280,12 @@ ROUNDS_KERNELS.update({(poll, False, cpl, LOOP_PICKS): make_rounds_kernel(poll, 
                        for poll in ("atomic", "volatile") for cpl in (1, LANE_BLOCKS)})
 
 
+
+def built(poll: str, resident: bool, picks: int) -> bool:
+    """Whether a rounds kernel of that poll, form and most picks a round is declared."""
+    return (poll, resident, 1, picks) in ROUNDS_KERNELS
+
+
 def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.array, failed: wp.array,
                       out_idx: wp.array, out_dist: wp.array, device: wp.DeviceLike,
                       stream: Optional[wp.Stream] = None, max_rounds: Optional[int] = None,
@@ -297,10 +303,9 @@ def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.
     """
     if poll not in POLLS:
         raise ValueError(f"poll: expected one of {sorted(POLLS)}, got {poll!r}")
-    if (poll, resident, 1, picks) not in ROUNDS_KERNELS:
-        forms = sorted({k[3] for k in ROUNDS_KERNELS})
+    if not built(poll, resident, picks):
         raise ValueError(f"picks: {picks} picks a round with resident={resident}, poll={poll!r} is not built "
-                         f"(forms: {forms}; {LOOP_PICKS} only in memory with atomic or volatile polls)")
+                         f"(forms: {PICK_FORMS}; {LOOP_PICKS} only in memory with atomic or volatile polls)")
     B, P = slots.shape[1], slots.shape[2] // WORDS
     M = out_idx.shape[1]
     # Warp's CPU backend runs a block as one lane unless its cooperative blocks are on

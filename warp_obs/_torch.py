@@ -214,13 +214,10 @@ def as_warp(t: torch.Tensor, dtype: Optional[type] = None, name: str = "tensor")
         if len(_VIEWS) >= _VIEWS_MAX:
             _VIEWS.clear()
         _VIEWS[key] = template
-    view = _ARRAY.__new__(_ARRAY)
+    view = wp.array.__new__(wp.array)
     view.__dict__.update(template.__dict__)
     view._tensor = t
     return view
-
-
-_ARRAY = wp.array
 
 
 def warp_dtype(t: torch.Tensor) -> type:
