@@ -213,8 +213,8 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
     """[Y, UV] of an NVDEC frame (kept in GPU memory) as torch views, no copy: Y (H, W) uint8
     (NV12) or int16 holding P010's ``code << 6`` (P010), UV (ceil(H/2), W) uint8 interleaved
     pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works (torch's
-    protocol, else PyAV's capsule with no stream: PyAV refuses a stream and asks the caller to
-    synchronise first, as ``_hw_planes`` does), else through the planes' device pointers and
+    protocol, else PyAV's capsule with no stream: PyAV refuses a stream and leaves the ordering
+    after the decoder's copy to the caller, which ``_hw_planes`` does), else through the planes' device pointers and
     pitches (PyAV 19.1's export failed on CUDA frames in session 5)."""
     from torch.utils import dlpack
 
@@ -366,6 +366,9 @@ class VideoLoader:
         elif not self._HW_FORMATS:
             reason = f"{type(self).__name__} has no GPU plane kernel"
         else:
+            if self.hw_wait not in self.HW_WAITS:  # checked once an open, not every frame
+                raise ValueError(f"hw_wait (WARP_OBS_NVDEC_WAIT): expected one of {self.HW_WAITS}, "
+                                 f"got {self.hw_wait!r}")
             tried = []
             try:
                 makers = _hw_accels(self.device)
@@ -402,8 +405,6 @@ class VideoLoader:
     def _hw_planes(self, frame):
         """The frame's luma and chroma planes as torch views of GPU memory, once the decoder's
         copy into the surface is ordered before ``self._hw_stream``'s next work."""
-        if self.hw_wait not in self.HW_WAITS:
-            raise ValueError(f"hw_wait: expected one of {self.HW_WAITS}, got {self.hw_wait!r}")
         if self.hw_wait == "device":
             torch.cuda.synchronize(self.device)
         else:
