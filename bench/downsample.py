@@ -2,7 +2,7 @@
 the seed's randperm loop, a plain batched torch FPS, torch_cluster.fps and fpsample when
 importable (neither is a dependency).
 
-    python -m warp_obs.bench.downsample [--device D] [--clouds B]
+    python -m warp_obs.bench.downsample [--device D] [--clouds B] [--only fps|random]
 """
 
 from __future__ import annotations
@@ -54,17 +54,19 @@ def _torch_cluster_fps():
     return torch_cluster_fps()
 
 
-def run(frames: int | None = None, device: str | None = None, repeats: int = 5) -> list[str]:
+def run(frames: int | None = None, device: str | None = None, repeats: int = 5, only: str | None = None) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     lines = []
     M = 4096
     B = frames or (500 if dev.type == "cuda" else 1)
     N = 61200
-    clouds = {"surface cloud": torch.tensor(np.stack([surface_cloud(N, s) for s in range(B)]), device=dev)}
-    obs = synthetic_r1pro_obs(B, dev)
-    fused = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)
-    clouds["fused synthetic R1Pro frame"] = fused[..., 3:].contiguous()
+    clouds = {}
+    if only != "random":
+        clouds["surface cloud"] = torch.tensor(np.stack([surface_cloud(N, s) for s in range(B)]), device=dev)
+        obs = synthetic_r1pro_obs(B, dev)
+        fused = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)
+        clouds["fused synthetic R1Pro frame"] = fused[..., 3:].contiguous()
     for name, xyz in clouds.items():
         ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
         # plain batched torch FPS: one full pass per step (slow: timed once)
@@ -88,6 +90,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
             t_fs = timeit(lambda: fs.bucket_fps_kdline_sampling(pts, M, h=7), dev, repeats, warmup=1)
             extra += f"; fpsample bucket_fps_kdline {t_fs * 1e3:.1f} ms (warp-obs / fpsample = {ours / t_fs:.2f})"
         lines.append(report(f"FPS ({name})", t_ref, ours, extra))
+    if only == "fps":
+        return lines
     # random sampling without replacement
     pcd = torch.zeros(B if dev.type == "cuda" else 20, N, 6, device=dev)
     t_ref = timeit(lambda: ref.downsample_pcd_random(pcd, M), dev, repeats)
@@ -95,12 +99,13 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
     extra = f" | indices alone {idx_only * 1e3:.3f} ms"
     if dev.type == "cuda":
-        # the candidates' other orderings (the default is the counting sort, "bucket")
+        # the candidates' other orderings (the default is the counting sort in one block, "block")
         others = []
-        for sort in ("tile", "torch"):
+        for sort in ("bucket", "tile", "torch"):
             t = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort=sort), dev, repeats)
             others.append(f"{sort} {t * 1e3:.3f} ms")
-        extra += f" (candidates ordered by the counting sort; shared-memory sort / torch.sort instead: " \
+        extra += " (one launch, the counting sort in the candidates' block; instead the candidate pass then" \
+                 f" four flat launches / shared-memory sort / torch.sort: " \
                  f"{', '.join(others)})"
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))
@@ -111,8 +116,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--device", default=None)
     p.add_argument("--clouds", type=int, default=None)
+    p.add_argument("--only", choices=("fps", "random"), default=None)
     a = p.parse_args(argv)
-    run(a.clouds, a.device)
+    run(a.clouds, a.device, only=a.only)
 
 
 if __name__ == "__main__":

@@ -123,13 +123,15 @@ kernels)
 fps)
   # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
   # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8
-  step "pytest on CUDA (views, streams and graphs, FPS plans)"
+  step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
   within 60 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
-    tests/test_fps_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+    tests/test_fps_plans.py tests/test_downsample.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
   step "bench online"
   within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "bench random sampling (one launch a sample)"
+  within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: a rounds round against a key step (the online cloud)"
     within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \

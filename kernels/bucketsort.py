@@ -14,7 +14,8 @@ from typing import Optional
 
 import warp as wp
 
-from .sampling import CAP, EMPTY_KEY, KEY_SHIFT
+from .blockreduce import barrier
+from .sampling import CAP, EMPTY_KEY, KEY_SHIFT, cloud_key, draw_at, first_limit, next_limit
 
 BLOCK_DIM = 256
 
@@ -24,10 +25,14 @@ NB = wp.constant(4096)  # buckets a cloud
 
 
 @wp.func
-def bucket_of(key: wp.int64, limit: wp.int64) -> int:
-    # r * NB / limit for the key's random part r < limit: monotone in the key, below NB
-    r = key // KEY_SHIFT
+def bucket_of_draw(r: wp.int64, limit: wp.int64) -> int:
+    # r * NB / limit for a random key r < limit: monotone in r, below NB
     return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
+
+
+@wp.func
+def bucket_of(key: wp.int64, limit: wp.int64) -> int:
+    return bucket_of_draw(key // KEY_SHIFT, limit)
 
 
 @wp.kernel
@@ -92,6 +97,76 @@ def sort_buckets_kernel(
         ordered[b, j + 1] = key
 
 
+@wp.kernel
+def sample_sorted_kernel(
+    # inputs
+    seed: wp.uint32,
+    n: int,
+    k: int,
+    # scratch
+    ends: wp.array2d(dtype=wp.int32),  # (B, NB): counts, then starts, then ends of the buckets
+    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP)
+    # outputs
+    idx: wp.array2d(dtype=wp.int64),  # (B, k)
+):
+    # The whole sample of cloud b in one block: the threshold with the buckets' counts, a scan,
+    # a scatter and each bucket's insertion sort, with barriers between the steps in place of
+    # the five launches and two (B, CAP) intermediates of the candidate pass and
+    # launch_sort_candidates. The draws are hashes: the scatter recomputes them rather than
+    # reading them back.
+    b, lane = wp.tid()
+    width = wp.block_dim()
+    key = cloud_key(seed, wp.uint32(3), b)
+    for s in range(lane, NB, width):
+        ends[b, s] = 0
+    barrier()
+    t = first_limit(n, k)
+    lo = wp.float64(0.0)
+    hi = wp.float64(-1.0)
+    for _attempt in range(64):
+        # count the survivors and their buckets in one pass: the first threshold almost always fits
+        trial = wp.int64(t)
+        mine = int(0)
+        for j in range(lane, n, width):
+            r = wp.int64(draw_at(key, j) >> wp.uint32(1))
+            if r < trial:
+                mine += 1
+                wp.atomic_add(ends, b, bucket_of_draw(r, trial), 1)
+        total = wp.tile_extract(wp.tile_sum(wp.tile(mine)), 0)
+        if total >= k and total <= CAP:
+            break
+        for s in range(lane, NB, width):
+            ends[b, s] = 0
+        barrier()
+        step = next_limit(total, k, t, lo, hi)
+        t = step[0]
+        lo = step[1]
+        hi = step[2]
+    limit = wp.int64(t)
+    barrier()
+    wp.tile_store(ends[b], wp.tile_scan_exclusive(wp.tile_load(ends[b], shape=NB)))
+    barrier()
+    for j in range(lane, n, width):
+        r = wp.int64(draw_at(key, j) >> wp.uint32(1))
+        if r < limit:
+            ordered[b, int(wp.atomic_add(ends, b, bucket_of_draw(r, limit), 1))] = r * KEY_SHIFT + wp.int64(j)
+    barrier()
+    for q in range(lane, NB, width):
+        end = int(ends[b, q])
+        begin = int(0)
+        if q > 0:
+            begin = int(ends[b, q - 1])
+        for i in range(begin + 1, end):
+            v = ordered[b, i]
+            j = i - 1
+            while j >= begin and ordered[b, j] > v:
+                ordered[b, j + 1] = ordered[b, j]
+                j -= 1
+            ordered[b, j + 1] = v
+        for i in range(begin, wp.min(end, k)):
+            idx[b, i] = ordered[b, i] % KEY_SHIFT
+
+
 def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, cursor: wp.array, ordered: wp.array,
                            device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """keys (B, CAP) int64 (``sampling.launch_sample_candidates``'s rows), limits (B,) int64 its
@@ -104,3 +179,12 @@ def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, c
     wp.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
     wp.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
     wp.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
+
+
+def launch_sample_sorted(seed: int, n: int, k: int, ends: wp.array, ordered: wp.array, idx: wp.array,
+                         device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
+    """idx (B, k) int64: per cloud, the indices of the k smallest of n random keys, in key order
+    (``sampling.launch_sample_candidates`` then ``launch_sort_candidates``, in one launch).
+    Scratch: ends (B, NB) int32 and ordered (B, CAP) int64, any contents; k <= MAX_SAMPLE."""
+    wp.launch_tiled(sample_sorted_kernel, dim=[idx.shape[0]], inputs=[wp.uint32(seed), n, k],
+                    outputs=[ends, ordered, idx], device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -106,6 +106,27 @@ KEY_SHIFT = wp.constant(wp.int64(4294967296))
 EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
 
 
+FULL = wp.constant(wp.float64(2147483648.0))  # 2**31: the 31-bit keys' range
+
+
+@wp.func
+def first_limit(n: int, k: int) -> wp.float64:
+    # a threshold on the 31-bit key expected to keep k + 4 sqrt(k) + 32 of the n points
+    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
+    return wp.min(FULL, wp.ceil(target / wp.float64(n) * FULL))
+
+
+@wp.func
+def next_limit(total: int, k: int, t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.vec3d:
+    """(t, lo, hi) after threshold t kept ``total`` points, not within [k, CAP]: doubled while
+    too few and no threshold was too high yet (hi < 0), else bisected between lo and hi."""
+    if total < k:
+        if hi < wp.float64(0.0):
+            return wp.vec3d(wp.min(FULL, t * wp.float64(2.0)), t, hi)
+        return wp.vec3d(wp.floor((t + hi) * wp.float64(0.5)), t, hi)
+    return wp.vec3d(wp.floor((lo + t) * wp.float64(0.5)), lo, t)
+
+
 @wp.kernel
 def sample_candidates_kernel(
     # inputs
@@ -119,13 +140,9 @@ def sample_candidates_kernel(
     b, lane = wp.tid()
     width = wp.block_dim()
     key = cloud_key(seed, wp.uint32(3), b)
-    full = wp.float64(2147483648.0)
-    # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
-    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
-    t = wp.min(full, wp.ceil(target / wp.float64(n) * full))
+    t = first_limit(n, k)
     lo = wp.float64(0.0)
-    hi = full
-    hi_set = int(0)
+    hi = wp.float64(-1.0)
     mine = int(0)
     total = int(0)
     base = b * CAP
@@ -144,16 +161,10 @@ def sample_candidates_kernel(
         if total >= k and total <= CAP:
             written = width == 1
             break
-        if total < k:
-            lo = t
-            if hi_set == 1:
-                t = wp.floor((lo + hi) * wp.float64(0.5))
-            else:
-                t = wp.min(full, t * wp.float64(2.0))
-        else:
-            hi = t
-            hi_set = 1
-            t = wp.floor((lo + hi) * wp.float64(0.5))
+        step = next_limit(total, k, t, lo, hi)
+        t = step[0]
+        lo = step[1]
+        hi = step[2]
     offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
     limit = wp.uint32(wp.int64(t))
     if not written:

@@ -261,16 +261,27 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                                sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
-    The survivors of the candidate pass are put in key order by a counting sort on CUDA
-    ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
+    The survivors of the candidate pass are put in key order by a counting sort: in the
+    candidate pass's own block ("block", CUDA's default, one launch) or in four flat launches
+    ("bucket", ``kernels/bucketsort.py``); or by torch's sort of the (B, CAP) rows on the CPU,
     where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result."""
-    if sort not in ("auto", "bucket", "tile", "torch"):
-        raise ValueError(f"sort: expected 'auto', 'bucket', 'tile' or 'torch', got {sort!r}")
+    if sort not in ("auto", "block", "bucket", "tile", "torch"):
+        raise ValueError(f"sort: expected 'auto', 'block', 'bucket', 'tile' or 'torch', got {sort!r}")
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
-        keys = torch.empty(B * cap, dtype=torch.int64, device=device)
         if sort == "auto":
-            sort = "torch" if device.type == "cpu" else "bucket"
+            sort = "torch" if device.type == "cpu" else "block"
+        if sort == "block":
+            from .kernels import bucketsort
+
+            idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
+            if B:
+                ends = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=device)
+                ordered = torch.empty((B, cap), dtype=torch.int64, device=device)
+                bucketsort.launch_sample_sorted(seed, N, num_points, tb.as_warp(ends), tb.as_warp(ordered),
+                                                tb.as_warp(idx), tb.wp_device(device), tb.wp_stream(device))
+            return idx
+        keys = torch.empty(B * cap, dtype=torch.int64, device=device)
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             limits = torch.empty(B, dtype=torch.int64, device=device)
