@@ -1,4 +1,4 @@
-"""Ordering each cloud's sampling candidates by key with a counting sort (CUDA's default).
+"""Ordering each cloud's sampling candidates by key with a counting sort.
 
 The candidates of a cloud (``sampling.CAP`` slots, about k + 4 sqrt(k) of them filled) have
 random keys uniform below the cloud's threshold, so ``NB`` equal buckets of the key range hold
@@ -8,6 +8,9 @@ flat launch over the slots or the buckets, with kernel boundaries as the barrier
 is the candidates in key order, exactly as sorting the whole row would give, where the
 shared-memory sort (``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic
 stages of 8,192 slots (877 us for 500 clouds on an H100, session 5).
+
+``sample_sorted_kernel`` (CUDA's default) does the candidate pass and these steps in the
+cloud's one block, with barriers for the kernel boundaries: one launch, each key written once.
 """
 
 from typing import Optional
