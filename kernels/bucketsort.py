@@ -19,6 +19,7 @@ import warp as wp
 
 from .blockreduce import barrier
 from .sampling import CAP, EMPTY_KEY, KEY_SHIFT, cloud_key, draw_at, first_limit, next_limit
+from . import replay
 
 BLOCK_DIM = 256
 
@@ -178,10 +179,10 @@ def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, c
     with EMPTY_KEY."""
     B = keys.shape[0]
     common = dict(device=device, stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(count_kernel, dim=(B, CAP), inputs=[keys, limits], outputs=[counts], **common)
-    wp.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
-    wp.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
-    wp.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
+    replay.launch(count_kernel, dim=(B, CAP), inputs=[keys, limits], outputs=[counts], **common)
+    replay.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
+    replay.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
+    replay.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
 
 
 def launch_sample_sorted(seed: int, n: int, k: int, ends: wp.array, ordered: wp.array, idx: wp.array,
@@ -189,5 +190,5 @@ def launch_sample_sorted(seed: int, n: int, k: int, ends: wp.array, ordered: wp.
     """idx (B, k) int64: per cloud, the indices of the k smallest of n random keys, in key order
     (``sampling.launch_sample_candidates`` then ``launch_sort_candidates``, in one launch).
     Scratch: ends (B, NB) int32 and ordered (B, CAP) int64, any contents; k <= MAX_SAMPLE."""
-    wp.launch_tiled(sample_sorted_kernel, dim=[idx.shape[0]], inputs=[wp.uint32(seed), n, k],
+    replay.launch_tiled(sample_sorted_kernel, dim=[idx.shape[0]], inputs=[wp.uint32(seed), n, k],
                     outputs=[ends, ordered, idx], device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -18,6 +18,8 @@ from typing import Optional, Sequence
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
@@ -81,7 +83,7 @@ def launch_nv12_pick_rgb(y_plane: wp.array, uv_plane: wp.array, rows: wp.array, 
                          luts: Sequence[wp.array], frame: int, rgb: wp.array, device: wp.DeviceLike,
                          stream: Optional[wp.Stream] = None) -> None:
     """One NV12 frame's planes -> rgb[frame] (3, len(rows), len(cols)) uint8."""
-    wp.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
+    replay.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
               inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
@@ -89,6 +91,6 @@ def launch_nv12_pick_rgb(y_plane: wp.array, uv_plane: wp.array, rows: wp.array, 
 def launch_p010_pick_depth(y_plane: wp.array, rows: wp.array, cols: wp.array, shift: int, table: wp.array, frame: int,
                            depth: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """One frame's 16-bit luma plane -> depth[frame] (len(rows), len(cols)) float32."""
-    wp.launch(p010_pick_depth_kernel, dim=(rows.shape[0], cols.shape[0]),
+    replay.launch(p010_pick_depth_kernel, dim=(rows.shape[0], cols.shape[0]),
               inputs=[y_plane, rows, cols, shift, table, frame], outputs=[depth], device=device, stream=stream,
               block_dim=BLOCK_DIM)

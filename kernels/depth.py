@@ -11,6 +11,8 @@ from typing import Optional
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
@@ -85,7 +87,7 @@ def _f64(*values):
 def launch_quantize(depth: wp.array, log_min: float, log_max: float, shift: float, qmax: int, codes: wp.array,
                     device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """depth (N,) float -> codes (N,) integer."""
-    wp.launch(
+    replay.launch(
         QUANTIZE[depth.dtype, codes.dtype], dim=depth.shape[0],
         inputs=[depth, *_f64(log_min, float(log_max) - float(log_min), shift, qmax)],
         outputs=[codes], device=device, stream=stream, block_dim=BLOCK_DIM,
@@ -96,7 +98,7 @@ def launch_dequantize(codes: wp.array, log_min: float, log_max: float, shift: fl
                       max_depth: float, depth: wp.array, device: wp.DeviceLike,
                       stream: Optional[wp.Stream] = None) -> None:
     """codes (N,) integer -> depth (N,) float32, clipped to [min_depth, max_depth]."""
-    wp.launch(
+    replay.launch(
         DEQUANTIZE[codes.dtype], dim=codes.shape[0],
         inputs=[codes, *_f64(log_min, float(log_max) - float(log_min), shift, qmax, min_depth, max_depth)],
         outputs=[depth], device=device, stream=stream, block_dim=BLOCK_DIM,
@@ -106,7 +108,7 @@ def launch_dequantize(codes: wp.array, log_min: float, log_max: float, shift: fl
 def launch_lookup(codes: wp.array, table: wp.array, values: wp.array, device: wp.DeviceLike,
                   stream: Optional[wp.Stream] = None) -> None:
     """values[i] = table[clamp(codes[i])]: decodes video codes with a per-code table."""
-    wp.launch(
+    replay.launch(
         LOOKUP[codes.dtype], dim=codes.shape[0], inputs=[codes, table], outputs=[values],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

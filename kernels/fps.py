@@ -24,6 +24,8 @@ from typing import Optional
 
 import warp as wp
 
+from . import replay
+
 # 128 lanes: the greedy kernels need about 96 registers a lane (ptxas, sm_90), so 256-lane blocks
 # fit 2 to an SM and 500 clouds take two waves on an H100's 132 SMs; 128-lane blocks fit 5
 BLOCK_DIM = 128
@@ -346,14 +348,14 @@ def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device: wp.Devi
                 stream: Optional[wp.Stream] = None) -> None:
     """Morton-sort every cloud of xyz (B, N) vec3 into ``state``'s pd, orig, inv and start
     (the sorted position of start (B,) int64)."""
-    wp.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[state.lo, state.hi],
+    replay.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[state.lo, state.hi],
                     device=device, stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, state.lo, state.hi], outputs=[state.codes, state.local],
+    replay.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, state.lo, state.hi], outputs=[state.codes, state.local],
               device=device, stream=stream, block_dim=BLOCK_DIM)
     # a stable radix sort per cloud: about 6x torch.sort on the CPU
     with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
         wp.utils.segmented_sort_pairs(state.codes, state.local, xyz.shape[0] * xyz.shape[1], state.segments)
-    wp.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, state.local, start],
+    replay.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, state.local, start],
               outputs=[state.pd, state.orig, state.inv, state.start], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
@@ -361,9 +363,9 @@ def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device: wp.Devi
 def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device: wp.DeviceLike,
                          stream: Optional[wp.Stream] = None) -> None:
     """Boxes of ``bucket`` consecutive sorted points and of ``group`` consecutive buckets."""
-    wp.launch(bucket_bounds_kernel, dim=state.box_lo.shape, inputs=[state.pd, bucket],
+    replay.launch(bucket_bounds_kernel, dim=state.box_lo.shape, inputs=[state.pd, bucket],
               outputs=[state.box_lo, state.box_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
-    wp.launch(group_bounds_kernel, dim=state.sbox_lo.shape, inputs=[state.box_lo, state.box_hi, group],
+    replay.launch(group_bounds_kernel, dim=state.sbox_lo.shape, inputs=[state.box_lo, state.box_hi, group],
               outputs=[state.sbox_lo, state.sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -373,7 +375,7 @@ def launch_fps(state: FpsState, num_points: int, bucket: int, group: int, out_id
     smax, skey) in place; writes out_idx (B, M) int64 original indices and out_dist (B, M)
     float32, the running distance of each chosen point (INF for the first)."""
     s = state
-    wp.launch_tiled(
+    replay.launch_tiled(
         fps_kernel, dim=[s.pd.shape[0]],
         inputs=[s.orig, s.box_lo, s.box_hi, s.sbox_lo, s.sbox_hi, s.start, num_points, bucket, group],
         outputs=[s.pd, s.bmax, s.bkey, s.smax, s.skey, out_idx, out_dist], device=device, stream=stream,

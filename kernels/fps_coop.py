@@ -25,6 +25,7 @@ import warp as wp
 from . import blockreduce as br
 from . import fps
 from .fps import INF, FpsState, finite3, near, relax, xyz_of
+from . import replay
 
 BLOCK_DIM = fps.BLOCK_DIM  # the bucketed kernels' width (register-bound, see fps.py)
 
@@ -182,7 +183,7 @@ def launch_fps_coop(state: FpsState, num_points: int, bucket: int, group: int, c
     points a lane in a row; uses ``state``'s inv, stamp and todo (bkey/skey hold packed keys).
     ``native_sync``: the kernel whose block scans, barriers and max are ``blockreduce``'s."""
     s = state
-    wp.launch_tiled(
+    replay.launch_tiled(
         COOP_KERNELS[bool(native_sync)], dim=[s.pd.shape[0]],
         inputs=[s.orig, s.inv, s.box_lo, s.box_hi, s.sbox_lo, s.sbox_hi, s.start, num_points, bucket, group, chunk],
         outputs=[s.pd, s.bkey, s.skey, s.stamp, s.todo, out_idx, out_dist], device=device, stream=stream,

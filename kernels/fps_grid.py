@@ -48,6 +48,7 @@ import warp as wp
 
 from . import blockreduce as br
 from .fps import INF, finite3, relax, xyz_of
+from . import replay
 
 # 256 lanes: measured on an H100 (bench/fps_tune.py, 1 x 172,800 -> 4,096 on 132 blocks),
 # 14.7 ms against 16.9 ms with 128
@@ -324,7 +325,7 @@ def init_kernel(
 
 def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """xyz (B, N) vec3 -> pd (B, N) vec4: each point with its starting running distance."""
-    wp.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
+    replay.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
               block_dim=BLOCK_DIM)
 
 
@@ -490,7 +491,7 @@ def launch_fps_grid(start: wp.array, pd: wp.array, slots: wp.array, failed: wp.a
     if resident and not fits_registers(N, P, lanes):
         raise ValueError(f"resident: a slice of {per_block} points exceeds {PER_LANE} points x {lanes} lanes")
     step_end = out_idx.shape[1] if step_end is None else step_end
-    wp.launch_tiled(
+    replay.launch_tiled(
         grid_kernel(poll, resident, exchange), dim=[B, P],
         inputs=[start, step_begin, step_end, per_block, stride, spin_limit],
         outputs=[pd, slots, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,

@@ -33,6 +33,7 @@ from typing import Optional
 import warp as wp
 
 from . import blockreduce as br
+from . import replay
 from .fps import INF, finite3, xyz_of
 from .fps_grid import (BLOCK_DIM, KEY_FIRST, LOST, PER_LANE, POLLS, TAG_MASK, fits_registers, key_dist, key_index,
                        lane_f32, load_slice, make_point_io, point_key, relax_value, store_slice)
@@ -316,7 +317,7 @@ def launch_fps_rounds(start: wp.array, pd: wp.array, slots: wp.array, state: wp.
     if resident and not fits_registers(pd.shape[1], P, lanes):
         raise ValueError(f"resident: a slice of {(pd.shape[1] + P - 1) // P} points exceeds {PER_LANE} points x "
                          f"{lanes} lanes")
-    wp.launch_tiled(
+    replay.launch_tiled(
         ROUNDS_KERNELS[poll, resident, 1 if per_lane == 1 else LANE_BLOCKS, picks], dim=[B, P],
         inputs=[start, M, M if max_rounds is None else max_rounds, (pd.shape[1] + P - 1) // P, spin_limit],
         outputs=[pd, slots, state, failed, out_idx, out_dist], device=device, stream=stream, block_dim=block_dim,

@@ -11,6 +11,8 @@ from typing import Optional
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 # fuse_fp off: no FMA contraction, so a point is rounded the same on the CPU and on CUDA and
@@ -74,7 +76,7 @@ def launch_camera_to_base(poses: wp.array, K: wp.array, rot: wp.array, pos: wp.a
     (P >= 7 C); K (C, 3, 3) float32, camera i's intrinsics. Writes rot (C, B) mat33 and pos
     (C, B) vec3."""
     C, B = rot.shape
-    wp.launch(
+    replay.launch(
         camera_to_base_kernel, dim=(C, B), inputs=[poses, K], outputs=[rot, pos],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

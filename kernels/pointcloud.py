@@ -10,6 +10,8 @@ from typing import Optional
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 # fuse_fp off: no FMA contraction, so a point is rounded the same on the CPU and on CUDA and
@@ -252,7 +254,7 @@ def launch_depth_to_pcd(depth: wp.array, rot: wp.array, pos: wp.array, points: w
     """depth (B, H, W) float32, rot (B,) mat33, pos (B,) vec3 -> points (B, H, W) vec3."""
     B, H, W = depth.shape
     run = _run_length(device, W)
-    wp.launch(
+    replay.launch(
         depth_to_pcd_kernel, dim=(B, H, (W + run - 1) // run), inputs=[depth, rot, pos, run], outputs=[points],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )
@@ -267,7 +269,7 @@ def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.arr
     unit (256,) float32 holds c / 255 (read for uint8 colours)."""
     B, H, W = depth.shape
     run = _run_length(device, W)
-    wp.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, (W + run - 1) // run),
+    replay.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, (W + run - 1) // run),
               inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
@@ -277,7 +279,7 @@ def launch_crop_xyz_depth(depth: wp.array, rot: wp.array, pos: wp.array, lo: wp.
     """One camera's cropped xyz into columns [offset, offset + H*W) of xyz (B, N) vec3."""
     B, H, W = depth.shape
     run = _run_length(device, W)
-    wp.launch(crop_xyz_depth_kernel, dim=(B, H, (W + run - 1) // run),
+    replay.launch(crop_xyz_depth_kernel, dim=(B, H, (W + run - 1) // run),
               inputs=[depth, rot, pos, lo, hi, offset, run], outputs=[xyz],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
@@ -287,19 +289,19 @@ def launch_gather_depth(idx: wp.array, depth: wp.array, rgb: wp.array, rot: wp.a
                         stream: Optional[wp.Stream] = None) -> None:
     """out[f, i] = the fused point idx[f, i] where it lies in this camera's columns
     [offset, offset + H*W); idx (B, M) int64, out (B, M) vec6."""
-    wp.launch(GATHER_DEPTH[rgb.dtype], dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
+    replay.launch(GATHER_DEPTH[rgb.dtype], dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
               outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_crop_xyz_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, xyz: wp.array, device: wp.DeviceLike,
                            stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(CROP_XYZ_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
+    replay.launch(CROP_XYZ_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_gather_points(idx: wp.array, pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, out: wp.array,
                          device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(GATHER_POINTS[pcd.dtype], dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
+    replay.launch(GATHER_POINTS[pcd.dtype], dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -307,7 +309,7 @@ def launch_fuse_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, fus
                        stream: Optional[wp.Stream] = None) -> None:
     """A ready base-frame cloud pcd (B, M, 6) [r, g, b (0-255), x, y, z] into fused columns
     [offset, offset + M)."""
-    wp.launch(
+    replay.launch(
         FUSE_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[fused],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )

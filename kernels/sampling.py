@@ -6,6 +6,8 @@ from typing import Optional
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
@@ -80,13 +82,13 @@ def pad_indices_kernel(
 
 def launch_random_start(seed: int, n: int, start: wp.array, device: wp.DeviceLike,
                         stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(random_start_kernel, dim=start.shape[0], inputs=[wp.uint32(seed), n], outputs=[start],
+    replay.launch(random_start_kernel, dim=start.shape[0], inputs=[wp.uint32(seed), n], outputs=[start],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_pad_indices(seed: int, n: int, idx: wp.array, device: wp.DeviceLike,
                        stream: Optional[wp.Stream] = None) -> None:
-    wp.launch(pad_indices_kernel, dim=idx.shape, inputs=[wp.uint32(seed), n], outputs=[idx],
+    replay.launch(pad_indices_kernel, dim=idx.shape, inputs=[wp.uint32(seed), n], outputs=[idx],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -187,7 +189,7 @@ def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: 
     B = keys.shape[0] // CAP
     if limits is None:
         limits = wp.empty(B, dtype=wp.int64, device=device)
-    wp.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
+    replay.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
                     device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -205,5 +207,5 @@ def point_keys_kernel(
 
 def launch_point_keys(seed: int, keys: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """keys (B, N) int64: every point's sampling key (the same keys the candidate pass uses)."""
-    wp.launch(point_keys_kernel, dim=keys.shape, inputs=[wp.uint32(seed)], outputs=[keys],
+    replay.launch(point_keys_kernel, dim=keys.shape, inputs=[wp.uint32(seed)], outputs=[keys],
               device=device, stream=stream, block_dim=BLOCK_DIM)

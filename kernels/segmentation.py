@@ -7,6 +7,8 @@ from typing import Optional, Sequence
 
 import warp as wp
 
+from . import replay
+
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
@@ -101,7 +103,7 @@ BBOX = {t: wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=t)}) for t in ID_DT
 def launch_lookup_ids(ids: wp.array, table: wp.array, out: wp.array, device: wp.DeviceLike,
                       stream: Optional[wp.Stream] = None) -> None:
     """out[i] = table[ids[i]], or -1 where ids[i] is outside the table. ids (N,) integer."""
-    wp.launch(LOOKUP_IDS[ids.dtype], dim=ids.shape[0], inputs=[ids, table], outputs=[out],
+    replay.launch(LOOKUP_IDS[ids.dtype], dim=ids.shape[0], inputs=[ids, table], outputs=[out],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -111,12 +113,12 @@ def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device
     boxes (N, K, 4) int32, pre-filled with (EMPTY_MIN, EMPTY_MIN, EMPTY_MAX, EMPTY_MAX)."""
     N, H, W = ids.shape
     run = W if wp.get_device(device).is_cpu else 32
-    wp.launch(BBOX[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
+    replay.launch(BBOX[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
               device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_nearest_palette(rgb: wp.array, palette: wp.array, id_list: wp.array, ids: wp.array, device: wp.DeviceLike,
                            stream: Optional[wp.Stream] = None) -> None:
     """rgb (N, H, W, C>=3) uint8 -> ids (N, H, W) int64 = id_list[nearest palette row]."""
-    wp.launch(nearest_palette_kernel, dim=ids.shape, inputs=[rgb, palette, id_list], outputs=[ids],
+    replay.launch(nearest_palette_kernel, dim=ids.shape, inputs=[rgb, palette, id_list], outputs=[ids],
               device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -9,6 +9,7 @@ from typing import Optional
 import warp as wp
 
 from .sampling import CAP
+from . import replay
 
 BLOCK_DIM = 256
 
@@ -32,5 +33,5 @@ def launch_sort_candidates(keys: wp.array, order: wp.array, device: wp.DeviceLik
     """Sorts each CAP-slot row of keys (B * CAP,) int64 in shared memory (order (B * CAP,) int32
     is scratch). Afterwards the first k keys of a row, low 32 bits, are that cloud's sample."""
     B = keys.shape[0] // CAP
-    wp.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
+    replay.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
                     block_dim=BLOCK_DIM)
