@@ -124,7 +124,7 @@ fps)
   # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
   # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
-  within 60 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
