@@ -9,8 +9,10 @@ is the candidates in key order, exactly as sorting the whole row would give, whe
 shared-memory sort (``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic
 stages of 8,192 slots (877 us for 500 clouds on an H100, session 5).
 
-``sample_sorted_kernel`` (CUDA's default) does the candidate pass and these steps in the
-cloud's one block, with barriers for the kernel boundaries: one launch, each key written once.
+``sample_sorted_kernel`` does the candidate pass and these steps in the cloud's one block,
+with barriers for the kernel boundaries: one launch, each key written once, but 2.8x slower
+on an H100 (0.98 against 0.35 ms for 500 x 61,200 -> 4,096, session 10; not profiled: a
+cloud's 4,096 buckets are walked by its one block, not by the whole GPU).
 """
 
 from typing import Optional

@@ -37,9 +37,12 @@ EXCHANGES = (*fps_grid.WORDS, "rounds")
 # on 132 blocks 11.3 ms, against 11.5 ms for the best key exchange and 14.1 ms for session 5's
 # plan; 1 x 61,200 on 66 blocks 9.2 ms against 10.9 ms; 33 blocks 11.1 against 11.9 ms); with
 # fewer, the key alone, polled by volatile loads (8 x 61,200 on 16 blocks: 14.1 ms, atomics
-# 15.2 ms, rounds 16.3 ms). The point and line exchanges lost everywhere (20-50 ms)
+# 15.2 ms, rounds 16.3 ms). The point and line exchanges lost everywhere (20-50 ms). Session
+# 10 (H100): the rounds polled on their keys first, then the points, 10.8 ms for 1 x 172,800 on
+# 132 blocks (volatile 10.9, atomics 12.5; 32 picks a round 11.5, 128-lane blocks 15.7 at best),
+# 1 x 61,200 9.0 ms (volatile 9.1, atomics 9.6)
 ROUNDS_MIN_BLOCKS = 32
-ROUNDS_POLL = "atomic"
+ROUNDS_POLL = "key_first"
 GRID_EXCHANGE = "key"
 GRID_POLL = "volatile"
 
