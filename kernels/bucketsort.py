@@ -2,12 +2,10 @@
 
 The candidates of a cloud (``sampling.CAP`` slots, about k + 4 sqrt(k) of them filled) have
 random keys uniform below the cloud's threshold, so ``NB`` equal buckets of the key range hold
-one or two each: the candidate pass counts them (``sampling.launch_sample_candidates``'s
-``counts``); here a scan of the counts, a scatter of each key into its bucket, then a sort of
-each bucket (a lane, insertion sort) by the full key (random part, then index) that writes the
-first k keys' point indices. Every step is a flat launch over the slots or the buckets, with
-kernel boundaries as the barriers; the result is the candidates in key order, exactly as
-sorting the whole row would give, where the
+one or two each: count them, scan the counts, scatter each key into its bucket, then sort each
+bucket (a lane, insertion sort) by the full key (random part, then index). Every step is a
+flat launch over the slots or the buckets, with kernel boundaries as the barriers; the result
+is the candidates in key order, exactly as sorting the whole row would give, where the
 shared-memory sort (``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic
 stages of 8,192 slots (877 us for 500 clouds on an H100, session 5).
 
@@ -22,16 +20,39 @@ from typing import Optional
 import warp as wp
 
 from .blockreduce import barrier
-from .sampling import CAP, EMPTY_KEY, KEY_SHIFT, NB, bucket_of_draw, cloud_key, draw_at, first_limit, next_limit
+from .sampling import CAP, EMPTY_KEY, KEY_SHIFT, cloud_key, draw_at, first_limit, next_limit
 from . import replay
 
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
+NB = wp.constant(4096)  # buckets a cloud
+
+
+@wp.func
+def bucket_of_draw(r: wp.int64, limit: wp.int64) -> int:
+    # r * NB / limit for a random key r < limit: monotone in r, below NB
+    return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
+
+
 @wp.func
 def bucket_of(key: wp.int64, limit: wp.int64) -> int:
     return bucket_of_draw(key // KEY_SHIFT, limit)
+
+
+@wp.kernel
+def count_kernel(
+    # inputs
+    keys: wp.array2d(dtype=wp.int64),  # (B, CAP)
+    limits: wp.array(dtype=wp.int64),
+    # outputs
+    counts: wp.array2d(dtype=wp.int32),  # (B, NB), zeroed
+):
+    b, i = wp.tid()
+    key = keys[b, i]
+    if key != EMPTY_KEY:
+        wp.atomic_add(counts, b, bucket_of(key, limits[b]), 1)
 
 
 @wp.kernel
@@ -54,7 +75,7 @@ def scatter_kernel(
     # state
     cursor: wp.array2d(dtype=wp.int32),  # advanced to each bucket's end
     # outputs
-    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP): the first `total` slots a row written
+    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP), filled with EMPTY_KEY
 ):
     b, i = wp.tid()
     key = keys[b, i]
@@ -67,17 +88,12 @@ def sort_buckets_kernel(
     # inputs
     counts: wp.array2d(dtype=wp.int32),
     cursor: wp.array2d(dtype=wp.int32),  # each bucket's end, after the scatter
-    # state
-    ordered: wp.array2d(dtype=wp.int64),  # each bucket sorted in place
     # outputs
-    idx: wp.array2d(dtype=wp.int64),  # (B, k) the first k keys' point indices
+    ordered: wp.array2d(dtype=wp.int64),  # each bucket sorted in place
 ):
-    b, q = wp.tid()
-    end = int(cursor[b, q])
-    begin = end - int(counts[b, q])
-    k = idx.shape[1]
-    if begin >= k:
-        return
+    b, k = wp.tid()
+    end = int(cursor[b, k])
+    begin = end - int(counts[b, k])
     for i in range(begin + 1, end):
         key = ordered[b, i]
         j = i - 1
@@ -85,8 +101,6 @@ def sort_buckets_kernel(
             ordered[b, j + 1] = ordered[b, j]
             j -= 1
         ordered[b, j + 1] = key
-    for i in range(begin, wp.min(end, k)):
-        idx[b, i] = ordered[b, i] % KEY_SHIFT
 
 
 @wp.kernel
@@ -160,16 +174,17 @@ def sample_sorted_kernel(
 
 
 def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, cursor: wp.array, ordered: wp.array,
-                           idx: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
-    """keys (B, CAP) int64, limits (B,) int64 and counts (B, NB) int32 as
-    ``sampling.launch_sample_candidates`` leaves them -> idx (B, k) int64, the point indices of
-    each row's k smallest keys in key order (k <= the row's candidates). Scratch: cursor
-    (B, NB) int32 and ordered (B, CAP) int64, any contents."""
+                           device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
+    """keys (B, CAP) int64 (``sampling.launch_sample_candidates``'s rows), limits (B,) int64 its
+    thresholds -> ordered (B, CAP) int64, each row's keys in increasing order, then EMPTY_KEY.
+    Scratch: counts and cursor (B, NB) int32; counts and ordered must come zeroed and filled
+    with EMPTY_KEY."""
     B = keys.shape[0]
     common = dict(device=device, stream=stream, block_dim=BLOCK_DIM)
+    replay.launch(count_kernel, dim=(B, CAP), inputs=[keys, limits], outputs=[counts], **common)
     replay.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
     replay.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
-    replay.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor, ordered], outputs=[idx], **common)
+    replay.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
 
 
 def launch_sample_sorted(seed: int, n: int, k: int, ends: wp.array, ordered: wp.array, idx: wp.array,

@@ -109,13 +109,6 @@ EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
 
 
 FULL = wp.constant(wp.float64(2147483648.0))  # 2**31: the 31-bit keys' range
-NB = wp.constant(4096)  # buckets a cloud for the counting sort (bucketsort.py)
-
-
-@wp.func
-def bucket_of_draw(r: wp.int64, limit: wp.int64) -> int:
-    # r * NB / limit for a random key r < limit: monotone in r, below NB
-    return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
 
 
 @wp.func
@@ -145,16 +138,10 @@ def sample_candidates_kernel(
     # outputs
     keys: wp.array(dtype=wp.int64),  # (B * CAP,)
     limits: wp.array(dtype=wp.int64),  # (B,) the final threshold: every survivor's key is below it
-    counts: wp.array2d(dtype=wp.int32),  # (B, NB) the survivors a bucket, or (0, 0): not counted
 ):
     b, lane = wp.tid()
     width = wp.block_dim()
     key = cloud_key(seed, wp.uint32(3), b)
-    count = counts.shape[0] > 0
-    if count:
-        # zeroed here, counted after the threshold's first block-wide sum (a barrier)
-        for s in range(lane, NB, width):
-            counts[b, s] = 0
     t = first_limit(n, k)
     lo = wp.float64(0.0)
     hi = wp.float64(-1.0)
@@ -188,43 +175,22 @@ def sample_candidates_kernel(
             if r < limit:
                 keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
                 offset += 1
-                if count:
-                    wp.atomic_add(counts, b, bucket_of_draw(wp.int64(r), wp.int64(limit)), 1)
-    elif count:
-        for s in range(total):
-            wp.atomic_add(counts, b, bucket_of_draw(keys[base + s] // KEY_SHIFT, wp.int64(limit)), 1)
     for s in range(total + lane, CAP, width):
         keys[base + s] = EMPTY_KEY
     if lane == 0:
         limits[b] = wp.int64(limit)
 
 
-_NO_COUNTS: dict = {}
-
-
-def _no_counts(device) -> wp.array:
-    # the (0, 0) counts of a launch that counts nothing, one a device
-    key = str(device)
-    if key not in _NO_COUNTS:
-        _NO_COUNTS[key] = wp.empty((0, 0), dtype=wp.int32, device=device)
-    return _NO_COUNTS[key]
-
-
 def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: wp.DeviceLike,
-                             stream: Optional[wp.Stream] = None, limits: Optional[wp.array] = None,
-                             counts: Optional[wp.array] = None) -> None:
+                             stream: Optional[wp.Stream] = None, limits: Optional[wp.array] = None) -> None:
     """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
     k <= count <= CAP of them, then EMPTY_KEY padding. limits (B,) int64, when given: each
-    cloud's final threshold (its candidates' random keys are below it). counts (B, NB) int32,
-    when given: how many candidates fall in each of the NB equal buckets of that threshold's
-    range (``bucketsort.launch_sort_candidates`` takes it from there)."""
+    cloud's final threshold (its candidates' random keys are below it)."""
     B = keys.shape[0] // CAP
     if limits is None:
         limits = wp.empty(B, dtype=wp.int64, device=device)
-    if counts is None:
-        counts = _no_counts(device)
-    replay.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k],
-                        outputs=[keys, limits, counts], device=device, stream=stream, block_dim=BLOCK_DIM)
+    replay.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
+                    device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 @wp.kernel

@@ -105,7 +105,7 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
                                                                    sort="torch").numpy())
     assert np.array_equal(got["block"], got["tile"])  # the one-launch counting sort, 256-lane blocks
-    assert np.array_equal(got["bucket"], got["tile"])  # buckets counted by 256-lane candidate blocks
+    assert np.array_equal(got["bucket"], got["tile"])  # the flat counting sort after 256-lane candidate blocks
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
     from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 

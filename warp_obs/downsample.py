@@ -261,7 +261,7 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                                sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
-    The survivors of the candidate pass are put in key order by a counting sort in three flat
+    The survivors of the candidate pass are put in key order by a counting sort in four flat
     launches ("bucket", CUDA's default, ``kernels/bucketsort.py``) or in the candidate pass's own
     block ("block", one launch: 2.8x slower on an H100, 0.98 against 0.35 ms for 500 x 61,200 ->
     4,096, not profiled); or by torch's sort of the (B, CAP) rows on the
@@ -283,41 +283,37 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                                                 tb.as_warp(idx), tb.wp_device(device), tb.wp_stream(device))
             return idx
         keys = torch.empty(B * cap, dtype=torch.int64, device=device)
-        if not B:
-            return torch.empty((0, num_points), dtype=torch.int64, device=device)
-        wdev, stream = tb.wp_device(device), tb.wp_stream(device)
-        limits = torch.empty(B, dtype=torch.int64, device=device)
-        if sort == "bucket":
-            from .kernels import bucketsort
-
-            # the candidate pass counts each bucket; a scan, a scatter and the buckets' sort write
-            # the indices: no fills, no (B, CAP) key rows read back
-            nb = int(ksamp.NB)
-            counts = torch.empty((B, nb), dtype=torch.int32, device=device)
+        if B:
+            wdev, stream = tb.wp_device(device), tb.wp_stream(device)
+            limits = torch.empty(B, dtype=torch.int64, device=device)
             ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
-                                           limits=tb.as_warp(limits), counts=tb.as_warp(counts))
-            idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
-            cursor = torch.empty((B, nb), dtype=torch.int32, device=device)
-            ordered = torch.empty((B, cap), dtype=torch.int64, device=device)
-            bucketsort.launch_sort_candidates(tb.as_warp(keys.view(B, cap)), tb.as_warp(limits), tb.as_warp(counts),
-                                              tb.as_warp(cursor), tb.as_warp(ordered), tb.as_warp(idx), wdev, stream)
-            return idx
-        ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream, limits=tb.as_warp(limits))
-        if sort == "tile" and not _tile_sort_ok.get(wdev, True):
-            sort = "torch"
-        if sort == "tile":
-            try:
-                from .kernels import tilesort
-
-                order = torch.empty(B * cap, dtype=torch.int32, device=device)
-                tilesort.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
-            except Exception as exc:  # a device without the shared memory: same result via torch
-                warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort",
-                              stacklevel=2)
-                _tile_sort_ok[wdev] = False
+                                           limits=tb.as_warp(limits))
+            if sort == "tile" and not _tile_sort_ok.get(wdev, True):
                 sort = "torch"
-        if sort == "torch":
-            keys = torch.sort(keys.view(B, cap), dim=1).values
+            if sort == "bucket":
+                from .kernels import bucketsort
+
+                nb = int(bucketsort.NB)
+                counts = torch.zeros((B, nb), dtype=torch.int32, device=device)
+                cursor = torch.empty((B, nb), dtype=torch.int32, device=device)
+                ordered = torch.full((B, cap), int(ksamp.EMPTY_KEY), dtype=torch.int64, device=device)
+                bucketsort.launch_sort_candidates(tb.as_warp(keys.view(B, cap)), tb.as_warp(limits),
+                                                  tb.as_warp(counts), tb.as_warp(cursor), tb.as_warp(ordered),
+                                                  wdev, stream)
+                keys = ordered
+            if sort == "tile":
+                try:
+                    from .kernels import tilesort
+
+                    order = torch.empty(B * cap, dtype=torch.int32, device=device)
+                    tilesort.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
+                except Exception as exc:  # a device without the shared memory: same result via torch
+                    warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort",
+                                  stacklevel=2)
+                    _tile_sort_ok[wdev] = False
+                    sort = "torch"
+            if sort == "torch":
+                keys = torch.sort(keys.view(B, cap), dim=1).values
         return keys.view(B, cap)[:, :num_points] & 0xFFFFFFFF
     # very large samples: the same keys for every point, sorted whole
     keys = torch.empty((B, N), dtype=torch.int64, device=device)
