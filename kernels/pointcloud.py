@@ -235,6 +235,18 @@ def gather_points_kernel(
         out[f, i] = cloud_row(pcd, f, g, lo, hi)
 
 
+
+@wp.kernel
+def gather_rows_kernel(
+    # inputs
+    idx: wp.array2d(dtype=wp.int64),  # (B, M) row indices, each below N
+    src: wp.array2d(dtype=vec6),  # (B, N)
+    # outputs
+    out: wp.array2d(dtype=vec6),  # (B, M)
+):
+    b, i = wp.tid()
+    out[b, i] = src[b, int(idx[b, i])]
+
 # the overloads, declared up front and launched as such: a generic kernel's launch infers and
 # looks up its argument types every time (twice the host time of a launch)
 RGB_DTYPES = (wp.uint8, wp.float32)
@@ -297,6 +309,14 @@ def launch_crop_xyz_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int,
                            stream: Optional[wp.Stream] = None) -> None:
     replay.launch(CROP_XYZ_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
               device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_gather_rows(idx: wp.array, src: wp.array, out: wp.array, device: wp.DeviceLike,
+                       stream: Optional[wp.Stream] = None) -> None:
+    """out[b, i] = src[b, idx[b, i]]: idx (B, M) int64 (each below N), src (B, N) and out (B, M)
+    vec6, the six float32 channels of a point copied as they are (NaN included)."""
+    replay.launch(gather_rows_kernel, dim=idx.shape, inputs=[idx, src], outputs=[out], device=device, stream=stream,
+                  block_dim=BLOCK_DIM)
 
 
 def launch_gather_points(idx: wp.array, pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, out: wp.array,

@@ -89,6 +89,19 @@ def test_downsample_fps_and_padding_semantics(device, rng):
     assert torch.equal(idx[0].cpu(), torch.arange(500)) and torch.equal(pts, pcd[0, 0])
 
 
+@pytest.mark.parametrize("channels,dtype", [(6, torch.float32), (7, torch.float32), (6, torch.float64)])
+def test_downsampled_points_are_the_indexed_rows(device, rng, channels, dtype):
+    # six float32 channels take the Warp gather, the others torch's; both copy rows as they are
+    pcd = torch.tensor(rng.standard_normal((2, 3, 700, channels)), dtype=dtype, device=device)
+    pcd[0, 1, rng.choice(700, 40, replace=False)] = float("nan")
+    pcd[1, 2, :5, 4] = float("inf")
+    for use_fps in (False, True):
+        pts, idx = wo.downsample_pcd(pcd, 300, use_fps=use_fps, seed=5)
+        assert pts.shape == (2, 3, 300, channels) and pts.dtype == dtype
+        want = pcd.reshape(6, 700, channels).cpu().numpy()[np.arange(6)[:, None], idx.cpu().numpy()]
+        np.testing.assert_array_equal(pts.reshape(6, 300, channels).cpu().numpy(), want)
+
+
 @pytest.mark.parametrize("n,m", [(61200, 4096), (1000, 999), (50, 7), (9000, 8000)])
 def test_random_sampling_without_replacement(device, n, m):
     B = 3

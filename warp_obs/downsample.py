@@ -11,6 +11,7 @@ import warp as wp
 
 from . import _torch as tb
 from .kernels import fps as kfps
+from .kernels import pointcloud as kpc
 from .kernels import fps_coop as kfps_coop
 from .kernels import fps_grid as kgrid
 from .kernels import fps_plan as kplan
@@ -227,7 +228,14 @@ def downsample_pcd(
     if N == 0 and B:
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
     idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device)
-    points = flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
+    if C == 6 and flat.dtype == torch.float32 and flat.is_contiguous() and B:
+        # the common cloud, [r, g, b, x, y, z] float32: a point a lane (sampling less its indices,
+        # mostly torch's gather through an expanded index: 0.12 ms for 500 x 4,096 on an H100)
+        points = torch.empty((B, num_points, 6), dtype=torch.float32, device=device)
+        kpc.launch_gather_rows(tb.as_warp(idx), tb.as_warp(flat, dtype=kpc.vec6), tb.as_warp(points, dtype=kpc.vec6),
+                               tb.wp_device(device), tb.wp_stream(device))
+    else:
+        points = flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
     return points.reshape(*lead, num_points, C), idx
 
 
