@@ -41,6 +41,18 @@ def bucket_of(key: wp.int64, limit: wp.int64) -> int:
     return bucket_of_draw(key // KEY_SHIFT, limit)
 
 
+@wp.func
+def sort_slots(ordered: wp.array2d(dtype=wp.int64), b: int, begin: int, end: int):
+    # insertion sort of row b's slots [begin, end): a bucket holds one or two keys
+    for i in range(begin + 1, end):
+        key = ordered[b, i]
+        j = i - 1
+        while j >= begin and ordered[b, j] > key:
+            ordered[b, j + 1] = ordered[b, j]
+            j -= 1
+        ordered[b, j + 1] = key
+
+
 @wp.kernel
 def count_kernel(
     # inputs
@@ -93,14 +105,7 @@ def sort_buckets_kernel(
 ):
     b, k = wp.tid()
     end = int(cursor[b, k])
-    begin = end - int(counts[b, k])
-    for i in range(begin + 1, end):
-        key = ordered[b, i]
-        j = i - 1
-        while j >= begin and ordered[b, j] > key:
-            ordered[b, j + 1] = ordered[b, j]
-            j -= 1
-        ordered[b, j + 1] = key
+    sort_slots(ordered, b, end - int(counts[b, k]), end)
 
 
 @wp.kernel
@@ -162,13 +167,7 @@ def sample_sorted_kernel(
         begin = int(0)
         if q > 0:
             begin = int(ends[b, q - 1])
-        for i in range(begin + 1, end):
-            v = ordered[b, i]
-            j = i - 1
-            while j >= begin and ordered[b, j] > v:
-                ordered[b, j + 1] = ordered[b, j]
-                j -= 1
-            ordered[b, j + 1] = v
+        sort_slots(ordered, b, begin, end)
         for i in range(begin, wp.min(end, k)):
             idx[b, i] = ordered[b, i] % KEY_SHIFT
 
