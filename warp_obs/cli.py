@@ -289,7 +289,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
     p.add_argument("--decoder", choices=("cpu", "nvdec"), default="cpu",
                    help="nvdec: decode on the GPU's video engines when --device is CUDA (CPU otherwise, with "
-                        "a notice); default cpu")
+                        "a notice; slower than CPU decoding on a 16-core H100 node); default cpu")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",

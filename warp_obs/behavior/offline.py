@@ -205,7 +205,9 @@ def rgbd_vid_to_pcd(
     after each written batch (progress, claim refresh). ``decoder="nvdec"`` decodes the rgb and
     depth videos on the GPU's video engines when ``device`` is CUDA and the hardware opens the
     stream (frames stay in GPU memory; Warp kernels convert them exactly as the CPU path does),
-    and on the CPU otherwise, with a one-line notice. ``timing=True`` splits the time by step;
+    and on the CPU otherwise, with a one-line notice; on an H100 node with 16 CPU cores it was
+    the slower of the two (265 against 612 frames/s end to end, bench/RESULTS.md, session 10),
+    so CPU decoding is the default. ``timing=True`` splits the time by step;
     on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
     by default.
 
