@@ -153,12 +153,15 @@ nvdec)
   fi
   step "pytest: NVDEC against CPU decoding (both ways of waiting for FFmpeg's copy)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
-  step "bench e2e (1000 frames: NVDEC waiting on FFmpeg's stream by an event, by a device synchronise; CPU decoding)"
-  within 240 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec nvdec-device cpu} 2>&1 | tee -a "$OUT/bench.log"
+  # session 10: NVDEC opens and is exact, but six streams from one context gave 441 episode
+  # frames/s against 1,330-2,812 a stream alone: the probe first (opening apart from decoding,
+  # six streams in threads and in processes), then the job
+  step "NVDEC probe (open time apart, six streams in threads and in processes)"
+  within 75 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
+  step "bench e2e (1000 frames: NVDEC, CPU decoding)"
+  within 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec cpu} 2>&1 | tee -a "$OUT/bench.log"
   step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
   within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
-  step "NVDEC probe"
-  within 60 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
   ;;
 video)
   site=/tmp/site

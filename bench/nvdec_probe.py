@@ -1,7 +1,10 @@
 """What PyAV's CUDA hardware decoding gives on this machine, for BEHAVIOR's two HEVC encodings:
 does the decoder open, do frames stay on the GPU (``is_hw_owned``), what do their planes export
 through DLPack, is the 10-bit luma the same as libavcodec's CPU decode, and how fast is each path
-(frames/s, one stream, and six streams in threads as an episode decodes).
+(frames/s, one stream, and six streams in threads as an episode decodes, and in processes: one
+CUDA context and decoding thread each). Each rate is given with the time to the first frame
+(opening the decoder) apart from the steady rate after it, so that a slow open is not read as
+slow decoding.
 
     python -m warp_obs.bench.nvdec_probe [--frames 240]
 """
@@ -9,6 +12,7 @@ through DLPack, is the 10-bit luma the same as libavcodec's CPU decode, and how 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import tempfile
 import threading
@@ -82,6 +86,8 @@ def _hw_decode(path: str, hw_owned: bool, keep: bool, ctx: str = "current_ctx"):
         s = c.streams.video[0]
         for f in c.decode(s):
             if n == 0:
+                info["first_frame_s"] = round(time.perf_counter() - t0, 3)
+                t1 = time.perf_counter()
                 info["format"] = f.format.name
                 info["sw_format"] = getattr(getattr(f, "sw_format", None), "name", None)
                 info["planes"] = len(f.planes)
@@ -105,7 +111,9 @@ def _hw_decode(path: str, hw_owned: bool, keep: bool, ctx: str = "current_ctx"):
             n += 1
     if hw_owned:
         torch.cuda.synchronize()
-    return info, lumas, n / (time.perf_counter() - t0)
+    end = time.perf_counter()
+    info["steady_fps"] = round((n - 1) / max(end - t1, 1e-9)) if n > 1 else None
+    return info, lumas, n / (end - t0)
 
 
 def main(argv=None):
@@ -145,8 +153,9 @@ def main(argv=None):
                 same = len(got) == len(cpu) and all(np.array_equal(g_, c_.astype(np.int64)) for g_, c_ in zip(got, cpu))
             print(f"[{kind}] hwaccel cuda is_hw_owned={owned} {ctx}: {info}, {len(lumas)} frames, "
                   f"luma equal to CPU: {same}", flush=True)
-            _, _, fps = _hw_decode(path, owned, keep=False, ctx=ctx)
-            print(f"[{kind}]   decode alone: {fps:.0f} frames/s", flush=True)
+            info, _, fps = _hw_decode(path, owned, keep=False, ctx=ctx)
+            print(f"[{kind}]   decode alone: {fps:.0f} frames/s (first frame after {info['first_frame_s']} s, "
+                  f"then {info['steady_fps']} frames/s)", flush=True)
     # an episode's six streams at once, in threads (as the loaders decode)
     six = [files["rgb"], files["depth"], files["rgb480"], files["depth480"], files["rgb480"], files["depth480"]]
     for label, fn in (("CPU", lambda pth: _cpu_luma(pth)),
@@ -170,7 +179,56 @@ def main(argv=None):
             print(f"six streams in threads, {label}: FAILED ({errors[0]})", flush=True)
         else:
             print(f"six streams in threads, {label}: {a.frames / dt:.0f} episode frames/s", flush=True)
+    _six_in_processes(six, a.frames)
 
+
+def _six_in_processes(six: list, frames: int) -> None:
+    # the same six streams in six processes, started together after each has made its CUDA
+    # context: do NVDEC streams of separate contexts decode side by side where one context's did not?
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(len(six) + 1)
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_decode_in_process, args=(pth, barrier, results)) for pth in six]
+    for pr in procs:
+        pr.start()
+    try:
+        barrier.wait(timeout=30)
+        t0 = time.perf_counter()
+        got = [results.get(timeout=30) for _ in procs]
+        dt = time.perf_counter() - t0
+    except Exception as e:  # the probe reports, whatever breaks
+        print(f"six streams in processes, NVDEC hw-owned: FAILED {type(e).__name__}: {e}", flush=True)
+    else:
+        errors = [g for g in got if isinstance(g, str)]
+        if errors:
+            print(f"six streams in processes, NVDEC hw-owned: FAILED ({errors[0]})", flush=True)
+        else:
+            firsts = ", ".join(f"{g['first_frame_s']}" for g in got)
+            print(f"six streams in processes, NVDEC hw-owned: {frames / dt:.0f} episode frames/s "
+                  f"(first frames after {firsts} s; steady {', '.join(str(g['steady_fps']) for g in got)} frames/s)",
+                  flush=True)
+    for pr in procs:
+        pr.join(timeout=30)
+        if pr.is_alive():
+            pr.kill()
+
+
+def _decode_in_process(path: str, barrier, results) -> None:
+    # a process of its own: its own CUDA context (torch's primary one there), FFmpeg on it; it
+    # meets the others at the barrier whatever happened, so that the parent never waits it out
+    error = None
+    try:
+        torch.cuda.synchronize()
+    except Exception as e:  # reported by the parent
+        error = f"{type(e).__name__}: {e}"
+    barrier.wait(timeout=30)
+    if error is None:
+        try:
+            results.put(_hw_decode(path, True, keep=False)[0])
+            return
+        except Exception as e:  # reported by the parent
+            error = f"{type(e).__name__}: {e}"
+    results.put(error)
 
 if __name__ == "__main__":
     main()
