@@ -99,13 +99,12 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
     idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
     extra = f" | indices alone {idx_only * 1e3:.3f} ms"
     if dev.type == "cuda":
-        # the candidates' other orderings (the default is the counting sort in flat launches, "bucket")
+        # the candidates' other orderings (the default is the counting sort, "bucket")
         others = []
-        for sort in ("block", "tile", "torch"):
+        for sort in ("tile", "torch"):
             t = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort=sort), dev, repeats)
             others.append(f"{sort} {t * 1e3:.3f} ms")
-        extra += " (the candidate pass, then a counting sort in four flat launches; instead the counting" \
-                 f" sort in the candidates' block / shared-memory sort / torch.sort: " \
+        extra += f" (candidates ordered by the counting sort; shared-memory sort / torch.sort instead: " \
                  f"{', '.join(others)})"
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))

@@ -84,13 +84,13 @@ def launch_nv12_pick_rgb(y_plane: wp.array, uv_plane: wp.array, rows: wp.array, 
                          stream: Optional[wp.Stream] = None) -> None:
     """One NV12 frame's planes -> rgb[frame] (3, len(rows), len(cols)) uint8."""
     replay.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
-              inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
-              block_dim=BLOCK_DIM)
+                  inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
+                  block_dim=BLOCK_DIM)
 
 
 def launch_p010_pick_depth(y_plane: wp.array, rows: wp.array, cols: wp.array, shift: int, table: wp.array, frame: int,
                            depth: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """One frame's 16-bit luma plane -> depth[frame] (len(rows), len(cols)) float32."""
     replay.launch(p010_pick_depth_kernel, dim=(rows.shape[0], cols.shape[0]),
-              inputs=[y_plane, rows, cols, shift, table, frame], outputs=[depth], device=device, stream=stream,
-              block_dim=BLOCK_DIM)
+                  inputs=[y_plane, rows, cols, shift, table, frame], outputs=[depth], device=device, stream=stream,
+                  block_dim=BLOCK_DIM)

@@ -349,24 +349,24 @@ def launch_sort(xyz: wp.array, start: wp.array, state: FpsState, device: wp.Devi
     """Morton-sort every cloud of xyz (B, N) vec3 into ``state``'s pd, orig, inv and start
     (the sorted position of start (B,) int64)."""
     replay.launch_tiled(cloud_bounds_kernel, dim=[xyz.shape[0]], inputs=[xyz], outputs=[state.lo, state.hi],
-                    device=device, stream=stream, block_dim=BLOCK_DIM)
+                        device=device, stream=stream, block_dim=BLOCK_DIM)
     replay.launch(morton_kernel, dim=xyz.shape, inputs=[xyz, state.lo, state.hi], outputs=[state.codes, state.local],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
     # a stable radix sort per cloud: about 6x torch.sort on the CPU
     with wp.ScopedStream(stream) if stream is not None else wp.ScopedDevice(device):
         wp.utils.segmented_sort_pairs(state.codes, state.local, xyz.shape[0] * xyz.shape[1], state.segments)
     replay.launch(gather_sorted_kernel, dim=xyz.shape, inputs=[xyz, state.local, start],
-              outputs=[state.pd, state.orig, state.inv, state.start], device=device, stream=stream,
-              block_dim=BLOCK_DIM)
+                  outputs=[state.pd, state.orig, state.inv, state.start], device=device, stream=stream,
+                  block_dim=BLOCK_DIM)
 
 
 def launch_bucket_bounds(state: FpsState, bucket: int, group: int, device: wp.DeviceLike,
                          stream: Optional[wp.Stream] = None) -> None:
     """Boxes of ``bucket`` consecutive sorted points and of ``group`` consecutive buckets."""
     replay.launch(bucket_bounds_kernel, dim=state.box_lo.shape, inputs=[state.pd, bucket],
-              outputs=[state.box_lo, state.box_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
+                  outputs=[state.box_lo, state.box_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
     replay.launch(group_bounds_kernel, dim=state.sbox_lo.shape, inputs=[state.box_lo, state.box_hi, group],
-              outputs=[state.sbox_lo, state.sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
+                  outputs=[state.sbox_lo, state.sbox_hi], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_fps(state: FpsState, num_points: int, bucket: int, group: int, out_idx: wp.array, out_dist: wp.array,

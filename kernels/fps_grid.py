@@ -326,7 +326,7 @@ def init_kernel(
 def launch_init(xyz: wp.array, pd: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """xyz (B, N) vec3 -> pd (B, N) vec4: each point with its starting running distance."""
     replay.launch(init_kernel, dim=xyz.shape, inputs=[xyz], outputs=[pd], device=device, stream=stream,
-              block_dim=BLOCK_DIM)
+                  block_dim=BLOCK_DIM)
 
 
 def make_grid_kernel(poll: str, resident: bool, exchange: str = "key"):

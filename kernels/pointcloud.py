@@ -235,7 +235,6 @@ def gather_points_kernel(
         out[f, i] = cloud_row(pcd, f, g, lo, hi)
 
 
-
 @wp.kernel
 def gather_rows_kernel(
     # inputs
@@ -246,6 +245,7 @@ def gather_rows_kernel(
 ):
     b, i = wp.tid()
     out[b, i] = src[b, int(idx[b, i])]
+
 
 # the overloads, declared up front and launched as such: a generic kernel's launch infers and
 # looks up its argument types every time (twice the host time of a launch)
@@ -282,8 +282,8 @@ def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.arr
     B, H, W = depth.shape
     run = _run_length(device, W)
     replay.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, (W + run - 1) // run),
-              inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_crop_xyz_depth(depth: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int,
@@ -292,8 +292,8 @@ def launch_crop_xyz_depth(depth: wp.array, rot: wp.array, pos: wp.array, lo: wp.
     B, H, W = depth.shape
     run = _run_length(device, W)
     replay.launch(crop_xyz_depth_kernel, dim=(B, H, (W + run - 1) // run),
-              inputs=[depth, rot, pos, lo, hi, offset, run], outputs=[xyz],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  inputs=[depth, rot, pos, lo, hi, offset, run], outputs=[xyz],
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_gather_depth(idx: wp.array, depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.array, lo: wp.vec3,
@@ -302,13 +302,13 @@ def launch_gather_depth(idx: wp.array, depth: wp.array, rgb: wp.array, rot: wp.a
     """out[f, i] = the fused point idx[f, i] where it lies in this camera's columns
     [offset, offset + H*W); idx (B, M) int64, out (B, M) vec6."""
     replay.launch(GATHER_DEPTH[rgb.dtype], dim=idx.shape, inputs=[idx, depth, rgb, rot, pos, lo, hi, offset, unit],
-              outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
+                  outputs=[out], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_crop_xyz_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, xyz: wp.array, device: wp.DeviceLike,
                            stream: Optional[wp.Stream] = None) -> None:
     replay.launch(CROP_XYZ_POINTS[pcd.dtype], dim=pcd.shape[:2], inputs=[pcd, lo, hi, offset], outputs=[xyz],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_gather_rows(idx: wp.array, src: wp.array, out: wp.array, device: wp.DeviceLike,
@@ -322,7 +322,7 @@ def launch_gather_rows(idx: wp.array, src: wp.array, out: wp.array, device: wp.D
 def launch_gather_points(idx: wp.array, pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, out: wp.array,
                          device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     replay.launch(GATHER_POINTS[pcd.dtype], dim=idx.shape, inputs=[idx, pcd, lo, hi, offset], outputs=[out],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_fuse_points(pcd: wp.array, lo: wp.vec3, hi: wp.vec3, offset: int, fused: wp.array, device: wp.DeviceLike,

@@ -83,13 +83,13 @@ def pad_indices_kernel(
 def launch_random_start(seed: int, n: int, start: wp.array, device: wp.DeviceLike,
                         stream: Optional[wp.Stream] = None) -> None:
     replay.launch(random_start_kernel, dim=start.shape[0], inputs=[wp.uint32(seed), n], outputs=[start],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_pad_indices(seed: int, n: int, idx: wp.array, device: wp.DeviceLike,
                        stream: Optional[wp.Stream] = None) -> None:
     replay.launch(pad_indices_kernel, dim=idx.shape, inputs=[wp.uint32(seed), n], outputs=[idx],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 # ---- uniform sampling without replacement ------------------------------------------------
@@ -108,27 +108,6 @@ KEY_SHIFT = wp.constant(wp.int64(4294967296))
 EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
 
 
-FULL = wp.constant(wp.float64(2147483648.0))  # 2**31: the 31-bit keys' range
-
-
-@wp.func
-def first_limit(n: int, k: int) -> wp.float64:
-    # a threshold on the 31-bit key expected to keep k + 4 sqrt(k) + 32 of the n points
-    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
-    return wp.min(FULL, wp.ceil(target / wp.float64(n) * FULL))
-
-
-@wp.func
-def next_limit(total: int, k: int, t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.vec3d:
-    """(t, lo, hi) after threshold t kept ``total`` points, not within [k, CAP]: doubled while
-    too few and no threshold was too high yet (hi < 0), else bisected between lo and hi."""
-    if total < k:
-        if hi < wp.float64(0.0):
-            return wp.vec3d(wp.min(FULL, t * wp.float64(2.0)), t, hi)
-        return wp.vec3d(wp.floor((t + hi) * wp.float64(0.5)), t, hi)
-    return wp.vec3d(wp.floor((lo + t) * wp.float64(0.5)), lo, t)
-
-
 @wp.kernel
 def sample_candidates_kernel(
     # inputs
@@ -142,9 +121,13 @@ def sample_candidates_kernel(
     b, lane = wp.tid()
     width = wp.block_dim()
     key = cloud_key(seed, wp.uint32(3), b)
-    t = first_limit(n, k)
+    full = wp.float64(2147483648.0)
+    # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
+    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
+    t = wp.min(full, wp.ceil(target / wp.float64(n) * full))
     lo = wp.float64(0.0)
-    hi = wp.float64(-1.0)
+    hi = full
+    hi_set = int(0)
     mine = int(0)
     total = int(0)
     base = b * CAP
@@ -163,10 +146,16 @@ def sample_candidates_kernel(
         if total >= k and total <= CAP:
             written = width == 1
             break
-        step = next_limit(total, k, t, lo, hi)
-        t = step[0]
-        lo = step[1]
-        hi = step[2]
+        if total < k:
+            lo = t
+            if hi_set == 1:
+                t = wp.floor((lo + hi) * wp.float64(0.5))
+            else:
+                t = wp.min(full, t * wp.float64(2.0))
+        else:
+            hi = t
+            hi_set = 1
+            t = wp.floor((lo + hi) * wp.float64(0.5))
     offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
     limit = wp.uint32(wp.int64(t))
     if not written:
@@ -190,7 +179,7 @@ def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: 
     if limits is None:
         limits = wp.empty(B, dtype=wp.int64, device=device)
     replay.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
-                    device=device, stream=stream, block_dim=BLOCK_DIM)
+                        device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 @wp.kernel
@@ -208,4 +197,4 @@ def point_keys_kernel(
 def launch_point_keys(seed: int, keys: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """keys (B, N) int64: every point's sampling key (the same keys the candidate pass uses)."""
     replay.launch(point_keys_kernel, dim=keys.shape, inputs=[wp.uint32(seed)], outputs=[keys],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -104,7 +104,7 @@ def launch_lookup_ids(ids: wp.array, table: wp.array, out: wp.array, device: wp.
                       stream: Optional[wp.Stream] = None) -> None:
     """out[i] = table[ids[i]], or -1 where ids[i] is outside the table. ids (N,) integer."""
     replay.launch(LOOKUP_IDS[ids.dtype], dim=ids.shape[0], inputs=[ids, table], outputs=[out],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device: wp.DeviceLike,
@@ -114,11 +114,11 @@ def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device
     N, H, W = ids.shape
     run = W if wp.get_device(device).is_cpu else 32
     replay.launch(BBOX[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_nearest_palette(rgb: wp.array, palette: wp.array, id_list: wp.array, ids: wp.array, device: wp.DeviceLike,
                            stream: Optional[wp.Stream] = None) -> None:
     """rgb (N, H, W, C>=3) uint8 -> ids (N, H, W) int64 = id_list[nearest palette row]."""
     replay.launch(nearest_palette_kernel, dim=ids.shape, inputs=[rgb, palette, id_list], outputs=[ids],
-              device=device, stream=stream, block_dim=BLOCK_DIM)
+                  device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -34,4 +34,4 @@ def launch_sort_candidates(keys: wp.array, order: wp.array, device: wp.DeviceLik
     is scratch). Afterwards the first k keys of a row, low 32 bits, are that cloud's sample."""
     B = keys.shape[0] // CAP
     replay.launch_tiled(sort_candidates_kernel, dim=[B], inputs=[keys, order], device=device, stream=stream,
-                    block_dim=BLOCK_DIM)
+                        block_dim=BLOCK_DIM)

@@ -71,7 +71,6 @@ SCRIPT = """
                                   kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
                                                 exchange="rounds", picks=32))[0].numpy(),
         "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
-        "block": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="block").numpy(),
         "bucket": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="bucket").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
@@ -104,7 +103,6 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
         oracle.fps_check(xyz[b], got["fps0"][b])
     assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
                                                                    sort="torch").numpy())
-    assert np.array_equal(got["block"], got["tile"])  # the one-launch counting sort, 256-lane blocks
     assert np.array_equal(got["bucket"], got["tile"])  # the flat counting sort after 256-lane candidate blocks
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
     from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs

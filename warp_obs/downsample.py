@@ -11,11 +11,11 @@ import warp as wp
 
 from . import _torch as tb
 from .kernels import fps as kfps
-from .kernels import pointcloud as kpc
 from .kernels import fps_coop as kfps_coop
 from .kernels import fps_grid as kgrid
 from .kernels import fps_plan as kplan
 from .kernels import fps_rounds as krounds
+from .kernels import pointcloud as kpc
 from .kernels.fps_plan import FpsPlan
 from .kernels import sampling as ksamp
 
@@ -269,28 +269,16 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                                sort: str = "auto") -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
-    The survivors of the candidate pass are put in key order by a counting sort in four flat
-    launches ("bucket", CUDA's default, ``kernels/bucketsort.py``) or in the candidate pass's own
-    block ("block", one launch: 2.8x slower on an H100, 0.98 against 0.35 ms for 500 x 61,200 ->
-    4,096, not profiled); or by torch's sort of the (B, CAP) rows on the
-    CPU, where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result."""
-    if sort not in ("auto", "block", "bucket", "tile", "torch"):
-        raise ValueError(f"sort: expected 'auto', 'block', 'bucket', 'tile' or 'torch', got {sort!r}")
+    The survivors of the candidate pass are put in key order by a counting sort on CUDA
+    ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
+    where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result."""
+    if sort not in ("auto", "bucket", "tile", "torch"):
+        raise ValueError(f"sort: expected 'auto', 'bucket', 'tile' or 'torch', got {sort!r}")
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
+        keys = torch.empty(B * cap, dtype=torch.int64, device=device)
         if sort == "auto":
             sort = "torch" if device.type == "cpu" else "bucket"
-        if sort == "block":
-            from .kernels import bucketsort
-
-            idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
-            if B:
-                ends = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=device)
-                ordered = torch.empty((B, cap), dtype=torch.int64, device=device)
-                bucketsort.launch_sample_sorted(seed, N, num_points, tb.as_warp(ends), tb.as_warp(ordered),
-                                                tb.as_warp(idx), tb.wp_device(device), tb.wp_stream(device))
-            return idx
-        keys = torch.empty(B * cap, dtype=torch.int64, device=device)
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             limits = torch.empty(B, dtype=torch.int64, device=device)
