@@ -122,7 +122,14 @@ kernels)
   ;;
 fps)
   # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
-  # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8
+  # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8,
+  # and last the 500-frame batch beside torch_cluster (built in the background meanwhile)
+  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
+    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
+    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
+    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
+      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
+  fi
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
@@ -134,9 +141,18 @@ fps)
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: a rounds round against a key step (the online cloud)"
+    # the stall reasons of every profiled kernel (WarpStateStats alone gives their sum)
     within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
+      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
       -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
-    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
+    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -90
+  fi
+  if command -v cuobjdump >/dev/null; then
+    # registers, stack and spills of the FPS kernels as compiled (the kernel cache's cubins)
+    find "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -name "*.cubin" \( -path "*fps_rounds*" -o -path "*fps_grid*" \) |
+      while read -r f; do echo "$f"; cuobjdump --dump-resource-usage "$f" 2>&1 | grep -E "Function|REG" | head -24; done \
+      >"$OUT/resource_usage.txt"
+    grep -c REG "$OUT/resource_usage.txt" | sed 's/^/resource usage lines: /'
   fi
   step "bench fused, host_overhead (Warp views kept by what they describe)"
   within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
@@ -144,6 +160,9 @@ fps)
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
+  step "bench FPS, 500 fused frames (torch FPS, torch_cluster)"
+  tail -2 "$OUT/torch_cluster_build.log" 2>/dev/null | tee -a "$OUT/summary.txt"
+  within 70 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
   ;;
 nvdec)
   # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
