@@ -20,7 +20,7 @@ import warp as wp
 
 import warp_obs as wo
 from warp_obs.downsample import fps_plan, run_fps
-from warp_obs.kernels import fps_grid, fps_rounds
+from warp_obs.kernels import fps_grid, fps_rounds, fps_warp
 from warp_obs.kernels.fps_plan import ROUNDS_MIN_BLOCKS, FpsPlan
 
 from .common import best_device, device_name, timeit
@@ -39,10 +39,13 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
     # (several proven picks a round first; then the blocks exchanging their best points, a line
     # each or packed, then their keys alone; the keys polled first, then every word by volatile
     # loads, then by atomics)
-    plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=res, poll=poll, exchange="rounds")
-             for w in sorted(widths, reverse=True) for res in (False, True)
-             if fps_grid.fits_registers(points, w) or not res
-             for poll in ("key_first", "volatile", "atomic")]
+    # (the rounds' picks made by one warp first: fps_warp.py)
+    plans = [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, poll=poll, exchange="rounds", picker="warp")
+             for w in sorted(widths, reverse=True) for poll in fps_warp.WARP_POLLS]
+    plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, resident=res, poll=poll, exchange="rounds")
+              for w in sorted(widths, reverse=True) for res in (False, True)
+              if fps_grid.fits_registers(points, w) or not res
+              for poll in ("key_first", "volatile", "atomic")]
     # up to LOOP_PICKS picks a round (fewer rounds, the loops over the picks not unrolled)
     plans += [FpsPlan("grid", blocks=w, block_dim=fps_grid.BLOCK_DIM, poll=poll, exchange="rounds",
                       picks=fps_rounds.LOOP_PICKS)

@@ -144,12 +144,12 @@ fps)
     # the stall reasons of every profiled kernel (WarpStateStats alone gives their sum)
     within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
       --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
-      -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
+      -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
     grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -90
   fi
   if command -v cuobjdump >/dev/null; then
     # registers, stack and spills of the FPS kernels as compiled (the kernel cache's cubins)
-    find "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -name "*.cubin" \( -path "*fps_rounds*" -o -path "*fps_grid*" \) |
+    find "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -name "*.cubin" \( -path "*fps_rounds*" -o -path "*fps_grid*" -o -path "*fps_warp*" \) |
       while read -r f; do echo "$f"; cuobjdump --dump-resource-usage "$f" 2>&1 | grep -E "Function|REG" | head -24; done \
       >"$OUT/resource_usage.txt"
     grep -c REG "$OUT/resource_usage.txt" | sed 's/^/resource usage lines: /'

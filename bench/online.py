@@ -96,6 +96,18 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     name, t_ref, idx = _ref_fps_time(xyz, M, dev, repeats)
     extra = (f" | 1 x {N} -> {M} on {device_name(dev)}; FPS alone {fps_only * 1e3:.2f} ms "
              f"({t_ref / fps_only:.1f}x {name}){_plan_note(xyz, M, dev, repeats)}")
+    if fps_plan(1, N, dev).exchange == "rounds":
+        # the whole step again with the round's picks made the other way (FpsPlan.picker)
+        own = kplan.ROUNDS_PICKER
+        kplan.ROUNDS_PICKER = "warp" if own == "block" else "block"
+        try:
+            t_other = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, pcd_num_points=M, use_fps=True,
+                                                                  random_start=False), dev, repeats, warmup=2)
+            same = torch.equal(wo.farthest_point_sampling(xyz, M, random_start=False), idx) if idx is not None else None
+        finally:
+            kplan.ROUNDS_PICKER = own
+        extra += (f"; the step with the {'warp' if own == 'block' else 'block'} picker {t_other * 1e3:.2f} ms"
+                  + ("" if same is None else f" (indices {'equal' if same else 'DIFFER'})"))
     if idx is not None:
         same = torch.equal(idx, wo.farthest_point_sampling(xyz, M, random_start=False))
         extra += f", indices {'equal' if same else 'DIFFER'}"

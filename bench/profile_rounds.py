@@ -3,7 +3,7 @@ weighs, for Nsight Compute: where a rounds round spends its ~19 us (H100, sessio
 a key step's ~2.8 us. bench/gpu_session.sh runs
 
     ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats \
-        -k "regex:fps_rounds|fps_grid" python -m warp_obs.bench.profile_rounds
+        -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds
 
 Only the calls between ``cudaProfilerStart`` and ``cudaProfilerStop`` are profiled.
 """
@@ -30,7 +30,7 @@ def main() -> None:
     B, N, _ = xyz.shape
     plan = fps_plan(B, N, dev)
     start = torch.zeros(B, dtype=torch.int64, device=dev)
-    plans = [plan, dataclasses.replace(plan, picks=fps_rounds.LOOP_PICKS),
+    plans = [plan, dataclasses.replace(plan, picker="warp"), dataclasses.replace(plan, picks=fps_rounds.LOOP_PICKS),
              dataclasses.replace(plan, poll="key_first"), dataclasses.replace(plan, exchange="key", poll="volatile")]
     for p in plans:  # compile and allocate: not profiled
         run_fps(xyz, 4096, start, p)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from . import fps, fps_grid, fps_rounds
+from . import fps, fps_grid, fps_rounds, fps_warp
 
 # smallest slice of a cloud worth a block of its own in the grid kernel: 8 points a lane
 GRID_MIN_SLICE = 1024
@@ -43,6 +43,8 @@ EXCHANGES = (*fps_grid.WORDS, "rounds")
 # 1 x 61,200 9.0 ms (volatile 9.1, atomics 9.6)
 ROUNDS_MIN_BLOCKS = 32
 ROUNDS_POLL = "key_first"
+# who makes a round's picks (FpsPlan.picker); bench/online.py times the other beside it
+ROUNDS_PICKER = "block"
 GRID_EXCHANGE = "key"
 GRID_POLL = "volatile"
 
@@ -71,6 +73,10 @@ class FpsPlan:
         each on CUDA) instead of Warp's tile operations
     picks : rounds only: most picks a round, ``fps_rounds.PICKS`` (its loops unrolled) or
         ``fps_rounds.LOOP_PICKS`` (loops, slices in memory; ``fps_rounds.PICK_FORMS``)
+    picker : rounds only: who makes a round's picks, "block" (every lane, a block reduction a
+        pick: ``fps_rounds.py``) or "warp" (the round's entrants gathered into one warp, which
+        picks with shuffles alone, up to ``fps_warp.MAX_PICKS``; slices in memory, polled by
+        volatile loads: ``fps_warp.py``)
     """
 
     kernel: str
@@ -85,6 +91,7 @@ class FpsPlan:
     exchange: str = "key"
     native_sync: bool = False
     picks: int = fps_rounds.PICKS
+    picker: str = "block"
 
     def __post_init__(self):
         if self.kernel not in ("lane", "block", "grid"):
@@ -113,6 +120,12 @@ class FpsPlan:
                                                 or not fps_rounds.built(self.poll, self.resident, self.picks)):
             raise ValueError(f"picks: {self.picks} picks a round only for the rounds exchange, slices in memory, "
                              "polled by atomics or volatile loads")
+        if self.picker not in ("block", "warp"):
+            raise ValueError(f"picker: expected 'block' or 'warp', got {self.picker!r}")
+        if self.picker == "warp" and (self.exchange != "rounds" or self.resident or self.picks != fps_rounds.PICKS
+                                      or self.poll not in fps_warp.WARP_POLLS):
+            raise ValueError(f"picker: the warp picker is built for the rounds exchange alone, slices in memory, "
+                             f"polled by one of {fps_warp.WARP_POLLS} (its own most picks: fps_warp.MAX_PICKS)")
 
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small
@@ -141,7 +154,8 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     blocks = grid_blocks(sms, clouds, points)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
         if blocks >= ROUNDS_MIN_BLOCKS:
-            return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL)
+            return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL,
+                           picker=ROUNDS_PICKER)
         half = blocks // 2
         if (math.ceil(points / blocks) < GRID_RESIDENT_MIN_SLICE and half >= 2
                 and math.ceil(points / half) >= GRID_RESIDENT_MIN_SLICE and fps_grid.fits_registers(points, half)):

@@ -70,6 +70,9 @@ SCRIPT = """
         "rounds_loop": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
                                   kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
                                                 exchange="rounds", picks=32))[0].numpy(),
+        "rounds_warp": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
+                                  kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
+                                                exchange="rounds", poll="key_first", picker="warp"))[0].numpy(),
         "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "bucket": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="bucket").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
@@ -99,6 +102,8 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["rounds"], got["grid"])  # several picks a round, 256-lane blocks
     assert np.array_equal(got["rounds_key_first"], got["grid"])  # the keys polled first
     assert np.array_equal(got["rounds_loop"], got["grid"])  # up to 32 picks a round, loops not unrolled
+    # the round's picks made by a unit of 256 lanes through tile reductions (a warp's shuffles on CUDA)
+    assert np.array_equal(got["rounds_warp"], got["grid"])
     for b in (0, 2):
         oracle.fps_check(xyz[b], got["fps0"][b])
     assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),

@@ -57,7 +57,11 @@ def plans(device, points):
             # up to LOOP_PICKS picks a round, its loops not unrolled
             FpsPlan("grid", blocks=4, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
             FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile",
-                    picks=fps_rounds.LOOP_PICKS)]
+                    picks=fps_rounds.LOOP_PICKS),
+            # the round's picks made by one warp (fps_warp.py; a one-lane CPU block is a unit of
+            # one lane: its rounds mostly take the one-pick path of more entrants than lanes)
+            FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
+            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile", picker="warp")]
     if lanes > 1:
         out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
                         block_dim=fps_grid.BLOCK_DIM)
@@ -123,6 +127,7 @@ def test_grid_kernel_orders_ties_by_index(device):
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
+                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
@@ -195,7 +200,30 @@ def test_planner_choice():
         FpsPlan("grid", blocks=4, exchange="coords")
     with pytest.raises(ValueError, match="exchange: only the grid kernel"):
         FpsPlan("lane", bucket=16, group=32, exchange="point")
+    with pytest.raises(ValueError, match="picker: expected"):
+        FpsPlan("grid", blocks=4, exchange="rounds", picker="lane")
+    for bad in (dict(exchange="key"), dict(resident=True), dict(poll="atomic"), dict(picks=fps_rounds.LOOP_PICKS)):
+        with pytest.raises(ValueError, match="picker: the warp picker"):
+            FpsPlan("grid", blocks=4, **{"exchange": "rounds", "poll": "volatile", "picker": "warp", **bad})
     assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
+
+
+def test_warp_rounds_check_their_scratch_rows():
+    from warp_obs.kernels import fps_warp
+
+    assert fps_warp.scratch_shapes(2, 5, "cpu") == ((2, 5, 1 if not wp.config.enable_cpu_blocks else 256),
+                                                    (2, 5, fps_warp.MAX_PICKS + 1))
+    z = dict(device="cpu")
+    arr = {k: wp.zeros(s, dtype=fps_warp.SCRATCH_DTYPE, **z)
+           for k, s in zip(("stage", "picks"), fps_warp.scratch_shapes(1, 2, "cpu"))}
+    args = dict(start=wp.zeros(1, dtype=wp.int64, **z), pd=wp.zeros((1, 10), dtype=wp.vec4, **z),
+                slots=wp.zeros((2, 1, 2 * 16), dtype=wp.int64, **z), state=wp.zeros((1, 2, 2), dtype=wp.int32, **z),
+                failed=wp.zeros(1, dtype=wp.int32, **z), out_idx=wp.zeros((1, 4), dtype=wp.int64, **z),
+                out_dist=wp.zeros((1, 4), dtype=wp.float32, **z), device="cpu")
+    with pytest.raises(ValueError, match="stage, picks: expected shapes"):
+        fps_warp.launch_fps_warp_rounds(stage=arr["picks"], picks=arr["picks"], **args)
+    with pytest.raises(ValueError, match="poll: expected one of"):
+        fps_warp.launch_fps_warp_rounds(stage=arr["stage"], picks=arr["picks"], poll="atomic", **args)
 
 
 def test_online_step_on_cpu_and_cuda():

@@ -15,6 +15,7 @@ from .kernels import fps_coop as kfps_coop
 from .kernels import fps_grid as kgrid
 from .kernels import fps_plan as kplan
 from .kernels import fps_rounds as krounds
+from .kernels import fps_warp as kwarp
 from .kernels import pointcloud as kpc
 from .kernels.fps_plan import FpsPlan
 from .kernels import sampling as ksamp
@@ -99,18 +100,29 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
             wdev, stream)
     kw = dict(block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
     if rounds:
-        kw["picks"] = plan.picks
         state = torch.zeros((B, plan.blocks, 2), dtype=torch.int32, device=device)
         args = args[:3] + (tb.as_warp(state),) + args[3:]
+        if plan.picker == "warp":
+            del kw["resident"]
+            # per-block scratch rows: the round's entrants and its picks (no initial value)
+            shapes = kwarp.scratch_shapes(B, plan.blocks, wdev, plan.block_dim)
+            scratch = tuple(tb.as_warp(torch.empty((*s, 4), dtype=torch.int64, device=device),
+                                       dtype=kwarp.SCRATCH_DTYPE)
+                            for s in shapes)
+            args = args[:5] + scratch + args[5:]
+            launch = kwarp.launch_fps_warp_rounds
+        else:
+            kw["picks"] = plan.picks
+            launch = krounds.launch_fps_rounds
         if plan.step_launches:
             # a round a launch until every pick is made (at least one a round); the host reads
             # the progress back each time, which only the tests' step launches do
             for _ in range(num_points):
-                krounds.launch_fps_rounds(*args, max_rounds=1, **kw)
+                launch(*args, max_rounds=1, **kw)
                 if int(state[..., 0].min()) >= num_points or failed.item():
                     break
         else:
-            krounds.launch_fps_rounds(*args, **kw)
+            launch(*args, **kw)
     elif plan.step_launches:
         for i in range(num_points):
             kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, exchange=plan.exchange, **kw)

@@ -11,7 +11,7 @@ import warp as wp
 from . import _torch as tb
 
 KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "fps_grid",
-                  "fps_rounds", "sampling", "tilesort", "bucketsort")
+                  "fps_rounds", "fps_warp", "sampling", "tilesort", "bucketsort")
 
 
 def warmup(devices: Sequence[str] = ("cpu",)) -> float:
