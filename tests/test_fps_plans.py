@@ -57,11 +57,13 @@ def plans(device, points):
             # up to LOOP_PICKS picks a round, its loops not unrolled
             FpsPlan("grid", blocks=4, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
             FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile",
-                    picks=fps_rounds.LOOP_PICKS),
-            # the round's picks made by one warp (fps_warp.py; a one-lane CPU block is a unit of
-            # one lane: its rounds mostly take the one-pick path of more entrants than lanes)
-            FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
-            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile", picker="warp")]
+                    picks=fps_rounds.LOOP_PICKS)]
+    if not (cpu and lanes > 1):
+        # the round's picks made by one warp (fps_warp.py; a one-lane CPU block is a unit of one
+        # lane: its rounds mostly take the one-pick path of more entrants than lanes). The CPU's
+        # 256-lane blocks run it in test_cpu_blocks.py alone: a tile reduction a pick is slow there
+        out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
+                FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile", picker="warp")]
     if lanes > 1:
         out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
                         block_dim=fps_grid.BLOCK_DIM)
@@ -127,7 +129,8 @@ def test_grid_kernel_orders_ties_by_index(device):
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds"),
                  FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
+                 *([FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp")]
+                   if _lanes(device) == 1 or not cpu else []),
                  FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
                          block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
