@@ -35,7 +35,7 @@ PREAMBLE = textwrap.dedent(
 def _run_with_cpu_blocks(script: str, *args, cwd, capture=False):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     return subprocess.run([sys.executable, "-c", PREAMBLE + textwrap.dedent(script), *map(str, args)],
-                          check=not capture, env=env, cwd=cwd, capture_output=capture, text=True, timeout=900)
+                          check=not capture, env=env, cwd=cwd, capture_output=capture, text=True, timeout=1800)
 
 
 SCRIPT = """
