@@ -92,16 +92,71 @@ def keep_two(one: br.vec4l, two: br.vec4l, key: wp.int64, q: wp.vec3):
     return one, two
 
 
+@functools.cache
+def make_candidate_io(poll: str, cpl: int):
+    """``cand_i64``, ``read_candidates`` and ``publish`` of a rounds kernel whose slots are read and
+    written the ``poll`` way (``fps_grid.POLLS``), a lane reading the candidates of ``cpl`` blocks
+    at most: what ``fps_rounds`` and ``fps_warp`` share."""
+    _, read_pair, write_point = make_point_io(*POLLS[poll], poll in KEY_FIRST)
+    CPL = cpl
+    cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
+
+    @wp.func
+    def read_candidates(slots: wp.array3d(dtype=wp.int64), b: int, r: int, lane: int, width: int, spin_limit: int):
+        # round r - 1's first and second of the blocks this lane reads (lane, lane + width, ...:
+        # one on CUDA, where a block has more lanes than a cloud has blocks): keys and points
+        # (ck, cx, cy, cz), and whether a poll gave up
+        tag = wp.int64(r - 1) & TAG_MASK
+        buf = (r - 1) % 2
+        blocks = slots.shape[2] // WORDS
+        ck = cand_i64()
+        cx = cand_i64()
+        cy = cand_i64()
+        cz = cand_i64()
+        lost = bool(False)
+        for e in range(CPL):
+            qb = lane + e * width
+            if qb < blocks:
+                v0, v1 = read_pair(slots, buf, b, qb * WORDS, tag, spin_limit)
+                if v0[0] == LOST or v1[0] == LOST:
+                    lost = True
+                ck[2 * e] = v0[0]
+                cx[2 * e] = v0[1]
+                cy[2 * e] = v0[2]
+                cz[2 * e] = v0[3]
+                ck[2 * e + 1] = v1[0]
+                cx[2 * e + 1] = v1[1]
+                cy[2 * e + 1] = v1[2]
+                cz[2 * e + 1] = v1[3]
+        return ck, cx, cy, cz, lost
+
+    @wp.func
+    def publish(slots: wp.array3d(dtype=wp.int64), b: int, p: int, r: int, lane: int, one: br.vec4l, two: br.vec4l,
+                par: int):
+        # the block's two best of round r (the winner's lane offers its second), written by lane
+        # 0; two block reductions, parities par then 1 - par (the caller's par is where it was)
+        best = br.max_point(one, par)
+        other = one
+        if one[0] == best[0]:
+            other = two
+        runner = br.max_point(other, 1 - par)
+        if lane == 0:
+            tag = wp.int64(r) & TAG_MASK
+            write_point(slots, r % 2, b, p * WORDS, best, tag)
+            write_point(slots, r % 2, b, p * WORDS + 4, runner, tag)
+
+    return cand_i64, read_candidates, publish
+
+
 def make_rounds_kernel(poll: str, resident: bool, cpl: int, picks: int = PICKS):
     """The rounds kernel, slots read and written the ``poll`` way (``fps_grid.POLLS``), each
     block's slice in registers (``resident``) or in ``pd``, a lane reading the candidates of
     ``cpl`` blocks at most (1 where a block has at least as many lanes as a cloud has blocks),
     at most ``picks`` picks a round (``PICK_FORMS``)."""
-    _, read_pair, write_point = make_point_io(*POLLS[poll], poll in KEY_FIRST)
+    cand_i64, read_candidates, publish = make_candidate_io(poll, cpl)
     relax_picks, pick_f32, pick_i32 = make_relax_picks(picks)
     NP = picks
     CPL = cpl
-    cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
 
     @wp.kernel
     def fps_rounds_kernel(
@@ -123,7 +178,6 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int, picks: int = PICKS):
         b, p, lane = wp.tid()
         n = pd.shape[1]
         width = wp.block_dim()
-        blocks = slots.shape[2] // WORDS
         j0 = p * per_block
         j1 = wp.min(n, j0 + per_block)
         i = int(state[b, p, 0])  # picks made
@@ -156,29 +210,7 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int, picks: int = PICKS):
                 count = 1
                 i += 1
             else:
-                tag = wp.int64(r - 1) & TAG_MASK
-                buf = (r - 1) % 2
-                # the candidates this lane reads: blocks lane, lane + width, ... (one on CUDA,
-                # where a block has more lanes than a cloud has blocks), first and second each
-                ck = cand_i64()
-                cx = cand_i64()
-                cy = cand_i64()
-                cz = cand_i64()
-                lost = bool(False)
-                for e in range(CPL):
-                    qb = lane + e * width
-                    if qb < blocks:
-                        v0, v1 = read_pair(slots, buf, b, qb * WORDS, tag, spin_limit)
-                        if v0[0] == LOST or v1[0] == LOST:
-                            lost = True
-                        ck[2 * e] = v0[0]
-                        cx[2 * e] = v0[1]
-                        cy[2 * e] = v0[2]
-                        cz[2 * e] = v0[3]
-                        ck[2 * e + 1] = v1[0]
-                        cx[2 * e + 1] = v1[1]
-                        cy[2 * e + 1] = v1[2]
-                        cz[2 * e + 1] = v1[3]
+                ck, cx, cy, cz, lost = read_candidates(slots, b, r, lane, width, spin_limit)
                 # the largest second key of all blocks
                 mine2 = wp.int64(0)
                 for e in range(2 * CPL):
@@ -248,18 +280,8 @@ def make_rounds_kernel(poll: str, resident: bool, cpl: int, picks: int = PICKS):
                     if d != pt[3]:
                         pd[b, j] = wp.vec4(pt[0], pt[1], pt[2], d)
                     one, two = keep_two(one, two, point_key(d, j), q)
-            # 3. the block's two best (the winner's lane offers its second), published
-            best = br.max_point(one, par)
-            par = 1 - par
-            other = one
-            if one[0] == best[0]:
-                other = two
-            runner = br.max_point(other, par)
-            par = 1 - par
-            if lane == 0:
-                tag = wp.int64(r) & TAG_MASK
-                write_point(slots, r % 2, b, p * WORDS, best, tag)
-                write_point(slots, r % 2, b, p * WORDS + 4, runner, tag)
+            # 3. the block's two best, published
+            publish(slots, b, p, r, lane, one, two, par)
             r += 1
             rounds += 1
         if wp.static(resident):

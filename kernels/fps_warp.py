@@ -34,9 +34,8 @@ import warp as wp
 from . import blockreduce as br
 from . import replay
 from .fps import INF, finite3, xyz_of
-from .fps_grid import BLOCK_DIM, KEY_FIRST, LOST, POLLS, TAG_MASK, key_dist, key_index, make_point_io, point_key, \
-    relax_value
-from .fps_rounds import LANE_BLOCKS, WORDS, candidate_after, keep_two
+from .fps_grid import BLOCK_DIM, LOST, key_dist, key_index, point_key, relax_value
+from .fps_rounds import LANE_BLOCKS, WORDS, candidate_after, keep_two, make_candidate_io
 
 # fuse_fp off as in every FPS module: the same rounding on the CPU and on CUDA
 wp.set_module_options({"enable_backward": False, "fuse_fp": False, "block_dim": BLOCK_DIM})
@@ -115,9 +114,8 @@ def make_warp_rounds_kernel(poll: str, cpl: int):
     """The rounds kernel whose picks one unit makes, slots read and written the ``poll`` way
     (``fps_grid.POLLS``), slices in ``pd``, a lane reading the candidates of ``cpl`` blocks at
     most (1 where a block has at least as many lanes as a cloud has blocks)."""
-    _, read_pair, write_point = make_point_io(*POLLS[poll], poll in KEY_FIRST)
+    _, read_candidates, publish = make_candidate_io(poll, cpl)
     CPL = cpl
-    cand_i64 = wp.types.vector(length=2 * cpl, dtype=wp.int64)
 
     @wp.kernel
     def fps_warp_kernel(
@@ -143,7 +141,6 @@ def make_warp_rounds_kernel(poll: str, cpl: int):
         width = wp.block_dim()
         unit = wp.min(unit_lanes(), width)
         cap = wp.min(unit, stage.shape[2])
-        blocks = slots.shape[2] // WORDS
         j0 = p * per_block
         j1 = wp.min(n, j0 + per_block)
         i = int(state[b, p, 0])  # picks made
@@ -161,27 +158,7 @@ def make_warp_rounds_kernel(poll: str, cpl: int):
                     picks[b, p, 0] = pick_word(cur, xyz_of(pd[b, cur]))
                     picks[b, p, COUNT_ROW] = br.vec4l(wp.int64(1), wp.int64(0), wp.int64(0), wp.int64(0))
             else:
-                tag = wp.int64(r - 1) & TAG_MASK
-                buf = (r - 1) % 2
-                ck = cand_i64()
-                cx = cand_i64()
-                cy = cand_i64()
-                cz = cand_i64()
-                lost = bool(False)
-                for e in range(CPL):
-                    qb = lane + e * width
-                    if qb < blocks:
-                        v0, v1 = read_pair(slots, buf, b, qb * WORDS, tag, spin_limit)
-                        if v0[0] == LOST or v1[0] == LOST:
-                            lost = True
-                        ck[2 * e] = v0[0]
-                        cx[2 * e] = v0[1]
-                        cy[2 * e] = v0[2]
-                        cz[2 * e] = v0[3]
-                        ck[2 * e + 1] = v1[0]
-                        cx[2 * e + 1] = v1[1]
-                        cy[2 * e + 1] = v1[2]
-                        cz[2 * e + 1] = v1[3]
+                ck, cx, cy, cz, lost = read_candidates(slots, b, r, lane, width, spin_limit)
                 # the largest second key of all blocks (LOST, above every key, where a poll gave up)
                 mine2 = wp.int64(0)
                 for e in range(2 * CPL):
@@ -276,18 +253,8 @@ def make_warp_rounds_kernel(poll: str, cpl: int):
                 if d != pt[3]:
                     pd[b, j] = wp.vec4(pt[0], pt[1], pt[2], d)
                 one, two = keep_two(one, two, point_key(d, j), q)
-            # the block's two best (the winner's lane offers its second), published
-            best = br.max_point(one, par)
-            par = 1 - par
-            other = one
-            if one[0] == best[0]:
-                other = two
-            runner = br.max_point(other, par)
-            par = 1 - par
-            if lane == 0:
-                tag = wp.int64(r) & TAG_MASK
-                write_point(slots, r % 2, b, p * WORDS, best, tag)
-                write_point(slots, r % 2, b, p * WORDS + 4, runner, tag)
+            # the block's two best, published
+            publish(slots, b, p, r, lane, one, two, par)
             r += 1
             rounds += 1
         if lane == 0:
