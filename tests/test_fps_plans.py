@@ -145,9 +145,10 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
     xyz = torch.rand(2, 3000, 3)
     start = torch.tensor([5, 9])
     want = ds.run_fps(xyz, 200, start, kplan.CPU_PLAN)
-    for exchange in ("key", "rounds"):
+    for exchange, picker in (("key", "block"), ("rounds", "block"), ("rounds", "warp")):
         with pytest.warns(RuntimeWarning, match="not resident together"):
-            got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3, exchange=exchange, poll="volatile"))
+            got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3, exchange=exchange, poll="volatile",
+                                                      picker=picker))
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
