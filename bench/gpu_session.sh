@@ -7,7 +7,8 @@
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
 #   fps:     the same carry as kernels: the FPS tests and planner sweeps alone (a short lease)
 #   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
-#   nvdec:   carry .gpu/av .gpu/setup.sh after fps: NVDEC's tests, e2e, probe (a short lease)
+#   nvdec:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/pynvc.tar.xz after
+#            fps: the NVDEC probes (PyAV's hwaccel, PyNvVideoCodec), e2e, NVDEC's tests (a short lease)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
 #            the NVDEC context check and probe, the end-to-end benchmark
@@ -170,15 +171,21 @@ nvdec)
   if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
     xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
   fi
-  step "pytest: NVDEC against CPU decoding (both ways of waiting for FFmpeg's copy)"
-  within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
   # session 10: NVDEC opens and is exact, but six streams from one context gave 441 episode
-  # frames/s against 1,330-2,812 a stream alone: the probe first (opening apart from decoding,
-  # six streams in threads and in processes), then the job
+  # frames/s against 1,330-2,812 a stream alone: the probes first (opening apart from decoding,
+  # six streams in threads and in processes; then NVIDIA's own binding, PyNvVideoCodec, the
+  # same way), then the job, then the tests
   step "NVDEC probe (open time apart, six streams in threads and in processes)"
   within 75 python -m warp_obs.bench.nvdec_probe 2>&1 | grep -v Deprecation | tee "$OUT/nvdec.log"
+  if [[ -f .gpu-extra/pynvc.tar.xz && ! -d /tmp/site/PyNvVideoCodec ]]; then
+    tar -C /tmp/site -xJf .gpu-extra/pynvc.tar.xz
+  fi
+  step "PyNvVideoCodec probe (the same streams, NVIDIA's binding)"
+  within 75 python -m warp_obs.bench.pynvc_probe 2>&1 | grep -v Deprecation | tee "$OUT/pynvc.log"
   step "bench e2e (1000 frames: NVDEC, CPU decoding)"
-  within 200 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec cpu} 2>&1 | tee -a "$OUT/bench.log"
+  within 150 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e --decoders ${DECODERS:-nvdec cpu} 2>&1 | tee -a "$OUT/bench.log"
+  step "pytest: NVDEC against CPU decoding (both ways of waiting for FFmpeg's copy)"
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -15
   step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
   within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
   ;;

@@ -127,14 +127,7 @@ def main(argv=None):
 
     print("av", av.__version__, "| hw devices:", hwdevices_available(), "| cuvid decoders:",
           sorted(c for c in av.codecs_available if "cuvid" in c or "nvdec" in c))
-    tmp = tempfile.mkdtemp(prefix="nvdec-")
-    files = {}
-    for kind, size in (("depth", 720), ("rgb", 720), ("depth480", 480), ("rgb480", 480)):
-        path = os.path.join(tmp, f"{kind}.mp4")
-        t0 = time.perf_counter()
-        _write(path, kind.rstrip("480"), a.frames, size)
-        files[kind] = path
-        print(f"wrote {kind} ({size}x{size}, {a.frames} frames) in {time.perf_counter() - t0:.1f} s", flush=True)
+    files = write_streams(a.frames)
     for kind, path in files.items():
         cpu, cpu_fps = _cpu_luma(path)
         print(f"[{kind}] CPU decode (threads AUTO): {cpu_fps:.0f} frames/s", flush=True)
@@ -156,39 +149,73 @@ def main(argv=None):
             info, _, fps = _hw_decode(path, owned, keep=False, ctx=ctx)
             print(f"[{kind}]   decode alone: {fps:.0f} frames/s (first frame after {info['first_frame_s']} s, "
                   f"then {info['steady_fps']} frames/s)", flush=True)
-    # an episode's six streams at once, in threads (as the loaders decode)
-    six = [files["rgb"], files["depth"], files["rgb480"], files["depth480"], files["rgb480"], files["depth480"]]
-    for label, fn in (("CPU", lambda pth: _cpu_luma(pth)),
-                      ("NVDEC hw-owned", lambda pth: _hw_decode(pth, True, keep=False))):
-        errors = []
+    # an episode's six streams at once, in threads (as the loaders decode), then in processes
+    six = six_streams(files)
+    six_in_threads(six, a.frames, "CPU", _cpu_luma)
+    six_in_threads(six, a.frames, "NVDEC hw-owned", _hw_owned)
+    six_in_processes(six, a.frames, "NVDEC hw-owned", _hw_owned_info)
 
-        def guarded(pth, fn=fn):
-            try:
-                fn(pth)
-            except Exception as e:  # reported below
-                errors.append(f"{type(e).__name__}: {e}")
 
+def six_streams(files: dict) -> list:
+    """An R1Pro episode's six streams: rgb and depth of the 720 x 720 head camera and of two
+    480 x 480 wrist cameras (``files`` from ``write_streams``)."""
+    return [files["rgb"], files["depth"], files["rgb480"], files["depth480"], files["rgb480"], files["depth480"]]
+
+
+def write_streams(frames: int) -> dict:
+    """The four kinds of stream BEHAVIOR encodes, ``frames`` long, in a new temporary folder."""
+    tmp = tempfile.mkdtemp(prefix="nvdec-")
+    files = {}
+    for kind, size in (("depth", 720), ("rgb", 720), ("depth480", 480), ("rgb480", 480)):
+        path = os.path.join(tmp, f"{kind}.mp4")
         t0 = time.perf_counter()
-        ths = [threading.Thread(target=guarded, args=(pth,)) for pth in six]
-        for t in ths:
-            t.start()
-        for t in ths:
-            t.join()
-        dt = time.perf_counter() - t0
-        if errors:
-            print(f"six streams in threads, {label}: FAILED ({errors[0]})", flush=True)
-        else:
-            print(f"six streams in threads, {label}: {a.frames / dt:.0f} episode frames/s", flush=True)
-    _six_in_processes(six, a.frames)
+        _write(path, kind.rstrip("480"), frames, size)
+        files[kind] = path
+        print(f"wrote {kind} ({size}x{size}, {frames} frames) in {time.perf_counter() - t0:.1f} s", flush=True)
+    return files
 
 
-def _six_in_processes(six: list, frames: int) -> None:
-    # the same six streams in six processes, started together after each has made its CUDA
-    # context: do NVDEC streams of separate contexts decode side by side where one context's did not?
+def _hw_owned(path: str):
+    return _hw_decode(path, True, keep=False)
+
+
+def _hw_owned_info(path: str) -> dict:
+    return _hw_decode(path, True, keep=False)[0]
+
+
+def six_in_threads(six: list, frames: int, label: str, decode) -> None:
+    """Decode the ``six`` streams in six threads at once (``decode(path)``); print the episode's
+    frames a second."""
+    errors = []
+
+    def guarded(pth):
+        try:
+            decode(pth)
+        except Exception as e:  # reported below
+            errors.append(f"{type(e).__name__}: {e}")
+
+    t0 = time.perf_counter()
+    ths = [threading.Thread(target=guarded, args=(pth,)) for pth in six]
+    for t in ths:
+        t.start()
+    for t in ths:
+        t.join()
+    dt = time.perf_counter() - t0
+    if errors:
+        print(f"six streams in threads, {label}: FAILED ({errors[0]})", flush=True)
+    else:
+        print(f"six streams in threads, {label}: {frames / dt:.0f} episode frames/s", flush=True)
+
+
+def six_in_processes(six: list, frames: int, label: str, decode) -> None:
+    """The ``six`` streams in six processes, started together after each has made its CUDA
+    context: do NVDEC streams of separate contexts decode side by side where one context's did
+    not? ``decode(path)`` (a module-level function) returns a dict with ``first_frame_s`` and
+    ``steady_fps``."""
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(len(six) + 1)
     results = ctx.Queue()
-    procs = [ctx.Process(target=_decode_in_process, args=(pth, barrier, results)) for pth in six]
+    procs = [ctx.Process(target=_decode_in_process, args=(pth, barrier, results, decode)) for pth in six]
     for pr in procs:
         pr.start()
     try:
@@ -197,14 +224,14 @@ def _six_in_processes(six: list, frames: int) -> None:
         got = [results.get(timeout=30) for _ in procs]
         dt = time.perf_counter() - t0
     except Exception as e:  # the probe reports, whatever breaks
-        print(f"six streams in processes, NVDEC hw-owned: FAILED {type(e).__name__}: {e}", flush=True)
+        print(f"six streams in processes, {label}: FAILED {type(e).__name__}: {e}", flush=True)
     else:
         errors = [g for g in got if isinstance(g, str)]
         if errors:
-            print(f"six streams in processes, NVDEC hw-owned: FAILED ({errors[0]})", flush=True)
+            print(f"six streams in processes, {label}: FAILED ({errors[0]})", flush=True)
         else:
             firsts = ", ".join(f"{g['first_frame_s']}" for g in got)
-            print(f"six streams in processes, NVDEC hw-owned: {frames / dt:.0f} episode frames/s "
+            print(f"six streams in processes, {label}: {frames / dt:.0f} episode frames/s "
                   f"(first frames after {firsts} s; steady {', '.join(str(g['steady_fps']) for g in got)} frames/s)",
                   flush=True)
     for pr in procs:
@@ -213,7 +240,7 @@ def _six_in_processes(six: list, frames: int) -> None:
             pr.kill()
 
 
-def _decode_in_process(path: str, barrier, results) -> None:
+def _decode_in_process(path: str, barrier, results, decode) -> None:
     # a process of its own: its own CUDA context (torch's primary one there), FFmpeg on it; it
     # meets the others at the barrier whatever happened, so that the parent never waits it out
     error = None
@@ -224,7 +251,7 @@ def _decode_in_process(path: str, barrier, results) -> None:
     barrier.wait(timeout=30)
     if error is None:
         try:
-            results.put(_hw_decode(path, True, keep=False)[0])
+            results.put(decode(path))
             return
         except Exception as e:  # reported by the parent
             error = f"{type(e).__name__}: {e}"
