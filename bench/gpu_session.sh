@@ -9,6 +9,10 @@
 #   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
 #   nvdec:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/pynvc.tar.xz after
 #            fps: the NVDEC probes (PyAV's hwaccel, PyNvVideoCodec), e2e, NVDEC's tests (a short lease)
+#            (pynvc.tar.xz, made here: `pip download --no-deps --only-binary=:all: --python-version 3.12
+#            --platform manylinux_2_28_x86_64 PyNvVideoCodec==2.2.4`, its PyNvVideoCodec/ (the cp312
+#            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
+#            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
 #            the NVDEC context check and probe, the end-to-end benchmark
