@@ -68,3 +68,22 @@ def test_cuda_cache_lays_cubins_out_as_warps_cache(tmp_path):
     root = f"{wp.config.version}/{ident}/{ident}"
     assert set(members) == {f"{root}.sm90.cubin", f"{root}.meta"}
     assert members[f"{root}.sm90.cubin"] > 1000
+
+
+def test_pynvc_probe_reads_p016_luma_as_ten_bit_codes(rng):
+    # NVDEC's P016 holds a 10-bit code << 6 in 16 bits (torch may hand it over as int16 or as
+    # bytes); the probe's equality must see through either and still catch one changed code
+    from warp_obs.bench.pynvc_probe import same_luma
+
+    cpu = [rng.integers(0, 1024, (6, 5)).astype(np.uint16) for _ in range(3)]
+    p016 = [torch.from_numpy((c.astype(np.int32) << 6).astype(np.uint16).view(np.int16)) for c in cpu]
+    as_bytes = [t.view(torch.uint8) for t in p016]
+    assert same_luma(p016, cpu) and same_luma(as_bytes, cpu)
+    wrong = [t.clone() for t in p016]
+    wrong[1][2, 3] += 64  # the next code up
+    assert not same_luma(wrong, cpu)
+    assert not same_luma(p016[:2], cpu)  # a frame short
+    # 8-bit NV12 luma as it is
+    cpu8 = [rng.integers(0, 256, (4, 4)).astype(np.uint8) for _ in range(2)]
+    assert same_luma([torch.from_numpy(c) for c in cpu8], cpu8)
+    assert not same_luma([torch.from_numpy(c // 2) for c in cpu8], cpu8)
