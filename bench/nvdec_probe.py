@@ -152,7 +152,7 @@ def main(argv=None):
     # an episode's six streams at once, in threads (as the loaders decode), then in processes
     six = six_streams(files)
     six_in_threads(six, a.frames, "CPU", _cpu_luma)
-    six_in_threads(six, a.frames, "NVDEC hw-owned", _hw_owned)
+    six_in_threads(six, a.frames, "NVDEC hw-owned", _hw_owned_info)
     six_in_processes(six, a.frames, "NVDEC hw-owned", _hw_owned_info)
 
 
@@ -173,10 +173,6 @@ def write_streams(frames: int) -> dict:
         files[kind] = path
         print(f"wrote {kind} ({size}x{size}, {frames} frames) in {time.perf_counter() - t0:.1f} s", flush=True)
     return files
-
-
-def _hw_owned(path: str):
-    return _hw_decode(path, True, keep=False)
 
 
 def _hw_owned_info(path: str) -> dict:

@@ -33,6 +33,14 @@ def _current_context() -> int:
     return int(ctx.value or 0)
 
 
+def _frame_tensor(frame) -> torch.Tensor:
+    # a decoded frame in device memory, zero-copy: DLPack, else its CUDA array interface
+    try:
+        return torch.from_dlpack(frame)
+    except Exception:  # the interface the samples of 2.2.4 document as well
+        return torch.as_tensor(frame, device="cuda")
+
+
 def decode(path: str, keep: bool = False, torch_context: bool = True) -> tuple[dict, list, float]:
     """Decode ``path`` with PyNvVideoCodec into device memory: on torch's primary context and a
     torch stream of its own (``torch_context``), or on the decoder's defaults. Returns facts
@@ -59,11 +67,11 @@ def decode(path: str, keep: bool = False, torch_context: bool = True) -> tuple[d
                     info["format"] = str(getattr(f, "format", "?"))
                     info["bit_depth"] = dmx.BitDepth()
                     height = dmx.Height()
-                    t = torch.from_dlpack(f)
-                    info["dlpack"] = (tuple(t.shape), str(t.dtype), str(t.device))
+                    t = _frame_tensor(f)
+                    info["tensor"] = (tuple(t.shape), str(t.dtype), str(t.device))
                 if keep:
                     torch.cuda.synchronize()
-                    lumas.append(torch.from_dlpack(f)[:height].clone())
+                    lumas.append(_frame_tensor(f)[:height].clone())
                 n += 1
     torch.cuda.synchronize()
     end = time.perf_counter()
@@ -74,10 +82,6 @@ def decode(path: str, keep: bool = False, torch_context: bool = True) -> tuple[d
 
 def _decode_info(path: str) -> dict:
     return decode(path)[0]
-
-
-def _decode_alone(path: str):
-    return decode(path)
 
 
 def same_luma(lumas: list, cpu: list) -> bool:
@@ -123,7 +127,7 @@ def main(argv=None):
                   f"decode alone {fps:.0f} frames/s (first frame after {info_alone['first_frame_s']} s, "
                   f"then {info_alone['steady_fps']} frames/s)", flush=True)
     six = six_streams(files)
-    six_in_threads(six, a.frames, "PyNvVideoCodec", _decode_alone)
+    six_in_threads(six, a.frames, "PyNvVideoCodec", _decode_info)
     six_in_processes(six, a.frames, "PyNvVideoCodec", _decode_info)
 
 
