@@ -11,6 +11,7 @@ import argparse
 import torch
 
 import warp_obs as wo
+from warp_obs.kernels import pointcloud as kpc
 
 from . import reference as ref
 from .common import (PCD_RANGE, back_to_back_time, best_device, device_name, graph_time, r1pro_intrinsics, report,
@@ -49,7 +50,31 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
             extra += f"; replayed as a CUDA graph {t_graph * 1e3:.3f} ms (no host work)"
         except Exception as exc:  # the benchmark reports, whatever breaks
             extra += f"; CUDA graph capture FAILED ({type(exc).__name__}: {exc})"
-    return [report("fuse+crop", t_ref, t_ours, extra)]
+    lines = [report("fuse+crop", t_ref, t_ours, extra)]
+    if dev.type == "cuda":
+        lines.append(pixels_per_thread_sweep(obs, intr, b, dev, repeats))
+    return lines
+
+
+def pixels_per_thread_sweep(obs, intr, want, dev, repeats, choices=(1, 2, 4, 8)) -> str:
+    """The depth kernels with each CUDA thread taking 1, 2, 4, 8 pixels of its row
+    (``kpc.CUDA_PIXELS_PER_THREAD``): a call, its graph replay (the kernels alone), and whether the
+    cloud equals the default's bit for bit."""
+    saved = kpc.CUDA_PIXELS_PER_THREAD
+    parts = []
+    try:
+        for per in choices:
+            kpc.CUDA_PIXELS_PER_THREAD = per
+            call = lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE)  # noqa: E731
+            same = torch.equal(call(), want)
+            t = timeit(call, dev, repeats)
+            g = graph_time(call, dev, repeats)
+            parts.append(f"{per}: {t * 1e3:.3f} ms a call, graph {g * 1e3:.3f} ms, {'equal' if same else 'DIFFERENT'}")
+    finally:
+        kpc.CUDA_PIXELS_PER_THREAD = saved
+    line = f"fuse+crop by pixels a CUDA thread (default {saved}): " + "; ".join(parts)
+    print(line, flush=True)
+    return line
 
 
 def main(argv=None):

@@ -68,7 +68,7 @@ quick)
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused"
-  within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench host_overhead"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
@@ -160,7 +160,7 @@ fps)
     grep -c REG "$OUT/resource_usage.txt" | sed 's/^/resource usage lines: /'
   fi
   step "bench fused, host_overhead (Warp views kept by what they describe)"
-  within 30 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"

@@ -54,7 +54,7 @@ def depth_to_pcd_kernel(
     depth: wp.array3d(dtype=wp.float32),
     rot: wp.array(dtype=wp.mat33),
     pos: wp.array(dtype=wp.vec3),
-    run: int,
+    step: int,
     # outputs
     points: wp.array3d(dtype=wp.vec3),
 ):
@@ -63,7 +63,7 @@ def depth_to_pcd_kernel(
     t = pos[f]
     col0 = column(M)
     ray0 = row_ray(M, v)
-    for u in range(j * run, wp.min(depth.shape[2], (j + 1) * run)):
+    for u in range(j, depth.shape[2], step):
         points[f, v, u] = back_project(depth[f, v, u], ray0, col0, u, t)
 
 
@@ -106,20 +106,22 @@ def fuse_depth_kernel(
     lo: wp.vec3,
     hi: wp.vec3,
     offset: int,
-    run: int,
+    step: int,
     unit: wp.array(dtype=wp.float32),
     # outputs
     fused: wp.array2d(dtype=vec6),
 ):
-    # each thread does `run` consecutive pixels of a row: 1 on CUDA (coalesced), a whole row on
-    # the CPU (amortises the per-thread cost)
+    # `step` threads share a row, each taking the pixels j, j + step, ...: a whole row for one
+    # thread on the CPU (amortises the per-thread cost); on CUDA a warp's lanes take adjacent
+    # pixels on every pass (coalesced), and a few pixels a thread amortise its frame's transform
+    # and the launch index's divisions
     f, v, j = wp.tid()
     W = depth.shape[2]
     M = rot[f]
     t = pos[f]
     col0 = column(M)
     ray0 = row_ray(M, v)
-    for u in range(j * run, wp.min(W, (j + 1) * run)):
+    for u in range(j, W, step):
         p = back_project(depth[f, v, u], ray0, col0, u, t)
         fused[f, offset + v * W + u] = pixel_row(p, rgb, f, v, u, unit, lo, hi)
 
@@ -133,7 +135,7 @@ def crop_xyz_depth_kernel(
     lo: wp.vec3,
     hi: wp.vec3,
     offset: int,
-    run: int,
+    step: int,
     # outputs
     xyz: wp.array2d(dtype=wp.vec3),
 ):
@@ -144,7 +146,7 @@ def crop_xyz_depth_kernel(
     t = pos[f]
     col0 = column(M)
     ray0 = row_ray(M, v)
-    for u in range(j * run, wp.min(W, (j + 1) * run)):
+    for u in range(j, W, step):
         p = back_project(depth[f, v, u], ray0, col0, u, t)
         xyz[f, offset + v * W + u] = wp.where(inside_box(p, lo, hi), p, wp.vec3(0.0))
 
@@ -257,17 +259,27 @@ CROP_XYZ_POINTS = {t: wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dty
 GATHER_POINTS = {t: wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
 
 
-def _run_length(device, width: int) -> int:
-    return width if wp.get_device(device).is_cpu else 1
+# pixels a CUDA thread takes from its row (1: a thread a pixel, the form measured so far); a knob
+# that bench/fused.py sweeps on the GPU (`pixels_per_thread`), read at each launch
+CUDA_PIXELS_PER_THREAD = 1
+
+
+def row_threads(device, width: int) -> int:
+    """Threads a row of ``width`` pixels is split over (the kernels' ``step``): one on the
+    CPU, ``ceil(width / CUDA_PIXELS_PER_THREAD)`` on CUDA."""
+    if wp.get_device(device).is_cpu:
+        return 1
+    per = max(1, int(CUDA_PIXELS_PER_THREAD))
+    return max(1, (width + per - 1) // per)
 
 
 def launch_depth_to_pcd(depth: wp.array, rot: wp.array, pos: wp.array, points: wp.array, device: wp.DeviceLike,
                         stream: Optional[wp.Stream] = None) -> None:
     """depth (B, H, W) float32, rot (B,) mat33, pos (B,) vec3 -> points (B, H, W) vec3."""
     B, H, W = depth.shape
-    run = _run_length(device, W)
+    step = row_threads(device, W)
     replay.launch(
-        depth_to_pcd_kernel, dim=(B, H, (W + run - 1) // run), inputs=[depth, rot, pos, run], outputs=[points],
+        depth_to_pcd_kernel, dim=(B, H, step), inputs=[depth, rot, pos, step], outputs=[points],
         device=device, stream=stream, block_dim=BLOCK_DIM,
     )
 
@@ -280,9 +292,9 @@ def launch_fuse_depth(depth: wp.array, rgb: wp.array, rot: wp.array, pos: wp.arr
     depth (B, H, W) float32; rgb (B, H, W, C>=3) uint8 or float32 on the 0-255 scale;
     unit (256,) float32 holds c / 255 (read for uint8 colours)."""
     B, H, W = depth.shape
-    run = _run_length(device, W)
-    replay.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, (W + run - 1) // run),
-                  inputs=[depth, rgb, rot, pos, lo, hi, offset, run, unit], outputs=[fused],
+    step = row_threads(device, W)
+    replay.launch(FUSE_DEPTH[rgb.dtype], dim=(B, H, step),
+                  inputs=[depth, rgb, rot, pos, lo, hi, offset, step, unit], outputs=[fused],
                   device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
@@ -290,9 +302,9 @@ def launch_crop_xyz_depth(depth: wp.array, rot: wp.array, pos: wp.array, lo: wp.
                           xyz: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
     """One camera's cropped xyz into columns [offset, offset + H*W) of xyz (B, N) vec3."""
     B, H, W = depth.shape
-    run = _run_length(device, W)
-    replay.launch(crop_xyz_depth_kernel, dim=(B, H, (W + run - 1) // run),
-                  inputs=[depth, rot, pos, lo, hi, offset, run], outputs=[xyz],
+    step = row_threads(device, W)
+    replay.launch(crop_xyz_depth_kernel, dim=(B, H, step),
+                  inputs=[depth, rot, pos, lo, hi, offset, step], outputs=[xyz],
                   device=device, stream=stream, block_dim=BLOCK_DIM)
 
 

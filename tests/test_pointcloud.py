@@ -274,3 +274,33 @@ def test_non_finite_pose_raises_after_launch(device, num_points, use_fps):
     obs["cam_rel_poses"] = bad.to(device)
     with pytest.raises(ValueError, match=r"'b' \(columns 7:14\) in frame 1"):
         wo.process_fused_point_cloud(obs, intr, (-9, 9, -9, 9, -9, 9), **kw)
+
+
+@pytest.mark.parametrize("per_thread", [2, 3, 8])
+def test_row_split_over_threads_changes_no_bit(device, rng, monkeypatch, per_thread):
+    # CUDA threads may take several pixels of a row (j, j + step, ...); on the CPU, where one
+    # thread takes the whole row, the same split is forced so that the strided loop is run here
+    from warp_obs.kernels import pointcloud as kpc
+
+    lead = (3,)
+    obs, intr, cams, poses = _obs(rng, device, lead, [(13, 17), (9, 8), (6, 11)])
+    depth = obs["cam0::depth_linear"]
+    pose = obs["cam_rel_poses"][:, :7]
+    base_fused = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    base_points = wo.depth_to_pcd(depth, pose, intr["cam0"])
+    base_fps = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=64, seed=1)
+    steps = []
+    monkeypatch.setattr(kpc, "CUDA_PIXELS_PER_THREAD", per_thread)
+    split = kpc.row_threads
+    if device.type == "cpu":
+        def split(dev, width):
+            return -(-width // per_thread)
+    monkeypatch.setattr(kpc, "row_threads", lambda dev, width: steps.append(split(dev, width)) or steps[-1])
+    fused = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    points = wo.depth_to_pcd(depth, pose, intr["cam0"])
+    fps = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=64, seed=1)
+    assert steps[:3] == [-(-w // per_thread) for w in (17, 8, 11)]
+    _check_fused(fused, cams, poses, lead)
+    torch.testing.assert_close(fused, base_fused, rtol=0, atol=0)
+    torch.testing.assert_close(points, base_points, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(fps, base_fps, rtol=0, atol=0)
