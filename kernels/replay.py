@@ -12,8 +12,14 @@ cached descriptor, shared by every view of that memory; the caller's vector). CU
 launch's parameters when it is issued (or captured into a graph) and a CPU launch runs before
 it returns, so rewriting them for the next call is safe; the commands are per thread, so two
 threads never rewrite one. A value of any other kind (a struct) launches through ``wp.launch``.
+
+``recording()`` keeps, besides, a private copy of each command launched in its block, for a
+caller that replays the same launches again with new memory: ``Recording.commands`` lists, for
+each, the command and the data address of each of its array parameters, which the caller may
+point elsewhere (``cmd.params[j].data``: an array's shape and strides stay the recorded ones).
 """
 
+import contextlib
 import ctypes
 import threading
 from typing import Optional, Sequence
@@ -70,30 +76,63 @@ def _own(cmd, j: int) -> None:
         cmd.params_addr[j] = ctypes.c_void_p(ctypes.addressof(mine))
 
 
+def _record(kernel, dims, inputs, outputs, device, stream, block_dim):
+    cmd = wp.launch(kernel, dim=dims, inputs=inputs, outputs=outputs, device=device, stream=stream,
+                    block_dim=block_dim, record_cmd=True)
+    # the command keeps its argument objects for Warp's CPU graph capture only; a view holds
+    # its torch tensor, which a kept command must not keep alive
+    cmd.fwd_args = cmd.adj_args = None
+    for j in range(1, len(cmd.params)):
+        _own(cmd, j)
+    return cmd
+
+
+class Recording:
+    """The launches of a ``recording()`` block, in order: ``commands`` holds (command, [(parameter
+    index, data address) for each array parameter]); the commands are this recording's own."""
+
+    def __init__(self):
+        self.commands: list = []
+        self.complete = True  # False when a launch could not be recorded (a struct argument)
+
+
+@contextlib.contextmanager
+def recording():
+    """Record this thread's launches (``launch``, ``launch_tiled``) made in the block."""
+    rec = Recording()
+    saved = getattr(_LOCAL, "recording", None)
+    _LOCAL.recording = rec
+    try:
+        yield rec
+    finally:
+        _LOCAL.recording = saved
+
+
 def launch(kernel, dim, inputs: Sequence = (), outputs: Sequence = (), device=None,
            stream: Optional[wp.Stream] = None, block_dim: Optional[int] = None) -> None:
     """``wp.launch`` (same arguments), through this thread's recorded command for the kernel."""
     dims = (dim,) if isinstance(dim, int) else tuple(dim)
     args = (*inputs, *outputs)
+    rec = getattr(_LOCAL, "recording", None)
     try:
         key = (kernel, dims, block_dim, str(device), getattr(wp.config, "enable_cpu_blocks", False),
                len(inputs), *[_kind(v) for v in args])
     except _Uncached:
+        if rec is not None:
+            rec.complete = False
         wp.launch(kernel, dim=dims, inputs=inputs, outputs=outputs, device=device, stream=stream,
                   block_dim=block_dim)
         return
+    if rec is not None:
+        own = _record(kernel, dims, inputs, outputs, device, stream, block_dim)
+        arrays = [(j + 1, int(v.ptr or 0)) for j, v in enumerate(args) if type(v) is wp.array]
+        rec.commands.append((own, arrays))
     cmds = getattr(_LOCAL, "cmds", None)
     if cmds is None:
         cmds = _LOCAL.cmds = {}
     cmd = cmds.get(key)
     if cmd is None:
-        cmd = wp.launch(kernel, dim=dims, inputs=inputs, outputs=outputs, device=device, stream=stream,
-                        block_dim=block_dim, record_cmd=True)
-        # the command keeps its argument objects for Warp's CPU graph capture only; a view holds
-        # its torch tensor, which a kept command must not keep alive
-        cmd.fwd_args = cmd.adj_args = None
-        for j in range(1, len(cmd.params)):
-            _own(cmd, j)
+        cmd = _record(kernel, dims, inputs, outputs, device, stream, block_dim)
         if len(cmds) >= _CMDS_MAX:
             cmds.clear()
         cmds[key] = cmd

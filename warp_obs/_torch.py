@@ -322,5 +322,7 @@ def check_range(name: str, pcd_range: Sequence[float]) -> tuple[float, ...]:
 
 def flatten_batch(t: torch.Tensor, keep: int) -> torch.Tensor:
     """(B, [T], *inner) -> (B*T, *inner) keeping the last ``keep`` dims; a view when torch can."""
+    if t.dim() == keep + 1:
+        return t  # already (B, *inner): a reshape would only make an equal view
     inner = t.shape[t.dim() - keep:]
     return t.reshape(-1, *inner)

@@ -11,10 +11,12 @@ import numpy as np
 import torch
 import warp as wp
 
+from . import _plans
 from . import _torch as tb
 from .constants import ROBOT_CAMERA_NAMES
 from .kernels import geometry as kgeo
 from .kernels import pointcloud as kpc
+from .kernels import replay
 
 _RGB_NATIVE = (torch.uint8, torch.float32)
 _UNIT_TABLES: dict = {}
@@ -60,6 +62,20 @@ def _depth_frames(name: str, depth) -> torch.Tensor:
     if depth.dtype != torch.float32:
         depth = depth.float()
     return depth
+
+
+# what the kernels read of a validated input: a fused call and its replays (below) prepare
+# their inputs through the same three functions
+def _kernel_depth(depth: torch.Tensor) -> torch.Tensor:
+    return tb.flatten_batch(depth if depth.dtype == torch.float32 else depth.float(), 2)
+
+
+def _kernel_rgb(rgb: torch.Tensor) -> torch.Tensor:
+    return tb.flatten_batch(rgb if rgb.dtype in _RGB_NATIVE else rgb.float(), 3)
+
+
+def _kernel_cloud(pcd: torch.Tensor) -> torch.Tensor:
+    return tb.flatten_batch(pcd if pcd.dtype in _RGB_NATIVE else pcd.float(), 2)
 
 
 def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -127,9 +143,7 @@ def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
         pkey = f"{cam}::pointcloud"
         if pkey in obs:
             pcd = tb.check_tensor(f"obs['{pkey}']", obs[pkey], min_ndim=2, last_dim=6)
-            if pcd.dtype not in _RGB_NATIVE:
-                pcd = pcd.float()
-            c = _Camera(cam, idx, tuple(pcd.shape[:-2]), pcd.shape[-2], pcd=tb.flatten_batch(pcd, 2))
+            c = _Camera(cam, idx, tuple(pcd.shape[:-2]), pcd.shape[-2], pcd=_kernel_cloud(pcd))
             ref_name, ref = pkey, pcd
         else:
             dkey, rkey = f"{cam}::depth_linear", f"{cam}::rgb"
@@ -145,12 +159,10 @@ def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
                     f"obs['{rkey}']: expected shape {tuple(depth.shape) + ('C>=3',)} to match "
                     f"obs['{dkey}'], got {tuple(rgb.shape)}"
                 )
-            if rgb.dtype not in _RGB_NATIVE:
-                rgb = rgb.float()
             tb.check_same_device(f"obs['{dkey}']", depth, **{f"obs['{rkey}']": rgb})
             H, W = depth.shape[-2:]
             c = _Camera(cam, idx, tuple(depth.shape[:-2]), H * W,
-                        depth=tb.flatten_batch(depth, 2), rgb=tb.flatten_batch(rgb, 3),
+                        depth=_kernel_depth(depth), rgb=_kernel_rgb(rgb),
                         K=tb.check_intrinsics(f"camera_intrinsics['{cam}']", K, depth.device))
             ref_name, ref = dkey, depth
         if device is None:
@@ -213,7 +225,8 @@ def _raise_bad_pose(poses: torch.Tensor, cameras) -> None:
                          f"(columns {7 * cam.index}:{7 * cam.index + 7}) in frame {frame}")
 
 
-def _warn_camera_order(camera_intrinsics: dict) -> None:
+def _warn_camera_order(camera_intrinsics: dict) -> bool:
+    """Warn (and return True) where a robot's cameras come out of their pose-column order."""
     names = list(camera_intrinsics)
     for robot, cams in ROBOT_CAMERA_NAMES.items():
         expected = list(cams.values())
@@ -223,6 +236,8 @@ def _warn_camera_order(camera_intrinsics: dict) -> None:
                 f"their poses in ROBOT_CAMERA_NAMES['{robot}'] order {expected}; camera i is paired with pose "
                 f"columns 7*i:7*i+7, so these clouds are misplaced. Build the dict in ROBOT_CAMERA_NAMES "
                 f"order (see the README).", UserWarning, stacklevel=3)
+            return True
+    return False
 
 
 def process_fused_point_cloud(
@@ -269,7 +284,12 @@ def process_fused_point_cloud(
     """
     if verbose:
         print("Processing fused point cloud from observations...")
-    _warn_camera_order(camera_intrinsics)
+    keyed = _plan_key(obs, camera_intrinsics, pcd_range) if pcd_num_points is None else None
+    if keyed is not None:
+        plan = _plans.find(keyed[0])
+        if plan is not None:
+            return _replay_fused(plan, camera_intrinsics, *keyed[1:])
+    misordered = _warn_camera_order(camera_intrinsics)
     cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
     bounds = tb.check_range("pcd_range", pcd_range)
     depth_cams = [c for c in cameras if c.depth is not None]
@@ -288,18 +308,130 @@ def process_fused_point_cloud(
             pose_check()
         return out.reshape(*lead, n, 6)
 
-    fused = torch.empty((frames, total, 6), dtype=torch.float32, device=device)
-    if fused.numel():
-        fused_wp = tb.as_warp(fused, dtype=kpc.vec6, name="fused")
-        for c, offset, ctx in _launch_plan(cameras, poses, device):
-            if c.pcd is not None:
-                kpc.launch_fuse_points(ctx.src, lo, hi, offset, fused_wp, ctx.wdev, ctx.stream)
-            else:
-                kpc.launch_fuse_depth(ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit, fused_wp,
-                                      ctx.wdev, ctx.stream)
+    if keyed is None:
+        fused, _, _, _ = _fuse(cameras, poses, lo, hi, frames, total, device)
+    else:
+        with replay.recording() as rec:
+            fused, rot, pos, Ks = _fuse(cameras, poses, lo, hi, frames, total, device)
+        _plan_fused(keyed[0], rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered)
     if pose_check is not None:
         pose_check()
     return fused.reshape(*lead, total, 6)
+
+
+# ---------------------------------------------------------------------------------------
+# a call replayed (see _plans): the structure key, the plan made by a first call, a replay
+# ---------------------------------------------------------------------------------------
+
+def _host_value(K):
+    """A host K's value as a key, None for a CUDA K (reading it would synchronise)."""
+    try:
+        if isinstance(K, torch.Tensor):
+            return None if K.device.type != "cpu" else (K.dtype, K.shape, K.detach().numpy().tobytes())
+        if isinstance(K, np.ndarray):
+            return (K.dtype.str, K.shape, K.tobytes())
+    except Exception:  # a dtype numpy lacks (bfloat16): the call runs in full
+        return None
+    return None
+
+
+def _layout(t: torch.Tensor) -> tuple:
+    return (t.shape, t.stride(), t.dtype, t.device)
+
+
+def _plan_key(obs, camera_intrinsics, pcd_range):
+    """(key, the call's input tensors in role order, its poses) where everything the call
+    checks and launches is fixed by the key: each camera's inputs' layouts and K's value, the
+    poses' layout, the box, which inputs share memory, the launch knobs; None where it can't be
+    keyed cheaply (a call then runs in full, and raises what it raises)."""
+    if type(obs) is not dict or type(camera_intrinsics) is not dict or not camera_intrinsics:
+        return None
+    try:
+        bounds = tuple(float(v) for v in pcd_range)
+    except Exception:
+        return None
+    parts = [bounds, kpc.CUDA_PIXELS_PER_THREAD, getattr(wp.config, "enable_cpu_blocks", False)]
+    tensors = []
+    depth_cams = False
+    for cam, K in camera_intrinsics.items():
+        pkey = f"{cam}::pointcloud"
+        if pkey in obs:
+            t = obs[pkey]
+            if not isinstance(t, torch.Tensor):
+                return None
+            parts.append((cam, _layout(t)))
+            tensors.append(t)
+            continue
+        d, r, k = obs.get(f"{cam}::depth_linear"), obs.get(f"{cam}::rgb"), _host_value(K)
+        if not isinstance(d, torch.Tensor) or not isinstance(r, torch.Tensor) or k is None:
+            return None
+        parts.append((cam, _layout(d), _layout(r), k))
+        tensors += (d, r)
+        depth_cams = True
+    raw = None
+    if depth_cams:
+        raw = obs.get("cam_rel_poses")
+        if not isinstance(raw, torch.Tensor):
+            return None
+        parts.append(_layout(raw))
+    starts = [t.data_ptr() for t in tensors]
+    parts.append(tuple(starts.index(a) for a in starts))
+    return tuple(parts), tensors, raw
+
+
+@dataclass
+class _FusedMeta:
+    device: torch.device
+    lead: Tuple[int, ...]
+    frames: int
+    total: int
+    kinds: Tuple[str, ...]  # per input tensor: "cloud" | "depth" | "rgb"
+    depth_cams: list  # _Camera without tensors, for the pose check
+    rot_shape: Optional[Tuple[int, ...]]
+    misordered: bool
+
+
+_PREPARE = {"cloud": _kernel_cloud, "depth": _kernel_depth, "rgb": _kernel_rgb}
+
+
+def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered) -> None:
+    inputs, kinds = [], []
+    for c in cameras:
+        if c.pcd is not None:
+            inputs.append(c.pcd)
+            kinds.append("cloud")
+        else:
+            inputs += (c.depth, c.rgb)
+            kinds += ("depth", "rgb")
+    roles = inputs + ([poses, rot, pos] if rot is not None else []) + [fused]
+    kept = [_unit_table(device)] + ([Ks] if Ks is not None else [])
+    depth_cams = [_Camera(c.name, c.index, c.lead, c.n_points) for c in cameras if c.depth is not None]
+    meta = _FusedMeta(device, lead, fused.shape[0], fused.shape[1], tuple(kinds), depth_cams,
+                      tuple(rot.shape) if rot is not None else None, misordered)
+    try:
+        _plans.store(key, _plans.CallPlan(rec, roles, kept, meta))
+    except _plans.Unplannable:
+        pass  # this structure runs in full every call
+
+
+def _replay_fused(plan, camera_intrinsics, tensors, raw):
+    m = plan.meta
+    if m.misordered:
+        _warn_camera_order(camera_intrinsics)
+    roles = [_PREPARE[kind](t) for kind, t in zip(m.kinds, tensors)]
+    check = None
+    if m.rot_shape is not None:
+        poses = raw.reshape(m.frames, raw.shape[-1]).to(device=m.device, dtype=torch.float32)
+        check = _pose_check(poses, m.depth_cams)
+        rot = torch.empty(m.rot_shape, dtype=torch.float32, device=m.device)
+        pos = torch.empty(m.rot_shape[:2] + (3,), dtype=torch.float32, device=m.device)
+        roles += (poses, rot, pos)
+    fused = torch.empty((m.frames, m.total, 6), dtype=torch.float32, device=m.device)
+    roles.append(fused)
+    plan.launch(roles, m.device)
+    if check is not None:
+        check()
+    return fused.reshape(*m.lead, m.total, 6)
 
 
 @dataclass
@@ -315,19 +447,27 @@ class _Launch:
     unit: object = None
 
 
-def _launch_plan(cameras, poses, device):
+def _transforms(cameras, poses, device):
+    """rot, pos (``_camera_to_base``) of the depth cameras and the stacked K they were made
+    from, or (None, None, None) without a depth camera."""
+    depth_cams = [c for c in cameras if c.depth is not None]
+    if not depth_cams:
+        return None, None, None
+    # cameras are in pose-column order; one from a ready cloud has no K and its transform
+    # goes unused: any invertible K stands in
+    eye = tb.device_copy(np.eye(3, dtype=np.float32), device)
+    Ks = [eye] * (depth_cams[-1].index + 1)
+    for c in depth_cams:
+        Ks[c.index] = c.K
+    Ks = torch.stack(Ks)
+    rot, pos = _camera_to_base(poses, Ks, device)
+    return rot, pos, Ks
+
+
+def _launch_plan(cameras, rot, pos, device):
     """(camera, column offset in the fused cloud, warp views) in fusion order."""
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     unit = tb.as_warp(_unit_table(device))
-    depth_cams = [c for c in cameras if c.depth is not None]
-    if depth_cams:
-        # cameras are in pose-column order; one from a ready cloud has no K and its transform
-        # goes unused: any invertible K stands in
-        eye = tb.device_copy(np.eye(3, dtype=np.float32), device)
-        Ks = [eye] * (depth_cams[-1].index + 1)
-        for c in depth_cams:
-            Ks[c.index] = c.K
-        rot, pos = _camera_to_base(poses, torch.stack(Ks), device)
     offset = 0
     for c in cameras:
         if c.pcd is not None:
@@ -340,12 +480,29 @@ def _launch_plan(cameras, poses, device):
         offset += c.n_points
 
 
+def _fuse(cameras, poses, lo, hi, frames, total, device):
+    """The whole (frames, total, 6) cloud, a launch a camera; returns it with the transforms
+    and K stack the launches read."""
+    rot, pos, Ks = _transforms(cameras, poses, device)
+    fused = torch.empty((frames, total, 6), dtype=torch.float32, device=device)
+    if fused.numel():
+        fused_wp = tb.as_warp(fused, dtype=kpc.vec6, name="fused")
+        for c, offset, ctx in _launch_plan(cameras, rot, pos, device):
+            if c.pcd is not None:
+                kpc.launch_fuse_points(ctx.src, lo, hi, offset, fused_wp, ctx.wdev, ctx.stream)
+            else:
+                kpc.launch_fuse_depth(ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit, fused_wp,
+                                      ctx.wdev, ctx.stream)
+    return fused, rot, pos, Ks
+
+
 def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed):
     """Sample indices into the fused cloud first, then back-project only those pixels: the
     (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3)."""
     from .downsample import sample_indices
 
-    plan = list(_launch_plan(cameras, poses, device))
+    rot, pos, _ = _transforms(cameras, poses, device)
+    plan = list(_launch_plan(cameras, rot, pos, device))
 
     def cropped_xyz():
         xyz = torch.empty((frames, total, 3), dtype=torch.float32, device=device)

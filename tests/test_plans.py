@@ -1,0 +1,199 @@
+"""Fused calls replayed (warp_obs/_plans.py): a second call of the same structure relaunches the
+first call's recorded commands on its own memory; every replayed call must compute what a full
+call computes, for new values at new addresses, and a change of structure must not replay."""
+
+import threading
+
+import pytest
+import torch
+
+import warp_obs as wo
+from warp_obs import _plans
+from warp_obs import pointcloud as pc
+from test_pointcloud import BOUNDS, _check_fused, _obs
+
+
+@pytest.fixture(autouse=True)
+def _no_plans():
+    _plans.plans().items.clear()
+    yield
+    _plans.plans().items.clear()
+
+
+@pytest.fixture
+def full_calls(monkeypatch):
+    """Counts the calls that run in full (validate and build their launches)."""
+    calls = []
+    gather = pc._gather_cameras
+
+    def counted(*args):
+        calls.append(1)
+        return gather(*args)
+
+    monkeypatch.setattr(pc, "_gather_cameras", counted)
+    return calls
+
+
+def _fresh(obs):
+    # equal layouts, new memory and new values: what the next step of a policy loop passes
+    # (small steps: the cameras stay in the box, a share of the points kept)
+    return {k: (v + 0.05 * (torch.rand_like(v.float()) - 0.5).to(v.dtype) if v.is_floating_point() else v.flip(0))
+            .contiguous() for k, v in obs.items()}
+
+
+SIZES = [(12, 14), (9, 8), (10, 11)]
+
+
+def test_replayed_calls_match_the_oracle_on_new_memory(device, rng, full_calls):
+    lead = (3,)
+    intr = None
+    for _ in range(4):
+        # new depth, colour and poses each step; the first step's K (the key holds K's value)
+        obs, K_step, cams, poses = _obs(rng, device, lead, SIZES)
+        intr = intr or K_step
+        cams = [(d, rgb, intr[f"cam{i}"].numpy()) for i, (d, rgb, _) in enumerate(cams)]
+        got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+        _check_fused(got, cams, poses, lead)
+    assert len(full_calls) == 1 and len(_plans.plans()) == 1
+
+
+def test_replay_equals_a_full_call_bit_for_bit(device, rng, monkeypatch):
+    obs, intr, _, _ = _obs(rng, device, (2, 2), SIZES, channels=4)
+    obs["cam1::rgb"] = obs["cam1::rgb"].movedim(-1, -3).contiguous().movedim(-3, -1)  # a strided view
+    obs["cam2::depth_linear"] = obs["cam2::depth_linear"].double()  # converted each call
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    for _ in range(3):
+        obs = _fresh(obs)
+        obs["cam1::rgb"] = obs["cam1::rgb"].movedim(-1, -3).contiguous().movedim(-3, -1)
+        got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+        _plans.plans().items.clear()
+        want = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+        assert (got != 0).any(-1).float().mean() > 0.05
+
+
+def test_structure_changes_run_in_full(device, rng, full_calls):
+    obs, intr, cams, poses = _obs(rng, device, (2,), SIZES)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    assert len(full_calls) == 1
+    # another K value, box, batch, dtype or layout is another structure
+    intr2 = dict(intr, cam1=intr["cam1"] * torch.tensor([[1.1], [1.0], [1.0]]))
+    got = wo.process_fused_point_cloud(obs, intr2, BOUNDS)
+    cams2 = [c if i != 1 else (c[0], c[1], intr2["cam1"].numpy()) for i, c in enumerate(cams)]
+    _check_fused(got, cams2, poses, (2,))
+    box = tuple(0.9 * b for b in BOUNDS)
+    _check_fused(wo.process_fused_point_cloud(obs, intr, box), cams, poses, (2,), bounds=box)
+    half = {k: v[:1] for k, v in obs.items()}
+    _check_fused(wo.process_fused_point_cloud(half, intr, BOUNDS), [(d[:1], r[:1], K) for d, r, K in cams],
+                 poses[:1], (1,))
+    wo.process_fused_point_cloud(dict(obs, **{"cam0::rgb": obs["cam0::rgb"].float()}), intr, BOUNDS)
+    assert len(full_calls) == 5 and len(_plans.plans()) == 5
+    # and the first structure is still replayed
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    assert len(full_calls) == 5
+
+
+def test_shared_inputs_are_part_of_the_structure(device, rng):
+    # one tensor for two cameras, then two: the replay must not bind both to the first
+    obs, intr, _, _ = _obs(rng, device, (2,), [(10, 10), (10, 10)])
+    intr["cam1"] = intr["cam0"]
+    shared = dict(obs, **{"cam1::depth_linear": obs["cam0::depth_linear"], "cam1::rgb": obs["cam0::rgb"]})
+    wo.process_fused_point_cloud(shared, intr, BOUNDS)
+    got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    _plans.plans().items.clear()
+    torch.testing.assert_close(got, wo.process_fused_point_cloud(obs, intr, BOUNDS), rtol=0, atol=0)
+    assert not torch.equal(got[:, :100], got[:, 100:])
+
+
+def test_ready_clouds_and_no_depth(device, rng):
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES, pointcloud_cam=1)
+    clouds = {"a::pointcloud": obs["cam1::pointcloud"]}
+    for inputs, cams in ((obs, intr), (clouds, {"a": torch.eye(3)})):
+        wo.process_fused_point_cloud(inputs, cams, BOUNDS)
+        fresh = _fresh(inputs)
+        got = wo.process_fused_point_cloud(fresh, cams, BOUNDS)
+        _plans.plans().items.clear()
+        torch.testing.assert_close(got, wo.process_fused_point_cloud(fresh, cams, BOUNDS), rtol=0, atol=0)
+
+
+def test_replayed_call_still_checks_its_poses(device, rng):
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    bad = _fresh(obs)
+    bad["cam_rel_poses"][1, 7 * 2 + 3] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite pose for camera 'cam2'.*frame 1"):
+        wo.process_fused_point_cloud(bad, intr, BOUNDS)
+
+
+def test_host_value_keys():
+    K = torch.eye(3)
+    assert pc._host_value(K) == pc._host_value(K.clone())
+    assert pc._host_value(K) != pc._host_value(K.double())
+    assert pc._host_value(K.numpy()) == pc._host_value(K.numpy().copy())
+    assert pc._host_value(K.to(torch.bfloat16)) is None  # numpy has no bfloat16: a full call
+    assert pc._host_value([[1, 0, 0], [0, 1, 0], [0, 0, 1]]) is None
+
+
+def test_threads_replay_their_own_plans(rng):
+    # plans (and the commands they rewrite) are per thread
+    device = torch.device("cpu")
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
+    inputs = [_fresh(obs) for _ in range(4)]
+    want = []
+    for x in inputs:
+        _plans.plans().items.clear()
+        want.append(wo.process_fused_point_cloud(x, intr, BOUNDS))
+    errors = []
+
+    def worker(i):
+        try:
+            for _ in range(6):
+                got = wo.process_fused_point_cloud(inputs[i], intr, BOUNDS)
+                if not torch.equal(got, want[i]):
+                    errors.append(i)
+        except Exception as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need CUDA")
+def test_replay_in_a_cuda_graph(rng):
+    device = torch.device("cuda")
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    static = _fresh(obs)
+    wo.process_fused_point_cloud(static, intr, BOUNDS)
+    torch.cuda.synchronize()
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = wo.process_fused_point_cloud(static, intr, BOUNDS)
+    nxt = _fresh(obs)
+    for k, v in static.items():
+        v.copy_(nxt[k])
+    g.replay()
+    torch.cuda.synchronize()
+    _plans.plans().items.clear()
+    torch.testing.assert_close(out, wo.process_fused_point_cloud(static, intr, BOUNDS), rtol=0, atol=0)
+
+
+def test_unbound_memory_is_not_planned():
+    # a launch reading memory no role or kept tensor holds must not be replayed
+    from warp_obs.kernels import replay
+
+    rec = replay.Recording()
+    a, b = torch.zeros(4), torch.zeros(4)
+    rec.commands.append((object(), [(1, a.data_ptr()), (2, b.data_ptr() + 4)]))
+    plan = _plans.CallPlan(rec, [a], kept=[b])
+    assert plan.commands[0][1] == [(1, 0, 0)]
+    with pytest.raises(_plans.Unplannable):
+        _plans.CallPlan(rec, [a])
+    rec.complete = False
+    with pytest.raises(_plans.Unplannable):
+        _plans.CallPlan(rec, [a, b])

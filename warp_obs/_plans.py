@@ -1,0 +1,114 @@
+"""Calls replayed: the launches of a call, recorded once, relaunched with the next call's memory.
+
+A policy loop, or a batch job's chunks, call ``process_fused_point_cloud`` again and again on
+inputs of one structure (the same cameras, shapes, strides, dtypes, devices, intrinsics and
+box). Everything a call checks and every launch it builds depends on that structure alone, so
+the first call of a structure runs in full and is recorded (``kernels/replay.recording``); a
+later call of the same structure prepares its inputs as the first did, allocates its outputs
+and relaunches the recorded commands with their array parameters pointed at this call's
+memory: a few pointer writes a launch instead of validation, views and argument packing.
+
+A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
+tensors, in an order the caller fixes) by its address, and moved each call to that role's new
+address plus the same offset; what a launch reads of the plan's own (a colour table, a stack
+of intrinsics) the plan keeps alive. Plans are per thread, as the recorded commands are
+rewritten in place.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Optional, Sequence
+
+import torch
+
+from . import _torch as tb
+from .kernels import replay
+
+_LOCAL = threading.local()
+PLANS_MAX = 16
+
+
+class Unplannable(Exception):
+    """A recorded launch reads memory that is neither a role nor kept by the plan."""
+
+
+def _extent(t: torch.Tensor) -> tuple[int, int]:
+    return t.data_ptr(), t.data_ptr() + t.numel() * t.element_size()
+
+
+class CallPlan:
+    """The recorded launches of one call, bound to its roles.
+
+    Parameters
+    ----------
+    recording : replay.Recording
+        The call's launches.
+    roles : sequence of torch.Tensor
+        The call's tensors whose memory changes from call to call, in the order ``launch``
+        receives them. A launch's array is bound to the first role at its address, else to
+        the contiguous role (an output) whose bytes hold it, at that offset.
+    kept : sequence of torch.Tensor
+        Tensors of the library's own that the launches read and that stay the same: the plan
+        holds them.
+    meta : any
+        What the caller needs to prepare the next call (shapes, cameras), kept as ``meta``.
+    """
+
+    def __init__(self, recording: "replay.Recording", roles: Sequence[torch.Tensor],
+                 kept: Sequence[torch.Tensor] = (), meta=None):
+        if not recording.complete:
+            raise Unplannable("a launch went through wp.launch unrecorded")
+        starts = [t.data_ptr() for t in roles]
+        spans = [_extent(t) if t.is_contiguous() else None for t in roles]
+        constants = [_extent(t) for t in kept]
+        self.commands = []
+        for cmd, arrays in recording.commands:
+            moves = []
+            for j, address in arrays:
+                moves.append((j, *self._bind(address, starts, spans, constants)))
+            self.commands.append((cmd, [m for m in moves if m[1] is not None]))
+        self.kept = tuple(kept)
+        self.meta = meta
+
+    @staticmethod
+    def _bind(address: int, starts, spans, constants):
+        if address in starts:
+            return starts.index(address), 0
+        for r, span in enumerate(spans):
+            if span is not None and span[0] <= address < span[1]:
+                return r, address - span[0]
+        if address == 0 or any(lo <= address < hi for lo, hi in constants):
+            return None, 0  # empty, or the plan's own: never moved
+        raise Unplannable(f"a launch reads memory at {address:#x} that no role or kept tensor holds")
+
+    def launch(self, roles: Sequence[torch.Tensor], device: torch.device) -> None:
+        """Relaunch every command, on torch's current stream of ``device``, on ``roles``
+        (tensors of the recorded call's shapes, strides and dtypes, in its order)."""
+        starts = [t.data_ptr() for t in roles]
+        stream = tb.wp_stream(device)
+        for cmd, moves in self.commands:
+            params = cmd.params
+            for j, r, offset in moves:
+                params[j].data = starts[r] + offset
+            cmd.launch(stream)
+
+
+def plans() -> "tb.Kept":
+    """This thread's plans, by structure key."""
+    kept = getattr(_LOCAL, "plans", None)
+    if kept is None:
+        kept = _LOCAL.plans = tb.Kept(PLANS_MAX)
+    return kept
+
+
+def find(key) -> Optional[CallPlan]:
+    kept = plans()
+    plan = kept.items.get(key)
+    if plan is not None:
+        kept.items.move_to_end(key)
+    return plan
+
+
+def store(key, plan: CallPlan) -> None:
+    plans().get(key, lambda: plan)
