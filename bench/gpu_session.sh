@@ -137,7 +137,7 @@ fps)
   fi
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
-    tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+    tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
   step "bench online"

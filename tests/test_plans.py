@@ -135,9 +135,8 @@ def test_host_value_keys():
     assert pc._host_value([[1, 0, 0], [0, 1, 0], [0, 0, 1]]) is None
 
 
-def test_threads_replay_their_own_plans(rng):
+def test_threads_replay_their_own_plans(device, rng):
     # plans (and the commands they rewrite) are per thread
-    device = torch.device("cpu")
     obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
     inputs = [_fresh(obs) for _ in range(4)]
     want = []
