@@ -11,6 +11,7 @@ import argparse
 import torch
 
 import warp_obs as wo
+from warp_obs import _plans
 from warp_obs.kernels import pointcloud as kpc
 
 from . import reference as ref
@@ -36,11 +37,16 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     kept = keep_b.float().mean().item()
     t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
     t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+    _plans.ENABLED = False  # the same call run in full every time (no replay of its launches)
+    try:
+        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
+    finally:
+        _plans.ENABLED = True
     moved = sum(t.numel() * t.element_size() for t in obs.values()) + b.numel() * 4
     extra = (f" | {frames} frames on {device_name(dev)}, "
              f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e} over the points both keep, "
              f"{flips} of {keep_a.numel()} points kept by one side only, {moved / t_ours / 1e9:.0f} GB/s "
-             f"(memory floor {moved / 1e9:.2f} GB)")
+             f"(memory floor {moved / 1e9:.2f} GB); run in full every call {t_full * 1e3:.3f} ms")
     if dev.type == "cuda":
         # a batch job's rate: the next call's host work overlaps this call's kernels
         t_b2b = back_to_back_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev)

@@ -1,8 +1,10 @@
 """Host work per call: ``process_fused_point_cloud`` on one tiny frame (three cameras of 12 x 12
 or 9 x 9 pixels, where the kernels take next to nothing), the seed's torch path against
-warp-obs, medians of ``common.timeit``'s per-call timings. On CUDA each call is timed with
-events around it and synchronised, so the Python before its launches counts: the figure is a
-policy step's fixed cost; the CUDA-graph line is the same call replayed.
+warp-obs, medians of ``common.timeit``'s per-call timings. A call of a known structure replays
+its recorded launches (warp_obs/_plans.py); the same call run in full every time is printed
+beside. On CUDA each call is timed with events around it and synchronised, so the Python before
+its launches counts: the figure is a policy step's fixed cost; the CUDA-graph line is the same
+call replayed.
 
     python -m warp_obs.bench.host_overhead [--device D] [--calls N]
 """
@@ -14,6 +16,7 @@ import argparse
 import torch
 
 import warp_obs as wo
+from warp_obs import _plans
 
 from . import reference as ref
 from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report,
@@ -30,7 +33,14 @@ def run(frames: int | None = None, device: str | None = None, calls: int = 200) 
     intr = r1pro_intrinsics(RATIOS)
     t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
     t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    extra = f" | 1 frame of {sum(v.numel() for k, v in obs.items() if 'depth' in k)} pixels on {device_name(dev)}"
+    # the same call run in full every time (no replay of its recorded launches)
+    _plans.ENABLED = False
+    try:
+        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
+    finally:
+        _plans.ENABLED = True
+    extra = (f" | 1 frame of {sum(v.numel() for k, v in obs.items() if 'depth' in k)} pixels on {device_name(dev)}; "
+             f"run in full every call (no replay) {t_full * 1e3:.3f} ms")
     if dev.type == "cuda":
         t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, 20)
         extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"

@@ -27,6 +27,7 @@ from .kernels import replay
 
 _LOCAL = threading.local()
 PLANS_MAX = 16
+ENABLED = True  # False: every call runs in full (bench/host_overhead.py times both)
 
 
 class Unplannable(Exception):

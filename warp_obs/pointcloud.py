@@ -284,7 +284,7 @@ def process_fused_point_cloud(
     """
     if verbose:
         print("Processing fused point cloud from observations...")
-    keyed = _plan_key(obs, camera_intrinsics, pcd_range) if pcd_num_points is None else None
+    keyed = _plan_key(obs, camera_intrinsics, pcd_range) if pcd_num_points is None and _plans.ENABLED else None
     if keyed is not None:
         plan = _plans.find(keyed[0])
         if plan is not None:
