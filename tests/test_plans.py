@@ -196,3 +196,16 @@ def test_unbound_memory_is_not_planned():
     rec.complete = False
     with pytest.raises(_plans.Unplannable):
         _plans.CallPlan(rec, [a, b])
+
+
+def test_replayed_call_warns_of_a_misordered_robot(device, rng):
+    from warp_obs.constants import ROBOT_CAMERA_NAMES
+
+    names = list(ROBOT_CAMERA_NAMES["R1Pro"].values())[::-1]
+    obs, intr, _, _ = _obs(rng, device, (1,), SIZES)
+    obs = {(names[int(k[3])] + k[4:] if k.startswith("cam") and k[3].isdigit() else k): v for k, v in obs.items()}
+    intr = {names[i]: intr[f"cam{i}"] for i in range(3)}
+    for _ in range(2):
+        with pytest.warns(UserWarning, match="misplaced"):
+            wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    assert len(_plans.plans()) == 1

@@ -288,7 +288,9 @@ def process_fused_point_cloud(
     if keyed is not None:
         plan = _plans.find(keyed[0])
         if plan is not None:
-            return _replay_fused(plan, camera_intrinsics, *keyed[1:])
+            if plan.meta.misordered:
+                _warn_camera_order(camera_intrinsics)
+            return _replay_fused(plan, *keyed[1:])
     misordered = _warn_camera_order(camera_intrinsics)
     cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
     bounds = tb.check_range("pcd_range", pcd_range)
@@ -414,10 +416,8 @@ def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, mis
         pass  # this structure runs in full every call
 
 
-def _replay_fused(plan, camera_intrinsics, tensors, raw):
+def _replay_fused(plan, tensors, raw):
     m = plan.meta
-    if m.misordered:
-        _warn_camera_order(camera_intrinsics)
     roles = [_PREPARE[kind](t) for kind, t in zip(m.kinds, tensors)]
     check = None
     if m.rot_shape is not None:
