@@ -8,7 +8,9 @@ later call of the same structure prepares its inputs as the first did, allocates
 and relaunches the recorded commands with their array parameters pointed at this call's
 memory: a few pointer writes a launch instead of validation, views and argument packing.
 
-A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
+A call is planned only where all its device work goes through ``replay.launch`` (the recording
+sees nothing else: a torch operation between two launches would be skipped by a replay), and
+where what its host code decides depends on the key alone. A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
 tensors, in an order the caller fixes) by its address, and moved each call to that role's new
 address plus the same offset; what a launch reads of the plan's own (a colour table, a stack
 of intrinsics) the plan keeps alive. Plans are per thread, as the recorded commands are
