@@ -127,8 +127,9 @@ kernels)
   ;;
 fps)
   # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
-  # the online bench; the rounds kernel under ncu; then the batch's host work, one fused frame and 8,
-  # and last the 500-frame batch beside torch_cluster (built in the background meanwhile)
+  # fuse + crop (its row split swept) and its host work; the online bench; the rounds kernel
+  # under ncu; one fused frame and 8; and last the 500-frame batch beside torch_cluster (built
+  # in the background meanwhile)
   if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
     mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
     export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
@@ -140,6 +141,9 @@ fps)
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fused (pixels a thread swept), host_overhead (replayed calls against full ones)"
+  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench online"
   within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench random sampling (one launch a sample)"
@@ -159,9 +163,6 @@ fps)
       >"$OUT/resource_usage.txt"
     grep -c REG "$OUT/resource_usage.txt" | sed 's/^/resource usage lines: /'
   fi
-  step "bench fused, host_overhead (Warp views kept by what they describe)"
-  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
