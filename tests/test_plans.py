@@ -209,3 +209,15 @@ def test_replayed_call_warns_of_a_misordered_robot(device, rng):
         with pytest.warns(UserWarning, match="misplaced"):
             wo.process_fused_point_cloud(obs, intr, BOUNDS)
     assert len(_plans.plans()) == 1
+
+
+def test_unkeyable_inputs_get_the_full_calls_errors(device, rng):
+    obs, intr, _, _ = _obs(rng, device, (1,), SIZES)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    with pytest.raises(ValueError, match="pcd_range"):
+        wo.process_fused_point_cloud(obs, intr, BOUNDS[:4])
+    with pytest.raises(TypeError, match="pcd_range"):
+        wo.process_fused_point_cloud(obs, intr, "box")
+    sparse = dict(obs, **{"cam0::depth_linear": obs["cam0::depth_linear"].cpu().to_sparse()})
+    with pytest.raises((TypeError, ValueError), match="cam0::depth_linear"):
+        wo.process_fused_point_cloud(sparse, intr, BOUNDS)

@@ -10,7 +10,9 @@ memory: a few pointer writes a launch instead of validation, views and argument 
 
 A call is planned only where all its device work goes through ``replay.launch`` (the recording
 sees nothing else: a torch operation between two launches would be skipped by a replay), and
-where what its host code decides depends on the key alone. A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
+where what its host code decides depends on the key alone.
+
+A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
 tensors, in an order the caller fixes) by its address, and moved each call to that role's new
 address plus the same offset; what a launch reads of the plan's own (a colour table, a stack
 of intrinsics) the plan keeps alive. Plans are per thread, as the recorded commands are

@@ -349,9 +349,13 @@ def _plan_key(obs, camera_intrinsics, pcd_range):
     if type(obs) is not dict or type(camera_intrinsics) is not dict or not camera_intrinsics:
         return None
     try:
-        bounds = tuple(float(v) for v in pcd_range)
-    except Exception:
+        return _plan_key_of(obs, camera_intrinsics, pcd_range)
+    except Exception:  # a sparse tensor has no strides, a box no floats: the full call's errors name them
         return None
+
+
+def _plan_key_of(obs, camera_intrinsics, pcd_range):
+    bounds = tuple(float(v) for v in pcd_range)
     parts = [bounds, kpc.CUDA_PIXELS_PER_THREAD, getattr(wp.config, "enable_cpu_blocks", False)]
     tensors = []
     depth_cams = False
