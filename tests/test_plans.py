@@ -4,6 +4,8 @@ call computes, for new values at new addresses, and a change of structure must n
 
 import threading
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -221,3 +223,32 @@ def test_unkeyable_inputs_get_the_full_calls_errors(device, rng):
     sparse = dict(obs, **{"cam0::depth_linear": obs["cam0::depth_linear"].cpu().to_sparse()})
     with pytest.raises((TypeError, ValueError), match="cam0::depth_linear"):
         wo.process_fused_point_cloud(sparse, intr, BOUNDS)
+
+
+@pytest.mark.parametrize("lead", [(3,), (2, 2)])
+def test_depth_to_pcd_replays_on_new_memory(device, rng, monkeypatch, lead):
+    import math
+
+    import oracle
+    from helpers import random_K, random_depth, random_poses
+
+    full = []
+    check = pc._poses_2d
+    monkeypatch.setattr(pc, "_poses_2d", lambda *a: full.append(1) or check(*a))
+    H, W = 11, 13
+    K = random_K(rng, H, W).astype(np.float32)
+    for dtype in (torch.float32, torch.float32, torch.float64, torch.float64):
+        depth = random_depth(rng, lead + (H, W))
+        poses = random_poses(rng, math.prod(lead)).reshape(*lead, 7)
+        d = torch.tensor(depth, device=device).to(dtype)
+        if dtype == torch.float64:
+            d = d.transpose(-1, -2).contiguous().transpose(-1, -2)  # strided, and converted each call
+        got = wo.depth_to_pcd(d, torch.tensor(poses, dtype=torch.float32, device=device), torch.from_numpy(K))
+        want = oracle.depth_to_pcd(d.float().cpu().numpy(), poses.astype(np.float32), K)
+        got = got.cpu().numpy()
+        finite = np.all(np.isfinite(want), -1)
+        assert np.array_equal(np.all(np.isfinite(got), -1), finite)
+        np.testing.assert_allclose(got[finite], want[finite], rtol=1e-5, atol=2e-4)
+    assert len(full) == 2  # a full call for each dtype, the second call of each replayed
+    wo.depth_to_pcd(d, torch.tensor(poses, dtype=torch.float32, device=device), torch.from_numpy(K * 1.5))
+    assert len(full) == 3  # another K: another structure

@@ -99,21 +99,57 @@ def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -
     torch.Tensor, shape (B, [T], H, W, 3), float32, on depth's device.
     Non-finite depth gives non-finite points, as in the seed.
     """
+    key = _depth_plan_key(depth, rel_pose, K) if _plans.ENABLED else None
+    plan = _plans.find(key) if key is not None else None
+    if plan is not None:
+        return _replay_depth(plan, depth, rel_pose)
     depth = _depth_frames("depth", depth)
     tb.check_tensor("rel_pose", rel_pose, min_ndim=1, last_dim=7)
-    H, W = depth.shape[-2:]
-    frames_d = tb.flatten_batch(depth, 2)
+    frames_d = _kernel_depth(depth)
     device = depth.device
     poses = _poses_2d("rel_pose", rel_pose, frames_d.shape[0], device)
     K = tb.check_intrinsics("K", K, device)
-    rot, pos = _camera_to_base(poses, K[None], device)
-    points = torch.empty((*frames_d.shape, 3), dtype=torch.float32, device=device)
-    if points.numel():
-        kpc.launch_depth_to_pcd(
-            tb.as_warp(frames_d, name="depth"), tb.as_warp(rot[0], dtype=wp.mat33), tb.as_warp(pos[0], dtype=wp.vec3),
-            tb.as_warp(points, dtype=wp.vec3, name="points"), tb.wp_device(device), tb.wp_stream(device),
-        )
+    with replay.recording() as rec:
+        rot, pos = _camera_to_base(poses, K[None], device)
+        points = torch.empty((*frames_d.shape, 3), dtype=torch.float32, device=device)
+        if points.numel():
+            kpc.launch_depth_to_pcd(
+                tb.as_warp(frames_d, name="depth"), tb.as_warp(rot[0], dtype=wp.mat33),
+                tb.as_warp(pos[0], dtype=wp.vec3), tb.as_warp(points, dtype=wp.vec3, name="points"),
+                tb.wp_device(device), tb.wp_stream(device),
+            )
+    if key is not None:
+        meta = (device, tuple(rot.shape), tuple(points.shape), (*depth.shape, 3))
+        try:
+            _plans.store(key, _plans.CallPlan(rec, [frames_d, poses, rot, pos, points], [K], meta))
+        except _plans.Unplannable:
+            pass
     return points.reshape(*depth.shape, 3)
+
+
+def _depth_plan_key(depth, rel_pose, K):
+    """depth_to_pcd's structure (see _plan_key), or None."""
+    if not isinstance(depth, torch.Tensor) or not isinstance(rel_pose, torch.Tensor):
+        return None
+    k = _host_value(K)
+    if k is None:
+        return None
+    try:
+        return ("depth_to_pcd", _layout(depth), _layout(rel_pose), k, depth.data_ptr() == rel_pose.data_ptr(),
+                kpc.CUDA_PIXELS_PER_THREAD, getattr(wp.config, "enable_cpu_blocks", False))
+    except Exception:  # no strides (sparse): the full call names the argument
+        return None
+
+
+def _replay_depth(plan, depth, rel_pose):
+    device, rot_shape, points_shape, out_shape = plan.meta
+    frames_d = _kernel_depth(depth)
+    poses = rel_pose.reshape(points_shape[0], 7).to(device=device, dtype=torch.float32)
+    rot = torch.empty(rot_shape, dtype=torch.float32, device=device)
+    pos = torch.empty(rot_shape[:2] + (3,), dtype=torch.float32, device=device)
+    points = torch.empty(points_shape, dtype=torch.float32, device=device)
+    plan.launch([frames_d, poses, rot, pos, points], device)
+    return points.reshape(out_shape)
 
 
 @dataclass
