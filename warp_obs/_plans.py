@@ -1,7 +1,7 @@
 """Calls replayed: the launches of a call, recorded once, relaunched with the next call's memory.
 
-A policy loop, or a batch job's chunks, call ``process_fused_point_cloud`` again and again on
-inputs of one structure (the same cameras, shapes, strides, dtypes, devices, intrinsics and
+A policy loop, or a batch job's chunks, call ``process_fused_point_cloud`` (or
+``depth_to_pcd``) again and again on inputs of one structure (the same cameras, shapes, strides, dtypes, devices, intrinsics and
 box). Everything a call checks and every launch it builds depends on that structure alone, so
 the first call of a structure runs in full and is recorded (``kernels/replay.recording``); a
 later call of the same structure prepares its inputs as the first did, allocates its outputs
