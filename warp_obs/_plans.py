@@ -1,12 +1,13 @@
 """Calls replayed: the launches of a call, recorded once, relaunched with the next call's memory.
 
 A policy loop, or a batch job's chunks, call ``process_fused_point_cloud`` (or
-``depth_to_pcd``) again and again on inputs of one structure (the same cameras, shapes, strides, dtypes, devices, intrinsics and
-box). Everything a call checks and every launch it builds depends on that structure alone, so
-the first call of a structure runs in full and is recorded (``kernels/replay.recording``); a
-later call of the same structure prepares its inputs as the first did, allocates its outputs
-and relaunches the recorded commands with their array parameters pointed at this call's
-memory: a few pointer writes a launch instead of validation, views and argument packing.
+``depth_to_pcd``) again and again on inputs of one structure (the same cameras, shapes,
+strides, dtypes, devices, intrinsics and box). Everything a call checks and every launch it
+builds depends on that structure alone, so the first call of a structure runs in full and is
+recorded (``kernels/replay.recording``); a later call of the same structure prepares its inputs
+as the first did, allocates its outputs and relaunches the recorded commands with their array
+parameters pointed at this call's memory: a few pointer writes a launch instead of validation,
+views and argument packing.
 
 A call is planned only where all its device work goes through ``replay.launch`` (the recording
 sees nothing else: a torch operation between two launches would be skipped by a replay), and

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from dataclasses import dataclass
@@ -109,7 +110,7 @@ def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -
     device = depth.device
     poses = _poses_2d("rel_pose", rel_pose, frames_d.shape[0], device)
     K = tb.check_intrinsics("K", K, device)
-    with replay.recording() as rec:
+    with replay.recording() if key is not None else contextlib.nullcontext() as rec:
         rot, pos = _camera_to_base(poses, K[None], device)
         points = torch.empty((*frames_d.shape, 3), dtype=torch.float32, device=device)
         if points.numel():
