@@ -37,11 +37,8 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
     kept = keep_b.float().mean().item()
     t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
     t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
-    _plans.ENABLED = False  # the same call run in full every time (no replay of its launches)
-    try:
+    with _plans.disabled():  # the same call run in full every time (no replay)
         t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, repeats)
-    finally:
-        _plans.ENABLED = True
     moved = sum(t.numel() * t.element_size() for t in obs.values()) + b.numel() * 4
     extra = (f" | {frames} frames on {device_name(dev)}, "
              f"{b.shape[-2]} pts/frame, {kept:.0%} in range, max |ref - ours| {err:.2e} over the points both keep, "

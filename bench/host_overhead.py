@@ -33,12 +33,8 @@ def run(frames: int | None = None, device: str | None = None, calls: int = 200) 
     intr = r1pro_intrinsics(RATIOS)
     t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
     t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    # the same call run in full every time (no replay of its recorded launches)
-    _plans.ENABLED = False
-    try:
+    with _plans.disabled():  # the same call run in full every time (no replay)
         t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    finally:
-        _plans.ENABLED = True
     extra = (f" | 1 frame of {sum(v.numel() for k, v in obs.items() if 'depth' in k)} pixels on {device_name(dev)}; "
              f"run in full every call (no replay) {t_full * 1e3:.3f} ms")
     if dev.type == "cuda":

@@ -22,6 +22,7 @@ rewritten in place.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from typing import Optional, Sequence
 
@@ -33,6 +34,17 @@ from .kernels import replay
 _LOCAL = threading.local()
 PLANS_MAX = 16
 ENABLED = True  # False: every call runs in full (bench/host_overhead.py times both)
+
+
+@contextlib.contextmanager
+def disabled():
+    """Every call in the block runs in full (the benchmarks time both ways in one process)."""
+    global ENABLED
+    saved, ENABLED = ENABLED, False
+    try:
+        yield
+    finally:
+        ENABLED = saved
 
 
 class Unplannable(Exception):
@@ -53,7 +65,7 @@ class CallPlan:
     roles : sequence of torch.Tensor
         The call's tensors whose memory changes from call to call, in the order ``launch``
         receives them. A launch's array is bound to the first role at its address, else to
-        the contiguous role (an output) whose bytes hold it, at that offset.
+        the contiguous role whose bytes hold it (a slice of an output), at that offset.
     kept : sequence of torch.Tensor
         Tensors of the library's own that the launches read and that stay the same: the plan
         holds them.
