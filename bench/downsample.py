@@ -14,10 +14,12 @@ import numpy as np
 import torch
 
 import warp_obs as wo
+from warp_obs import _plans
 from warp_obs.downsample import sample_without_replacement
 
 from . import reference as ref
-from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, report, synthetic_r1pro_obs, timeit
+from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report, synthetic_r1pro_obs,
+                     timeit)
 
 
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
@@ -97,8 +99,15 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
     t_ref = timeit(lambda: ref.downsample_pcd_random(pcd, M), dev, repeats)
     ours = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
     idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
-    extra = f" | indices alone {idx_only * 1e3:.3f} ms"
+    with _plans.disabled():  # the same call run in full every time (CUDA's call is replayed: _plans)
+        full = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
+    extra = f" | run in full every call {full * 1e3:.3f} ms; indices alone {idx_only * 1e3:.3f} ms"
     if dev.type == "cuda":
+        try:
+            t_graph = graph_time(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, 20)
+            extra += f"; the call replayed as a CUDA graph {t_graph * 1e3:.3f} ms"
+        except Exception as exc:  # report it, and keep the run's other figures
+            extra += f"; CUDA graph failed: {type(exc).__name__}: {exc}"
         # the candidates' other orderings (the default is the counting sort, "bucket")
         others = []
         for sort in ("tile", "torch"):

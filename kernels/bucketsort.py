@@ -3,11 +3,12 @@
 The candidates of a cloud (``sampling.CAP`` slots, about k + 4 sqrt(k) of them filled) have
 random keys uniform below the cloud's threshold, so ``NB`` equal buckets of the key range hold
 one or two each: count them, scan the counts, scatter each key into its bucket, then sort each
-bucket (a lane, insertion sort) by the full key (random part, then index). Every step is a
-flat launch over the slots or the buckets, with kernel boundaries as the barriers; the result
-is the candidates in key order, exactly as sorting the whole row would give, where the
-shared-memory sort (``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic
-stages of 8,192 slots (877 us for 500 clouds on an H100, session 5).
+bucket (a lane, insertion sort) by the full key (random part, then index), which puts every
+key at its rank, and write the point indices of the first k ranks: the sample, in key order,
+exactly as sorting the whole row would give it. Every step is a flat launch over the slots or
+the buckets, with kernel boundaries as the barriers, where the shared-memory sort
+(``tilesort.py``) takes a 256-lane block per cloud through ~90 bitonic stages of 8,192 slots
+(877 us for 500 clouds on an H100, session 5).
 """
 
 from typing import Optional
@@ -22,6 +23,7 @@ BLOCK_DIM = 256
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 NB = wp.constant(4096)  # buckets a cloud
+INDEX_MASK = wp.constant(wp.int64(0xFFFFFFFF))  # a key's low 32 bits: its point index
 
 
 @wp.func
@@ -65,7 +67,7 @@ def scatter_kernel(
     # state
     cursor: wp.array2d(dtype=wp.int32),  # advanced to each bucket's end
     # outputs
-    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP), filled with EMPTY_KEY
+    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP)
 ):
     b, i = wp.tid()
     key = keys[b, i]
@@ -78,12 +80,14 @@ def sort_buckets_kernel(
     # inputs
     counts: wp.array2d(dtype=wp.int32),
     cursor: wp.array2d(dtype=wp.int32),  # each bucket's end, after the scatter
-    # outputs
+    # state
     ordered: wp.array2d(dtype=wp.int64),  # each bucket sorted in place
+    # outputs
+    idx: wp.array2d(dtype=wp.int64),  # (B, k): the point indices of the k smallest keys
 ):
-    b, k = wp.tid()
-    end = int(cursor[b, k])
-    begin = end - int(counts[b, k])
+    b, bucket = wp.tid()
+    end = int(cursor[b, bucket])
+    begin = end - int(counts[b, bucket])
     for i in range(begin + 1, end):
         key = ordered[b, i]
         j = i - 1
@@ -91,17 +95,22 @@ def sort_buckets_kernel(
             ordered[b, j + 1] = ordered[b, j]
             j -= 1
         ordered[b, j + 1] = key
+    # a bucket's slots are its keys' final ranks: the first k ranks are the sample, in order
+    k = idx.shape[1]
+    for i in range(begin, wp.min(end, k)):
+        idx[b, i] = ordered[b, i] & INDEX_MASK
 
 
 def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, cursor: wp.array, ordered: wp.array,
-                           device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
-    """keys (B, CAP) int64 (``sampling.launch_sample_candidates``'s rows), limits (B,) int64 its
-    thresholds -> ordered (B, CAP) int64, each row's keys in increasing order, then EMPTY_KEY.
-    Scratch: counts and cursor (B, NB) int32; counts and ordered must come zeroed and filled
-    with EMPTY_KEY."""
+                           idx: wp.array, device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
+    """keys (B, CAP) int64 (``sampling.launch_sample_candidates``'s rows, at least k of them
+    filled), limits (B,) int64 their thresholds -> idx (B, k) int64, each row's point indices of
+    its k smallest keys, in key order. Scratch: counts and cursor (B, NB) int32, ordered
+    (B, CAP) int64 (each row's keys in key order, then slots left as they came); counts must
+    come zeroed."""
     B = keys.shape[0]
     common = dict(device=device, stream=stream, block_dim=BLOCK_DIM)
     replay.launch(count_kernel, dim=(B, CAP), inputs=[keys, limits], outputs=[counts], **common)
     replay.launch_tiled(offsets_kernel, dim=[B], inputs=[counts], outputs=[cursor], **common)
     replay.launch(scatter_kernel, dim=(B, CAP), inputs=[keys, limits, cursor], outputs=[ordered], **common)
-    replay.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered], **common)
+    replay.launch(sort_buckets_kernel, dim=(B, NB), inputs=[counts, cursor], outputs=[ordered, idx], **common)

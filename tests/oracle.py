@@ -222,3 +222,15 @@ def sample_without_replacement(B, N, k, seed):
         r = _mix32((cloud + j * np.uint64(0x85EBCA6B)) & _MASK) >> np.uint64(1)
         out[b] = np.lexsort((j, r))[:k]
     return out
+
+
+def pad_indices(B, N, k, seed):
+    """(B, k) for N <= k: 0..N-1, then for slot i >= N the draw floor(h * N / 2**32), h the
+    32-bit hash of (seed, stream 2, cloud b, counter i)."""
+    out = np.empty((B, k), dtype=np.int64)
+    i = np.arange(k, dtype=np.uint64)
+    for b in range(B):
+        cloud = _mix32(np.uint64(seed) ^ _mix32((np.uint64(2) + np.uint64(0x9E3779B9) * np.uint64(b + 1)) & _MASK))
+        h = _mix32((cloud + i * np.uint64(0x85EBCA6B)) & _MASK)
+        out[b] = np.where(i < N, i, (h * np.uint64(N)) >> np.uint64(32)).astype(np.int64)
+    return out

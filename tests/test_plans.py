@@ -12,6 +12,7 @@ import torch
 import warp_obs as wo
 from warp_obs import _plans
 from warp_obs import pointcloud as pc
+import oracle
 from test_pointcloud import BOUNDS, _check_fused, _obs
 
 
@@ -252,3 +253,76 @@ def test_depth_to_pcd_replays_on_new_memory(device, rng, monkeypatch, lead):
     assert len(full) == 2  # a full call for each dtype, the second call of each replayed
     wo.depth_to_pcd(d, torch.tensor(poses, dtype=torch.float32, device=device), torch.from_numpy(K * 1.5))
     assert len(full) == 3  # another K: another structure
+
+
+# ---- downsample_pcd replayed: the random sample (through the counting sort) and the padding
+
+
+@pytest.fixture
+def counting_sort(monkeypatch):
+    # the CPU's candidates are put in order by torch's sort, which a replay cannot relaunch;
+    # the counting sort (CUDA's) makes the CPU call replayable, as CUDA's is
+    from warp_obs import downsample
+
+    monkeypatch.setattr(downsample, "_auto_sort", lambda device: "bucket")
+
+
+def _expected_sample(B, N, k, seed):
+    return oracle.sample_without_replacement(B, N, k, seed) if N > k else oracle.pad_indices(B, N, k, seed)
+
+
+@pytest.mark.parametrize("lead,N,k", [((2, 3), 3000, 700), ((4,), 50, 64), ((), 900, 100)])
+def test_replayed_samples_match_the_oracle_for_every_seed(device, rng, counting_sort, lead, N, k):
+    from warp_obs import downsample
+
+    B = int(np.prod(lead)) if lead else 1
+    planned = 0
+    for seed in (5, 2**32 - 3, 5, 123456789):
+        pcd = torch.from_numpy(rng.uniform(-2, 2, (*lead, N, 6)).astype(np.float32)).to(device)
+        points, idx = wo.downsample_pcd(pcd, k, use_fps=False, seed=seed)
+        want = _expected_sample(B, N, k, seed)
+        assert np.array_equal(idx.cpu().numpy(), want)
+        flat = pcd.reshape(B, N, 6).cpu().numpy()
+        assert np.array_equal(points.reshape(B, k, 6).cpu().numpy(), np.take_along_axis(flat, want[..., None], 1))
+        assert points.shape == (*lead, k, 6) and points.device == pcd.device
+        planned = len(_plans.plans())
+        assert _plans.find(downsample._downsample_key(pcd, k, False)) is not None
+    assert planned == 1
+
+
+def test_replayed_sample_draws_the_seed_as_a_full_call(device, rng, counting_sort):
+    # seed=None draws from torch's CPU generator, once a call, replayed or not
+    pcd = torch.from_numpy(rng.uniform(-2, 2, (3, 2000, 6)).astype(np.float32)).to(device)
+    wo.downsample_pcd(pcd, 300, use_fps=False)
+    torch.manual_seed(11)
+    replayed = [wo.downsample_pcd(pcd, 300, use_fps=False)[1] for _ in range(3)]
+    torch.manual_seed(11)
+    with _plans.disabled():
+        full = [wo.downsample_pcd(pcd, 300, use_fps=False)[1] for _ in range(3)]
+    for a, b in zip(replayed, full):
+        assert torch.equal(a, b)
+    assert not torch.equal(replayed[0], replayed[1])
+
+
+def test_replayed_sample_of_strided_and_wide_clouds(device, rng, counting_sort):
+    # a view with strides (flattened by a copy each call) and a 7-channel cloud (torch's gather)
+    base = torch.from_numpy(rng.uniform(-2, 2, (2, 3, 1500, 7)).astype(np.float32)).to(device)
+    for pcd in (base[:, :, :, 1:], base.transpose(0, 1), base.double()):
+        for seed in (1, 2):
+            points, idx = wo.downsample_pcd(pcd, 256, use_fps=False, seed=seed)
+            with _plans.disabled():
+                points_full, idx_full = wo.downsample_pcd(pcd, 256, use_fps=False, seed=seed)
+            assert torch.equal(idx, idx_full) and torch.equal(points, points_full)
+            assert np.array_equal(idx.cpu().numpy(), oracle.sample_without_replacement(6, 1500, 256, seed))
+    assert len(_plans.plans()) == 3
+
+
+def test_unreplayable_samples_run_in_full(device, rng):
+    # FPS (host decisions between launches) and, on the CPU, torch's candidate sort
+    pcd = torch.from_numpy(rng.uniform(-2, 2, (2, 800, 6)).astype(np.float32)).to(device)
+    wo.downsample_pcd(pcd, 100, use_fps=True, seed=3)
+    assert len(_plans.plans()) == 0
+    wo.downsample_pcd(pcd, 100, use_fps=False, seed=3)
+    assert len(_plans.plans()) == (0 if device.type == "cpu" else 1)
+    with pytest.raises(ValueError, match="num_points"):
+        wo.downsample_pcd(pcd, 0, use_fps=False)

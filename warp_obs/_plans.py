@@ -16,8 +16,10 @@ where what its host code decides depends on the key alone.
 A plan holds no caller memory: each array parameter is bound to a *role* (one of the call's
 tensors, in an order the caller fixes) by its address, and moved each call to that role's new
 address plus the same offset; what a launch reads of the plan's own (a colour table, a stack
-of intrinsics) the plan keeps alive. Plans are per thread, as the recorded commands are
-rewritten in place.
+of intrinsics) the plan keeps alive. A scalar argument that changes from call to call (a
+sampling seed) is bound by its kernel argument's name and rewritten each call; the scratch a
+call allocates is allocated again by a replay from the ``Scratch`` specs the first call left.
+Plans are per thread, as the recorded commands are rewritten in place.
 """
 
 from __future__ import annotations
@@ -55,6 +57,36 @@ def _extent(t: torch.Tensor) -> tuple[int, int]:
     return t.data_ptr(), t.data_ptr() + t.numel() * t.element_size()
 
 
+class Scratch:
+    """The tensors a call allocates for its launches, with how (shape, dtype, zeroed or not), so
+    that a replay allocates the same again: ``tensors`` in allocation order, ``specs`` for
+    ``allocate``."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.tensors: list = []
+        self.specs: list = []
+
+    def empty(self, shape, dtype) -> torch.Tensor:
+        return self._new(tuple(shape), dtype, False)
+
+    def zeros(self, shape, dtype) -> torch.Tensor:
+        return self._new(tuple(shape), dtype, True)
+
+    def _new(self, shape, dtype, zeroed) -> torch.Tensor:
+        t = (torch.zeros if zeroed else torch.empty)(shape, dtype=dtype, device=self.device)
+        self.tensors.append(t)
+        self.specs.append((shape, dtype, zeroed))
+        return t
+
+
+def allocate(specs, device: torch.device) -> list:
+    """New tensors from ``Scratch.specs``, in the same order (a zeroed one is filled on torch's
+    current stream, before the replay's launches)."""
+    return [(torch.zeros if zeroed else torch.empty)(shape, dtype=dtype, device=device)
+            for shape, dtype, zeroed in specs]
+
+
 class CallPlan:
     """The recorded launches of one call, bound to its roles.
 
@@ -71,10 +103,13 @@ class CallPlan:
         holds them.
     meta : any
         What the caller needs to prepare the next call (shapes, cameras), kept as ``meta``.
+    values : sequence of str
+        Names of scalar kernel arguments that change from call to call (``"seed"``): each
+        launch of a kernel with such an argument gets ``launch``'s value for it, in this order.
     """
 
     def __init__(self, recording: "replay.Recording", roles: Sequence[torch.Tensor],
-                 kept: Sequence[torch.Tensor] = (), meta=None):
+                 kept: Sequence[torch.Tensor] = (), meta=None, values: Sequence[str] = ()):
         if not recording.complete:
             raise Unplannable("a launch went through wp.launch unrecorded")
         starts = [t.data_ptr() for t in roles]
@@ -85,7 +120,11 @@ class CallPlan:
             moves = []
             for j, address in arrays:
                 moves.append((j, *self._bind(address, starts, spans, constants)))
-            self.commands.append((cmd, [m for m in moves if m[1] is not None]))
+            # params[0] is the launch bounds: argument i is params[i + 1]
+            names = [a.label for a in cmd.kernel.adj.args] if values else []
+            sets = [(names.index(v) + 1, n) for n, v in enumerate(values) if v in names]
+            self.commands.append((cmd, [m for m in moves if m[1] is not None], sets))
+        self.values = tuple(values)
         self.kept = tuple(kept)
         self.meta = meta
 
@@ -100,15 +139,20 @@ class CallPlan:
             return None, 0  # empty, or the plan's own: never moved
         raise Unplannable(f"a launch reads memory at {address:#x} that no role or kept tensor holds")
 
-    def launch(self, roles: Sequence[torch.Tensor], device: torch.device) -> None:
+    def launch(self, roles: Sequence[torch.Tensor], device: torch.device, values: Sequence[int] = ()) -> None:
         """Relaunch every command, on torch's current stream of ``device``, on ``roles``
-        (tensors of the recorded call's shapes, strides and dtypes, in its order)."""
+        (tensors of the recorded call's shapes, strides and dtypes, in its order) and with
+        ``values`` for the arguments named by the plan's ``values``."""
+        if len(values) != len(self.values):
+            raise ValueError(f"values: expected {len(self.values)} ({', '.join(self.values)}), got {len(values)}")
         starts = [t.data_ptr() for t in roles]
         stream = tb.wp_stream(device)
-        for cmd, moves in self.commands:
+        for cmd, moves, sets in self.commands:
             params = cmd.params
             for j, r, offset in moves:
                 params[j].data = starts[r] + offset
+            for j, n in sets:
+                params[j].value = values[n]
             cmd.launch(stream)
 
 

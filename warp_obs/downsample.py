@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from typing import Callable, Optional, Tuple
@@ -9,6 +10,7 @@ from typing import Callable, Optional, Tuple
 import torch
 import warp as wp
 
+from . import _plans
 from . import _torch as tb
 from .kernels import fps as kfps
 from .kernels import fps_coop as kfps_coop
@@ -18,6 +20,7 @@ from .kernels import fps_rounds as krounds
 from .kernels import fps_warp as kwarp
 from .kernels import pointcloud as kpc
 from .kernels.fps_plan import FpsPlan
+from .kernels import replay
 from .kernels import sampling as ksamp
 
 
@@ -230,6 +233,11 @@ def downsample_pcd(
         With N <= num_points: all N points in order, then uniform draws with replacement (as
         the seed).
     """
+    key = _downsample_key(color_pcd, num_points, use_fps) if _plans.ENABLED else None
+    if key is not None:
+        plan = _plans.find(key)
+        if plan is not None:
+            return _replay_downsample(plan, color_pcd, seed)
     tb.check_tensor("color_pcd", color_pcd, min_ndim=2, floating=True)
     if color_pcd.shape[-1] < 6:
         raise ValueError(f"color_pcd: expected at least 6 channels [r, g, b, x, y, z], got {tuple(color_pcd.shape)}")
@@ -239,36 +247,102 @@ def downsample_pcd(
     B, device = flat.shape[0], flat.device
     if N == 0 and B:
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
-    idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device)
+    scratch = _plans.Scratch(device)
+    with replay.recording() if key is not None else contextlib.nullcontext() as rec:
+        idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device,
+                             scratch)
+        points = _gather(flat, idx, scratch)
+    if key is not None:
+        meta = (device, lead, B, N, C, num_points, scratch.specs, _where(scratch, idx), _where(scratch, points))
+        try:
+            _plans.store(key, _plans.CallPlan(rec, [flat, *scratch.tensors], meta=meta, values=("seed",)))
+        except _plans.Unplannable:
+            pass  # this structure runs in full every call
+    return points.reshape(*lead, num_points, C), idx
+
+
+def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") -> torch.Tensor:
+    B, N, C = flat.shape
+    num_points = idx.shape[1]
     if C == 6 and flat.dtype == torch.float32 and flat.is_contiguous() and B:
         # the common cloud, [r, g, b, x, y, z] float32: a point a lane (sampling less its indices,
         # mostly torch's gather through an expanded index: 0.12 ms for 500 x 4,096 on an H100)
-        points = torch.empty((B, num_points, 6), dtype=torch.float32, device=device)
+        points = scratch.empty((B, num_points, 6), torch.float32)
         kpc.launch_gather_rows(tb.as_warp(idx), tb.as_warp(flat, dtype=kpc.vec6), tb.as_warp(points, dtype=kpc.vec6),
-                               tb.wp_device(device), tb.wp_stream(device))
-    else:
-        points = flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
+                               tb.wp_device(flat.device), tb.wp_stream(flat.device))
+        return points
+    return flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
+
+
+def _where(scratch: "_plans.Scratch", t: torch.Tensor) -> Optional[int]:
+    return next((i for i, s in enumerate(scratch.tensors) if s is t), None)
+
+
+# ---- calls replayed (see _plans): the random sample and the padding, where every step of a
+# call is a recorded launch and every host decision follows from the key
+
+
+def _auto_sort(device: torch.device) -> str:
+    """The candidate sort ``sort="auto"`` takes: torch's on the CPU (one lane a block; sorting
+    the rows beats the counting sort's four launches there), the counting sort on CUDA."""
+    return "torch" if device.type == "cpu" else "bucket"
+
+
+def _replayable(device: torch.device, N: int, num_points: int, use_fps: bool) -> bool:
+    """Whether sampling num_points of N is launches alone: the padding rule, or the random
+    sample through the counting sort (torch's sort, or FPS's host decisions, are not)."""
+    if N <= num_points:
+        return True
+    return not use_fps and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) == "bucket"
+
+
+def _downsample_key(color_pcd, num_points, use_fps):
+    """downsample_pcd's structure (the cloud's layout, the sample's size and kind, the launch
+    knobs), or None where the call is not replayable or not keyed cheaply (it then runs in full,
+    which raises what it raises: a plan is only stored after a full call of its key went through)."""
+    try:
+        if type(color_pcd) is not torch.Tensor or color_pcd.layout != torch.strided or type(num_points) is not int:
+            return None
+        if color_pcd.dim() < 2 or not color_pcd.numel() or not _replayable(
+                color_pcd.device, color_pcd.shape[-2], num_points, use_fps):
+            return None
+        return ("downsample_pcd", color_pcd.shape, color_pcd.stride(), color_pcd.dtype, color_pcd.device,
+                num_points, bool(use_fps), _auto_sort(color_pcd.device), getattr(wp.config, "enable_cpu_blocks", False))
+    except Exception:
+        return None
+
+
+def _replay_downsample(plan: "_plans.CallPlan", color_pcd: torch.Tensor, seed: Optional[int]):
+    device, lead, B, N, C, num_points, specs, at_idx, at_points = plan.meta
+    s = _seed(seed)
+    flat = tb.flatten_batch(color_pcd, 2)
+    scratch = _plans.allocate(specs, device)
+    plan.launch([flat, *scratch], device, (s,))
+    idx = scratch[at_idx]
+    points = scratch[at_points] if at_points is not None else flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
     return points.reshape(*lead, num_points, C), idx
 
 
 def sample_indices(B: int, N: int, num_points: int, use_fps: bool, xyz: Callable[[], torch.Tensor],
-                   random_start: bool, seed: Optional[int], device: torch.device) -> torch.Tensor:
+                   random_start: bool, seed: Optional[int], device: torch.device,
+                   scratch: Optional["_plans.Scratch"] = None) -> torch.Tensor:
     """The (B, num_points) int64 indices ``downsample_pcd`` picks from B clouds of N points:
     exact FPS over ``xyz()`` ((B, N, 3) float32, asked for only then) when ``use_fps`` and
     N > num_points, else the seed's random rule. ``process_fused_point_cloud(pcd_num_points=)``
-    asks the same, so both pick the same points for the same seed."""
+    asks the same, so both pick the same points for the same seed. ``scratch``: where the
+    random rule allocates (a call that is to be replayed)."""
     s = _seed(seed)
     if N > num_points and use_fps:
         return run_fps(xyz(), num_points, _starts(B, N, random_start, s, device))[0]
-    return _sample_indices(B, N, num_points, s, device)
+    return _sample_indices(B, N, num_points, s, device, scratch or _plans.Scratch(device))
 
 
-def _sample_indices(B: int, N: int, num_points: int, seed: int, device) -> torch.Tensor:
+def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch") -> torch.Tensor:
     """The seed's non-FPS rule: N > num_points draws without replacement; otherwise all N
     points in order, then uniform draws with replacement."""
     if N > num_points:
-        return sample_without_replacement(B, N, num_points, seed, device)
-    idx = torch.empty((B, num_points), dtype=torch.int64, device=device)
+        return sample_without_replacement(B, N, num_points, seed, device, scratch=scratch)
+    idx = scratch.empty((B, num_points), torch.int64)
     if B and N:
         ksamp.launch_pad_indices(seed, N, tb.as_warp(idx), tb.wp_device(device), tb.wp_stream(device))
     return idx
@@ -278,22 +352,24 @@ _tile_sort_ok: dict = {}
 
 
 def sample_without_replacement(B: int, N: int, num_points: int, seed: int, device: torch.device,
-                               sort: str = "auto") -> torch.Tensor:
+                               sort: str = "auto", scratch: Optional["_plans.Scratch"] = None) -> torch.Tensor:
     """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
 
     The survivors of the candidate pass are put in key order by a counting sort on CUDA
     ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
-    where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result."""
+    where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result.
+    ``scratch``: where the counting sort's path allocates (a call that is to be replayed)."""
     if sort not in ("auto", "bucket", "tile", "torch"):
         raise ValueError(f"sort: expected 'auto', 'bucket', 'tile' or 'torch', got {sort!r}")
+    scratch = scratch or _plans.Scratch(device)
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
-        keys = torch.empty(B * cap, dtype=torch.int64, device=device)
+        keys = scratch.empty((B * cap,), torch.int64)
         if sort == "auto":
-            sort = "torch" if device.type == "cpu" else "bucket"
+            sort = _auto_sort(device)
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
-            limits = torch.empty(B, dtype=torch.int64, device=device)
+            limits = scratch.empty((B,), torch.int64)
             ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
                                            limits=tb.as_warp(limits))
             if sort == "tile" and not _tile_sort_ok.get(wdev, True):
@@ -302,13 +378,14 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
                 from .kernels import bucketsort
 
                 nb = int(bucketsort.NB)
-                counts = torch.zeros((B, nb), dtype=torch.int32, device=device)
-                cursor = torch.empty((B, nb), dtype=torch.int32, device=device)
-                ordered = torch.full((B, cap), int(ksamp.EMPTY_KEY), dtype=torch.int64, device=device)
+                counts = scratch.zeros((B, nb), torch.int32)
+                cursor = scratch.empty((B, nb), torch.int32)
+                ordered = scratch.empty((B, cap), torch.int64)
+                idx = scratch.empty((B, num_points), torch.int64)
                 bucketsort.launch_sort_candidates(tb.as_warp(keys.view(B, cap)), tb.as_warp(limits),
                                                   tb.as_warp(counts), tb.as_warp(cursor), tb.as_warp(ordered),
-                                                  wdev, stream)
-                keys = ordered
+                                                  tb.as_warp(idx), wdev, stream)
+                return idx
             if sort == "tile":
                 try:
                     from .kernels import tilesort
