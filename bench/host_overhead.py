@@ -4,7 +4,7 @@ warp-obs, medians of ``common.timeit``'s per-call timings. A call of a known str
 its recorded launches (warp_obs/_plans.py); the same call run in full every time is printed
 beside. On CUDA each call is timed with events around it and synchronised, so the Python before
 its launches counts: the figure is a policy step's fixed cost; the CUDA-graph line is the same
-call replayed.
+call replayed. A second line does the same for the frame randomly sampled to 64 points.
 
     python -m warp_obs.bench.host_overhead [--device D] [--calls N]
 """
@@ -40,7 +40,20 @@ def run(frames: int | None = None, device: str | None = None, calls: int = 200) 
     if dev.type == "cuda":
         t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, 20)
         extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"
-    return [report("fuse + crop, host work per call", t_ref, t_ours, extra)]
+    lines = [report("fuse + crop, host work per call", t_ref, t_ours, extra)]
+    # the same frame randomly sampled to 64 points: a replay on CUDA (the counting sort); on the
+    # CPU torch's sort of the candidates sits between the launches, so it runs in full there too
+    kw = dict(pcd_num_points=64, use_fps=False)
+    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE, **kw), dev, calls)
+    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, calls)
+    with _plans.disabled():
+        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, calls)
+    extra = f" | run in full every call (no replay) {t_full * 1e3:.3f} ms"
+    if dev.type == "cuda":
+        t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, 20)
+        extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"
+    lines.append(report("fuse + crop + random sampling to 64, host work per call", t_ref, t_ours, extra))
+    return lines
 
 
 def main(argv=None):

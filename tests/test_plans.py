@@ -326,3 +326,49 @@ def test_unreplayable_samples_run_in_full(device, rng):
     assert len(_plans.plans()) == (0 if device.type == "cpu" else 1)
     with pytest.raises(ValueError, match="num_points"):
         wo.downsample_pcd(pcd, 0, use_fps=False)
+
+
+# ---- process_fused_point_cloud(pcd_num_points=...) replayed: the random sample and the padding
+
+
+def _check_sampled(got, cams, poses, n, seed):
+    # the sampled rows of the oracle's fused cloud, at the oracle's sample
+    want, points = oracle.fused_cloud(cams, poses, BOUNDS)
+    F, total = want.shape[:2]
+    sel = _expected_sample(F, total, n, seed)[..., None]
+    want, points = np.take_along_axis(want, sel, 1), np.take_along_axis(points, sel, 1)
+    got = got.cpu().numpy().astype(np.float64).reshape(want.shape)
+    ok = ~oracle.near_bounds(points, BOUNDS, 1e-4)
+    np.testing.assert_allclose(got[ok], want[ok], rtol=1e-5, atol=2e-4)
+    assert np.any(want[ok] != 0, -1).mean() > 0.02
+
+
+@pytest.mark.parametrize("n", [150, 900])  # fewer points than a frame's 350 (a sample), more (padding)
+def test_replayed_sampled_calls_match_the_oracle(device, rng, counting_sort, full_calls, n):
+    lead = (2,)
+    intr = None
+    for seed in (3, 2**31 + 7, 3, 99):
+        obs, K_step, cams, poses = _obs(rng, device, lead, SIZES)
+        intr = intr or K_step
+        cams = [(d, rgb, intr[f"cam{i}"].numpy()) for i, (d, rgb, _) in enumerate(cams)]
+        got = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=n, use_fps=False, seed=seed)
+        assert got.shape == (*lead, n, 6) and got.device.type == device.type
+        _check_sampled(got, cams, poses, n, seed)
+        with _plans.disabled():
+            full = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=n, use_fps=False, seed=seed)
+        assert torch.equal(got, full)
+    assert len(full_calls) == 1 + 4 and len(_plans.plans()) == 1
+
+
+def test_sampled_replays_apart_from_unsampled_and_fps(device, rng, full_calls):
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
+    for _ in range(2):
+        cloud = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+        padded = wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=500, use_fps=True, seed=1)
+        wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=100, use_fps=True, seed=1)
+    # two plans (the cloud and the padding, which every device replays); FPS runs in full
+    assert len(_plans.plans()) == 2 and len(full_calls) == 2 + 2
+    total = cloud.shape[1]  # 350 points a frame
+    assert torch.equal(padded[:, :total], cloud)
+    assert np.array_equal(wo.process_fused_point_cloud(obs, intr, BOUNDS, pcd_num_points=500, seed=8).cpu().numpy(),
+                          np.take_along_axis(cloud.cpu().numpy(), oracle.pad_indices(2, total, 500, 8)[..., None], 1))

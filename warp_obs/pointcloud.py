@@ -321,13 +321,16 @@ def process_fused_point_cloud(
     """
     if verbose:
         print("Processing fused point cloud from observations...")
-    keyed = _plan_key(obs, camera_intrinsics, pcd_range) if pcd_num_points is None and _plans.ENABLED else None
+    sample = None if pcd_num_points is None else (pcd_num_points, bool(use_fps))
+    keyed = _plan_key(obs, camera_intrinsics, pcd_range, sample) if _plans.ENABLED else None
     if keyed is not None:
         plan = _plans.find(keyed[0])
         if plan is not None:
             if plan.meta.misordered:
                 _warn_camera_order(camera_intrinsics)
-            return _replay_fused(plan, *keyed[1:])
+            if verbose and sample is not None:
+                _say_sampling(pcd_num_points, use_fps)
+            return _replay_fused(plan, *keyed[1:], seed)
     misordered = _warn_camera_order(camera_intrinsics)
     cameras, device, lead, frames, poses = _gather_cameras(obs, camera_intrinsics)
     bounds = tb.check_range("pcd_range", pcd_range)
@@ -341,8 +344,15 @@ def process_fused_point_cloud(
 
         n = check_num_points(pcd_num_points, "pcd_num_points")
         if verbose:
-            print(f"Downsampling point cloud to {n} points using {'FPS' if use_fps else 'random sampling'}")
-        out = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed)
+            _say_sampling(n, use_fps)
+        scratch = _plans.Scratch(device)
+        with replay.recording() if keyed is not None else contextlib.nullcontext() as rec:
+            out, rot, pos, Ks = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start,
+                                              seed, scratch)
+        if keyed is not None:
+            at_out = next(i for i, t in enumerate(scratch.tensors) if t is out)
+            _plan_fused(keyed[0], rec, cameras, poses, rot, pos, Ks, out, device, lead, misordered,
+                        (n, scratch, at_out))
         if pose_check is not None:
             pose_check()
         return out.reshape(*lead, n, 6)
@@ -356,6 +366,10 @@ def process_fused_point_cloud(
     if pose_check is not None:
         pose_check()
     return fused.reshape(*lead, total, 6)
+
+
+def _say_sampling(n: int, use_fps: bool) -> None:
+    print(f"Downsampling point cloud to {n} points using {'FPS' if use_fps else 'random sampling'}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -378,24 +392,26 @@ def _layout(t: torch.Tensor) -> tuple:
     return (t.shape, t.stride(), t.dtype, t.device)
 
 
-def _plan_key(obs, camera_intrinsics, pcd_range):
+def _plan_key(obs, camera_intrinsics, pcd_range, sample=None):
     """(key, the call's input tensors in role order, its poses) where everything the call
     checks and launches is fixed by the key: each camera's inputs' layouts and K's value, the
-    poses' layout, the box, which inputs share memory, the launch knobs; None where it can't be
-    keyed cheaply (a call then runs in full, and raises what it raises)."""
+    poses' layout, the box, which inputs share memory, the sample (pcd_num_points, use_fps),
+    the launch knobs; None where it can't be keyed cheaply or its sampling is not launches alone
+    (a call then runs in full, and raises what it raises)."""
     if type(obs) is not dict or type(camera_intrinsics) is not dict or not camera_intrinsics:
         return None
     try:
-        return _plan_key_of(obs, camera_intrinsics, pcd_range)
+        return _plan_key_of(obs, camera_intrinsics, pcd_range, sample)
     except Exception:  # a sparse tensor has no strides, a box no floats: the full call's errors name them
         return None
 
 
-def _plan_key_of(obs, camera_intrinsics, pcd_range):
+def _plan_key_of(obs, camera_intrinsics, pcd_range, sample):
     bounds = tuple(float(v) for v in pcd_range)
-    parts = [bounds, kpc.CUDA_PIXELS_PER_THREAD, getattr(wp.config, "enable_cpu_blocks", False)]
+    parts = [bounds, sample, kpc.CUDA_PIXELS_PER_THREAD, getattr(wp.config, "enable_cpu_blocks", False)]
     tensors = []
     depth_cams = False
+    points = 0  # a frame's, for the sample
     for cam, K in camera_intrinsics.items():
         pkey = f"{cam}::pointcloud"
         if pkey in obs:
@@ -404,6 +420,7 @@ def _plan_key_of(obs, camera_intrinsics, pcd_range):
                 return None
             parts.append((cam, _layout(t)))
             tensors.append(t)
+            points += t.shape[-2]
             continue
         d, r, k = obs.get(f"{cam}::depth_linear"), obs.get(f"{cam}::rgb"), _host_value(K)
         if not isinstance(d, torch.Tensor) or not isinstance(r, torch.Tensor) or k is None:
@@ -411,6 +428,13 @@ def _plan_key_of(obs, camera_intrinsics, pcd_range):
         parts.append((cam, _layout(d), _layout(r), k))
         tensors += (d, r)
         depth_cams = True
+        points += d.shape[-2] * d.shape[-1]
+    if sample is not None:
+        from .downsample import _replayable
+
+        n, use_fps = sample
+        if type(n) is not int or n < 1 or not _replayable(tensors[0].device, points, n, use_fps):
+            return None
     raw = None
     if depth_cams:
         raw = obs.get("cam_rel_poses")
@@ -432,12 +456,15 @@ class _FusedMeta:
     depth_cams: list  # _Camera without tensors, for the pose check
     rot_shape: Optional[Tuple[int, ...]]
     misordered: bool
+    sample: Optional[tuple] = None  # a sampled call's (pcd_num_points, Scratch specs, the output's place in them)
 
 
 _PREPARE = {"cloud": _kernel_cloud, "depth": _kernel_depth, "rgb": _kernel_rgb}
 
 
-def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered) -> None:
+def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered, sample=None) -> None:
+    """Store the plan of a call just recorded; ``sample``: a sampled call's (pcd_num_points, its
+    Scratch, the output's place in it), ``fused`` then that output."""
     inputs, kinds = [], []
     for c in cameras:
         if c.pcd is not None:
@@ -446,19 +473,31 @@ def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, mis
         else:
             inputs += (c.depth, c.rgb)
             kinds += ("depth", "rgb")
-    roles = inputs + ([poses, rot, pos] if rot is not None else []) + [fused]
+    roles = inputs + ([poses, rot, pos] if rot is not None else [])
+    values = ()
+    if sample is None:
+        roles.append(fused)
+    else:
+        n, scratch, at_out = sample
+        roles += scratch.tensors
+        sample, values = (n, scratch.specs, at_out), ("seed",)
     kept = [_unit_table(device)] + ([Ks] if Ks is not None else [])
     depth_cams = [_Camera(c.name, c.index, c.lead, c.n_points) for c in cameras if c.depth is not None]
     meta = _FusedMeta(device, lead, fused.shape[0], fused.shape[1], tuple(kinds), depth_cams,
-                      tuple(rot.shape) if rot is not None else None, misordered)
+                      tuple(rot.shape) if rot is not None else None, misordered, sample)
     try:
-        _plans.store(key, _plans.CallPlan(rec, roles, kept, meta))
+        _plans.store(key, _plans.CallPlan(rec, roles, kept, meta, values))
     except _plans.Unplannable:
         pass  # this structure runs in full every call
 
 
-def _replay_fused(plan, tensors, raw):
+def _replay_fused(plan, tensors, raw, seed=None):
     m = plan.meta
+    values = ()
+    if m.sample is not None:
+        from .downsample import _seed
+
+        values = (_seed(seed),)
     roles = [_PREPARE[kind](t) for kind, t in zip(m.kinds, tensors)]
     check = None
     if m.rot_shape is not None:
@@ -467,12 +506,18 @@ def _replay_fused(plan, tensors, raw):
         rot = torch.empty(m.rot_shape, dtype=torch.float32, device=m.device)
         pos = torch.empty(m.rot_shape[:2] + (3,), dtype=torch.float32, device=m.device)
         roles += (poses, rot, pos)
-    fused = torch.empty((m.frames, m.total, 6), dtype=torch.float32, device=m.device)
-    roles.append(fused)
-    plan.launch(roles, m.device)
+    if m.sample is None:
+        fused = torch.empty((m.frames, m.total, 6), dtype=torch.float32, device=m.device)
+        roles.append(fused)
+    else:
+        n, specs, at_out = m.sample
+        scratch = _plans.allocate(specs, m.device)
+        roles += scratch
+        fused = scratch[at_out]
+    plan.launch(roles, m.device, values)
     if check is not None:
         check()
-    return fused.reshape(*m.lead, m.total, 6)
+    return fused.reshape(*m.lead, *fused.shape[1:])
 
 
 @dataclass
@@ -537,12 +582,14 @@ def _fuse(cameras, poses, lo, hi, frames, total, device):
     return fused, rot, pos, Ks
 
 
-def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed):
+def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start, seed, scratch):
     """Sample indices into the fused cloud first, then back-project only those pixels: the
-    (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3)."""
+    (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3).
+    Returns the (frames, n, 6) cloud (allocated in ``scratch``, as the random rule's scratch
+    is) with the transforms and K stack the launches read."""
     from .downsample import sample_indices
 
-    rot, pos, _ = _transforms(cameras, poses, device)
+    rot, pos, Ks = _transforms(cameras, poses, device)
     plan = list(_launch_plan(cameras, rot, pos, device))
 
     def cropped_xyz():
@@ -555,8 +602,8 @@ def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, ran
                 kpc.launch_crop_xyz_depth(ctx.depth, ctx.rot, ctx.pos, lo, hi, offset, xyz_wp, ctx.wdev, ctx.stream)
         return xyz
 
-    idx = sample_indices(frames, total, n, use_fps, cropped_xyz, random_start, seed, device)
-    out = torch.empty((frames, n, 6), dtype=torch.float32, device=device)
+    idx = sample_indices(frames, total, n, use_fps, cropped_xyz, random_start, seed, device, scratch)
+    out = scratch.empty((frames, n, 6), torch.float32)
     if out.numel():
         idx_wp, out_wp = tb.as_warp(idx), tb.as_warp(out, dtype=kpc.vec6)
         for c, offset, ctx in plan:
@@ -565,4 +612,4 @@ def _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, ran
             else:
                 kpc.launch_gather_depth(idx_wp, ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit,
                                         out_wp, ctx.wdev, ctx.stream)
-    return out
+    return out, rot, pos, Ks
