@@ -126,10 +126,10 @@ kernels)
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
   ;;
 fps)
-  # a short lease for the FPS planner: what changed, tested on CUDA; the online cloud's sweep;
-  # fuse + crop (its row split swept) and its host work; the online bench; the rounds kernel
-  # under ncu; one fused frame and 8; and last the 500-frame batch beside torch_cluster (built
-  # in the background meanwhile)
+  # a short lease, the goals first: what changed, tested on CUDA; fuse + crop (its row
+  # split swept) and its host work; the online step; random sampling; the 500-frame FPS beside
+  # torch_cluster (built in the background meanwhile); then the tuning: the online cloud's
+  # sweep (block against warp picker), the rounds kernel under ncu, one fused frame and 8
   if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
     mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
     export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
@@ -139,8 +139,6 @@ fps)
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
-  step "bench fps_tune (the online cloud)"
-  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused (pixels a thread swept), host_overhead (replayed calls against full ones)"
   within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
@@ -148,6 +146,11 @@ fps)
   within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench random sampling (one launch a sample)"
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
+  step "bench FPS, 500 fused frames (torch FPS, torch_cluster)"
+  tail -2 "$OUT/torch_cluster_build.log" 2>/dev/null | tee -a "$OUT/summary.txt"
+  within 70 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (the online cloud)"
+  within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
   if command -v ncu >/dev/null; then
     step "ncu: a rounds round against a key step (the online cloud)"
     # the stall reasons of every profiled kernel (WarpStateStats alone gives their sum)
@@ -166,9 +169,6 @@ fps)
   step "bench fps_tune (one fused frame, then 8)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 8 --budget 6 2>&1 | tee -a "$OUT/bench.log"
-  step "bench FPS, 500 fused frames (torch FPS, torch_cluster)"
-  tail -2 "$OUT/torch_cluster_build.log" 2>/dev/null | tee -a "$OUT/summary.txt"
-  within 70 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
   ;;
 nvdec)
   # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
