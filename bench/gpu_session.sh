@@ -5,7 +5,8 @@
 #   kernels: carry .gpu/warp.tar.xz .gpu/setup.sh .gpu-extra/torch_cluster-1.6.3.tar.gz
 #            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
-#   fps:     the same carry as kernels: the FPS tests and planner sweeps alone (a short lease)
+#   fps:     the same carry as kernels: the goals, the FPS tests and planner sweeps (a short lease)
+#   short:   the same carry: the replay tests and the goals without torch_cluster (four minutes)
 #   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
 #   nvdec:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/pynvc.tar.xz after
 #            fps: the NVDEC probes (PyAV's hwaccel, PyNvVideoCodec), e2e, NVDEC's tests (a short lease)
@@ -18,7 +19,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|fps|nvdec
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|short|fps|nvdec
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -124,6 +125,18 @@ kernels)
   fi
   step "bench fps_tune (500 clouds, the rest of the sweep)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --budget 12 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+short)
+  # a lease of about four minutes (the device budget's last): the new replay on CUDA, tested,
+  # then the goals that need no torch_cluster: fuse + crop, its host work, random sampling, online
+  step "pytest on CUDA (short: replayed calls, random sampling)"
+  within 70 python -m pytest -q -p no:cacheprovider tests/test_plans.py tests/test_downsample.py \
+    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -12
+  step "bench fused, host_overhead, random sampling, online"
+  within 40 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
+  within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   ;;
 fps)
   # a short lease, the goals first: what changed, tested on CUDA; fuse + crop (its row
