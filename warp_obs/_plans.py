@@ -73,6 +73,11 @@ class Scratch:
     def zeros(self, shape, dtype) -> torch.Tensor:
         return self._new(tuple(shape), dtype, True)
 
+    def index(self, t: torch.Tensor) -> Optional[int]:
+        """Where ``t`` stands in ``tensors`` (its place in a replay's ``allocate``), or None
+        where it is not one of them."""
+        return next((i for i, s in enumerate(self.tensors) if s is t), None)
+
     def _new(self, shape, dtype, zeroed) -> torch.Tensor:
         t = (torch.zeros if zeroed else torch.empty)(shape, dtype=dtype, device=self.device)
         self.tensors.append(t)

@@ -253,7 +253,7 @@ def downsample_pcd(
                              scratch)
         points = _gather(flat, idx, scratch)
     if key is not None:
-        meta = (device, lead, B, N, C, num_points, scratch.specs, _where(scratch, idx), _where(scratch, points))
+        meta = (device, lead, B, N, C, num_points, scratch.specs, scratch.index(idx), scratch.index(points))
         try:
             _plans.store(key, _plans.CallPlan(rec, [flat, *scratch.tensors], meta=meta, values=("seed",)))
         except _plans.Unplannable:
@@ -272,10 +272,6 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
                                tb.wp_device(flat.device), tb.wp_stream(flat.device))
         return points
     return flat.gather(1, idx.unsqueeze(-1).expand(B, num_points, C))
-
-
-def _where(scratch: "_plans.Scratch", t: torch.Tensor) -> Optional[int]:
-    return next((i for i, s in enumerate(scratch.tensors) if s is t), None)
 
 
 # ---- calls replayed (see _plans): the random sample and the padding, where every step of a

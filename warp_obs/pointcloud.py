@@ -350,9 +350,7 @@ def process_fused_point_cloud(
             out, rot, pos, Ks = _fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, random_start,
                                               seed, scratch)
         if keyed is not None:
-            at_out = next(i for i, t in enumerate(scratch.tensors) if t is out)
-            _plan_fused(keyed[0], rec, cameras, poses, rot, pos, Ks, out, device, lead, misordered,
-                        (n, scratch, at_out))
+            _plan_fused(keyed[0], rec, cameras, poses, rot, pos, Ks, out, device, lead, misordered, scratch)
         if pose_check is not None:
             pose_check()
         return out.reshape(*lead, n, 6)
@@ -456,15 +454,15 @@ class _FusedMeta:
     depth_cams: list  # _Camera without tensors, for the pose check
     rot_shape: Optional[Tuple[int, ...]]
     misordered: bool
-    sample: Optional[tuple] = None  # a sampled call's (pcd_num_points, Scratch specs, the output's place in them)
+    sample: Optional[tuple] = None  # a sampled call's (Scratch specs, the output's place in them)
 
 
 _PREPARE = {"cloud": _kernel_cloud, "depth": _kernel_depth, "rgb": _kernel_rgb}
 
 
-def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered, sample=None) -> None:
-    """Store the plan of a call just recorded; ``sample``: a sampled call's (pcd_num_points, its
-    Scratch, the output's place in it), ``fused`` then that output."""
+def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, misordered, scratch=None) -> None:
+    """Store the plan of a call just recorded; ``scratch``: a sampled call's allocations, ``fused``
+    (its output) among them."""
     inputs, kinds = [], []
     for c in cameras:
         if c.pcd is not None:
@@ -474,13 +472,12 @@ def _plan_fused(key, rec, cameras, poses, rot, pos, Ks, fused, device, lead, mis
             inputs += (c.depth, c.rgb)
             kinds += ("depth", "rgb")
     roles = inputs + ([poses, rot, pos] if rot is not None else [])
-    values = ()
-    if sample is None:
+    sample, values = None, ()
+    if scratch is None:
         roles.append(fused)
     else:
-        n, scratch, at_out = sample
         roles += scratch.tensors
-        sample, values = (n, scratch.specs, at_out), ("seed",)
+        sample, values = (scratch.specs, scratch.index(fused)), ("seed",)
     kept = [_unit_table(device)] + ([Ks] if Ks is not None else [])
     depth_cams = [_Camera(c.name, c.index, c.lead, c.n_points) for c in cameras if c.depth is not None]
     meta = _FusedMeta(device, lead, fused.shape[0], fused.shape[1], tuple(kinds), depth_cams,
@@ -510,7 +507,7 @@ def _replay_fused(plan, tensors, raw, seed=None):
         fused = torch.empty((m.frames, m.total, 6), dtype=torch.float32, device=m.device)
         roles.append(fused)
     else:
-        n, specs, at_out = m.sample
+        specs, at_out = m.sample
         scratch = _plans.allocate(specs, m.device)
         roles += scratch
         fused = scratch[at_out]
