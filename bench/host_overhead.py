@@ -31,29 +31,29 @@ def run(frames: int | None = None, device: str | None = None, calls: int = 200) 
     wo.warmup((wo._torch.wp_device(dev),))
     obs = synthetic_r1pro_obs(1, dev, downsample_ratio=RATIOS)
     intr = r1pro_intrinsics(RATIOS)
-    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    with _plans.disabled():  # the same call run in full every time (no replay)
-        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, calls)
-    extra = (f" | 1 frame of {sum(v.numel() for k, v in obs.items() if 'depth' in k)} pixels on {device_name(dev)}; "
-             f"run in full every call (no replay) {t_full * 1e3:.3f} ms")
-    if dev.type == "cuda":
-        t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE), dev, 20)
-        extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"
-    lines = [report("fuse + crop, host work per call", t_ref, t_ours, extra)]
+    pixels = sum(v.numel() for k, v in obs.items() if "depth" in k)
+    lines = [_line("fuse + crop, host work per call", obs, intr, dev, calls,
+                   f"1 frame of {pixels} pixels on {device_name(dev)}; ")]
     # the same frame randomly sampled to 64 points: a replay on CUDA (the counting sort); on the
     # CPU torch's sort of the candidates sits between the launches, so it runs in full there too
-    kw = dict(pcd_num_points=64, use_fps=False)
-    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE, **kw), dev, calls)
-    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, calls)
-    with _plans.disabled():
-        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, calls)
-    extra = f" | run in full every call (no replay) {t_full * 1e3:.3f} ms"
-    if dev.type == "cuda":
-        t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, seed=0, **kw), dev, 20)
-        extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"
-    lines.append(report("fuse + crop + random sampling to 64, host work per call", t_ref, t_ours, extra))
+    lines.append(_line("fuse + crop + random sampling to 64, host work per call", obs, intr, dev, calls, "",
+                       pcd_num_points=64, use_fps=False))
     return lines
+
+
+def _line(label: str, obs, intr, dev: torch.device, calls: int, note: str, **kw) -> str:
+    """One call's host work: the seed's path, warp-obs (replayed), warp-obs run in full every
+    call and, on CUDA, replayed as a CUDA graph."""
+    ours = {"seed": 0, **kw} if kw else {}
+    t_ref = timeit(lambda: ref.process_fused_point_cloud(obs, intr, PCD_RANGE, **kw), dev, calls)
+    t_ours = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, **ours), dev, calls)
+    with _plans.disabled():  # the same call run in full every time (no replay)
+        t_full = timeit(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, **ours), dev, calls)
+    extra = f" | {note}run in full every call (no replay) {t_full * 1e3:.3f} ms"
+    if dev.type == "cuda":
+        t_graph = graph_time(lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE, **ours), dev, 20)
+        extra += f"; replayed as a CUDA graph {t_graph * 1e6:.0f} us"
+    return report(label, t_ref, t_ours, extra)
 
 
 def main(argv=None):
