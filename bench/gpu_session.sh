@@ -7,6 +7,7 @@
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
 #   fps:     the same carry as kernels: the goals, the FPS tests and planner sweeps (a short lease)
 #   short:   the same carry: the replay tests and the goals without torch_cluster (four minutes)
+#   quick:   the same carry: the defaults the last sweep chose, tested, and the goals they move
 #   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
 #   nvdec:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/pynvc.tar.xz after
 #            fps: the NVDEC probes (PyAV's hwaccel, PyNvVideoCodec), e2e, NVDEC's tests (a short lease)
@@ -60,20 +61,25 @@ within 200 python -c "import time, warp_obs as wo; t = time.perf_counter(); wo.w
 
 case "${1:-kernels}" in
 quick)
-  # a short lease (BUDGET of 4 to 5 minutes): the new CUDA code's tests, then the headline figures
-  step "pytest on CUDA (quick: block reductions, FPS plans, point clouds, transforms)"
-  within 90 python -m pytest -q -p no:cacheprovider tests/test_blockreduce.py tests/test_fps_plans.py \
-    tests/test_pointcloud.py tests/test_transforms_depth.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
-  step "bench fps_tune (the online cloud)"
-  within 30 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 10 2>&1 | tee -a "$OUT/bench.log"
+  # a short lease (BUDGET of 4 to 5 minutes): the defaults chosen from the last sweep (the warp
+  # picker and its block count, two pixels a thread), tested on CUDA, then the goals they move
+  step "pytest on CUDA (quick: FPS plans, point clouds, replayed calls)"
+  within 80 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_pointcloud.py \
+    tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fused"
+  step "bench fused, host_overhead"
   within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  step "bench host_overhead"
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  step "bench fps_tune (500 clouds: the block kernel with one-barrier block operations first)"
-  within 25 python -m warp_obs.bench.fps_tune --device cuda --budget 4 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (one fused frame)"
+  within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
+  if command -v ncu >/dev/null; then
+    step "ncu: a rounds round, both pickers, against a key step (the online cloud)"
+    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats \
+      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
+      -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
+    grep -iE "fps_|Duration|Throughput|stall|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
+  fi
   ;;
 kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)

@@ -30,8 +30,14 @@ def main() -> None:
     B, N, _ = xyz.shape
     plan = fps_plan(B, N, dev)
     start = torch.zeros(B, dtype=torch.int64, device=dev)
-    plans = [plan, dataclasses.replace(plan, picker="warp"), dataclasses.replace(plan, picks=fps_rounds.LOOP_PICKS),
-             dataclasses.replace(plan, poll="key_first"), dataclasses.replace(plan, exchange="key", poll="volatile")]
+    # every variant from the block picker's form: the warp picker and the loops of picks each
+    # take only some polls (FpsPlan's checks)
+    block = dataclasses.replace(plan, picker="block")
+    plans = [plan, dataclasses.replace(block, picker="warp", poll="key_first"),
+             dataclasses.replace(block, poll="key_first"),
+             dataclasses.replace(block, poll="volatile", picks=fps_rounds.LOOP_PICKS),
+             dataclasses.replace(block, exchange="key", poll="volatile")]
+    plans = list(dict.fromkeys(plans))  # the planner's own plan once
     for p in plans:  # compile and allocate: not profiled
         run_fps(xyz, 4096, start, p)
     torch.cuda.synchronize()

@@ -43,8 +43,14 @@ EXCHANGES = (*fps_grid.WORDS, "rounds")
 # 1 x 61,200 9.0 ms (volatile 9.1, atomics 9.6)
 ROUNDS_MIN_BLOCKS = 32
 ROUNDS_POLL = "key_first"
-# who makes a round's picks (FpsPlan.picker); bench/online.py times the other beside it
-ROUNDS_PICKER = "block"
+# who makes a round's picks (FpsPlan.picker); bench/online.py times the other beside it. The
+# warp, measured on an H100 (session 20, bench/fps_tune.py, indices equal): 1 x 172,800 on 132
+# blocks 6.92 ms against 10.65 ms for the block; 1 x 61,200 on 132 blocks 5.36 against 9.42
+ROUNDS_PICKER = "warp"
+# smallest slice the rounds kernel gives a block when the warp makes the picks: a round's picks
+# then cost the other blocks little, so more and smaller slices win (the same run: 1 x 61,200 on
+# 132 blocks, 464-point slices, 5.36 ms, against 6.37 ms on 66 and 9.01 ms on 33)
+ROUNDS_MIN_SLICE = 448
 GRID_EXCHANGE = "key"
 GRID_POLL = "volatile"
 
@@ -144,7 +150,8 @@ def grid_blocks(sms: int, clouds: int, points: int) -> int:
 def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     """The plan for B = ``clouds`` clouds of N = ``points`` points on a GPU of ``sms`` SMs (0: the
     CPU): CPU_PLAN on the CPU; on CUDA the rounds kernel where a cloud gets ROUNDS_MIN_BLOCKS
-    blocks or more, else the grid kernel while it gives a cloud two blocks or
+    blocks or more (with the warp picker, as many more as keep slices of ROUNDS_MIN_SLICE
+    points and a block an SM), else the grid kernel while it gives a cloud two blocks or
     more of at most GRID_MAX_SLICE points (its resident form for slices of
     GRID_RESIDENT_MIN_SLICE points or more that fit its registers; where slices that small
     come of a block an SM, half as many blocks in that form if their slices reach
@@ -154,6 +161,8 @@ def choose(sms: int, clouds: int, points: int) -> FpsPlan:
     blocks = grid_blocks(sms, clouds, points)
     if blocks >= 2 and points <= fps_grid.MAX_POINTS and math.ceil(points / blocks) <= GRID_MAX_SLICE:
         if blocks >= ROUNDS_MIN_BLOCKS:
+            if ROUNDS_PICKER == "warp":
+                blocks = max(blocks, min(sms // clouds, math.ceil(points / ROUNDS_MIN_SLICE)))
             return FpsPlan("grid", blocks=blocks, block_dim=fps_grid.BLOCK_DIM, exchange="rounds", poll=ROUNDS_POLL,
                            picker=ROUNDS_PICKER)
         half = blocks // 2

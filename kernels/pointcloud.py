@@ -259,9 +259,10 @@ CROP_XYZ_POINTS = {t: wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dty
 GATHER_POINTS = {t: wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
 
 
-# pixels a CUDA thread takes from its row (1: a thread a pixel, the form measured so far); a knob
-# that bench/fused.py sweeps on the GPU (`pixels_per_thread`), read at each launch
-CUDA_PIXELS_PER_THREAD = 1
+# pixels a CUDA thread takes from its row, read at each launch; bench/fused.py sweeps it on the
+# GPU. H100, session 20 (500 fused frames, clouds equal): 1: 0.588 ms a call, 0.423 ms as a
+# graph; 2: 0.556 / 0.395; 4: 0.559 / 0.401; 8: 0.668 / 0.510
+CUDA_PIXELS_PER_THREAD = 2
 
 
 def row_threads(device, width: int) -> int:

@@ -161,6 +161,13 @@ def test_rounds_kernel_names_too_many_blocks_a_lane():
                                                                        exchange="rounds"))
 
 
+def test_planner_block_picker(monkeypatch):
+    monkeypatch.setattr(kplan, "ROUNDS_PICKER", "block")
+    one = kplan.choose(132, 1, 61200)
+    assert one.blocks == 60 and one.exchange == "rounds" and one.picker == "block"  # no slice under 1,024
+    assert kplan.choose(132, 1, 172800).blocks == 132
+
+
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)  # the online step: several proven picks a round, 132 blocks
@@ -170,8 +177,11 @@ def test_planner_choice():
     eight = kplan.choose(132, 8, 61200)  # 16 blocks a cloud: the key exchange, polled volatile
     assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
     assert eight.exchange == "key" and eight.poll == "volatile"
-    one = kplan.choose(132, 1, 61200)
-    assert one.blocks == 60 and one.exchange == "rounds" and not one.resident  # no slice under 1,024
+    assert online.picker == kplan.ROUNDS_PICKER == "warp"
+    one = kplan.choose(132, 1, 61200)  # the warp picks: 464-point slices, a block an SM
+    assert one.blocks == 132 and one.exchange == "rounds" and one.picker == "warp" and not one.resident
+    assert kplan.choose(132, 1, 40000).blocks == 90  # slices of ROUNDS_MIN_SLICE points at least
+    assert kplan.choose(132, 4, 61200).blocks == 33  # a block an SM at most
     assert kplan.choose(132, 4, 61200).exchange == "rounds"  # 33 blocks
     two = kplan.choose(132, 2, 172800)
     assert two.blocks == 66 and two.exchange == "rounds" and not two.resident
