@@ -43,36 +43,57 @@ def _ref_fps_time(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) ->
     return "plain torch FPS", time.perf_counter() - t0, idx
 
 
+def _variant(plan, **changes):
+    """``plan`` with ``changes``, or None where FpsPlan has no such kernel (its checks)."""
+    try:
+        return dataclasses.replace(plan, **changes)
+    except ValueError:
+        return None
+
+
 def _plan_note(xyz: torch.Tensor, M: int, dev: torch.device, repeats: int) -> str:
-    """Which FPS kernel ran, and on CUDA the one-block-a-cloud kernel's time beside it."""
+    """Which FPS kernel ran, and on CUDA its other forms' times beside it (the block picker's,
+    slices in registers or memory, the other polls and exchanges) and the one-block-a-cloud
+    kernel's."""
     B, N, _ = xyz.shape
     plan = fps_plan(B, N, dev)
     note = f"; FPS kernel {plan.kernel}" + (f" ({plan.blocks} blocks a cloud"
-                                             f"{', slices in registers' if plan.resident else ''})"
+                                             f"{', slices in registers' if plan.resident else ''}"
+                                             f"{', the warp picks' if plan.picker == 'warp' else ''})"
                                              if plan.kernel == "grid" else "")
     if plan.kernel == "grid":
         start = torch.zeros(B, dtype=torch.int64, device=dev)
+
+        def timed(label: str, p) -> str:
+            if p is None or p == plan:
+                return ""
+            t = timeit(lambda: run_fps(xyz, M, start, p), dev, repeats, warmup=1)
+            return f"{label} {t * 1e3:.2f} ms"
+
+        # the warp picker takes only some forms: the others are weighed on the block picker's
+        base = plan
+        if plan.picker == "warp":
+            base = dataclasses.replace(plan, picker="block")
+            note += ", " + timed("the block picks", base)
         # the grid kernel's other form, where it can run: slices in memory or in registers
-        if plan.resident or kgrid.fits_registers(N, plan.blocks):
-            other = dataclasses.replace(plan, resident=not plan.resident)
-            t = timeit(lambda: run_fps(xyz, M, start, other), dev, repeats, warmup=1)
-            note += f", slices in {'memory' if plan.resident else 'registers'} {t * 1e3:.2f} ms"
+        if base.resident or kgrid.fits_registers(N, base.blocks):
+            part = timed(f"slices in {'memory' if base.resident else 'registers'}",
+                         _variant(base, resident=not base.resident))
+            note += f", {part}" if part else ""
         # the same plan with the slots polled the other way (atomics or volatile loads)
         for poll in kgrid.POLLS:
-            if poll != plan.poll:
-                t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, poll=poll)), dev, repeats, warmup=1)
-                note += f", slots polled {poll} {t * 1e3:.2f} ms"
+            part = timed(f"slots polled {poll}", _variant(base, poll=poll)) if poll != base.poll else ""
+            note += f", {part}" if part else ""
         # the same plan with the blocks exchanging their points or their keys alone
         for exchange in kplan.EXCHANGES:
-            if exchange != plan.exchange:
-                t = timeit(lambda: run_fps(xyz, M, start, dataclasses.replace(plan, exchange=exchange)), dev, repeats,
-                           warmup=1)
-                note += f", exchange {exchange} {t * 1e3:.2f} ms"
-                for poll in kgrid.POLLS:
-                    if poll != plan.poll:
-                        alt = dataclasses.replace(plan, exchange=exchange, poll=poll)
-                        t = timeit(lambda: run_fps(xyz, M, start, alt), dev, repeats, warmup=1)
-                        note += f" (polled {poll} {t * 1e3:.2f} ms)"
+            if exchange == base.exchange:
+                continue
+            part = timed(f"exchange {exchange}", _variant(base, exchange=exchange))
+            note += f", {part}" if part else ""
+            for poll in kgrid.POLLS:
+                if poll != base.poll:
+                    part = timed(f"polled {poll}", _variant(base, exchange=exchange, poll=poll))
+                    note += f" ({part})" if part else ""
         one = timeit(lambda: run_fps(xyz, M, start, kplan.CUDA_PLAN), dev, repeats, warmup=1)
         note += f", one block a cloud {one * 1e3:.2f} ms"
     return note

@@ -1,6 +1,8 @@
 """The benchmark tools that carry results between machines: parity_dump's stage-by-stage
 comparison must report equal stages as equal and name a 1-ulp change."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -87,3 +89,31 @@ def test_pynvc_probe_reads_p016_luma_as_ten_bit_codes(rng):
     cpu8 = [rng.integers(0, 256, (4, 4)).astype(np.uint8) for _ in range(2)]
     assert same_luma([torch.from_numpy(c) for c in cpu8], cpu8)
     assert not same_luma([torch.from_numpy(c // 2) for c in cpu8], cpu8)
+
+
+@pytest.mark.parametrize("clouds, points", [(1, 172800), (1, 61200), (8, 61200), (4, 61200), (16, 61200),
+                                            (500, 61200)])
+def test_online_plan_note_builds_every_variant_of_the_cuda_plans(monkeypatch, clouds, points):
+    # bench/online.py weighs the planner's CUDA plan against its other forms: each must be a
+    # plan FpsPlan accepts (the warp picker takes only some polls), none of them the plan itself
+    from warp_obs.bench import online
+    from warp_obs.kernels import fps_plan as kplan
+
+    plan = kplan.choose(132, clouds, points)
+    ran = []
+    monkeypatch.setattr(online, "fps_plan", lambda B, N, dev: plan)
+    monkeypatch.setattr(online, "run_fps", lambda xyz, M, start, p: ran.append(p))
+    monkeypatch.setattr(online, "timeit", lambda fn, dev, repeats, warmup=0: (fn(), 0.001)[1])
+    note = online._plan_note(torch.zeros(clouds, points, 3), 4096, torch.device("cpu"), 1)
+    assert note.startswith(f"; FPS kernel {plan.kernel}")
+    if plan.kernel != "grid":  # the one-block kernel: nothing to weigh it against
+        assert ran == [] and note == "; FPS kernel block"
+        return
+    assert ran[-1] == kplan.CUDA_PLAN and plan not in ran[:-1] and len(set(ran)) == len(ran)
+    assert "one block a cloud 1.00 ms" in note
+    assert all(p.blocks == plan.blocks for p in ran[:-1])
+    if plan.picker == "warp":
+        assert "the warp picks" in note and ran[0] == dataclasses.replace(plan, picker="block")
+        assert "the block picks 1.00 ms" in note
+    assert "exchange key" in note or plan.exchange == "key"
+    assert "exchange point 1.00 ms" in note and "exchange line 1.00 ms" in note
