@@ -63,9 +63,22 @@ case "${1:-kernels}" in
 quick)
   # a short lease (BUDGET of 4 to 5 minutes): the defaults chosen from the last sweep (the warp
   # picker and its block count, two pixels a thread), tested on CUDA, then the goals they move
+  # (the online step beside torch_cluster when its sdist is carried, built meanwhile)
+  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
+    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
+    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
+    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
+      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
+    TC_PID=$!
+  fi
   step "pytest on CUDA (quick: FPS plans, point clouds, replayed calls)"
   within 80 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_pointcloud.py \
     tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  if [[ -n ${TC_PID:-} ]]; then
+    step "waiting for the torch_cluster FPS build"
+    within 90 tail --pid="$TC_PID" -f /dev/null
+    tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
+  fi
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead"
