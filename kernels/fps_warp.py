@@ -25,6 +25,10 @@ Every block computes the same picks from the same words, so the result is ``fps.
 for index (keys, tie rule, slots and ``state`` as ``fps_rounds``). ``stage`` and ``picks`` are
 per-block scratch rows in global memory: a barrier makes a block's writes visible to its lanes,
 on CUDA and on the CPU's cooperative blocks alike.
+
+H100, session 20 (bench/online.py, the same indices): the online cloud's FPS 7.2 ms against
+10.8 ms with ``fps_rounds``' block picks; under ncu the kernel's warps spend 3.6 of their 9.2
+cycles between issues at a barrier, the block's other warps waiting while one picks.
 """
 
 from typing import Optional
