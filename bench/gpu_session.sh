@@ -59,26 +59,35 @@ fi
 step "warm-up (kernel cache)"
 within 200 python -c "import time, warp_obs as wo; t = time.perf_counter(); wo.warmup(('cuda:0',)); print(f'warmup {time.perf_counter() - t:.1f} s')" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
 
+# torch_cluster.fps (the seed's FPS), where its sdist is carried: its full build took over 4
+# minutes here (session 5), so the FPS operator alone is JIT-built (bench/tc_fps.py) in the
+# background while the tests run; wait_torch_cluster T waits at most T seconds for it
+TC_PID=
+start_torch_cluster() {
+  [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]] || return 0
+  mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
+  export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
+  (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
+    echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
+  TC_PID=$!
+}
+wait_torch_cluster() {
+  [[ -n $TC_PID ]] || return 0
+  step "waiting for the torch_cluster FPS build"
+  within "$1" tail --pid="$TC_PID" -f /dev/null
+  tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
+}
+
 case "${1:-kernels}" in
 quick)
   # a short lease (BUDGET of 4 to 5 minutes): the defaults chosen from the last sweep (the warp
   # picker and its block count, two pixels a thread), tested on CUDA, then the goals they move
   # (the online step beside torch_cluster when its sdist is carried, built meanwhile)
-  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
-    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
-    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
-    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
-      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
-    TC_PID=$!
-  fi
+  start_torch_cluster
   step "pytest on CUDA (quick: FPS plans, point clouds, replayed calls)"
   within 80 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_pointcloud.py \
     tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
-  if [[ -n ${TC_PID:-} ]]; then
-    step "waiting for the torch_cluster FPS build"
-    within 90 tail --pid="$TC_PID" -f /dev/null
-    tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
-  fi
+  wait_torch_cluster 90
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead"
@@ -96,15 +105,7 @@ quick)
   ;;
 kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
-  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
-    # torch_cluster.fps (the seed's FPS): its full sdist build took over 4 minutes here (session
-    # 5); JIT-build the FPS operator alone (bench/tc_fps.py) while the tests run
-    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
-    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
-    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
-      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
-    TC_PID=$!
-  fi
+  start_torch_cluster
   step "pytest on CUDA (video, offline and CPU-backend tests run in the video call)"
   within 170 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
     --ignore=tests/test_cpu_blocks.py --ignore=tests/test_video.py --ignore=tests/test_offline.py \
@@ -113,11 +114,7 @@ kernels)
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
   step "bench fps_tune (the online cloud: rounds, exchanges, widths, forms and polls against one block)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
-  if [[ -n ${TC_PID:-} ]]; then
-    step "waiting for the torch_cluster FPS build"
-    within 60 tail --pid="$TC_PID" -f /dev/null
-    tail -3 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
-  fi
+  wait_torch_cluster 60
   step "bench online"
   within 80 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   for b in fused host_overhead; do
@@ -162,12 +159,7 @@ fps)
   # split swept) and its host work; the online step; random sampling; the 500-frame FPS beside
   # torch_cluster (built in the background meanwhile); then the tuning: the online cloud's
   # sweep (block against warp picker), the rounds kernel under ncu, one fused frame and 8
-  if [[ -f .gpu-extra/torch_cluster-1.6.3.tar.gz ]]; then
-    mkdir -p /tmp/tc && tar -C /tmp/tc -xzf .gpu-extra/torch_cluster-1.6.3.tar.gz
-    export WARP_OBS_TORCH_CLUSTER_SRC=/tmp/tc/torch_cluster-1.6.3 TORCH_CUDA_ARCH_LIST=9.0
-    (python -m warp_obs.bench.tc_fps "$WARP_OBS_TORCH_CLUSTER_SRC" >"$OUT/torch_cluster_build.log" 2>&1
-      echo "rc=$?" >>"$OUT/torch_cluster_build.log") &
-  fi
+  start_torch_cluster
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
