@@ -78,6 +78,18 @@ wait_torch_cluster() {
   tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
 }
 
+# the online cloud's FPS under ncu (bench/profile_rounds.py: the planner's plan, the other
+# picker, a key step), with the stall reasons of every profiled kernel (WarpStateStats alone
+# gives their sum); skipped where the node has no ncu
+ncu_rounds() {
+  command -v ncu >/dev/null || return 0
+  step "ncu: a rounds round, both pickers, against a key step (the online cloud)"
+  within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
+    --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
+    -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
+  grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -90
+}
+
 case "${1:-kernels}" in
 quick)
   # a short lease (BUDGET of 4 to 5 minutes): the defaults chosen from the last sweep (the warp
@@ -95,13 +107,7 @@ quick)
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (one fused frame)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
-  if command -v ncu >/dev/null; then
-    step "ncu: a rounds round, both pickers, against a key step (the online cloud)"
-    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats \
-      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
-      -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
-    grep -iE "fps_|Duration|Throughput|stall|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -60
-  fi
+  ncu_rounds
   ;;
 kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
@@ -175,14 +181,7 @@ fps)
   within 70 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
   step "bench fps_tune (the online cloud)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 14 2>&1 | tee -a "$OUT/bench.log"
-  if command -v ncu >/dev/null; then
-    step "ncu: a rounds round against a key step (the online cloud)"
-    # the stall reasons of every profiled kernel (WarpStateStats alone gives their sum)
-    within 60 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section LaunchStats \
-      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
-      -k "regex:fps_rounds|fps_grid|fps_warp" python -m warp_obs.bench.profile_rounds >"$OUT/ncu_rounds.txt" 2>&1
-    grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -90
-  fi
+  ncu_rounds
   if command -v cuobjdump >/dev/null; then
     # registers, stack and spills of the FPS kernels as compiled (the kernel cache's cubins)
     find "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -name "*.cubin" \( -path "*fps_rounds*" -o -path "*fps_grid*" -o -path "*fps_warp*" \) |
