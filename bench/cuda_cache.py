@@ -20,8 +20,8 @@ import tarfile
 import tempfile
 
 
-# module -> block sizes bench/fps_tune.py launches it with besides its own
-EXTRA_BLOCK_DIMS = {"fps_rounds": (128,)}
+# module -> block sizes bench/fps_tune.py and bench/downsample.py launch it with besides its own
+EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (256, 1024)}
 
 
 def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[str]:

@@ -15,7 +15,8 @@ import torch
 
 import warp_obs as wo
 from warp_obs import _plans
-from warp_obs.downsample import sample_without_replacement
+from warp_obs import downsample as ds
+from warp_obs.downsample import _auto_sort, sample_without_replacement
 
 from . import reference as ref
 from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report, synthetic_r1pro_obs,
@@ -108,16 +109,52 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
             extra += f"; the call replayed as a CUDA graph {t_graph * 1e3:.3f} ms"
         except Exception as exc:  # report it, and keep the run's other figures
             extra += f"; CUDA graph failed: {type(exc).__name__}: {exc}"
-        # the candidates' other orderings (the default is the counting sort, "bucket")
-        others = []
-        for sort in ("tile", "torch"):
-            t = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev, sort=sort), dev, repeats)
-            others.append(f"{sort} {t * 1e3:.3f} ms")
-        extra += f" (candidates ordered by the counting sort; shared-memory sort / torch.sort instead: " \
-                 f"{', '.join(others)})"
+        default = ds.CUDA_SORT
+        for other in ("bucket", "fused"):
+            if other != default:
+                ds.CUDA_SORT = other
+                try:
+                    t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
+                    extra += f"; the call with the {other!r} ordering {t * 1e3:.3f} ms"
+                finally:
+                    ds.CUDA_SORT = default
+        extra += f"; the indices by each candidate ordering (default {_auto_sort(dev)!r}): " + \
+            ", ".join(_sort_sweep(pcd.shape[0], N, M, dev, repeats))
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))
     return lines
+
+
+def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list:
+    """The indices alone, by every candidate ordering, and the one-launch form at other block
+    widths (its lanes a cloud), each checked against the default's indices."""
+    from warp_obs import _torch as tb
+    from warp_obs.kernels import bucketsort, samplesort
+    from warp_obs.kernels.sampling import CAP
+
+    want = sample_without_replacement(B, N, M, 0, dev)
+    out = []
+    for sort in ("bucket", "fused", "tile", "torch"):
+        t = timeit(lambda: sample_without_replacement(B, N, M, 0, dev, sort=sort), dev, repeats)
+        same = torch.equal(sample_without_replacement(B, N, M, 0, dev, sort=sort), want)
+        out.append(f"{sort} {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
+    keys = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
+    cursor = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=dev)
+    ordered, limits = torch.empty_like(keys), torch.empty(B, dtype=torch.int64, device=dev)
+    idx = torch.empty((B, M), dtype=torch.int64, device=dev)
+    args = [tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)]
+    for width in (256, 512, 1024):
+        if width == samplesort.BLOCK_DIM:
+            continue
+        def run():
+            samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), block_dim=width)
+        try:
+            t = timeit(run, dev, repeats)
+            same = torch.equal(idx, want)
+            out.append(f"fused at {width} lanes {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
+        except Exception as exc:  # a width the device refuses: report it, keep the others
+            out.append(f"fused at {width} lanes failed: {type(exc).__name__}: {exc}")
+    return out
 
 
 def main(argv=None):

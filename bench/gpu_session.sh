@@ -8,6 +8,9 @@
 #   fps:     the same carry as kernels: the goals, the FPS tests and planner sweeps (a short lease)
 #   short:   the same carry: the replay tests and the goals without torch_cluster (four minutes)
 #   quick:   the same carry: the defaults the last sweep chose, tested, and the goals they move
+#   sampling: the same carry (torch_cluster not needed): random sampling's orderings, tested,
+#            timed, on a kernel timeline and under ncu; fuse + crop and its host work (about
+#            five minutes)
 #   (any mode: carry .gpu-extra/cuda-cache.tar.xz too, the kernels prebuilt here for sm_90)
 #   nvdec:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/pynvc.tar.xz after
 #            fps: the NVDEC probes (PyAV's hwaccel, PyNvVideoCodec), e2e, NVDEC's tests (a short lease)
@@ -20,7 +23,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|short|fps|nvdec
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -159,6 +162,28 @@ short)
   within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+sampling)
+  # a short lease: random sampling's orderings (four launches, or one a sample at three block
+  # widths) tested on CUDA, timed, laid out on a kernel timeline and under ncu
+  step "pytest on CUDA (random sampling, replayed calls, streams)"
+  within 80 python -m pytest -q -p no:cacheprovider tests/test_downsample.py tests/test_plans.py \
+    tests/test_cuda_streams.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -12
+  step "bench random sampling (every ordering, the call with each counting sort)"
+  within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fused, host_overhead (the pose check after the launches, on a side stream)"
+  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "kernel timelines (random sampling by each counting sort, fuse + crop)"
+  within 40 python -m warp_obs.bench.profile_timeline --device cuda 2>&1 | tee -a "$OUT/timeline.log" | head -60
+  if command -v ncu >/dev/null; then
+    step "ncu: the sampling kernels"
+    within 90 ncu --profile-from-start off --section SpeedOfLight --section Occupancy --section LaunchStats \
+      --section WarpStateStats -k "regex:sample_|count_kernel|offsets_kernel|scatter_kernel|sort_buckets|gather_rows" \
+      python -m warp_obs.bench.profile_cuda >"$OUT/ncu_sampling.txt" 2>&1
+    grep -iE "sample_|count_k|offsets_k|scatter_k|sort_buckets|gather_rows|Duration|Throughput|Occupancy|Registers|Shared Memory|Block Size|Stall|ERR" \
+      "$OUT/ncu_sampling.txt" | cut -c1-200 | head -120
+  fi
   ;;
 fps)
   # a short lease, the goals first: what changed, tested on CUDA; fuse + crop (its row

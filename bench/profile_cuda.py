@@ -34,6 +34,7 @@ def main() -> None:
         lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE),
         lambda: wo.downsample_pcd(fused, 4096, use_fps=False, seed=0),  # candidates + counting sort
         lambda: sample_without_replacement(500, 61200, 4096, 0, dev, sort="tile"),  # the shared-memory sort
+        lambda: sample_without_replacement(500, 61200, 4096, 0, dev, sort="fused"),  # the one-launch sample
         lambda: wo.instance_to_semantic(ids, mapping, list(range(42))),
         lambda: run_fps(xyz, 4096, start, kplan.CUDA_PLAN),  # the 500-cloud kernel, as 500 clouds run
     ]

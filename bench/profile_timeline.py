@@ -8,11 +8,13 @@ before it. ncu times kernels one by one; this shows where a call's time goes bet
 from __future__ import annotations
 
 import argparse
+import functools
 
 import torch
 from torch.profiler import ProfilerActivity, profile
 
 import warp_obs as wo
+from warp_obs import downsample as ds
 
 from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, synthetic_r1pro_obs
 
@@ -50,6 +52,15 @@ def report(label: str, events: list[tuple[str, float, float]]) -> str:
     return "\n".join(lines)
 
 
+def _sample(fused: torch.Tensor, sort: str | None) -> None:
+    saved = ds.CUDA_SORT
+    ds.CUDA_SORT = sort or saved
+    try:
+        wo.downsample_pcd(fused, 4096, use_fps=False, seed=0)
+    finally:
+        ds.CUDA_SORT = saved
+
+
 def run(device: str | None = None, frames: int = 500) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
@@ -57,8 +68,11 @@ def run(device: str | None = None, frames: int = 500) -> list[str]:
     intr = r1pro_intrinsics()
     fused = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
     lines = [f"kernel timelines on {device_name(dev)}, {frames} frames"]
-    for label, fn in (("random sampling to 4,096 (downsample_pcd)",
-                       lambda: wo.downsample_pcd(fused, 4096, use_fps=False, seed=0)),
+    calls = []
+    for sort in dict.fromkeys((ds.CUDA_SORT, "bucket", "fused")) if dev.type == "cuda" else (None,):
+        calls.append((f"random sampling to 4,096 (downsample_pcd{f', candidates ordered by {sort!r}' if sort else ''})",
+                      functools.partial(_sample, fused, sort)))
+    for label, fn in (*calls,
                       ("fuse + crop (process_fused_point_cloud)",
                        lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE))):
         lines.append(report(label, timeline(fn, dev)))

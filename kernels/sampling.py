@@ -108,19 +108,13 @@ KEY_SHIFT = wp.constant(wp.int64(4294967296))
 EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
 
 
-@wp.kernel
-def sample_candidates_kernel(
-    # inputs
-    seed: wp.uint32,
-    n: int,
-    k: int,
-    # outputs
-    keys: wp.array(dtype=wp.int64),  # (B * CAP,)
-    limits: wp.array(dtype=wp.int64),  # (B,) the final threshold: every survivor's key is below it
-):
-    b, lane = wp.tid()
-    width = wp.block_dim()
-    key = cloud_key(seed, wp.uint32(3), b)
+@wp.func
+def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
+                    keys: wp.array(dtype=wp.int64), base: int):
+    """The block's search for a cloud's threshold: (limit, total, mine, written). ``limit``
+    lets k <= total <= CAP of the cloud's n keys through; ``mine`` of them are this lane's
+    points (lane, lane + width, ...); ``written``: a one-lane block wrote them to
+    keys[base:base + total] while counting (a wider block writes them afterwards)."""
     full = wp.float64(2147483648.0)
     # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
     target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
@@ -130,7 +124,6 @@ def sample_candidates_kernel(
     hi_set = int(0)
     mine = int(0)
     total = int(0)
-    base = b * CAP
     written = bool(False)
     for _attempt in range(64):
         limit = wp.uint32(wp.int64(t))
@@ -156,14 +149,38 @@ def sample_candidates_kernel(
             hi = t
             hi_set = 1
             t = wp.floor((lo + hi) * wp.float64(0.5))
+    return wp.uint32(wp.int64(t)), total, mine, written
+
+
+@wp.func
+def write_candidates(key: wp.uint32, n: int, lane: int, width: int, limit: wp.uint32, mine: int,
+                     keys: wp.array(dtype=wp.int64), base: int):
+    """Each lane writes its survivors after those of the lanes before it (cooperative)."""
     offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
-    limit = wp.uint32(wp.int64(t))
+    for j in range(lane, n, width):
+        r = draw_at(key, j) >> wp.uint32(1)
+        if r < limit:
+            keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+            offset += 1
+
+
+@wp.kernel
+def sample_candidates_kernel(
+    # inputs
+    seed: wp.uint32,
+    n: int,
+    k: int,
+    # outputs
+    keys: wp.array(dtype=wp.int64),  # (B * CAP,)
+    limits: wp.array(dtype=wp.int64),  # (B,) the final threshold: every survivor's key is below it
+):
+    b, lane = wp.tid()
+    width = wp.block_dim()
+    key = cloud_key(seed, wp.uint32(3), b)
+    base = b * CAP
+    limit, total, mine, written = candidate_limit(key, n, k, lane, width, keys, base)
     if not written:
-        for j in range(lane, n, width):
-            r = draw_at(key, j) >> wp.uint32(1)
-            if r < limit:
-                keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
-                offset += 1
+        write_candidates(key, n, lane, width, limit, mine, keys, base)
     for s in range(total + lane, CAP, width):
         keys[base + s] = EMPTY_KEY
     if lane == 0:

@@ -75,6 +75,7 @@ SCRIPT = """
                                                 exchange="rounds", poll="key_first", picker="warp"))[0].numpy(),
         "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
         "bucket": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="bucket").numpy(),
+        "fused": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="fused").numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
                                                   use_fps=True, seed=2).numpy(),
@@ -109,6 +110,7 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
                                                                    sort="torch").numpy())
     assert np.array_equal(got["bucket"], got["tile"])  # the flat counting sort after 256-lane candidate blocks
+    assert np.array_equal(got["fused"], got["tile"])  # candidates and counting sort in one 512-lane block
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
     from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 

@@ -152,7 +152,7 @@ def test_downsample_bad_inputs():
         wo.farthest_point_sampling(torch.zeros(1, 10, 3), 11)
 
 
-@pytest.mark.parametrize("sort", ["bucket", "tile", "torch"])
+@pytest.mark.parametrize("sort", ["bucket", "fused", "tile", "torch"])
 @pytest.mark.parametrize("B,N,k", [(3, 20000, 1500), (2, 61200, 4096), (2, 5000, 4990), (1, 40000, 7168)])
 def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
     from warp_obs.downsample import sample_without_replacement

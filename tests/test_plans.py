@@ -2,6 +2,7 @@
 first call's recorded commands on its own memory; every replayed call must compute what a full
 call computes, for new values at new addresses, and a change of structure must not replay."""
 
+import contextlib
 import threading
 
 import numpy as np
@@ -127,6 +128,25 @@ def test_replayed_call_still_checks_its_poses(device, rng):
     bad["cam_rel_poses"][1, 7 * 2 + 3] = float("nan")
     with pytest.raises(ValueError, match=r"non-finite pose for camera 'cam2'.*frame 1"):
         wo.process_fused_point_cloud(bad, intr, BOUNDS)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("side", [False, True])
+def test_pose_check_waits_for_the_poses_producer(rng, side):
+    # the check runs on its own stream: it must still see a NaN written behind queued work
+    dev = torch.device("cuda")
+    obs, intr, _, _ = _obs(rng, dev, (2,), SIZES)
+    wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    stream = torch.cuda.Stream() if side else torch.cuda.current_stream()
+    for replayed in (True, False):
+        bad = _fresh(obs)
+        torch.cuda.synchronize()
+        with torch.cuda.stream(stream), (contextlib.nullcontext() if replayed else _plans.disabled()):
+            torch.cuda._sleep(20_000_000)  # tens of ms of spinning ahead of the write
+            bad["cam_rel_poses"][1, 7 * 2 + 3] = float("nan")
+            with pytest.raises(ValueError, match=r"non-finite pose for camera 'cam2'.*frame 1"):
+                wo.process_fused_point_cloud(bad, intr, BOUNDS)
+    torch.cuda.synchronize()
 
 
 def test_host_value_keys():
@@ -258,13 +278,13 @@ def test_depth_to_pcd_replays_on_new_memory(device, rng, monkeypatch, lead):
 # ---- downsample_pcd replayed: the random sample (through the counting sort) and the padding
 
 
-@pytest.fixture
-def counting_sort(monkeypatch):
+@pytest.fixture(params=["bucket", "fused"])
+def counting_sort(monkeypatch, request):
     # the CPU's candidates are put in order by torch's sort, which a replay cannot relaunch;
-    # the counting sort (CUDA's) makes the CPU call replayable, as CUDA's is
+    # the counting sorts (CUDA's: four launches, or one) make the CPU call replayable, as CUDA's is
     from warp_obs import downsample
 
-    monkeypatch.setattr(downsample, "_auto_sort", lambda device: "bucket")
+    monkeypatch.setattr(downsample, "_auto_sort", lambda device: request.param)
 
 
 def _expected_sample(B, N, k, seed):

@@ -278,10 +278,14 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
 # call is a recorded launch and every host decision follows from the key
 
 
+# the candidate ordering sort="auto" takes on CUDA (bench/downsample.py times them all)
+CUDA_SORT = "bucket"
+
+
 def _auto_sort(device: torch.device) -> str:
     """The candidate sort ``sort="auto"`` takes: torch's on the CPU (one lane a block; sorting
-    the rows beats the counting sort's four launches there), the counting sort on CUDA."""
-    return "torch" if device.type == "cpu" else "bucket"
+    the rows beats the counting sort's four launches there), ``CUDA_SORT`` on CUDA."""
+    return "torch" if device.type == "cpu" else CUDA_SORT
 
 
 def _replayable(device: torch.device, N: int, num_points: int, use_fps: bool) -> bool:
@@ -289,7 +293,7 @@ def _replayable(device: torch.device, N: int, num_points: int, use_fps: bool) ->
     sample through the counting sort (torch's sort, or FPS's host decisions, are not)."""
     if N <= num_points:
         return True
-    return not use_fps and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) == "bucket"
+    return not use_fps and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) in ("bucket", "fused")
 
 
 def _downsample_key(color_pcd, num_points, use_fps):
@@ -345,6 +349,7 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
 
 
 _tile_sort_ok: dict = {}
+SORTS = ("auto", "bucket", "fused", "tile", "torch")
 
 
 def sample_without_replacement(B: int, N: int, num_points: int, seed: int, device: torch.device,
@@ -353,10 +358,11 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
 
     The survivors of the candidate pass are put in key order by a counting sort on CUDA
     ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
-    where a block is one lane ("torch"); "tile" sorts them in shared memory. The same result.
-    ``scratch``: where the counting sort's path allocates (a call that is to be replayed)."""
-    if sort not in ("auto", "bucket", "tile", "torch"):
-        raise ValueError(f"sort: expected 'auto', 'bucket', 'tile' or 'torch', got {sort!r}")
+    where a block is one lane ("torch"); "tile" sorts them in shared memory; "fused" runs the
+    candidate pass and the counting sort in one launch (``kernels/samplesort.py``). The same
+    result. ``scratch``: where the counting sorts' paths allocate (a call that is to be replayed)."""
+    if sort not in SORTS:
+        raise ValueError(f"sort: expected one of {', '.join(map(repr, SORTS))}, got {sort!r}")
     scratch = scratch or _plans.Scratch(device)
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
@@ -366,6 +372,16 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             limits = scratch.empty((B,), torch.int64)
+            if sort == "fused":
+                from .kernels import bucketsort, samplesort
+
+                cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
+                ordered = scratch.empty((B, cap), torch.int64)
+                idx = scratch.empty((B, num_points), torch.int64)
+                samplesort.launch_sample_sorted(seed, N, tb.as_warp(keys.view(B, cap)), tb.as_warp(cursor),
+                                                tb.as_warp(ordered), tb.as_warp(limits), tb.as_warp(idx),
+                                                wdev, stream)
+                return idx
             ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
                                            limits=tb.as_warp(limits))
             if sort == "tile" and not _tile_sort_ok.get(wdev, True):

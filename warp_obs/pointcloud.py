@@ -228,27 +228,48 @@ def _gather_cameras(obs: dict, camera_intrinsics: Dict[str, torch.Tensor]):
 
 def _pose_check(poses: torch.Tensor, cameras):
     """A callable that raises if a depth camera's pose is non-finite, to call once the call's
-    kernels are launched: on CUDA it waits for the check alone (an event after one reduction),
-    not for the kernels, so back-to-back calls keep the GPU busy. None when nothing is checked."""
+    kernels are launched. On CUDA the check's reduction runs then, on a high-priority side stream
+    that waits only for what was queued before this point (the poses' producers): the call's
+    kernels start without waiting for the check's host work (four torch operations), and the
+    callable waits for the check alone, not for the kernels, so back-to-back calls keep the GPU
+    busy. None when nothing is checked."""
     # a NaN pose would silently zero the camera's whole cloud (NaN fails every crop bound)
     if not poses.numel() or not tb.host_checks_allowed(poses.device):
         return None
-    ok = torch.isfinite(poses[:, :7 * (cameras[-1].index + 1)]).all()
-    if poses.device.type == "cuda":
-        flag = torch.empty((), dtype=torch.bool, pin_memory=True)
-        flag.copy_(ok, non_blocking=True)
-        done = torch.cuda.Event()
-        done.record(torch.cuda.current_stream(poses.device))
-    else:
-        flag, done = ok, None
+    cols = 7 * (cameras[-1].index + 1)
+    if poses.device.type != "cuda":
+        def check() -> None:
+            if not bool(torch.isfinite(poses[:, :cols]).all()):
+                _raise_bad_pose(poses, cameras)
 
-    def check() -> None:
-        if done is not None:
-            done.synchronize()
+        return check
+    ready = torch.cuda.Event()
+    ready.record(torch.cuda.current_stream(poses.device))
+
+    def check_cuda() -> None:
+        side = _check_stream(poses.device)
+        side.wait_event(ready)
+        with torch.cuda.stream(side):
+            ok = torch.isfinite(poses[:, :cols]).all()
+            flag = torch.empty((), dtype=torch.bool, pin_memory=True)
+            flag.copy_(ok, non_blocking=True)
+        side.synchronize()
         if not bool(flag):
             _raise_bad_pose(poses, cameras)
 
-    return check
+    return check_cuda
+
+
+_CHECK_STREAMS: dict = {}
+
+
+def _check_stream(device: torch.device) -> "torch.cuda.Stream":
+    # high priority: the check's small kernels are dispatched ahead of the call's queued blocks
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    stream = _CHECK_STREAMS.get(index)
+    if stream is None:
+        stream = _CHECK_STREAMS[index] = torch.cuda.Stream(device=index, priority=-1)
+    return stream
 
 
 def _raise_bad_pose(poses: torch.Tensor, cameras) -> None:

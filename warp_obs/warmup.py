@@ -11,7 +11,8 @@ import warp as wp
 from . import _torch as tb
 
 KERNEL_MODULES = ("geometry", "pointcloud", "depth", "color", "segmentation", "fps", "fps_coop", "fps_grid",
-                  "fps_rounds", "fps_warp", "sampling", "tilesort", "bucketsort")
+                  "fps_rounds", "fps_warp", "sampling", "tilesort", "bucketsort",
+                  "samplesort")
 
 
 def warmup(devices: Sequence[str] = ("cpu",)) -> float:
