@@ -18,12 +18,14 @@
 #            --platform manylinux_2_28_x86_64 PyNvVideoCodec==2.2.4`, its PyNvVideoCodec/ (the cp312
 #            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
+#   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
+#            will do): one stream in 1-14 threads by PyNvVideoCodec and PyAV, decoder use logged
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
 #            Warp's CPU backend back in place, the CPU==CUDA tests, the video and offline tests,
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -59,8 +61,9 @@ if [[ -f .gpu-extra/cuda-cache.tar.xz ]]; then
   mkdir -p "$cache" && tar -C "$cache" -xJf .gpu-extra/cuda-cache.tar.xz &&
     echo "kernel cache: $(tar -tJf .gpu-extra/cuda-cache.tar.xz | grep -c cubin) prebuilt modules in $cache" | tee -a "$OUT/summary.txt"
 fi
-step "warm-up (kernel cache)"
-within 200 python -c "import time, warp_obs as wo; t = time.perf_counter(); wo.warmup(('cuda:0',)); print(f'warmup {time.perf_counter() - t:.1f} s')" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
+MODE=${1:-kernels}
+[[ $MODE == nvdec_scaling ]] || step "warm-up (kernel cache)"
+[[ $MODE == nvdec_scaling ]] || within 200 python -c "import time, warp_obs as wo; t = time.perf_counter(); wo.warmup(('cuda:0',)); print(f'warmup {time.perf_counter() - t:.1f} s')" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
 
 # torch_cluster.fps (the seed's FPS), where its sdist is carried: its full build took over 4
 # minutes here (session 5), so the FPS operator alone is JIT-built (bench/tc_fps.py) in the
@@ -93,7 +96,25 @@ ncu_rounds() {
   grep -iE "fps_|Duration|Throughput|stall|Warp Cycles|Registers|Local|ERR" "$OUT/ncu_rounds.txt" | cut -c1-220 | head -90
 }
 
-case "${1:-kernels}" in
+case "$MODE" in
+nvdec_scaling)
+  # no Warp needed (a fresh machine will do): carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz.
+  # Why six streams stop near 450 episode frames/s whatever decodes them (session 20): the same
+  # stream in 1-14 threads, by both NVDEC bindings, with the decoders' utilisation logged
+  nvidia-smi -q | grep -iE "Product Name|MIG Mode|Current +:|Pending +:|Decoder|Encoder|Virtualization|Clocks Event" |
+    head -30 | tee -a "$OUT/summary.txt"
+  if [[ -f .gpu-extra/pynvc.tar.xz && ! -d /tmp/site/PyNvVideoCodec ]]; then
+    tar -C /tmp/site -xJf .gpu-extra/pynvc.tar.xz
+  fi
+  nvidia-smi dmon -s u -d 1 -o T >"$OUT/dmon.txt" 2>&1 &
+  DMON=$!
+  step "NVDEC scaling (PyNvVideoCodec, PyAV; depth 720 and rgb 480; CPU for scale)"
+  within "${SCALING_S:-300}" python -m bench.pynvc_probe --scaling --frames "${FRAMES:-600}" 2>&1 | grep -v Deprecation |
+    tee "$OUT/scaling.log"
+  kill "$DMON" 2>/dev/null
+  step "decoder utilisation (nvidia-smi dmon: sm mem enc dec, %)"
+  awk 'NR <= 2 || $0 !~ /^#/' "$OUT/dmon.txt" | head -200 | tee -a "$OUT/summary.txt" | tail -40
+  ;;
 quick)
   # a short lease (BUDGET of 4 to 5 minutes): the defaults chosen from the last sweep (the warp
   # picker and its block count, two pixels a thread), tested on CUDA, then the goals they move

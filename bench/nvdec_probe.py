@@ -197,10 +197,19 @@ def six_in_threads(six: list, frames: int, label: str, decode) -> None:
     for t in ths:
         t.join()
     dt = time.perf_counter() - t0
+    what = "six streams" if len(six) == 6 else f"{len(six)} streams"
     if errors:
-        print(f"six streams in threads, {label}: FAILED ({errors[0]})", flush=True)
+        print(f"{what} in threads, {label}: FAILED ({errors[0]})", flush=True)
     else:
-        print(f"six streams in threads, {label}: {frames / dt:.0f} episode frames/s", flush=True)
+        print(f"{what} in threads, {label}: {frames / dt:.0f} episode frames/s "
+              f"({len(six) * frames / dt:.0f} frames/s in all)", flush=True)
+
+
+def scaling(path: str, frames: int, label: str, decode, counts=(1, 2, 4, 7, 14)) -> None:
+    """The same stream decoded by 1, 2, 4, 7 and 14 threads at once: where the frames a second in
+    all stop growing with the streams, a shared engine (or lock) is the limit, not the streams."""
+    for n in counts:
+        six_in_threads([path] * n, frames, f"{label} x {n}", decode)
 
 
 def six_in_processes(six: list, frames: int, label: str, decode) -> None:

@@ -4,7 +4,7 @@ memory with the 10-bit luma libavcodec's, how fast is one stream, and do an epis
 streams add up (threads; processes) where PyAV's did not (session 10, H100: six streams in six
 threads 441 episode frames/s against 1,330-2,812 frames/s a stream alone).
 
-    python -m warp_obs.bench.pynvc_probe [--frames 240]
+    python -m warp_obs.bench.pynvc_probe [--frames 240] [--scaling]
 
 PyNvVideoCodec is not a dependency of warp-obs: on the GPU node it comes unpacked from
 .gpu-extra/pynvc.tar.xz (``bench/gpu_session.sh``), the 2.2.4 wheel for Python 3.12 less its
@@ -20,7 +20,8 @@ import time
 import numpy as np
 import torch
 
-from .nvdec_probe import _cpu_luma, six_in_processes, six_in_threads, six_streams, write_streams
+from .nvdec_probe import (_cpu_luma, _hw_owned_info, scaling, six_in_processes, six_in_threads, six_streams,
+                          write_streams)
 
 
 def _current_context() -> int:
@@ -103,6 +104,8 @@ def same_luma(lumas: list, cpu: list) -> bool:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--frames", type=int, default=240)
+    p.add_argument("--scaling", action="store_true",
+                   help="only the scaling: one stream of each size in 1-14 threads, by both NVDEC bindings")
     a = p.parse_args(argv)
     try:
         import PyNvVideoCodec as nvc
@@ -112,6 +115,12 @@ def main(argv=None):
     torch.cuda.synchronize()
     print("PyNvVideoCodec", getattr(nvc, "__version__", "?"), "| GPU", torch.cuda.get_device_name(0), flush=True)
     files = write_streams(a.frames)
+    if a.scaling:
+        for kind in ("depth", "rgb480"):
+            scaling(files[kind], a.frames, f"PyNvVideoCodec, {kind}", _decode_info)
+            scaling(files[kind], a.frames, f"PyAV NVDEC hw-owned, {kind}", _hw_owned_info)
+        scaling(files["depth"], a.frames, "CPU decoding, depth", lambda pth: _cpu_luma(pth), counts=(1, 2, 4))
+        return
     for kind, path in files.items():
         cpu, cpu_fps = _cpu_luma(path)
         print(f"[{kind}] CPU decode (threads AUTO): {cpu_fps:.0f} frames/s", flush=True)
