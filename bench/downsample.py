@@ -138,12 +138,13 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
         t = timeit(lambda: sample_without_replacement(B, N, M, 0, dev, sort=sort), dev, repeats)
         same = torch.equal(sample_without_replacement(B, N, M, 0, dev, sort=sort), want)
         out.append(f"{sort} {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
-    keys = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
+    stage = torch.empty((B, samplesort.stage_length(N, M)), dtype=torch.int64, device=dev)
     cursor = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=dev)
-    ordered, limits = torch.empty_like(keys), torch.empty(B, dtype=torch.int64, device=dev)
+    ordered = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
+    limits = torch.empty(B, dtype=torch.int64, device=dev)
     idx = torch.empty((B, M), dtype=torch.int64, device=dev)
-    args = [tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)]
-    for width in (256, 512, 1024):
+    args = [tb.as_warp(a) for a in (stage, cursor, ordered, limits, idx)]
+    for width in (128, 256, 512, 1024):
         if width == samplesort.BLOCK_DIM:
             continue
         def run():

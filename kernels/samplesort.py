@@ -2,25 +2,38 @@
 
 The same result as ``sampling.launch_sample_candidates`` followed by
 ``bucketsort.launch_sort_candidates`` (the k smallest random keys of each cloud, in key order),
-with the counting sort's steps run by the block that found the candidates: the bucket counts
-live in shared memory, the block's barriers stand where the kernel boundaries stood, and a step
-visits the ~k + 4 sqrt(k) filled slots of the cloud's row rather than all ``CAP``. On an H100
-the five launches took 274 us for 500 clouds of 61,200 points, of which 184 us were the four
-sorting launches, each sweeping 8,192 slots a cloud (session 20); this removes those sweeps, the
-launches' gaps and the zeroing of the counts.
+by one block a cloud:
+
+1. one pass over the cloud's points at the first threshold (``sampling.first_limit``): each
+   lane keeps its survivors in its own column of the cloud's staging row (slot m * lanes +
+   lane), so no second pass is needed to place them. Where a lane's column overflows, or the
+   count misses [k, CAP] (both far out in the tails: ``stage_length``), the block falls back
+   to the threshold search and the compact write of ``sampling``;
+2. the bucket counts (``bucketsort``'s buckets) in shared memory, then their offsets by a scan
+   of each lane's run of buckets;
+3. each lane scatters its survivors into their buckets (an atomic cursor a bucket);
+4. a lane a run of buckets sorts each bucket (insertion, full key) and writes the indices of
+   the first k ranks.
+
+On an H100 the five launches it replaces took 274 us for 500 clouds of 61,200 points, 184 us of
+them the four sorting launches, each sweeping 8,192 slots a cloud (session 20); the candidate
+pass hashed every point twice (count, then write). A first one-launch form (session 21, H200)
+scanned the bucket counts as one 4,096-element tile: 124 registers a lane and 37 KB of shared
+memory, one block an SM, 231 us; this form keeps a lane's registers and a block's shared memory
+to the candidate pass's.
 """
 
+import math
 from typing import Any, Optional
 
 import warp as wp
 
 from . import replay
 from .bucketsort import INDEX_MASK, NB, bucket_of
-from .sampling import candidate_limit, cloud_key, write_candidates
+from .sampling import (CAP, KEY_SHIFT, candidate_limit, cloud_key, draw_at, expected_candidates, first_limit,
+                       write_candidates)
 
-# a block a cloud: 500 clouds of 256 lanes leave an H100's SMs about half full (session 20's
-# ncu of the candidate pass: 35% occupancy), so the block is wider than the other modules'
-BLOCK_DIM = 512
+BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
@@ -38,7 +51,7 @@ def sample_sorted_kernel(
     seed: wp.uint32,
     n: int,
     # scratch
-    keys: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates, in the order found
+    stage: wp.array2d(dtype=wp.int64),  # (B, S): the candidates, slot m * lanes + lane
     cursor: wp.array2d(dtype=wp.int32),  # (B, NB): bucket starts, then ends
     ordered: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates in key order
     # outputs
@@ -49,33 +62,52 @@ def sample_sorted_kernel(
     width = wp.block_dim()
     k = idx.shape[1]
     key = cloud_key(seed, wp.uint32(3), b)
-    row = keys[b]
-    limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
-    if not written:
-        write_candidates(key, n, lane, width, limit, mine, row, 0)
+    row = stage[b]
+    depth = row.shape[0] // width  # slots in a lane's column
+    limit = wp.uint32(wp.int64(first_limit(n, k)))
+    mine = int(0)
+    for j in range(lane, n, width):
+        r = draw_at(key, j) >> wp.uint32(1)
+        if r < limit:
+            if mine < depth:
+                row[mine * width + lane] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+            mine += 1
+    total = wp.tile_extract(wp.tile_sum(wp.tile(mine)), 0)
+    deepest = wp.tile_extract(wp.tile_max(wp.tile(mine)), 0)
+    if total < k or total > CAP or deepest > depth:
+        # the tails: search the threshold, write the survivors compactly (slot s: lane s % lanes)
+        limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
+        if not written:
+            write_candidates(key, n, lane, width, limit, mine, row, 0)
+        mine = wp.max(0, (total - lane + width - 1) // width)
+        deepest = (total + width - 1) // width
     top = wp.int64(limit)
     counts = wp.tile_zeros(shape=(NB,), dtype=wp.int32, storage="shared")
-    barrier(counts)  # the row is written
-    rounds = (total + width - 1) // width
-    for r in range(rounds):
-        s = r * width + lane
+    barrier(counts)  # the row is written, the counts zeroed
+    for m in range(deepest):
         q = int(0)
-        if s < total:
-            q = bucket_of(row[s], top)
-        wp.tile_scatter_add(counts, q, 1, s < total)
-    wp.tile_store(cursor[b], wp.tile_scan_exclusive(counts))
+        if m < mine:
+            q = bucket_of(row[m * width + lane], top)
+        wp.tile_scatter_add(counts, q, 1, m < mine)
+    # bucket starts: each lane's run of buckets summed, the runs scanned across the block
+    run = (NB + width - 1) // width
+    q0 = wp.min(NB, lane * run)
+    q1 = wp.min(NB, q0 + run)
+    held = int(0)
+    for q in range(q0, q1):
+        held += counts[q]
+    at = wp.untile(wp.tile_scan_exclusive(wp.tile(held)))
+    for q in range(q0, q1):
+        cursor[b, q] = at
+        at += counts[q]
     barrier(counts)  # the starts are stored
-    for r in range(rounds):
-        s = r * width + lane
-        if s < total:
-            v = row[s]
-            ordered[b, int(wp.atomic_add(cursor, b, bucket_of(v, top), 1))] = v
+    for m in range(mine):
+        v = row[m * width + lane]
+        ordered[b, int(wp.atomic_add(cursor, b, bucket_of(v, top), 1))] = v
     barrier(counts)  # every key is in its bucket, and the cursors are the buckets' ends
-    for q in range(lane, NB, width):
+    for q in range(q0, q1):
         end = int(cursor[b, q])
-        begin = int(0)
-        if q > 0:
-            begin = int(cursor[b, q - 1])
+        begin = end - counts[q]
         for i in range(begin + 1, end):
             v = ordered[b, i]
             j = i - 1
@@ -90,16 +122,27 @@ def sample_sorted_kernel(
         limits[b] = top
 
 
-def launch_sample_sorted(seed: int, n: int, keys: wp.array, cursor: wp.array, ordered: wp.array,
+def stage_length(n: int, k: int, lanes: int = BLOCK_DIM) -> int:
+    """Slots of a cloud's staging row for n points, a sample of k and ``lanes`` lanes a block:
+    columns deep enough that a lane overflows its own (about n / lanes points, each kept with
+    probability ~ (k + 4 sqrt(k)) / n) about once in 10^9 lanes, and never fewer than CAP (the
+    fallback writes up to CAP survivors compactly; one-lane CPU blocks use the row whole)."""
+    mean = expected_candidates(n, k) / lanes
+    depth = math.ceil(mean + 6.0 * math.sqrt(mean) + 8.0)
+    return max(int(CAP), depth * lanes)
+
+
+def launch_sample_sorted(seed: int, n: int, stage: wp.array, cursor: wp.array, ordered: wp.array,
                          limits: wp.array, idx: wp.array, device: wp.DeviceLike,
                          stream: Optional[wp.Stream] = None, block_dim: int = BLOCK_DIM) -> None:
     """idx (B, k) int64: per cloud of n points, the point indices of its k smallest random keys
     (``sampling``'s keys for ``seed``), in key order; k <= ``sampling.MAX_SAMPLE`` < n.
 
-    Scratch, filled by the call: keys and ordered (B, CAP) int64, cursor (B, NB) int32. limits
-    (B,) int64: each cloud's threshold. ``block_dim``: the lanes a cloud on CUDA (the
-    tuning benchmarks sweep it)."""
+    Scratch, filled by the call: stage (B, S) int64 with S >= CAP (``stage_length``: its
+    columns, S // lanes deep, hold the lanes' survivors), ordered (B, CAP) int64, cursor
+    (B, NB) int32. limits (B,) int64: each cloud's threshold. ``block_dim``: the lanes a cloud
+    on CUDA (the tuning benchmark sweeps it)."""
     B = idx.shape[0]
     replay.launch_tiled(sample_sorted_kernel, dim=[B], inputs=[wp.uint32(seed), n],
-                        outputs=[keys, cursor, ordered, limits, idx], device=device, stream=stream,
+                        outputs=[stage, cursor, ordered, limits, idx], device=device, stream=stream,
                         block_dim=block_dim)

@@ -109,6 +109,18 @@ EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
 
 
 @wp.func
+def first_limit(n: int, k: int) -> wp.float64:
+    # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors (then bisect on the count)
+    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
+    return wp.min(wp.float64(2147483648.0), wp.ceil(target / wp.float64(n) * wp.float64(2147483648.0)))
+
+
+def expected_candidates(n: int, k: int) -> float:
+    """How many of n points the first threshold (``first_limit``) lets through, on average."""
+    return min(float(n), k + 4.0 * k ** 0.5 + 32.0)
+
+
+@wp.func
 def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
                     keys: wp.array(dtype=wp.int64), base: int):
     """The block's search for a cloud's threshold: (limit, total, mine, written). ``limit``
@@ -116,9 +128,7 @@ def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
     points (lane, lane + width, ...); ``written``: a one-lane block wrote them to
     keys[base:base + total] while counting (a wider block writes them afterwards)."""
     full = wp.float64(2147483648.0)
-    # threshold on the 31-bit key: expect k + 4 sqrt(k) + 32 survivors, then bisect on the count
-    target = wp.float64(k) + wp.float64(4.0) * wp.sqrt(wp.float64(k)) + wp.float64(32.0)
-    t = wp.min(full, wp.ceil(target / wp.float64(n) * full))
+    t = first_limit(n, k)
     lo = wp.float64(0.0)
     hi = full
     hi_set = int(0)

@@ -212,16 +212,21 @@ def _mix32(x):
     return x ^ (x >> np.uint64(16))
 
 
-def sample_without_replacement(B, N, k, seed):
-    """(B, k): per cloud b, the indices j of the k smallest keys (r_j, j), where r_j is the
-    31-bit hash of (seed, stream 3, cloud b, counter j), in key order."""
-    out = np.empty((B, k), dtype=np.int64)
+def sample_keys(B, N, seed):
+    """(B, N) uint64: r_j of every point j of cloud b, the 31-bit hash of (seed, stream 3,
+    cloud b, counter j)."""
     j = np.arange(N, dtype=np.uint64)
+    out = np.empty((B, N), dtype=np.uint64)
     for b in range(B):
         cloud = _mix32(np.uint64(seed) ^ _mix32((np.uint64(3) + np.uint64(0x9E3779B9) * np.uint64(b + 1)) & _MASK))
-        r = _mix32((cloud + j * np.uint64(0x85EBCA6B)) & _MASK) >> np.uint64(1)
-        out[b] = np.lexsort((j, r))[:k]
+        out[b] = _mix32((cloud + j * np.uint64(0x85EBCA6B)) & _MASK) >> np.uint64(1)
     return out
+
+
+def sample_without_replacement(B, N, k, seed):
+    """(B, k): per cloud b, the indices j of the k smallest keys (r_j, j), in key order."""
+    j = np.arange(N)
+    return np.stack([np.lexsort((j, r))[:k] for r in sample_keys(B, N, seed)]).reshape(B, k).astype(np.int64)
 
 
 def pad_indices(B, N, k, seed):

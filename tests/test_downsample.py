@@ -162,3 +162,29 @@ def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
     assert np.array_equal(got, oracle.sample_without_replacement(B, N, k, seed))
     with pytest.raises(ValueError, match="sort"):
         sample_without_replacement(B, N, k, seed, device, sort="radix")
+
+
+@pytest.mark.parametrize("B,N,k,slots", [(2, 40000, 7168, 8192), (3, 20000, 1500, None), (2, 7000, 6000, None)])
+def test_one_launch_sample_with_short_and_default_columns(device, B, N, k, slots):
+    # 8,192 slots at 256 lanes leave each lane 32, and at k = 7,168 of 40,000 a lane keeps about
+    # 29 of its ~156 points: some lane of every cloud overflows, so the block takes the fallback
+    # (threshold search, compact write). With stage_length's columns it never does.
+    from warp_obs import _torch as tb
+    from warp_obs.kernels import bucketsort, samplesort
+    from warp_obs.kernels.sampling import CAP
+
+    dev = torch.device(device)
+    slots = slots or samplesort.stage_length(N, k)
+    assert slots >= int(CAP)
+    stage = torch.full((B, slots), -7, dtype=torch.int64, device=dev)  # stale scratch, not zeros
+    cursor = torch.full((B, int(bucketsort.NB)), 99, dtype=torch.int32, device=dev)
+    ordered = torch.full((B, int(CAP)), -3, dtype=torch.int64, device=dev)
+    limits = torch.zeros(B, dtype=torch.int64, device=dev)
+    idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
+    seed = 5 + k
+    samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (stage, cursor, ordered, limits, idx)),
+                                    tb.wp_device(dev), tb.wp_stream(dev))
+    assert np.array_equal(idx.cpu().numpy(), oracle.sample_without_replacement(B, N, k, seed))
+    # each cloud's threshold lets through at least k and at most CAP of its keys
+    through = (oracle.sample_keys(B, N, seed) < limits.cpu().numpy().astype(np.uint64)[:, None]).sum(axis=1)
+    assert ((through >= k) & (through <= int(CAP))).all(), through

@@ -348,6 +348,22 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
     return idx
 
 
+def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch") -> torch.Tensor:
+    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py)."""
+    from .kernels import bucketsort, samplesort
+
+    idx = scratch.empty((B, num_points), torch.int64)
+    if B:
+        stage = scratch.empty((B, samplesort.stage_length(N, num_points)), torch.int64)
+        cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
+        ordered = scratch.empty((B, int(ksamp.CAP)), torch.int64)
+        limits = scratch.empty((B,), torch.int64)
+        samplesort.launch_sample_sorted(seed, N, tb.as_warp(stage), tb.as_warp(cursor), tb.as_warp(ordered),
+                                        tb.as_warp(limits), tb.as_warp(idx), tb.wp_device(device),
+                                        tb.wp_stream(device))
+    return idx
+
+
 _tile_sort_ok: dict = {}
 SORTS = ("auto", "bucket", "fused", "tile", "torch")
 
@@ -366,22 +382,14 @@ def sample_without_replacement(B: int, N: int, num_points: int, seed: int, devic
     scratch = scratch or _plans.Scratch(device)
     if num_points <= ksamp.MAX_SAMPLE:
         cap = int(ksamp.CAP)
-        keys = scratch.empty((B * cap,), torch.int64)
         if sort == "auto":
             sort = _auto_sort(device)
+        if sort == "fused":
+            return _sample_sorted(B, N, num_points, seed, device, scratch)
+        keys = scratch.empty((B * cap,), torch.int64)
         if B:
             wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             limits = scratch.empty((B,), torch.int64)
-            if sort == "fused":
-                from .kernels import bucketsort, samplesort
-
-                cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
-                ordered = scratch.empty((B, cap), torch.int64)
-                idx = scratch.empty((B, num_points), torch.int64)
-                samplesort.launch_sample_sorted(seed, N, tb.as_warp(keys.view(B, cap)), tb.as_warp(cursor),
-                                                tb.as_warp(ordered), tb.as_warp(limits), tb.as_warp(idx),
-                                                wdev, stream)
-                return idx
             ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
                                            limits=tb.as_warp(limits))
             if sort == "tile" and not _tile_sort_ok.get(wdev, True):
