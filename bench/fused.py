@@ -55,8 +55,35 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 10)
             extra += f"; CUDA graph capture FAILED ({type(exc).__name__}: {exc})"
     lines = [report("fuse+crop", t_ref, t_ours, extra)]
     if dev.type == "cuda":
+        lines.append(pose_check_order(obs, intr, b, dev, repeats))
         lines.append(pixels_per_thread_sweep(obs, intr, b, dev, repeats))
     return lines
+
+
+def pose_check_order(obs, intr, want, dev, repeats, rounds=5) -> str:
+    """One call timed alone with the pose check on a side stream after the launches (the
+    default) and before them on torch's stream (``pc.CHECK_ON_SIDE_STREAM = False``, session
+    20's order), alternated ``rounds`` times; the medians, and whether the clouds are equal."""
+    from warp_obs import pointcloud as pc
+
+    saved = pc.CHECK_ON_SIDE_STREAM
+    times = {True: [], False: []}
+    same = True
+    try:
+        for _ in range(rounds):
+            for side in (True, False):
+                pc.CHECK_ON_SIDE_STREAM = side
+                call = lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE)  # noqa: E731
+                same = same and torch.equal(call(), want)
+                times[side].append(timeit(call, dev, repeats))
+    finally:
+        pc.CHECK_ON_SIDE_STREAM = saved
+    med = {side: sorted(v)[len(v) // 2] for side, v in times.items()}
+    line = (f"fuse+crop, one call alone, by where the pose check runs ({rounds} alternations, medians): "
+            f"side stream after the launches {med[True] * 1e3:.3f} ms; torch's stream before them "
+            f"{med[False] * 1e3:.3f} ms; clouds {'equal' if same else 'DIFFERENT'}")
+    print(line, flush=True)
+    return line
 
 
 def pixels_per_thread_sweep(obs, intr, want, dev, repeats, choices=(1, 2, 4, 8)) -> str:

@@ -18,6 +18,8 @@
 #            --platform manylinux_2_28_x86_64 PyNvVideoCodec==2.2.4`, its PyNvVideoCodec/ (the cp312
 #            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
+#   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
+#            tests and the job with its kernels on their own stream against torch's default one
 #   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
 #            will do): one stream in 1-14 threads by PyNvVideoCodec and PyAV, decoder use logged
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
@@ -25,7 +27,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -97,6 +99,20 @@ ncu_rounds() {
 }
 
 case "$MODE" in
+nvdec_e2e)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # NVDEC's tests, then the job with the batches' kernels on a stream of their own (the default
+  # now), on torch's legacy default stream where FFmpeg copies NVDEC's pictures (-shared), and
+  # with CPU decoding
+  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
+    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
+  fi
+  step "pytest: NVDEC against CPU decoding"
+  within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
+  step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-shared cpu})"
+  within 300 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e \
+    --decoders ${DECODERS:-nvdec nvdec-shared cpu} 2>&1 | tee -a "$OUT/bench.log"
+  ;;
 nvdec_scaling)
   # no Warp needed (a fresh machine will do): carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz.
   # Why six streams stop near 450 episode frames/s whatever decodes them (session 20): the same

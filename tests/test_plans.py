@@ -132,8 +132,10 @@ def test_replayed_call_still_checks_its_poses(device, rng):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("side", [False, True])
-def test_pose_check_waits_for_the_poses_producer(rng, side):
+@pytest.mark.parametrize("check_on_side_stream", [True, False])
+def test_pose_check_waits_for_the_poses_producer(rng, side, check_on_side_stream, monkeypatch):
     # the check runs on its own stream: it must still see a NaN written behind queued work
+    monkeypatch.setattr(pc, "CHECK_ON_SIDE_STREAM", check_on_side_stream)
     dev = torch.device("cuda")
     obs, intr, _, _ = _obs(rng, dev, (2,), SIZES)
     wo.process_fused_point_cloud(obs, intr, BOUNDS)

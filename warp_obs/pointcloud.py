@@ -243,6 +243,19 @@ def _pose_check(poses: torch.Tensor, cameras):
                 _raise_bad_pose(poses, cameras)
 
         return check
+    if not CHECK_ON_SIDE_STREAM:  # session 20's order: the check's work before the launches
+        ok = torch.isfinite(poses[:, :cols]).all()
+        flag = torch.empty((), dtype=torch.bool, pin_memory=True)
+        flag.copy_(ok, non_blocking=True)
+        done = torch.cuda.Event()
+        done.record(torch.cuda.current_stream(poses.device))
+
+        def check_before() -> None:
+            done.synchronize()
+            if not bool(flag):
+                _raise_bad_pose(poses, cameras)
+
+        return check_before
     ready = torch.cuda.Event()
     ready.record(torch.cuda.current_stream(poses.device))
 
@@ -260,6 +273,8 @@ def _pose_check(poses: torch.Tensor, cameras):
     return check_cuda
 
 
+# False: the check's reduction before the launches, on torch's stream (bench/fused.py times both)
+CHECK_ON_SIDE_STREAM = True
 _CHECK_STREAMS: dict = {}
 
 

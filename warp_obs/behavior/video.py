@@ -433,6 +433,16 @@ class VideoLoader:
         """The nearest-exact pixels of an (H, W, ...) image at ``output_size``."""
         return image[self._rows][:, self._cols]
 
+    def _cat_hw(self, raw: List[torch.Tensor]) -> torch.Tensor:
+        """The decoding thread's frames (GPU memory from its stream's pool) as one batch, made on
+        the caller's stream: their memory is not handed back to the decoding thread until that
+        stream is done reading it (the offline job runs on a stream of its own)."""
+        out = torch.cat(raw)
+        stream = torch.cuda.current_stream(self.device)
+        for t in raw:
+            t.record_stream(stream)
+        return out
+
     def _process_single_frame(self, frame: av.VideoFrame) -> torch.Tensor:
         return self._finish([self._decode(frame)])
 
@@ -643,7 +653,7 @@ class RGBVideoLoader(VideoLoader):
 
     def _finish(self, raw):
         if self.hw:
-            return torch.cat(raw)
+            return self._cat_hw(raw)
         return torch.from_numpy(np.stack(raw)).to(self.device)
 
 
@@ -782,7 +792,7 @@ class DepthVideoLoader(VideoLoader):
 
     def _finish(self, raw):
         if self.hw:
-            return torch.cat(raw)
+            return self._cat_hw(raw)
         codes = torch.from_numpy(np.stack(raw).view(np.int16)).to(self.device)
         out = torch.empty(codes.shape, dtype=torch.float32, device=self.device)
         if out.numel():
