@@ -141,9 +141,10 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
     stage = torch.empty((B, samplesort.stage_length(N, M)), dtype=torch.int64, device=dev)
     cursor = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=dev)
     ordered = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
+    redo = torch.empty(B, dtype=torch.int32, device=dev)
     limits = torch.empty(B, dtype=torch.int64, device=dev)
     idx = torch.empty((B, M), dtype=torch.int64, device=dev)
-    args = [tb.as_warp(a) for a in (stage, cursor, ordered, limits, idx)]
+    args = [tb.as_warp(a) for a in (stage, cursor, ordered, redo, limits, idx)]
     for width in (128, 256, 512, 1024):
         if width == samplesort.BLOCK_DIM:
             continue

@@ -2,6 +2,8 @@ import numpy as np
 import pytest
 import torch
 
+import warp as wp
+
 import warp_obs as wo
 import oracle
 
@@ -174,17 +176,23 @@ def test_one_launch_sample_with_short_and_default_columns(device, B, N, k, slots
     from warp_obs.kernels.sampling import CAP
 
     dev = torch.device(device)
+    short = slots is not None
     slots = slots or samplesort.stage_length(N, k)
     assert slots >= int(CAP)
     stage = torch.full((B, slots), -7, dtype=torch.int64, device=dev)  # stale scratch, not zeros
     cursor = torch.full((B, int(bucketsort.NB)), 99, dtype=torch.int32, device=dev)
     ordered = torch.full((B, int(CAP)), -3, dtype=torch.int64, device=dev)
+    redo = torch.full((B,), 5, dtype=torch.int32, device=dev)
     limits = torch.zeros(B, dtype=torch.int64, device=dev)
     idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
     seed = 5 + k
-    samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (stage, cursor, ordered, limits, idx)),
+    samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (stage, cursor, ordered, redo, limits, idx)),
                                     tb.wp_device(dev), tb.wp_stream(dev))
     assert np.array_equal(idx.cpu().numpy(), oracle.sample_without_replacement(B, N, k, seed))
+    # the short columns send every cloud to the second launch (where a block is one lane, the
+    # row is one column: never); the default columns send none
+    lanes = 1 if dev.type == "cpu" and not wp.config.enable_cpu_blocks else samplesort.BLOCK_DIM
+    assert redo.cpu().tolist() == [int(short and lanes > 1)] * B
     # each cloud's threshold lets through at least k and at most CAP of its keys
     through = (oracle.sample_keys(B, N, seed) < limits.cpu().numpy().astype(np.uint64)[:, None]).sum(axis=1)
     assert ((through >= k) & (through <= int(CAP))).all(), through

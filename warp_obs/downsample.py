@@ -349,7 +349,8 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
 
 
 def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch") -> torch.Tensor:
-    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py)."""
+    """sort="fused": the candidates and their counting sort in one launch, and one for the tails
+    (kernels/samplesort.py)."""
     from .kernels import bucketsort, samplesort
 
     idx = scratch.empty((B, num_points), torch.int64)
@@ -357,10 +358,10 @@ def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: 
         stage = scratch.empty((B, samplesort.stage_length(N, num_points)), torch.int64)
         cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
         ordered = scratch.empty((B, int(ksamp.CAP)), torch.int64)
+        redo = scratch.empty((B,), torch.int32)
         limits = scratch.empty((B,), torch.int64)
-        samplesort.launch_sample_sorted(seed, N, tb.as_warp(stage), tb.as_warp(cursor), tb.as_warp(ordered),
-                                        tb.as_warp(limits), tb.as_warp(idx), tb.wp_device(device),
-                                        tb.wp_stream(device))
+        samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(t) for t in (stage, cursor, ordered, redo, limits, idx)),
+                                        tb.wp_device(device), tb.wp_stream(device))
     return idx
 
 
