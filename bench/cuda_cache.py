@@ -21,7 +21,7 @@ import tempfile
 
 
 # module -> block sizes bench/fps_tune.py and bench/downsample.py launch it with besides its own
-EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (128, 512, 1024)}
+EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (128, 256, 1024)}
 
 
 def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[str]:

@@ -146,14 +146,12 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
     idx = torch.empty((B, M), dtype=torch.int64, device=dev)
     args = [tb.as_warp(a) for a in (stage, cursor, ordered, redo, limits, idx)]
     for width in (128, 256, 512, 1024):
-        if width == samplesort.BLOCK_DIM:
-            continue
         def run():
             samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), block_dim=width)
         try:
             t = timeit(run, dev, repeats)
             same = torch.equal(idx, want)
-            out.append(f"fused at {width} lanes {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
+            out.append(f"fused launched alone at {width} lanes {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
         except Exception as exc:  # a width the device refuses: report it, keep the others
             out.append(f"fused at {width} lanes failed: {type(exc).__name__}: {exc}")
     return out

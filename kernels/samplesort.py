@@ -35,7 +35,9 @@ from .bucketsort import INDEX_MASK, NB, bucket_of
 from .sampling import (CAP, KEY_SHIFT, candidate_limit, cloud_key, draw_at, expected_candidates, first_limit,
                        write_candidates)
 
-BLOCK_DIM = 256
+# 512 lanes a cloud: on an H200 (session 21) 128, 256 and 512 lanes gave the indices in 0.343,
+# 0.516 and 0.318 ms a call (bench/downsample.py's sweep)
+BLOCK_DIM = 512
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 

@@ -168,9 +168,10 @@ def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
 
 @pytest.mark.parametrize("B,N,k,slots", [(2, 40000, 7168, 8192), (3, 20000, 1500, None), (2, 7000, 6000, None)])
 def test_one_launch_sample_with_short_and_default_columns(device, B, N, k, slots):
-    # 8,192 slots at 256 lanes leave each lane 32, and at k = 7,168 of 40,000 a lane keeps about
-    # 29 of its ~156 points: some lane of every cloud overflows, so the block takes the fallback
-    # (threshold search, compact write). With stage_length's columns it never does.
+    # 8,192 slots at 512 lanes leave each lane 16 (at 256, 32), and at k = 7,168 of 40,000 a lane
+    # keeps about 15 of its ~78 points (29 of ~156): some lane of every cloud overflows, so the
+    # cloud goes to the second launch (threshold search, compact write). With stage_length's
+    # columns none does.
     from warp_obs import _torch as tb
     from warp_obs.kernels import bucketsort, samplesort
     from warp_obs.kernels.sampling import CAP
