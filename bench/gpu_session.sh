@@ -20,6 +20,8 @@
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
 #            tests and the job with its kernels on their own stream against torch's default one
+#   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
+#   fuse_quick: the kernels' carry: fuse + crop and its host work (about two minutes)
 #   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
 #            will do): one stream in 1-14 threads by PyNvVideoCodec and PyAV, decoder use logged
 #   video:   carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
@@ -27,7 +29,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -112,6 +114,25 @@ nvdec_e2e)
   step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-shared cpu})"
   within 300 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e \
     --decoders ${DECODERS:-nvdec nvdec-shared cpu} 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+nvdec_loaders)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # The job's six loaders without the job (NVDEC and CPU decoding), and an NVDEC thread's steps
+  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
+    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
+  fi
+  step "the loaders alone (one stream, an episode's six; NVDEC, CPU)"
+  within "${LOADERS_S:-240}" python -m warp_obs.bench.nvdec_loaders --frames "${FRAMES:-600}" 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
+fuse_quick)
+  # a short lease: fuse + crop (the pose check's two orders), its host work, the replay tests
+  step "pytest on CUDA (point clouds, replayed calls)"
+  within 60 python -m pytest -q -p no:cacheprovider tests/test_pointcloud.py tests/test_plans.py \
+    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -5
+  step "bench fused, host_overhead"
+  within 60 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within 30 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
   ;;
 nvdec_scaling)
   # no Warp needed (a fresh machine will do): carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz.
