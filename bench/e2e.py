@@ -21,7 +21,6 @@ from .common import best_device
 def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
         decoders=("cpu",)) -> list[str]:
     from warp_obs.behavior.layout import EpisodePaths
-    from warp_obs.behavior import offline
     from warp_obs.behavior.offline import rgbd_vid_to_pcd
     from warp_obs.demo.synthetic import write_episode
 
@@ -50,9 +49,6 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
         # of an event on FFmpeg's stream (VideoLoader.hw_wait)
         wait = "device" if decoder == "nvdec-device" else VideoLoader.hw_wait
         saved, VideoLoader.hw_wait = VideoLoader.hw_wait, wait
-        # "-shared": the job's kernels on torch's current stream (before session 21) instead of
-        # a stream of their own (offline.JOB_STREAM)
-        saved_stream, offline.JOB_STREAM = offline.JOB_STREAM, not decoder.endswith("-shared")
         try:
             # the headline run untimed (timing synchronises the device twice a batch), then a
             # timed run for the split
@@ -62,7 +58,6 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
             timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, timing=True, **kw)
         finally:
             VideoLoader.hw_wait = saved
-            offline.JOB_STREAM = saved_stream
         t = timed["timing"]
         n = res["frames"]
         share = {k: v / timed["seconds"] for k, v in t.items()}
@@ -86,9 +81,8 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
     p.add_argument("--decoders", nargs="+", default=["cpu"],
-                   choices=["cpu", "cpu-shared", "nvdec", "nvdec-shared", "nvdec-device"],
-                   help="decoders to time one after the other (nvdec needs CUDA; -shared: the job's kernels "
-                        "on torch's current stream, as before session 21)")
+                   choices=["cpu", "nvdec", "nvdec-device"],
+                   help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
     run(a.frames, a.device, a.data, decoders=a.decoders)
 

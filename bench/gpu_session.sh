@@ -19,7 +19,7 @@
 #            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
-#            tests and the job with its kernels on their own stream against torch's default one
+#            tests and the job, NVDEC against CPU decoding
 #   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
 #   fuse_quick: the kernels' carry: fuse + crop and its host work (about two minutes)
 #   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
@@ -103,17 +103,16 @@ ncu_rounds() {
 case "$MODE" in
 nvdec_e2e)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
-  # NVDEC's tests, then the job with the batches' kernels on a stream of their own (the default
-  # now), on torch's legacy default stream where FFmpeg copies NVDEC's pictures (-shared), and
-  # with CPU decoding
+  # NVDEC's tests, then the job with NVDEC and with CPU decoding (session 21 ran the job's kernels
+  # on a stream of their own against torch's default one here: no gain, so it was not kept)
   if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
     xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
   fi
   step "pytest: NVDEC against CPU decoding"
   within 90 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
-  step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-shared cpu})"
+  step "bench e2e (1000 frames: ${DECODERS:-nvdec cpu})"
   within 300 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e \
-    --decoders ${DECODERS:-nvdec nvdec-shared cpu} 2>&1 | tee -a "$OUT/bench.log"
+    --decoders ${DECODERS:-nvdec cpu} 2>&1 | tee -a "$OUT/bench.log"
   ;;
 nvdec_loaders)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.

@@ -26,15 +26,9 @@ def test_nvdec_equals_cpu_decoding(episode, kind, cam, size, wait, monkeypatch):
     assert torch.equal(got, want)
 
 
-@pytest.mark.parametrize("job_stream", [True, False])
-def test_offline_job_with_nvdec_equals_cpu_decoding(episode, tmp_path, job_stream, monkeypatch):
-    # job_stream: the batches' kernels on a stream of their own (the decoding threads' frames
-    # are read there, so their memory must not go back to those threads' pool early)
+def test_offline_job_with_nvdec_equals_cpu_decoding(episode, tmp_path):
     import h5py
 
-    from warp_obs.behavior import offline
-
-    monkeypatch.setattr(offline, "JOB_STREAM", job_stream)
     root, ep = episode
     data = root.rsplit("/2025-challenge-demos", 1)[0]
     outs = []

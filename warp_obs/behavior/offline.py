@@ -110,10 +110,6 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
     return loaders, intrinsics
 
 
-# False: the job's kernels on torch's current stream, as before session 21 (bench/e2e.py compares)
-JOB_STREAM = True
-
-
 def _next_batch(loaders, start: int, n: int, frames: int) -> dict:
     obs = {}
     for (cam_name, key), it in loaders.items():
@@ -239,11 +235,6 @@ def rgbd_vid_to_pcd(
     with contextlib.ExitStack() as stack:
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
                                             decoder)
-        if dev.type == "cuda" and JOB_STREAM:
-            # the batches' kernels on a stream of their own (torch's streams are non-blocking):
-            # on the legacy default stream, FFmpeg's copies of NVDEC's pictures (made there, six
-            # decoding threads) and the job's kernels would each wait for the other
-            stack.enter_context(torch.cuda.stream(torch.cuda.Stream(dev)))
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
         tmp_path = claims.temp_path(paths.out)
         bar = None

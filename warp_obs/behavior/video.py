@@ -436,7 +436,7 @@ class VideoLoader:
     def _cat_hw(self, raw: List[torch.Tensor]) -> torch.Tensor:
         """The decoding thread's frames (GPU memory from its stream's pool) as one batch, made on
         the caller's stream: their memory is not handed back to the decoding thread until that
-        stream is done reading it (the offline job runs on a stream of its own)."""
+        stream is done reading it (a caller iterating under a stream of its own)."""
         out = torch.cat(raw)
         stream = torch.cuda.current_stream(self.device)
         for t in raw:
