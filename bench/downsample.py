@@ -138,13 +138,12 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
         t = timeit(lambda: sample_without_replacement(B, N, M, 0, dev, sort=sort), dev, repeats)
         same = torch.equal(sample_without_replacement(B, N, M, 0, dev, sort=sort), want)
         out.append(f"{sort} {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
-    stage = torch.empty((B, samplesort.stage_length(N, M)), dtype=torch.int64, device=dev)
+    keys = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
     cursor = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=dev)
     ordered = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
-    redo = torch.empty(B, dtype=torch.int32, device=dev)
     limits = torch.empty(B, dtype=torch.int64, device=dev)
     idx = torch.empty((B, M), dtype=torch.int64, device=dev)
-    args = [tb.as_warp(a) for a in (stage, cursor, ordered, redo, limits, idx)]
+    args = [tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)]
     for width in (128, 256, 512, 1024):
         def run():
             samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), block_dim=width)

@@ -115,11 +115,6 @@ def first_limit(n: int, k: int) -> wp.float64:
     return wp.min(wp.float64(2147483648.0), wp.ceil(target / wp.float64(n) * wp.float64(2147483648.0)))
 
 
-def expected_candidates(n: int, k: int) -> float:
-    """How many of n points the first threshold (``first_limit``) lets through, on average."""
-    return min(float(n), k + 4.0 * k ** 0.5 + 32.0)
-
-
 @wp.func
 def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
                     keys: wp.array(dtype=wp.int64), base: int):

@@ -2,8 +2,6 @@ import numpy as np
 import pytest
 import torch
 
-import warp as wp
-
 import warp_obs as wo
 import oracle
 
@@ -166,34 +164,23 @@ def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
         sample_without_replacement(B, N, k, seed, device, sort="radix")
 
 
-@pytest.mark.parametrize("B,N,k,slots", [(2, 40000, 7168, 8192), (3, 20000, 1500, None), (2, 7000, 6000, None)])
-def test_one_launch_sample_with_short_and_default_columns(device, B, N, k, slots):
-    # 8,192 slots at 512 lanes leave each lane 16 (at 256, 32), and at k = 7,168 of 40,000 a lane
-    # keeps about 15 of its ~78 points (29 of ~156): some lane of every cloud overflows, so the
-    # cloud goes to the second launch (threshold search, compact write). With stage_length's
-    # columns none does.
+@pytest.mark.parametrize("B,N,k", [(2, 40000, 7168), (3, 20000, 1500), (2, 7000, 6000)])
+def test_one_launch_sample_on_stale_scratch(device, B, N, k):
+    # the one-launch form called directly on scratch left by something else (not zeros): the
+    # oracle's sample, and each cloud's threshold lets at least k and at most CAP keys through
     from warp_obs import _torch as tb
     from warp_obs.kernels import bucketsort, samplesort
     from warp_obs.kernels.sampling import CAP
 
     dev = torch.device(device)
-    short = slots is not None
-    slots = slots or samplesort.stage_length(N, k)
-    assert slots >= int(CAP)
-    stage = torch.full((B, slots), -7, dtype=torch.int64, device=dev)  # stale scratch, not zeros
+    keys = torch.full((B, int(CAP)), -7, dtype=torch.int64, device=dev)
     cursor = torch.full((B, int(bucketsort.NB)), 99, dtype=torch.int32, device=dev)
     ordered = torch.full((B, int(CAP)), -3, dtype=torch.int64, device=dev)
-    redo = torch.full((B,), 5, dtype=torch.int32, device=dev)
     limits = torch.zeros(B, dtype=torch.int64, device=dev)
     idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
     seed = 5 + k
-    samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (stage, cursor, ordered, redo, limits, idx)),
+    samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)),
                                     tb.wp_device(dev), tb.wp_stream(dev))
     assert np.array_equal(idx.cpu().numpy(), oracle.sample_without_replacement(B, N, k, seed))
-    # the short columns send every cloud to the second launch (where a block is one lane, the
-    # row is one column: never); the default columns send none
-    lanes = 1 if dev.type == "cpu" and not wp.config.enable_cpu_blocks else samplesort.BLOCK_DIM
-    assert redo.cpu().tolist() == [int(short and lanes > 1)] * B
-    # each cloud's threshold lets through at least k and at most CAP of its keys
     through = (oracle.sample_keys(B, N, seed) < limits.cpu().numpy().astype(np.uint64)[:, None]).sum(axis=1)
     assert ((through >= k) & (through <= int(CAP))).all(), through

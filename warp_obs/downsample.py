@@ -349,18 +349,17 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
 
 
 def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch") -> torch.Tensor:
-    """sort="fused": the candidates and their counting sort in one launch, and one for the tails
-    (kernels/samplesort.py)."""
+    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py)."""
     from .kernels import bucketsort, samplesort
 
     idx = scratch.empty((B, num_points), torch.int64)
     if B:
-        stage = scratch.empty((B, samplesort.stage_length(N, num_points)), torch.int64)
+        cap = int(ksamp.CAP)
+        keys = scratch.empty((B, cap), torch.int64)
         cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
-        ordered = scratch.empty((B, int(ksamp.CAP)), torch.int64)
-        redo = scratch.empty((B,), torch.int32)
+        ordered = scratch.empty((B, cap), torch.int64)
         limits = scratch.empty((B,), torch.int64)
-        samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(t) for t in (stage, cursor, ordered, redo, limits, idx)),
+        samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(t) for t in (keys, cursor, ordered, limits, idx)),
                                         tb.wp_device(device), tb.wp_stream(device))
     return idx
 
