@@ -6,7 +6,9 @@ goes per NVDEC frame (FFmpeg's decode, the planes' export, the plane kernel, the
 On an H200 (session 21) the decoders alone gave 5,300 frames/s of 720 x 720 depth in seven
 threads (``pynvc_probe --scaling``), but the job with NVDEC took 84-154 episode frames/s, its
 main thread waiting for frames 72-76% of the time: the loaders' own per-frame work is measured
-here.
+here. (Session 21's run used the loaders' default stride of 1, overlapping batches: its frame
+rates counted every window and are void; its step times stand, with the main thread's extra
+work a batch competing for the interpreter.)
 
     python -m warp_obs.bench.nvdec_loaders [--frames 600] [--batch 50]
 """
@@ -84,8 +86,10 @@ def drain(loaders: list) -> int:
 
 def open_loaders(files: dict, kinds, decoder: str, batch: int) -> list:
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    return [cls(None, 0, "x", "0", path=files[kind], batch_size=batch, output_size=size, device=device,
-                decoder=decoder) for kind, cls, size in kinds]
+    # stride = batch: batches that do not overlap, as the job reads them (the loaders' default
+    # stride of 1 slides a window a frame at a time)
+    return [cls(None, 0, "x", "0", path=files[kind], batch_size=batch, stride=batch, output_size=size,
+                device=device, decoder=decoder) for kind, cls, size in kinds]
 
 
 def run_case(files: dict, kinds, decoder: str, batch: int, label: str) -> str:
