@@ -49,6 +49,10 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
         # of an event on FFmpeg's stream (VideoLoader.hw_wait)
         wait = "device" if decoder == "nvdec-device" else VideoLoader.hw_wait
         saved, VideoLoader.hw_wait = VideoLoader.hw_wait, wait
+        # "nvdec-inflight": up to 3 frames a thread released on their kernel's event (hw_inflight)
+        saved_inflight = VideoLoader.hw_inflight
+        if decoder == "nvdec-inflight":
+            VideoLoader.hw_inflight = 3
         try:
             # the headline run untimed (timing synchronises the device twice a batch), then a
             # timed run for the split
@@ -58,6 +62,7 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
             timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, timing=True, **kw)
         finally:
             VideoLoader.hw_wait = saved
+            VideoLoader.hw_inflight = saved_inflight
         t = timed["timing"]
         n = res["frames"]
         share = {k: v / timed["seconds"] for k, v in t.items()}
@@ -81,7 +86,7 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
     p.add_argument("--decoders", nargs="+", default=["cpu"],
-                   choices=["cpu", "nvdec", "nvdec-device"],
+                   choices=["cpu", "nvdec", "nvdec-device", "nvdec-inflight"],
                    help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
     run(a.frames, a.device, a.data, decoders=a.decoders)

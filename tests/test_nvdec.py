@@ -9,13 +9,16 @@ import warp_obs as wo
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
 
+@pytest.mark.parametrize("inflight", [0, 3])
 @pytest.mark.parametrize("wait", ["event", "device"])
 @pytest.mark.parametrize("kind,cam,size", [("rgb", "head", (180, 180)), ("depth", "head", (180, 180)),
                                            ("rgb", "left_wrist", (120, 120)), ("depth", "right_wrist", (53, 53))])
-def test_nvdec_equals_cpu_decoding(episode, kind, cam, size, wait, monkeypatch):
+def test_nvdec_equals_cpu_decoding(episode, kind, cam, size, wait, inflight, monkeypatch):
+    # inflight: frames released on their kernel's event, the batch's stream waiting on it
     root, ep = episode
     cls = wo.RGBVideoLoader if kind == "rgb" else wo.DepthVideoLoader
     monkeypatch.setattr(cls, "hw_wait", wait)
+    monkeypatch.setattr(cls, "hw_inflight", inflight)
     kw = dict(data_path="", task_id=0, camera_id=cam, demo_id="", path=ep.paths[f"{kind}.{cam}"], output_size=size,
               batch_size=5, stride=5, device="cuda")
     hw = cls(decoder="nvdec", **kw)

@@ -8,6 +8,7 @@ log-quantized uint16 as gray16le; seg_instance_id libx265 yuv420p fed palette co
 
 from __future__ import annotations
 
+import collections
 import functools
 import os
 import queue
@@ -209,7 +210,10 @@ def _open_on_device(path: str, make_accel, device: torch.device):
         return av.open(path, hwaccel=make_accel())
 
 
-def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
+_DLPACK_FAILED = [False]  # set once both DLPack exports failed in this process (PyAV 19.1's CUDA frames)
+
+
+def hw_frame_planes(frame, device: torch.device, remember: bool = False) -> List[torch.Tensor]:
     """[Y, UV] of an NVDEC frame (kept in GPU memory) as torch views, no copy: Y (H, W) uint8
     (NV12) or int16 holding P010's ``code << 6`` (P010), UV (ceil(H/2), W) uint8 interleaved
     pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works (torch's
@@ -219,7 +223,10 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
     from torch.utils import dlpack
 
     H, W = frame.height, frame.width
-    for export in (torch.from_dlpack, lambda p: dlpack.from_dlpack(p.__dlpack__(stream=None))):
+    # remember: skip the exports once they have failed in this process (two exceptions a frame)
+    exports = () if remember and _DLPACK_FAILED[0] else (torch.from_dlpack,
+                                                         lambda p: dlpack.from_dlpack(p.__dlpack__(stream=None)))
+    for export in exports:
         try:
             planes = []
             for p in frame.planes[:2]:
@@ -234,6 +241,7 @@ def hw_frame_planes(frame, device: torch.device) -> List[torch.Tensor]:
             pass
     from av.video.plane import VideoPlane
 
+    _DLPACK_FAILED[0] = True
     item = 2 if getattr(frame.sw_format, "name", "") == "p010le" else 1
     wdev = tb.wp_device(device)
     planes = []
@@ -321,6 +329,7 @@ class VideoLoader:
         self._queue = None
         self._stop = threading.Event()
         self._frames: List[np.ndarray] = []
+        self._inflight: collections.deque = collections.deque()  # hw_inflight's frames, in the decoding thread
         self._done = False
         try:
             self._plan_resize()
@@ -409,7 +418,36 @@ class VideoLoader:
             torch.cuda.synchronize(self.device)
         else:
             self._hw_stream.wait_stream(torch.cuda.default_stream(self.device))
-        return hw_frame_planes(frame, self.device)
+        return hw_frame_planes(frame, self.device, remember=self.hw_inflight > 0)
+
+    # NVDEC frames in flight a decoding thread. 0 (the default): a synchronise after each frame's
+    # plane kernel, then the frame (its decoder surface) goes back to FFmpeg. N > 0: an event a
+    # frame instead; a frame is released once its kernel's event has completed, at most N wait,
+    # and the consumer's stream waits on the event (bench/nvdec_loaders.py times both: session
+    # 21 found the loaders' per-frame work, the synchronise among it, the six streams' limit;
+    # it is not the default before a GPU run has measured and tested it).
+    # WARP_OBS_NVDEC_INFLIGHT overrides it.
+    hw_inflight = int(os.environ.get("WARP_OBS_NVDEC_INFLIGHT", "0"))
+
+    def _hw_done(self, frame, out: torch.Tensor):
+        """A frame's converted pixels ``out``, its plane kernel queued on ``self._hw_stream``:
+        ``out`` once the kernel is done (hw_inflight 0), else (out, the kernel's event)."""
+        if self.hw_inflight <= 0:
+            self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
+            return out
+        done = torch.cuda.Event()
+        done.record(self._hw_stream)
+        self._inflight.append((frame, done))
+        while len(self._inflight) > self.hw_inflight:
+            self._inflight.popleft()[1].synchronize()
+        return out, done
+
+    def _hw_drain(self) -> None:
+        """Release every frame still in flight (the thread's end, or a stop)."""
+        inflight = getattr(self, "_inflight", None)
+        if inflight:
+            self._hw_stream.synchronize()
+            inflight.clear()
 
     def _hw_indices(self):
         if not hasattr(self, "_hw_rows"):
@@ -437,9 +475,15 @@ class VideoLoader:
         """The decoding thread's frames (GPU memory from its stream's pool) as one batch, made on
         the caller's stream: their memory is not handed back to the decoding thread until that
         stream is done reading it (a caller iterating under a stream of its own)."""
-        out = torch.cat(raw)
         stream = torch.cuda.current_stream(self.device)
+        frames = []
         for t in raw:
+            if isinstance(t, tuple):  # hw_inflight: the frame's kernel may still run
+                t, done = t
+                stream.wait_event(done)
+            frames.append(t)
+        out = torch.cat(frames)
+        for t in frames:
             t.record_stream(stream)
         return out
 
@@ -457,6 +501,7 @@ class VideoLoader:
         self.container.seek(pts, stream=self.stream, backward=True, any_frame=False)
 
     def _produce(self, q: "queue.Queue", stop: threading.Event):
+        self._inflight = collections.deque()
         try:
             if self.hw:  # FFmpeg and the plane kernels run in torch's context on this thread too
                 _bind_primary_context(_cuda_index(self.device))
@@ -483,9 +528,12 @@ class VideoLoader:
                 if n % self._downsample_factor == self._downsample_factor - 1:
                     q.put(self._decode(frame))
                 n += 1
+            self._hw_drain()
             q.put(_END)
         except BaseException as exc:  # handed to the consumer, which raises it
             q.put(exc)
+        finally:
+            self._hw_drain()
 
     def _produce_queries(self, q, stop):
         times = self._query
@@ -648,8 +696,7 @@ class RGBVideoLoader(VideoLoader):
         kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
                                     0, tb.as_warp(out), tb.wp_device(self.device),
                                     tb.warp_stream(self._hw_stream))
-        self._hw_stream.synchronize()  # the surface goes back to FFmpeg's pool with the frame
-        return out
+        return self._hw_done(frame, out)
 
     def _finish(self, raw):
         if self.hw:
@@ -783,8 +830,7 @@ class DepthVideoLoader(VideoLoader):
             kcolor.launch_p010_pick_depth(tb.as_warp(y.view(torch.int16), dtype=wp.uint16), rows, cols, 6,
                                           tb.as_warp(self._table), 0, tb.as_warp(out), tb.wp_device(self.device),
                                           tb.warp_stream(self._hw_stream))
-            self._hw_stream.synchronize()
-            return out
+            return self._hw_done(frame, out)
         plane = frame.planes[0]
         item = np.dtype(self._luma_dtype).itemsize
         y = np.frombuffer(plane, dtype=self._luma_dtype).reshape(frame.height, plane.line_size // item)
