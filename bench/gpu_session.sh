@@ -88,6 +88,13 @@ wait_torch_cluster() {
   tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
 }
 
+# fuse + crop (bench/fused.py: the pose check's two orders, the pixels-a-thread sweep) for at most
+# $1 seconds, then its host work (bench/host_overhead.py) for at most $2
+bench_fuse() {
+  within "$1" python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  within "$2" python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+}
+
 # the online cloud's FPS under ncu (bench/profile_rounds.py: the planner's plan, the other
 # picker, a key step), with the stall reasons of every profiled kernel (WarpStateStats alone
 # gives their sum); skipped where the node has no ncu
@@ -130,8 +137,7 @@ fuse_quick)
   within 60 python -m pytest -q -p no:cacheprovider tests/test_pointcloud.py tests/test_plans.py \
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -5
   step "bench fused, host_overhead"
-  within 60 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 30 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  bench_fuse 60 30
   ;;
 nvdec_scaling)
   # no Warp needed (a fresh machine will do): carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz.
@@ -163,8 +169,7 @@ quick)
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead"
-  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  bench_fuse 45 20
   step "bench fps_tune (one fused frame)"
   within 25 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 61200 --budget 6 2>&1 | tee -a "$OUT/bench.log"
   ncu_rounds
@@ -215,8 +220,7 @@ short)
   within 70 python -m pytest -q -p no:cacheprovider tests/test_plans.py tests/test_downsample.py \
     -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -12
   step "bench fused, host_overhead, random sampling, online"
-  within 40 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  bench_fuse 40 20
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   ;;
@@ -229,8 +233,7 @@ sampling)
   step "bench random sampling (every ordering, the call with each counting sort)"
   within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (the pose check after the launches, on a side stream)"
-  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  bench_fuse 45 20
   step "kernel timelines (random sampling by each counting sort, fuse + crop)"
   within 40 python -m warp_obs.bench.profile_timeline --device cuda 2>&1 | tee -a "$OUT/timeline.log" | head -60
   if command -v ncu >/dev/null; then
@@ -252,8 +255,7 @@ fps)
   within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
     tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
   step "bench fused (pixels a thread swept), host_overhead (replayed calls against full ones)"
-  within 45 python -m warp_obs.bench.fused --device cuda 2>&1 | tee -a "$OUT/bench.log"
-  within 20 python -m warp_obs.bench.host_overhead --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  bench_fuse 45 20
   step "bench online"
   within 60 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench random sampling (one launch a sample)"

@@ -33,6 +33,22 @@ def bucket_of(key: wp.int64, limit: wp.int64) -> int:
     return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
 
 
+@wp.func
+def sort_bucket(b: int, begin: int, end: int, ordered: wp.array2d(dtype=wp.int64), idx: wp.array2d(dtype=wp.int64)):
+    """Sort cloud b's bucket ordered[b, begin:end] in place (insertion, full key) and write the
+    point indices of its slots below k = idx.shape[1] to idx[b]."""
+    for i in range(begin + 1, end):
+        key = ordered[b, i]
+        j = i - 1
+        while j >= begin and ordered[b, j] > key:
+            ordered[b, j + 1] = ordered[b, j]
+            j -= 1
+        ordered[b, j + 1] = key
+    # a bucket's slots are its keys' final ranks: the first k ranks are the sample, in order
+    for i in range(begin, wp.min(end, idx.shape[1])):
+        idx[b, i] = ordered[b, i] & INDEX_MASK
+
+
 @wp.kernel
 def count_kernel(
     # inputs
@@ -87,18 +103,7 @@ def sort_buckets_kernel(
 ):
     b, bucket = wp.tid()
     end = int(cursor[b, bucket])
-    begin = end - int(counts[b, bucket])
-    for i in range(begin + 1, end):
-        key = ordered[b, i]
-        j = i - 1
-        while j >= begin and ordered[b, j] > key:
-            ordered[b, j + 1] = ordered[b, j]
-            j -= 1
-        ordered[b, j + 1] = key
-    # a bucket's slots are its keys' final ranks: the first k ranks are the sample, in order
-    k = idx.shape[1]
-    for i in range(begin, wp.min(end, k)):
-        idx[b, i] = ordered[b, i] & INDEX_MASK
+    sort_bucket(b, end - int(counts[b, bucket]), end, ordered, idx)
 
 
 def launch_sort_candidates(keys: wp.array, limits: wp.array, counts: wp.array, cursor: wp.array, ordered: wp.array,

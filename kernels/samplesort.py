@@ -24,7 +24,7 @@ from typing import Any, Optional
 import warp as wp
 
 from . import replay
-from .bucketsort import INDEX_MASK, NB, bucket_of
+from .bucketsort import NB, bucket_of, sort_bucket
 from .sampling import candidate_limit, cloud_key, write_candidates
 
 # a block a cloud: 500 clouds of 256 lanes leave an H100's SMs about half full (session 20's
@@ -86,16 +86,7 @@ def sample_sorted_kernel(
         begin = int(0)
         if q > 0:
             begin = int(cursor[b, q - 1])
-        for i in range(begin + 1, end):
-            v = ordered[b, i]
-            j = i - 1
-            while j >= begin and ordered[b, j] > v:
-                ordered[b, j + 1] = ordered[b, j]
-                j -= 1
-            ordered[b, j + 1] = v
-        # a bucket's slots are its keys' final ranks: the first k ranks are the sample, in order
-        for i in range(begin, wp.min(end, k)):
-            idx[b, i] = ordered[b, i] & INDEX_MASK
+        sort_bucket(b, begin, end, ordered, idx)
     if lane == 0:
         limits[b] = top
 
