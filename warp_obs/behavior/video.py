@@ -444,10 +444,9 @@ class VideoLoader:
 
     def _hw_drain(self) -> None:
         """Release every frame still in flight (the thread's end, or a stop)."""
-        inflight = getattr(self, "_inflight", None)
-        if inflight:
+        if self._inflight:
             self._hw_stream.synchronize()
-            inflight.clear()
+            self._inflight.clear()
 
     def _hw_indices(self):
         if not hasattr(self, "_hw_rows"):
@@ -501,7 +500,6 @@ class VideoLoader:
         self.container.seek(pts, stream=self.stream, backward=True, any_frame=False)
 
     def _produce(self, q: "queue.Queue", stop: threading.Event):
-        self._inflight = collections.deque()
         try:
             if self.hw:  # FFmpeg and the plane kernels run in torch's context on this thread too
                 _bind_primary_context(_cuda_index(self.device))
