@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 
@@ -10,6 +11,17 @@ import torch
 from warp_obs.constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, downsampled_size, scaled_intrinsics
 
 PCD_RANGE = DEFAULT_PCD_RANGE
+
+
+@contextlib.contextmanager
+def setting(owner, name: str, value):
+    """``owner.name = value`` for the block, restored after it (a module's knob, a class default)."""
+    saved = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield saved
+    finally:
+        setattr(owner, name, saved)
 
 
 def best_device() -> torch.device:

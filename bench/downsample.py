@@ -16,11 +16,11 @@ import torch
 import warp_obs as wo
 from warp_obs import _plans
 from warp_obs import downsample as ds
-from warp_obs.downsample import _auto_sort, sample_without_replacement
+from warp_obs.downsample import sample_without_replacement
 
 from . import reference as ref
-from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report, synthetic_r1pro_obs,
-                     timeit)
+from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report, setting,
+                     synthetic_r1pro_obs, timeit)
 
 
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
@@ -109,16 +109,12 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
             extra += f"; the call replayed as a CUDA graph {t_graph * 1e3:.3f} ms"
         except Exception as exc:  # report it, and keep the run's other figures
             extra += f"; CUDA graph failed: {type(exc).__name__}: {exc}"
-        default = ds.CUDA_SORT
         for other in ("bucket", "fused"):
-            if other != default:
-                ds.CUDA_SORT = other
-                try:
+            if other != ds.CUDA_SORT:
+                with setting(ds, "CUDA_SORT", other):
                     t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-                    extra += f"; the call with the {other!r} ordering {t * 1e3:.3f} ms"
-                finally:
-                    ds.CUDA_SORT = default
-        extra += f"; the indices by each candidate ordering (default {_auto_sort(dev)!r}): " + \
+                extra += f"; the call with the {other!r} ordering {t * 1e3:.3f} ms"
+        extra += f"; the indices by each candidate ordering (default {ds._auto_sort(dev)!r}): " + \
             ", ".join(_sort_sweep(pcd.shape[0], N, M, dev, repeats))
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))

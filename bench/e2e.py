@@ -15,7 +15,7 @@ import time
 import torch
 
 from . import reference as ref
-from .common import best_device
+from .common import best_device, setting
 
 
 def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
@@ -48,21 +48,15 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
         # "nvdec-device": NVDEC with a device-wide synchronise before each frame's kernel instead
         # of an event on FFmpeg's stream (VideoLoader.hw_wait)
         wait = "device" if decoder == "nvdec-device" else VideoLoader.hw_wait
-        saved, VideoLoader.hw_wait = VideoLoader.hw_wait, wait
         # "nvdec-inflight": up to 3 frames a thread released on their kernel's event (hw_inflight)
-        saved_inflight = VideoLoader.hw_inflight
-        if decoder == "nvdec-inflight":
-            VideoLoader.hw_inflight = 3
-        try:
+        inflight = 3 if decoder == "nvdec-inflight" else VideoLoader.hw_inflight
+        with setting(VideoLoader, "hw_wait", wait), setting(VideoLoader, "hw_inflight", inflight):
             # the headline run untimed (timing synchronises the device twice a batch), then a
             # timed run for the split
             kw = dict(device=dev, progress=False, decoder=decoder.split("-")[0],
                       out_dir=os.path.join(folder, f"out-{decoder}"))
             res = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, **kw)
             timed = rgbd_vid_to_pcd(folder, 0, ep_id, ep_id, timing=True, **kw)
-        finally:
-            VideoLoader.hw_wait = saved
-            VideoLoader.hw_inflight = saved_inflight
         t = timed["timing"]
         n = res["frames"]
         share = {k: v / timed["seconds"] for k, v in t.items()}

@@ -16,7 +16,7 @@ from warp_obs.kernels import pointcloud as kpc
 
 from . import reference as ref
 from .common import (PCD_RANGE, back_to_back_time, best_device, device_name, graph_time, r1pro_intrinsics, report,
-                     synthetic_r1pro_obs, timeit)
+                     setting, synthetic_r1pro_obs, timeit)
 
 
 def run(frames: int | None = None, device: str | None = None, repeats: int = 10) -> list[str]:
@@ -66,18 +66,14 @@ def pose_check_order(obs, intr, want, dev, repeats, rounds=5) -> str:
     20's order), alternated ``rounds`` times; the medians, and whether the clouds are equal."""
     from warp_obs import pointcloud as pc
 
-    saved = pc.CHECK_ON_SIDE_STREAM
     times = {True: [], False: []}
     same = True
-    try:
-        for _ in range(rounds):
-            for side in (True, False):
-                pc.CHECK_ON_SIDE_STREAM = side
-                call = lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE)  # noqa: E731
+    call = lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE)  # noqa: E731
+    for _ in range(rounds):
+        for side in (True, False):
+            with setting(pc, "CHECK_ON_SIDE_STREAM", side):
                 same = same and torch.equal(call(), want)
                 times[side].append(timeit(call, dev, repeats))
-    finally:
-        pc.CHECK_ON_SIDE_STREAM = saved
     med = {side: sorted(v)[len(v) // 2] for side, v in times.items()}
     line = (f"fuse+crop, one call alone, by where the pose check runs ({rounds} alternations, medians): "
             f"side stream after the launches {med[True] * 1e3:.3f} ms; torch's stream before them "

@@ -25,6 +25,7 @@ import torch
 
 from warp_obs.behavior import video
 
+from .common import setting
 from .nvdec_probe import write_streams
 
 KINDS = (("rgb", video.RGBVideoLoader, (180, 180)), ("depth", video.DepthVideoLoader, (180, 180)),
@@ -123,11 +124,8 @@ def main(argv=None):
             run_case(files, [kind], decoder, a.batch, f"{kind[0]} alone")
         run_case(files, episode, decoder, a.batch, "an episode's six streams")
         if decoder == "nvdec":  # frames released on their kernel's event, up to 3 in flight a thread
-            saved, video.VideoLoader.hw_inflight = video.VideoLoader.hw_inflight, 3
-            try:
+            with setting(video.VideoLoader, "hw_inflight", 3):
                 run_case(files, episode, decoder, a.batch, "an episode's six streams, 3 frames in flight")
-            finally:
-                video.VideoLoader.hw_inflight = saved
     if not cuda:
         return
     # where an NVDEC decoding thread's time goes, the six streams at once

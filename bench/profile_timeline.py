@@ -16,7 +16,7 @@ from torch.profiler import ProfilerActivity, profile
 import warp_obs as wo
 from warp_obs import downsample as ds
 
-from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, synthetic_r1pro_obs
+from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, setting, synthetic_r1pro_obs
 
 
 def timeline(fn, device: torch.device) -> list[tuple[str, float, float]]:
@@ -53,12 +53,8 @@ def report(label: str, events: list[tuple[str, float, float]]) -> str:
 
 
 def _sample(fused: torch.Tensor, sort: str | None) -> None:
-    saved = ds.CUDA_SORT
-    ds.CUDA_SORT = sort or saved
-    try:
+    with setting(ds, "CUDA_SORT", sort or ds.CUDA_SORT):
         wo.downsample_pcd(fused, 4096, use_fps=False, seed=0)
-    finally:
-        ds.CUDA_SORT = saved
 
 
 def run(device: str | None = None, frames: int = 500) -> list[str]:

@@ -119,7 +119,7 @@ def main(argv=None):
         for kind in ("depth", "rgb480"):
             scaling(files[kind], a.frames, f"PyNvVideoCodec, {kind}", _decode_info)
             scaling(files[kind], a.frames, f"PyAV NVDEC hw-owned, {kind}", _hw_owned_info)
-        scaling(files["depth"], a.frames, "CPU decoding, depth", lambda pth: _cpu_luma(pth), counts=(1, 2, 4))
+        scaling(files["depth"], a.frames, "CPU decoding, depth", _cpu_luma, counts=(1, 2, 4))
         return
     for kind, path in files.items():
         cpu, cpu_fps = _cpu_luma(path)
