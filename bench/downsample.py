@@ -114,6 +114,11 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
                 with setting(ds, "CUDA_SORT", other):
                     t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
                 extra += f"; the call with the {other!r} ordering {t * 1e3:.3f} ms"
+        if ds.CUDA_SORT == "fused":
+            with setting(ds, "FUSED_GATHER", not ds.FUSED_GATHER):
+                t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
+            extra += f"; the call with the gather {'in a launch of its own' if ds.FUSED_GATHER else 'in the sample'}" \
+                f" {t * 1e3:.3f} ms"
         extra += f"; the indices by each candidate ordering (default {ds._auto_sort(dev)!r}): " + \
             ", ".join(_sort_sweep(pcd.shape[0], N, M, dev, repeats))
     extra += f", on {device_name(dev)}"
@@ -126,6 +131,7 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
     widths (its lanes a cloud), each checked against the default's indices."""
     from warp_obs import _torch as tb
     from warp_obs.kernels import bucketsort, samplesort
+    from warp_obs.kernels.pointcloud import vec6
     from warp_obs.kernels.sampling import CAP
 
     want = sample_without_replacement(B, N, M, 0, dev)
@@ -149,6 +155,29 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
             out.append(f"fused launched alone at {width} lanes {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
         except Exception as exc:  # a width the device refuses: report it, keep the others
             out.append(f"fused at {width} lanes failed: {type(exc).__name__}: {exc}")
+    rows = torch.randn((B, N, 6), device=dev)
+    points = torch.empty((B, M, 6), device=dev)
+    gather = dict(src=tb.as_warp(rows, dtype=vec6), points=tb.as_warp(points, dtype=vec6))
+    t = timeit(lambda: samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev),
+                                                       block_dim=samplesort.BLOCK_DIM, **gather), dev, repeats)
+    same = torch.equal(idx, want) and torch.equal(points, rows.gather(1, want.unsqueeze(-1).expand(B, M, 6)))
+    out.append(f"fused launched alone at {samplesort.BLOCK_DIM} lanes with the gather {t * 1e3:.3f} ms"
+               f"{'' if same else ' (ROWS DIFFER)'}")
+    for bounds in samplesort.BOUNDED:  # registers capped so that more blocks share an SM (the default first)
+        for how, kw in (("", {}), (" with the gather", gather)):
+            points.zero_()
+            idx.zero_()
+
+            def run():
+                samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), bounds=bounds, **kw)
+            try:
+                t = timeit(run, dev, repeats)
+                same = torch.equal(idx, want) and (not kw or torch.equal(
+                    points, rows.gather(1, want.unsqueeze(-1).expand(B, M, 6))))
+                out.append(f"fused at {bounds[0]} lanes, {bounds[1]} blocks an SM{how} {t * 1e3:.3f} ms"
+                           f"{'' if same else ' (DIFFER)'}")
+            except Exception as exc:
+                out.append(f"fused at {bounds} failed: {type(exc).__name__}: {exc}")
     return out
 
 

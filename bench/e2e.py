@@ -48,8 +48,9 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
         # "nvdec-device": NVDEC with a device-wide synchronise before each frame's kernel instead
         # of an event on FFmpeg's stream (VideoLoader.hw_wait)
         wait = "device" if decoder == "nvdec-device" else VideoLoader.hw_wait
-        # "nvdec-inflight": up to 3 frames a thread released on their kernel's event (hw_inflight)
-        inflight = 3 if decoder == "nvdec-inflight" else VideoLoader.hw_inflight
+        # "nvdec-inflight": up to 3 frames a thread released on their kernel's event (hw_inflight,
+        # the default since session 22); "nvdec-sync": a synchronise a frame instead (hw_inflight 0)
+        inflight = {"nvdec-inflight": 3, "nvdec-sync": 0}.get(decoder, VideoLoader.hw_inflight)
         with setting(VideoLoader, "hw_wait", wait), setting(VideoLoader, "hw_inflight", inflight):
             # the headline run untimed (timing synchronises the device twice a batch), then a
             # timed run for the split
@@ -80,7 +81,7 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
     p.add_argument("--decoders", nargs="+", default=["cpu"],
-                   choices=["cpu", "nvdec", "nvdec-device", "nvdec-inflight"],
+                   choices=["cpu", "nvdec", "nvdec-device", "nvdec-inflight", "nvdec-sync"],
                    help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
     run(a.frames, a.device, a.data, decoders=a.decoders)

@@ -117,9 +117,9 @@ nvdec_e2e)
   fi
   step "pytest: NVDEC against CPU decoding"
   within 150 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
-  step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-inflight cpu})"
+  step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-sync cpu})"
   within 300 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e \
-    --decoders ${DECODERS:-nvdec nvdec-inflight cpu} 2>&1 | tee -a "$OUT/bench.log"
+    --decoders ${DECODERS:-nvdec nvdec-sync cpu} 2>&1 | tee -a "$OUT/bench.log"
   ;;
 nvdec_loaders)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.

@@ -123,9 +123,9 @@ def main(argv=None):
         for kind in KINDS:
             run_case(files, [kind], decoder, a.batch, f"{kind[0]} alone")
         run_case(files, episode, decoder, a.batch, "an episode's six streams")
-        if decoder == "nvdec":  # frames released on their kernel's event, up to 3 in flight a thread
-            with setting(video.VideoLoader, "hw_inflight", 3):
-                run_case(files, episode, decoder, a.batch, "an episode's six streams, 3 frames in flight")
+        if decoder == "nvdec":  # the default's other way: a synchronise a frame (0 in flight a thread)
+            with setting(video.VideoLoader, "hw_inflight", 0):
+                run_case(files, episode, decoder, a.batch, "an episode's six streams, a synchronise a frame")
     if not cuda:
         return
     # where an NVDEC decoding thread's time goes, the six streams at once

@@ -102,6 +102,42 @@ def test_downsampled_points_are_the_indexed_rows(device, rng, channels, dtype):
         np.testing.assert_array_equal(pts.reshape(6, 300, channels).cpu().numpy(), want)
 
 
+@pytest.mark.parametrize("order", ["bucket", "fused"])
+@pytest.mark.parametrize("channels", [6, 7])
+def test_downsample_pcd_by_each_cuda_ordering(device, rng, monkeypatch, order, channels):
+    # the orderings sort="auto" may take on CUDA, forced on every device: the oracle's sample,
+    # its rows (the one-launch form gathers six float32 channels in its own launch, NaN kept),
+    # in full and replayed, on output left stale by the call before
+    from warp_obs import downsample
+
+    monkeypatch.setattr(downsample, "_auto_sort", lambda device: order)
+    B, N, k, seed = 3, 20000, 1500, 41
+    pcd = torch.tensor(rng.standard_normal((B, N, channels)), dtype=torch.float32, device=device)
+    pcd[1, rng.choice(N, 300, replace=False), 2] = float("nan")
+    want_idx = oracle.sample_without_replacement(B, N, k, seed)
+    want = pcd.cpu().numpy()[np.arange(B)[:, None], want_idx]
+    for _ in range(3):
+        pts, idx = wo.downsample_pcd(pcd, k, use_fps=False, seed=seed)
+        assert np.array_equal(idx.cpu().numpy(), want_idx)
+        np.testing.assert_array_equal(pts.cpu().numpy(), want)
+        pts.fill_(-5.0)  # the replay's scratch may come back: it must be written again
+    other = wo.downsample_pcd(pcd, k, use_fps=False, seed=seed + 1)[1]
+    assert np.array_equal(other.cpu().numpy(), oracle.sample_without_replacement(B, N, k, seed + 1))
+
+
+def test_one_launch_sample_gathers_both_or_neither(device):
+    from warp_obs import _torch as tb
+    from warp_obs.kernels import pointcloud as kpc
+    from warp_obs.kernels import samplesort
+
+    dev = torch.device(device)
+    src = tb.as_warp(torch.ones((1, 100, 6), device=dev), dtype=kpc.vec6)
+    args = [tb.as_warp(torch.empty(s, dtype=torch.int64, device=dev)) for s in ((1, 8192), (1, 4096), (1, 8192))]
+    with pytest.raises(ValueError, match="src, points"):
+        samplesort.launch_sample_sorted(0, 100, args[0], args[1], args[2], args[0], args[0], tb.wp_device(dev),
+                                        src=src)
+
+
 @pytest.mark.parametrize("n,m", [(61200, 4096), (1000, 999), (50, 7), (9000, 8000)])
 def test_random_sampling_without_replacement(device, n, m):
     B = 3
@@ -164,12 +200,15 @@ def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
         sample_without_replacement(B, N, k, seed, device, sort="radix")
 
 
+@pytest.mark.parametrize("launch", [{}, {"block_dim": 512}, {"bounds": (1024, 1)}, {"bounds": (256, 4)}],
+                         ids=["default", "uncapped", "1024x1", "256x4"])
 @pytest.mark.parametrize("B,N,k", [(2, 40000, 7168), (3, 20000, 1500), (2, 7000, 6000)])
-def test_one_launch_sample_on_stale_scratch(device, B, N, k):
+def test_one_launch_sample_on_stale_scratch(device, B, N, k, launch):
     # the one-launch form called directly on scratch left by something else (not zeros): the
     # oracle's sample, and each cloud's threshold lets at least k and at most CAP keys through
     from warp_obs import _torch as tb
     from warp_obs.kernels import bucketsort, samplesort
+    from warp_obs.kernels import pointcloud as kpc
     from warp_obs.kernels.sampling import CAP
 
     dev = torch.device(device)
@@ -179,8 +218,15 @@ def test_one_launch_sample_on_stale_scratch(device, B, N, k):
     limits = torch.zeros(B, dtype=torch.int64, device=dev)
     idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
     seed = 5 + k
+    # launch: the default (registers capped, two 512-lane blocks an SM on CUDA), the kernel
+    # without the cap, other caps: the same code
+    src = torch.randn((B, N, 6), device=dev)
+    points = torch.full((B, k, 6), -9.0, device=dev)
     samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)),
-                                    tb.wp_device(dev), tb.wp_stream(dev))
-    assert np.array_equal(idx.cpu().numpy(), oracle.sample_without_replacement(B, N, k, seed))
+                                    tb.wp_device(dev), tb.wp_stream(dev), **launch,
+                                    src=tb.as_warp(src, dtype=kpc.vec6), points=tb.as_warp(points, dtype=kpc.vec6))
+    want = oracle.sample_without_replacement(B, N, k, seed)
+    assert np.array_equal(idx.cpu().numpy(), want)
+    np.testing.assert_array_equal(points.cpu().numpy(), src.cpu().numpy()[np.arange(B)[:, None], want])
     through = (oracle.sample_keys(B, N, seed) < limits.cpu().numpy().astype(np.uint64)[:, None]).sum(axis=1)
     assert ((through >= k) & (through <= int(CAP))).all(), through

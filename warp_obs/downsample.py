@@ -249,9 +249,14 @@ def downsample_pcd(
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
     scratch = _plans.Scratch(device)
     with replay.recording() if key is not None else contextlib.nullcontext() as rec:
-        idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed, device,
-                             scratch)
-        points = _gather(flat, idx, scratch)
+        if (not use_fps and num_points < N and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) == "fused"
+                and FUSED_GATHER and _plain_rows(flat)):
+            # the one-launch sample gathers its rows in the same launch
+            idx, points = _sample_sorted(B, N, num_points, _seed(seed), device, scratch, rows=flat)
+        else:
+            idx = sample_indices(B, N, num_points, use_fps, lambda: flat[..., 3:6].float(), random_start, seed,
+                                 device, scratch)
+            points = _gather(flat, idx, scratch)
     if key is not None:
         meta = (device, lead, B, N, C, num_points, scratch.specs, scratch.index(idx), scratch.index(points))
         try:
@@ -261,10 +266,16 @@ def downsample_pcd(
     return points.reshape(*lead, num_points, C), idx
 
 
+def _plain_rows(flat: torch.Tensor) -> bool:
+    """The common cloud, [r, g, b, x, y, z] float32 rows in one block of memory, which the
+    kernels gather as vec6."""
+    return flat.shape[-1] == 6 and flat.dtype == torch.float32 and flat.is_contiguous() and flat.shape[0] > 0
+
+
 def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") -> torch.Tensor:
     B, N, C = flat.shape
     num_points = idx.shape[1]
-    if C == 6 and flat.dtype == torch.float32 and flat.is_contiguous() and B:
+    if _plain_rows(flat):
         # the common cloud, [r, g, b, x, y, z] float32: a point a lane (sampling less its indices,
         # mostly torch's gather through an expanded index: 0.12 ms for 500 x 4,096 on an H100)
         points = scratch.empty((B, num_points, 6), torch.float32)
@@ -278,8 +289,12 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
 # call is a recorded launch and every host decision follows from the key
 
 
-# the candidate ordering sort="auto" takes on CUDA (bench/downsample.py times them all)
-CUDA_SORT = "bucket"
+# the candidate ordering sort="auto" takes on CUDA (bench/downsample.py times them all). H100,
+# session 22 (500 x 61,200 -> 4,096, the call with its gather a launch of its own): "fused"
+# 0.377 ms a call against the counting sort's four launches' 0.429 (indices 0.311 against 0.334)
+CUDA_SORT = "fused"
+# whether downsample_pcd's one-launch sample also gathers the rows (else a launch of its own)
+FUSED_GATHER = True
 
 
 def _auto_sort(device: torch.device) -> str:
@@ -307,7 +322,8 @@ def _downsample_key(color_pcd, num_points, use_fps):
                 color_pcd.device, color_pcd.shape[-2], num_points, use_fps):
             return None
         return ("downsample_pcd", color_pcd.shape, color_pcd.stride(), color_pcd.dtype, color_pcd.device,
-                num_points, bool(use_fps), _auto_sort(color_pcd.device), getattr(wp.config, "enable_cpu_blocks", False))
+                num_points, bool(use_fps), _auto_sort(color_pcd.device), FUSED_GATHER,
+                getattr(wp.config, "enable_cpu_blocks", False))
     except Exception:
         return None
 
@@ -348,20 +364,27 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
     return idx
 
 
-def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch") -> torch.Tensor:
-    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py)."""
+def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch",
+                   rows: Optional[torch.Tensor] = None):
+    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py).
+    With ``rows`` ((B, N, 6) float32, contiguous, B > 0), also their sampled rows from the same
+    launch: (idx, points (B, num_points, 6)); else idx."""
     from .kernels import bucketsort, samplesort
 
     idx = scratch.empty((B, num_points), torch.int64)
+    points = scratch.empty((B, num_points, 6), torch.float32) if rows is not None else None
     if B:
         cap = int(ksamp.CAP)
         keys = scratch.empty((B, cap), torch.int64)
         cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
         ordered = scratch.empty((B, cap), torch.int64)
         limits = scratch.empty((B,), torch.int64)
+        gather = {}
+        if rows is not None:
+            gather = dict(src=tb.as_warp(rows, dtype=kpc.vec6), points=tb.as_warp(points, dtype=kpc.vec6))
         samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(t) for t in (keys, cursor, ordered, limits, idx)),
-                                        tb.wp_device(device), tb.wp_stream(device))
-    return idx
+                                        tb.wp_device(device), tb.wp_stream(device), **gather)
+    return idx if rows is None else (idx, points)
 
 
 _tile_sort_ok: dict = {}

@@ -420,14 +420,14 @@ class VideoLoader:
             self._hw_stream.wait_stream(torch.cuda.default_stream(self.device))
         return hw_frame_planes(frame, self.device, remember=self.hw_inflight > 0)
 
-    # NVDEC frames in flight a decoding thread. 0 (the default): a synchronise after each frame's
-    # plane kernel, then the frame (its decoder surface) goes back to FFmpeg. N > 0: an event a
-    # frame instead; a frame is released once its kernel's event has completed, at most N wait,
-    # and the consumer's stream waits on the event (bench/nvdec_loaders.py times both: session
-    # 21 found the loaders' per-frame work, the synchronise among it, the six streams' limit;
-    # it is not the default before a GPU run has measured and tested it).
-    # WARP_OBS_NVDEC_INFLIGHT overrides it.
-    hw_inflight = int(os.environ.get("WARP_OBS_NVDEC_INFLIGHT", "0"))
+    # NVDEC frames in flight a decoding thread. 0: a synchronise after each frame's plane kernel,
+    # then the frame (its decoder surface) goes back to FFmpeg. N > 0 (3, the default): an event
+    # a frame instead; a frame is released once its kernel's event has completed, at most N wait,
+    # and the consumer's stream waits on the event. H100, session 22: an episode's six streams
+    # 1,318 frames/s in all against 1,029 with a synchronise a frame (bench/nvdec_loaders.py),
+    # the job 284.5 against 163.3 frames/s (bench/e2e.py, 1,000 frames), tests/test_nvdec.py
+    # passing both ways. WARP_OBS_NVDEC_INFLIGHT overrides it.
+    hw_inflight = int(os.environ.get("WARP_OBS_NVDEC_INFLIGHT", "3"))
 
     def _hw_done(self, frame, out: torch.Tensor):
         """A frame's converted pixels ``out``, its plane kernel queued on ``self._hw_stream``:
