@@ -374,11 +374,13 @@ def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: 
     idx = scratch.empty((B, num_points), torch.int64)
     points = scratch.empty((B, num_points, 6), torch.float32) if rows is not None else None
     if B:
-        cap = int(ksamp.CAP)
-        keys = scratch.empty((B, cap), torch.int64)
-        cursor = scratch.empty((B, int(bucketsort.NB)), torch.int32)
-        ordered = scratch.empty((B, cap), torch.int64)
-        limits = scratch.empty((B,), torch.int64)
+        # the launch's scratch in one allocation (a call's host work before its launch is part of
+        # its latency): keys and ordered (B, CAP) int64, limits (B,) int64, cursor (B, NB) int32
+        cap, nb = int(ksamp.CAP), int(bucketsort.NB)
+        work = scratch.empty((B * (2 * cap + 1) + (B * nb + 1) // 2,), torch.int64)
+        keys, ordered = work[:B * cap].view(B, cap), work[B * cap:2 * B * cap].view(B, cap)
+        limits = work[2 * B * cap:2 * B * cap + B]
+        cursor = work[2 * B * cap + B:].view(torch.int32)[:B * nb].view(B, nb)
         gather = {}
         if rows is not None:
             gather = dict(src=tb.as_warp(rows, dtype=kpc.vec6), points=tb.as_warp(points, dtype=kpc.vec6))
