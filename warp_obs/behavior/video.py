@@ -424,9 +424,9 @@ class VideoLoader:
     # then the frame (its decoder surface) goes back to FFmpeg. N > 0 (3, the default): an event
     # a frame instead; a frame is released once its kernel's event has completed, at most N wait,
     # and the consumer's stream waits on the event. H100, session 22: an episode's six streams
-    # 1,318 frames/s in all against 1,029 with a synchronise a frame (bench/nvdec_loaders.py),
-    # the job 284.5 against 163.3 frames/s (bench/e2e.py, 1,000 frames), tests/test_nvdec.py
-    # passing both ways. WARP_OBS_NVDEC_INFLIGHT overrides it.
+    # 1,318 frames/s in all against 1,029 with a synchronise a frame (bench/nvdec_loaders.py, the
+    # same warm process), tests/test_nvdec.py passing both ways; the job's timed runs were level
+    # (bench/e2e.py, bench/RESULTS.md). WARP_OBS_NVDEC_INFLIGHT overrides it.
     hw_inflight = int(os.environ.get("WARP_OBS_NVDEC_INFLIGHT", "3"))
 
     def _hw_done(self, frame, out: torch.Tensor):
