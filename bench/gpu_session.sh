@@ -88,6 +88,14 @@ wait_torch_cluster() {
   tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
 }
 
+# the CUDA tests of the files (and pytest options) given, for at most $1 seconds, the last $2
+# lines of their log shown
+pytest_cuda() {
+  local t=$1 n=$2
+  shift 2
+  within "$t" python -m pytest -q -p no:cacheprovider "$@" -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -"$n"
+}
+
 # fuse + crop (bench/fused.py: the pose check's two orders, the pixels-a-thread sweep) for at most
 # $1 seconds, then its host work (bench/host_overhead.py) for at most $2
 bench_fuse() {
@@ -115,8 +123,10 @@ nvdec_e2e)
   if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
     xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
   fi
-  step "pytest: NVDEC against CPU decoding"
-  within 150 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
+  if [[ ${NVDEC_TESTS:-1} == 1 ]]; then  # NVDEC_TESTS=0: the job alone (tests already run on this code)
+    step "pytest: NVDEC against CPU decoding"
+    within 150 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
+  fi
   step "bench e2e (1000 frames: ${DECODERS:-nvdec nvdec-sync cpu})"
   within 300 python -m warp_obs.bench.e2e --device cuda --frames 1000 --data /tmp/e2e \
     --decoders ${DECODERS:-nvdec nvdec-sync cpu} 2>&1 | tee -a "$OUT/bench.log"
@@ -134,8 +144,7 @@ nvdec_loaders)
 fuse_quick)
   # a short lease: fuse + crop (the pose check's two orders), its host work, the replay tests
   step "pytest on CUDA (point clouds, replayed calls)"
-  within 60 python -m pytest -q -p no:cacheprovider tests/test_pointcloud.py tests/test_plans.py \
-    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -5
+  pytest_cuda 60 5 tests/test_pointcloud.py tests/test_plans.py
   step "bench fused, host_overhead"
   bench_fuse 60 30
   ;;
@@ -163,8 +172,7 @@ quick)
   # (the online step beside torch_cluster when its sdist is carried, built meanwhile)
   start_torch_cluster
   step "pytest on CUDA (quick: FPS plans, point clouds, replayed calls)"
-  within 80 python -m pytest -q -p no:cacheprovider tests/test_fps_plans.py tests/test_pointcloud.py \
-    tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  pytest_cuda 80 15 tests/test_fps_plans.py tests/test_pointcloud.py tests/test_plans.py
   wait_torch_cluster 90
   step "bench online"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
@@ -178,11 +186,10 @@ kernels)
   # in order of what the issues need most, each step cut to the time left (BUDGET seconds in all)
   start_torch_cluster
   step "pytest on CUDA (video, offline and CPU-backend tests run in the video call)"
-  within 170 python -m pytest -q -p no:cacheprovider tests --maxfail=20 \
+  pytest_cuda 170 25 tests --maxfail=20 \
     --ignore=tests/test_cpu_blocks.py --ignore=tests/test_video.py --ignore=tests/test_offline.py \
     --ignore=tests/test_packaging_cli.py --ignore=tests/test_seed_parity.py --ignore=tests/test_cluster_job.py \
-    --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py \
-    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
+    --ignore=tests/test_ray_job.py --ignore=tests/test_color_kernels.py --ignore=tests/test_nvdec.py
   step "bench fps_tune (the online cloud: rounds, exchanges, widths, forms and polls against one block)"
   within 40 python -m warp_obs.bench.fps_tune --device cuda --clouds 1 --points 172800 --budget 15 2>&1 | tee -a "$OUT/bench.log"
   wait_torch_cluster 60
@@ -217,8 +224,7 @@ short)
   # a lease of about four minutes (the device budget's last): the new replay on CUDA, tested,
   # then the goals that need no torch_cluster: fuse + crop, its host work, random sampling, online
   step "pytest on CUDA (short: replayed calls, random sampling)"
-  within 70 python -m pytest -q -p no:cacheprovider tests/test_plans.py tests/test_downsample.py \
-    -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -12
+  pytest_cuda 70 12 tests/test_plans.py tests/test_downsample.py
   step "bench fused, host_overhead, random sampling, online"
   bench_fuse 40 20
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
@@ -228,8 +234,7 @@ sampling)
   # a short lease: random sampling's orderings (four launches, or one a sample at three block
   # widths) tested on CUDA, timed, laid out on a kernel timeline and under ncu
   step "pytest on CUDA (random sampling, replayed calls, streams)"
-  within 80 python -m pytest -q -p no:cacheprovider tests/test_downsample.py tests/test_plans.py \
-    tests/test_cuda_streams.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -12
+  pytest_cuda 80 12 tests/test_downsample.py tests/test_plans.py tests/test_cuda_streams.py
   step "bench random sampling (every ordering, the call with each counting sort)"
   within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (the pose check after the launches, on a side stream)"
@@ -252,8 +257,8 @@ fps)
   # sweep (block against warp picker), the rounds kernel under ncu, one fused frame and 8
   start_torch_cluster
   step "pytest on CUDA (views, streams and graphs, FPS plans, random sampling)"
-  within 90 python -m pytest -q -p no:cacheprovider tests/test_views.py tests/test_cuda_streams.py \
-    tests/test_fps_plans.py tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py -k "not cpu_and_cuda" 2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
+  pytest_cuda 90 15 tests/test_views.py tests/test_cuda_streams.py tests/test_fps_plans.py \
+    tests/test_downsample.py tests/test_replay.py tests/test_pointcloud.py tests/test_plans.py
   step "bench fused (pixels a thread swept), host_overhead (replayed calls against full ones)"
   bench_fuse 45 20
   step "bench online"
