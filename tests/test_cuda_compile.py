@@ -37,9 +37,11 @@ def test_one_block_size_a_module(name):
 def test_every_kernel_module_is_warmed_and_compiled():
     # a new kernel module must join KERNEL_MODULES, or warmup and these compile checks miss it
     import pathlib
+    import re
 
     import warp_obs.kernels
 
     here = pathlib.Path(warp_obs.kernels.__file__).parent
-    with_kernels = {p.stem for p in here.glob("*.py") if "@wp.kernel" in p.read_text()}
+    # a kernel by the decorator, or by wp.kernel(f, ...) (samplesort's forms of one function)
+    with_kernels = {p.stem for p in here.glob("*.py") if re.search(r"@wp\.kernel|\bwp\.kernel\(", p.read_text())}
     assert with_kernels == set(KERNEL_MODULES)
