@@ -158,9 +158,10 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
     rows = torch.randn((B, N, 6), device=dev)
     points = torch.empty((B, M, 6), device=dev)
     gather = dict(src=tb.as_warp(rows, dtype=vec6), points=tb.as_warp(points, dtype=vec6))
+    want_rows = rows.gather(1, want.unsqueeze(-1).expand(B, M, 6))
     t = timeit(lambda: samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev),
                                                        block_dim=samplesort.BLOCK_DIM, **gather), dev, repeats)
-    same = torch.equal(idx, want) and torch.equal(points, rows.gather(1, want.unsqueeze(-1).expand(B, M, 6)))
+    same = torch.equal(idx, want) and torch.equal(points, want_rows)
     out.append(f"fused launched alone at {samplesort.BLOCK_DIM} lanes with the gather {t * 1e3:.3f} ms"
                f"{'' if same else ' (ROWS DIFFER)'}")
     for bounds in samplesort.BOUNDED:  # registers capped so that more blocks share an SM (the default first)
@@ -172,8 +173,7 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
                 samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), bounds=bounds, **kw)
             try:
                 t = timeit(run, dev, repeats)
-                same = torch.equal(idx, want) and (not kw or torch.equal(
-                    points, rows.gather(1, want.unsqueeze(-1).expand(B, M, 6))))
+                same = torch.equal(idx, want) and (not kw or torch.equal(points, want_rows))
                 out.append(f"fused at {bounds[0]} lanes, {bounds[1]} blocks an SM{how} {t * 1e3:.3f} ms"
                            f"{'' if same else ' (DIFFER)'}")
             except Exception as exc:
