@@ -22,6 +22,9 @@ import tempfile
 
 # module -> block sizes bench/fps_tune.py and bench/downsample.py launch it with besides its own
 EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (128, 256, 1024)}
+# samplesort.profile_kernel's arguments of the kernels bench/sample_phases.py and the tests launch
+# (each a module of its own)
+PROFILE_KERNELS = [(True, upto) for upto in range(1, 6)] + [(False, 1), (False, 5), (True, 5, 0.5)]
 
 
 def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[str]:
@@ -55,6 +58,11 @@ def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[s
                         built += wp.compile_aot_module(module, arch=arch, use_ptx=False)
                 finally:
                     options["block_dim"] = own
+            if modules is KERNEL_MODULES:
+                from warp_obs.kernels import samplesort
+
+                for args in PROFILE_KERNELS:
+                    built += wp.compile_aot_module(samplesort.profile_kernel(*args).module, arch=arch, use_ptx=False)
         finally:
             wp.config.kernel_cache_dir = saved
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ from typing import Optional
 import warp as wp
 
 from . import replay
-from .sampling import CAP, EMPTY_KEY, KEY_SHIFT
+from .sampling import CAP, EMPTY_KEY
 
 BLOCK_DIM = 256
 
@@ -27,10 +27,22 @@ INDEX_MASK = wp.constant(wp.int64(0xFFFFFFFF))  # a key's low 32 bits: its point
 
 
 @wp.func
+def bucket_scale(limit: wp.int64) -> wp.float32:
+    # NB / limit, for bucket_at (a cloud's threshold, computed once where a lane visits many keys)
+    return wp.float32(NB) / wp.float32(wp.max(limit, wp.int64(1)))
+
+
+@wp.func
+def bucket_at(key: wp.int64, scale: wp.float32) -> int:
+    # about r * NB / limit for the key's random part r < limit, below NB. Rounding to float32 and
+    # truncating are monotone, so a bucket's keys all come before the next bucket's, which is all
+    # the sort needs; an int64 division (a long instruction sequence on a GPU) ran twice a key
+    return wp.min(NB - 1, int(wp.float32(key >> wp.int64(32)) * scale))
+
+
+@wp.func
 def bucket_of(key: wp.int64, limit: wp.int64) -> int:
-    # r * NB / limit for the key's random part r < limit: monotone in the key, below NB
-    r = key // KEY_SHIFT
-    return int(wp.min(wp.int64(NB - 1), r * wp.int64(NB) // wp.max(limit, wp.int64(1))))
+    return bucket_at(key, bucket_scale(limit))
 
 
 @wp.func

@@ -18,14 +18,15 @@ forms, one hashing pass into each lane's column of a staging row and that with t
 search in a launch of its own, were slower (275-302 us on an H200) and were removed.
 """
 
+import functools
 from typing import Any, Optional
 
 import warp as wp
 
 from . import replay
-from .bucketsort import NB, bucket_of, sort_bucket
+from .bucketsort import NB, bucket_at, bucket_scale, sort_bucket
 from .pointcloud import vec6
-from .sampling import candidate_limit, cloud_key, write_candidates
+from .sampling import CAP, candidate_limit, cloud_key, draw_at, first_limit, write_candidates, KEY_SHIFT
 
 # a block a cloud: 500 clouds of 256 lanes leave an H100's SMs about half full (session 20's
 # ncu of the candidate pass: 35% occupancy), so the block is wider than the other modules'
@@ -35,6 +36,10 @@ BLOCK_DIM = 512
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
+# the kernel's steps, in order: a profile (bench/sample_phases.py) builds kernels that stop after
+# any of them; the library's run them all
+PHASES = ("candidates", "count", "scatter", "sort", "gather")
+
 
 @wp.func
 def barrier(t: Any):
@@ -43,73 +48,128 @@ def barrier(t: Any):
     wp.tile_scatter_add(t, 0, 0, False)
 
 
-def sample_sorted(
-    # inputs
-    seed: wp.uint32,
-    n: int,
-    src: wp.array2d(dtype=vec6),  # (B, n) the clouds' rows, or (0, 0): indices only
-    # scratch
-    keys: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates, in the order found
-    cursor: wp.array2d(dtype=wp.int32),  # (B, NB): bucket starts, then ends
-    ordered: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates in key order
-    # outputs
-    limits: wp.array(dtype=wp.int64),  # (B,) each cloud's threshold
-    idx: wp.array2d(dtype=wp.int64),  # (B, k): the point indices of the k smallest keys
-    points: wp.array2d(dtype=vec6),  # (B, k): src's rows at idx, where src is given
-):
-    b, lane = wp.tid()
-    width = wp.block_dim()
-    k = idx.shape[1]
-    key = cloud_key(seed, wp.uint32(3), b)
-    row = keys[b]
-    limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
-    if not written:
-        write_candidates(key, n, lane, width, limit, mine, row, 0)
-    top = wp.int64(limit)
-    counts = wp.tile_zeros(shape=(NB,), dtype=wp.int32, storage="shared")
-    barrier(counts)  # the row is written
-    rounds = (total + width - 1) // width
-    for r in range(rounds):
-        s = r * width + lane
-        q = int(0)
-        if s < total:
-            q = bucket_of(row[s], top)
-        wp.tile_scatter_add(counts, q, 1, s < total)
-    wp.tile_store(cursor[b], wp.tile_scan_exclusive(counts))
-    barrier(counts)  # the starts are stored
-    for r in range(rounds):
-        s = r * width + lane
-        if s < total:
-            v = row[s]
-            ordered[b, int(wp.atomic_add(cursor, b, bucket_of(v, top), 1))] = v
-    barrier(counts)  # every key is in its bucket, and the cursors are the buckets' ends
-    for q in range(lane, NB, width):
-        end = int(cursor[b, q])
-        begin = int(0)
-        if q > 0:
-            begin = int(cursor[b, q - 1])
-        sort_bucket(b, begin, end, ordered, idx)
+@wp.func
+def one_pass_candidates(key: wp.uint32, n: int, k: int, lane: int, width: int, row: wp.array(dtype=wp.int64),
+                        counter: wp.array2d(dtype=wp.int32), b: int, sync: Any, first_scale: wp.float64):
+    """The survivors of the first threshold (``first_limit``), each written at a slot a block
+    counter hands out as it is found: one hashing pass where counting, then writing, took two.
+    Returns (limit, total): k <= total <= CAP but for about one cloud in 10^5, where the caller
+    searches as before. The slots' order is the lanes' race, which the sort after makes exact.
+    ``first_scale`` (1 but in a test) scales the first threshold."""
+    limit = wp.uint32(wp.int64(first_limit(n, k) * first_scale))
     if lane == 0:
-        limits[b] = top
-    if src.shape[0] > 0:
-        # the gather in the same launch (a launch of its own took 70-87 us for 500 x 4,096
-        # rows): a lane a rank, after the barrier that makes every bucket's indices visible
-        barrier(counts)
-        for i in range(lane, k, width):
-            points[b, i] = src[b, int(idx[b, i])]
+        counter[b, 0] = 0
+    barrier(sync)
+    for j in range(lane, n, width):
+        r = draw_at(key, j) >> wp.uint32(1)
+        if r < limit:
+            s = int(wp.atomic_add(counter, b, 0, 1))
+            if s < CAP:
+                row[s] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+    barrier(sync)
+    return limit, int(counter[b, 0])
+
+
+def _sample_sorted(one_pass: bool = True, upto: int = len(PHASES), first_scale: float = 1.0):
+    """The kernel's body: ``one_pass``, the candidates found in one hashing pass (else counted,
+    then written: session 22's form); ``upto``, how many of ``PHASES`` it runs; ``first_scale``,
+    the one pass's threshold scaled (below 1: too few found, so the search after it always runs,
+    a test's way to reach what about one cloud in 10^5 reaches)."""
+
+    def sample_sorted(
+        # inputs
+        seed: wp.uint32,
+        n: int,
+        src: wp.array2d(dtype=vec6),  # (B, n) the clouds' rows, or (0, 0): indices only
+        # scratch
+        keys: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates, in the order found
+        cursor: wp.array2d(dtype=wp.int32),  # (B, NB): a counter, then the buckets' write cursors
+        ordered: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates in key order
+        # outputs
+        limits: wp.array(dtype=wp.int64),  # (B,) each cloud's threshold
+        idx: wp.array2d(dtype=wp.int64),  # (B, k): the point indices of the k smallest keys
+        points: wp.array2d(dtype=vec6),  # (B, k): src's rows at idx, where src is given
+    ):
+        b, lane = wp.tid()
+        width = wp.block_dim()
+        k = idx.shape[1]
+        key = cloud_key(seed, wp.uint32(3), b)
+        row = keys[b]
+        # the bucket counts, and after the scan each bucket's first slot
+        counts = wp.tile_zeros(shape=(NB,), dtype=wp.int32, storage="shared")
+        limit = wp.uint32(0)
+        total = int(0)
+        if wp.static(one_pass):
+            limit, total = one_pass_candidates(key, n, k, lane, width, row, cursor, b, counts,
+                                               wp.float64(wp.static(first_scale)))
+        if total < k or total > CAP:  # the same for every lane of the block
+            limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
+            if not written:
+                write_candidates(key, n, lane, width, limit, mine, row, 0)
+        top = wp.int64(limit)
+        if lane == 0:
+            limits[b] = top
+        scale = bucket_scale(top)
+        rounds = (total + width - 1) // width
+        if wp.static(upto > 1):
+            barrier(counts)  # the row is written
+            for r in range(rounds):
+                s = r * width + lane
+                q = int(0)
+                if s < total:
+                    q = bucket_at(row[s], scale)
+                wp.tile_scatter_add(counts, q, 1, s < total)
+            starts = wp.tile_scan_exclusive(counts)
+            wp.tile_store(cursor[b], starts)
+            wp.tile_assign(counts, starts)
+        if wp.static(upto > 2):
+            barrier(counts)  # the starts are stored, and kept in shared memory
+            for r in range(rounds):
+                s = r * width + lane
+                if s < total:
+                    v = row[s]
+                    ordered[b, int(wp.atomic_add(cursor, b, bucket_at(v, scale), 1))] = v
+        if wp.static(upto > 3):
+            barrier(counts)  # every key is in its bucket
+            for q in range(lane, NB, width):
+                end = total
+                if q + 1 < NB:
+                    end = int(wp.tile_extract(counts, q + 1))
+                sort_bucket(b, int(wp.tile_extract(counts, q)), end, ordered, idx)
+        if wp.static(upto > 4):
+            if src.shape[0] > 0:
+                # the gather in the same launch (a launch of its own took 70-87 us for 500 x 4,096
+                # rows): a lane a rank, after the barrier that makes every bucket's indices visible
+                barrier(counts)
+                for i in range(lane, k, width):
+                    points[b, i] = src[b, int(idx[b, i])]
+
+    return sample_sorted
 
 
 # the kernel with no register cap, at any block_dim the registers allow (the tuning benchmark's
 # widths): 120 registers a lane, so one 512-lane block fills an SM's register file (ncu, H100,
 # session 22: 25% occupancy)
-sample_sorted_kernel = wp.kernel(sample_sorted, name="sample_sorted_kernel")
+sample_sorted_kernel = wp.kernel(_sample_sorted(), name="sample_sorted_kernel")
 # the same kernel with its registers capped by __launch_bounds__(lanes, blocks an SM), so that
 # more blocks share an SM. H100, session 22 (500 x 61,200 -> 4,096, the kernel alone, indices /
 # with the gather): uncapped 512 lanes 0.276 / 0.363 ms; (512, 2) 64 registers 0.250 / 0.327;
 # (256, 3) 80 registers 0.316 / 0.396; (256, 4) 64 registers 0.286 / 0.373
-BOUNDED = {bounds: wp.kernel(sample_sorted, name=f"sample_sorted_{bounds[0]}x{bounds[1]}_kernel", launch_bounds=bounds)
+BOUNDED = {bounds: wp.kernel(_sample_sorted(), name=f"sample_sorted_{bounds[0]}x{bounds[1]}_kernel",
+                             launch_bounds=bounds)
            for bounds in ((512, 2), (1024, 1), (256, 3), (256, 4))}
 LAUNCH_BOUNDS = (512, 2)  # what a launch that names neither block_dim nor bounds takes
+
+
+@functools.lru_cache(maxsize=None)
+def profile_kernel(one_pass: bool, upto: int = len(PHASES), first_scale: float = 1.0) -> wp.Kernel:
+    """The kernel at ``LAUNCH_BOUNDS`` in a module of its own (compiled only where launched),
+    built by ``_sample_sorted(one_pass, upto, first_scale)``: bench/sample_phases.py times each
+    step by the difference, and the two forms of the first; a test forces the search."""
+    tag = f"{int(one_pass)}_{upto}_{int(first_scale * 100)}"
+    return wp.kernel(_sample_sorted(one_pass, upto, first_scale), name=f"sample_sorted_{tag}_kernel",
+                     launch_bounds=LAUNCH_BOUNDS, module="unique")
+
 
 _NO_ROWS: dict = {}
 
@@ -118,7 +178,7 @@ def launch_sample_sorted(seed: int, n: int, keys: wp.array, cursor: wp.array, or
                          limits: wp.array, idx: wp.array, device: wp.DeviceLike,
                          stream: Optional[wp.Stream] = None, block_dim: Optional[int] = None,
                          src: Optional[wp.array] = None, points: Optional[wp.array] = None,
-                         bounds: Optional[tuple] = None) -> None:
+                         bounds: Optional[tuple] = None, kernel: Optional[wp.Kernel] = None) -> None:
     """idx (B, k) int64: per cloud of n points, the point indices of its k smallest random keys
     (``sampling``'s keys for ``seed``), in key order; k <= ``sampling.MAX_SAMPLE`` < n.
 
@@ -127,7 +187,7 @@ def launch_sample_sorted(seed: int, n: int, keys: wp.array, cursor: wp.array, or
     without a register cap (the tuning benchmarks sweep it). ``src`` (B, n) and ``points`` (B, k) vec6, both or neither:
     points[b, i] = src[b, idx[b, i]], the sampled rows, in the same launch. ``bounds``: a key of
     ``BOUNDED`` (the kernel with capped registers, at its lanes). Neither block_dim nor bounds:
-    ``BOUNDED[LAUNCH_BOUNDS]``."""
+    ``BOUNDED[LAUNCH_BOUNDS]``. ``kernel``: one of ``profile_kernel``'s instead."""
     B = idx.shape[0]
     if (src is None) != (points is None):
         raise ValueError("src, points: give both (the rows to gather and where they go) or neither")
@@ -136,11 +196,14 @@ def launch_sample_sorted(seed: int, n: int, keys: wp.array, cursor: wp.array, or
         src = points = _NO_ROWS.get(dev.alias)
         if src is None:
             src = points = _NO_ROWS[dev.alias] = wp.empty((0, 0), dtype=vec6, device=dev)
-    if block_dim is None and bounds is None:
-        bounds = LAUNCH_BOUNDS
-    kernel = sample_sorted_kernel
-    if bounds is not None:
-        kernel, block_dim = BOUNDED[tuple(bounds)], bounds[0]
+    if kernel is not None:
+        block_dim = LAUNCH_BOUNDS[0]
+    else:
+        if block_dim is None and bounds is None:
+            bounds = LAUNCH_BOUNDS
+        kernel = sample_sorted_kernel
+        if bounds is not None:
+            kernel, block_dim = BOUNDED[tuple(bounds)], bounds[0]
     replay.launch_tiled(kernel, dim=[B], inputs=[wp.uint32(seed), n, src],
                         outputs=[keys, cursor, ordered, limits, idx, points], device=device, stream=stream,
                         block_dim=block_dim)
