@@ -22,9 +22,9 @@ import tempfile
 
 # module -> block sizes bench/fps_tune.py and bench/downsample.py launch it with besides its own
 EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (128, 256, 1024)}
-# samplesort.profile_kernel's arguments of the kernels bench/sample_phases.py and the tests launch
-# (each a module of its own)
-PROFILE_KERNELS = [(True, upto) for upto in range(1, 6)] + [(False, 1), (False, 5), (True, 5, 0.5)]
+# samplesort.profile_kernel's arguments of the kernels bench/sample_phases.py launches (each a
+# module of its own)
+PROFILE_KERNELS = [(upto,) for upto in range(1, 6)]
 
 
 def build(out: pathlib.Path, arch: int = 90, modules=None, extra=None) -> list[str]:

@@ -3,9 +3,8 @@
 Kernels that stop after each of ``samplesort.PHASES`` (candidates, count, scatter, sort, gather)
 are timed alone on the same scratch; a step's cost is the difference from the kernel before it
 (the steps of a block a cloud run one after another, but the blocks of a wave overlap, so this
-is the step's share of the launch, not its latency). Also session 22's first step (the candidates
-counted, then written: two hashing passes) beside the one pass, and the library's kernel (the
-same code as the last step, in its own module) to check the profile kernels are the same build.
+is the step's share of the launch, not its latency); the library's kernel after them (the
+same code as the last, built in the library's module).
 
     python -m warp_obs.bench.sample_phases [--device cuda] [--clouds 500] [--points 61200] [--num 4096]
 """
@@ -46,27 +45,22 @@ def run(device: str | None = None, clouds: int = 500, points: int = 61200, num: 
             samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), kernel=kernel, **gather)
         return timeit(call, dev, repeats) * 1e3
 
+    def same() -> str:
+        ok = torch.equal(idx, want) and torch.equal(out_rows, want_rows)
+        idx.zero_()
+        out_rows.zero_()
+        return "" if ok else " (DIFFER)"
+
     out = [f"{device_name(dev)}: {B} x {N} -> {M}, the one-launch sample step by step "
            f"({samplesort.LAUNCH_BOUNDS[0]} lanes, {samplesort.LAUNCH_BOUNDS[1]} blocks an SM)"]
-    before = 0.0
+    before, steps = 0.0, []
     for upto, phase in enumerate(samplesort.PHASES, 1):
-        t = time(samplesort.profile_kernel(True, upto))
-        out.append(f"  up to {phase:<10} {t:.3f} ms  (+{t - before:.3f})")
+        t = time(samplesort.profile_kernel(upto))
+        steps.append(f"{phase} +{t - before:.3f}")
         before = t
-    full_ok = torch.equal(idx, want) and torch.equal(out_rows, want_rows)
-    idx.zero_()
-    out_rows.zero_()
-    t_two = time(samplesort.profile_kernel(False))
-    two_ok = torch.equal(idx, want) and torch.equal(out_rows, want_rows)
-    t_cand = time(samplesort.profile_kernel(False, 1))
-    idx.zero_()
+    out.append(f"  the steps: {before:.3f} ms{same()} = " + ", ".join(steps))
     t_lib = time()
-    lib_ok = torch.equal(idx, want)
-    out.append(f"  candidates counted, then written (two passes): {t_cand:.3f} ms alone, {t_two:.3f} ms the whole "
-               f"kernel{'' if two_ok else ' (DIFFER)'}; one pass, the whole kernel {before:.3f}"
-               f"{'' if full_ok else ' (DIFFER)'}")
-    out.append(f"  the library's kernel (samplesort.BOUNDED[{samplesort.LAUNCH_BOUNDS}]) {t_lib:.3f} ms"
-               f"{'' if lib_ok else ' (DIFFER)'}")
+    out.append(f"  the library's kernel (samplesort.BOUNDED[{samplesort.LAUNCH_BOUNDS}]) {t_lib:.3f} ms{same()}")
     return out
 
 

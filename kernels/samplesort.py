@@ -8,14 +8,16 @@ visits the ~k + 4 sqrt(k) filled slots of the cloud's row rather than all ``CAP`
 
 CUDA's default since session 22 (``downsample.CUDA_SORT = "fused"``), with its registers capped
 so that two 512-lane blocks share an SM (``LAUNCH_BOUNDS``), and with ``downsample_pcd``'s gather
-of the sampled rows in the same launch. H100, session 22 (500 clouds of 61,200 points -> 4,096,
-bench/downsample.py): the kernel alone 0.250 ms (indices) and 0.327 ms (with the gather), the
-counting sort's five launches and the gather 0.37 ms of kernels (torch.profiler). What bounds it
-(bench/RESULTS.md): the gather, ~2 M random 24-byte rows out of 734 MB, is at the DRAM's rate
-(77-91 us in every form, a launch of its own or here), and the sort steps in a block a cloud are
-latency-bound (global atomics, insertion sorts a lane a run of buckets). Session 21's two other
-forms, one hashing pass into each lane's column of a staging row and that with the threshold
-search in a launch of its own, were slower (275-302 us on an H200) and were removed.
+of the sampled rows in the same launch. Since session 23 the buckets come from a float32 scale
+(``bucketsort.bucket_at``: an int64 division ran twice a key) and the bucket starts stay in shared
+memory for the sort. H200, session 23 (500 clouds of 61,200 points -> 4,096,
+bench/sample_phases.py): 0.274 ms with the gather (session 22's code 0.314-0.332), of which
+the candidates (two hashing passes over every point) 106 us, count 14, scatter 41, sort 52,
+gather 61. Tried and slower as a whole (bench/RESULTS.md, session 23): one hashing pass with a
+block counter handing out the slots (candidates 127 us), a survivor mask so that the second pass
+hashes only the survivors (candidates 97 us but the kernel 0.284-0.337 ms: its local memory), the
+buckets sorted in shared memory (0.377), four gathered rows in flight a lane (0.297). Session
+21's staging-row forms were slower too (275-302 us on an H200).
 """
 
 import functools
@@ -26,7 +28,7 @@ import warp as wp
 from . import replay
 from .bucketsort import NB, bucket_at, bucket_scale, sort_bucket
 from .pointcloud import vec6
-from .sampling import CAP, candidate_limit, cloud_key, draw_at, first_limit, write_candidates, KEY_SHIFT
+from .sampling import candidate_limit, cloud_key, write_candidates
 
 # a block a cloud: 500 clouds of 256 lanes leave an H100's SMs about half full (session 20's
 # ncu of the candidate pass: 35% occupancy), so the block is wider than the other modules'
@@ -48,33 +50,8 @@ def barrier(t: Any):
     wp.tile_scatter_add(t, 0, 0, False)
 
 
-@wp.func
-def one_pass_candidates(key: wp.uint32, n: int, k: int, lane: int, width: int, row: wp.array(dtype=wp.int64),
-                        counter: wp.array2d(dtype=wp.int32), b: int, sync: Any, first_scale: wp.float64):
-    """The survivors of the first threshold (``first_limit``), each written at a slot a block
-    counter hands out as it is found: one hashing pass where counting, then writing, took two.
-    Returns (limit, total): k <= total <= CAP but for about one cloud in 10^5, where the caller
-    searches as before. The slots' order is the lanes' race, which the sort after makes exact.
-    ``first_scale`` (1 but in a test) scales the first threshold."""
-    limit = wp.uint32(wp.int64(first_limit(n, k) * first_scale))
-    if lane == 0:
-        counter[b, 0] = 0
-    barrier(sync)
-    for j in range(lane, n, width):
-        r = draw_at(key, j) >> wp.uint32(1)
-        if r < limit:
-            s = int(wp.atomic_add(counter, b, 0, 1))
-            if s < CAP:
-                row[s] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
-    barrier(sync)
-    return limit, int(counter[b, 0])
-
-
-def _sample_sorted(one_pass: bool = True, upto: int = len(PHASES), first_scale: float = 1.0):
-    """The kernel's body: ``one_pass``, the candidates found in one hashing pass (else counted,
-    then written: session 22's form); ``upto``, how many of ``PHASES`` it runs; ``first_scale``,
-    the one pass's threshold scaled (below 1: too few found, so the search after it always runs,
-    a test's way to reach what about one cloud in 10^5 reaches)."""
+def _sample_sorted(upto: int = len(PHASES)):
+    """The kernel's body, running the first ``upto`` of ``PHASES``."""
 
     def sample_sorted(
         # inputs
@@ -83,7 +60,7 @@ def _sample_sorted(one_pass: bool = True, upto: int = len(PHASES), first_scale: 
         src: wp.array2d(dtype=vec6),  # (B, n) the clouds' rows, or (0, 0): indices only
         # scratch
         keys: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates, in the order found
-        cursor: wp.array2d(dtype=wp.int32),  # (B, NB): a counter, then the buckets' write cursors
+        cursor: wp.array2d(dtype=wp.int32),  # (B, NB): the buckets' write cursors
         ordered: wp.array2d(dtype=wp.int64),  # (B, CAP): the candidates in key order
         # outputs
         limits: wp.array(dtype=wp.int64),  # (B,) each cloud's threshold
@@ -95,22 +72,16 @@ def _sample_sorted(one_pass: bool = True, upto: int = len(PHASES), first_scale: 
         k = idx.shape[1]
         key = cloud_key(seed, wp.uint32(3), b)
         row = keys[b]
-        # the bucket counts, and after the scan each bucket's first slot
-        counts = wp.tile_zeros(shape=(NB,), dtype=wp.int32, storage="shared")
-        limit = wp.uint32(0)
-        total = int(0)
-        if wp.static(one_pass):
-            limit, total = one_pass_candidates(key, n, k, lane, width, row, cursor, b, counts,
-                                               wp.float64(wp.static(first_scale)))
-        if total < k or total > CAP:  # the same for every lane of the block
-            limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
-            if not written:
-                write_candidates(key, n, lane, width, limit, mine, row, 0)
+        limit, total, mine, written = candidate_limit(key, n, k, lane, width, row, 0)
+        if not written:
+            write_candidates(key, n, lane, width, limit, mine, row, 0)
         top = wp.int64(limit)
         if lane == 0:
             limits[b] = top
         scale = bucket_scale(top)
         rounds = (total + width - 1) // width
+        # the bucket counts, and after the scan each bucket's first slot
+        counts = wp.tile_zeros(shape=(NB,), dtype=wp.int32, storage="shared")
         if wp.static(upto > 1):
             barrier(counts)  # the row is written
             for r in range(rounds):
@@ -129,13 +100,13 @@ def _sample_sorted(one_pass: bool = True, upto: int = len(PHASES), first_scale: 
                 if s < total:
                     v = row[s]
                     ordered[b, int(wp.atomic_add(cursor, b, bucket_at(v, scale), 1))] = v
-        if wp.static(upto > 3):
-            barrier(counts)  # every key is in its bucket
-            for q in range(lane, NB, width):
-                end = total
-                if q + 1 < NB:
-                    end = int(wp.tile_extract(counts, q + 1))
-                sort_bucket(b, int(wp.tile_extract(counts, q)), end, ordered, idx)
+            if wp.static(upto > 3):
+                barrier(counts)  # every key is in its bucket
+                for q in range(lane, NB, width):
+                    end = total
+                    if q + 1 < NB:
+                        end = int(wp.tile_extract(counts, q + 1))
+                    sort_bucket(b, int(wp.tile_extract(counts, q)), end, ordered, idx)
         if wp.static(upto > 4):
             if src.shape[0] > 0:
                 # the gather in the same launch (a launch of its own took 70-87 us for 500 x 4,096
@@ -162,13 +133,11 @@ LAUNCH_BOUNDS = (512, 2)  # what a launch that names neither block_dim nor bound
 
 
 @functools.lru_cache(maxsize=None)
-def profile_kernel(one_pass: bool, upto: int = len(PHASES), first_scale: float = 1.0) -> wp.Kernel:
-    """The kernel at ``LAUNCH_BOUNDS`` in a module of its own (compiled only where launched),
-    built by ``_sample_sorted(one_pass, upto, first_scale)``: bench/sample_phases.py times each
-    step by the difference, and the two forms of the first; a test forces the search."""
-    tag = f"{int(one_pass)}_{upto}_{int(first_scale * 100)}"
-    return wp.kernel(_sample_sorted(one_pass, upto, first_scale), name=f"sample_sorted_{tag}_kernel",
-                     launch_bounds=LAUNCH_BOUNDS, module="unique")
+def profile_kernel(upto: int) -> wp.Kernel:
+    """The kernel at ``LAUNCH_BOUNDS`` running the first ``upto`` of ``PHASES``, in a module of its
+    own (compiled only where launched): bench/sample_phases.py times each step by the difference."""
+    return wp.kernel(_sample_sorted(upto), name=f"sample_sorted_{upto}_kernel", launch_bounds=LAUNCH_BOUNDS,
+                     module="unique", enable_backward=False)
 
 
 _NO_ROWS: dict = {}

@@ -117,3 +117,14 @@ def test_online_plan_note_builds_every_variant_of_the_cuda_plans(monkeypatch, cl
         assert "the block picks 1.00 ms" in note
     assert "exchange key" in note or plan.exchange == "key"
     assert "exchange point 1.00 ms" in note and "exchange line 1.00 ms" in note
+
+
+def test_sample_phases_builds_each_step_and_checks_the_whole():
+    # the step-by-step profile: a kernel a step, the last one the library's sample (its rows
+    # checked against torch's sort path), every step timed
+    from warp_obs.bench import sample_phases
+
+    lines = sample_phases.run("cpu", clouds=2, points=6000, num=700, repeats=1)
+    assert len(lines) == 3 and not any("DIFFER" in line for line in lines), lines
+    for phase in ("candidates +", "count +", "scatter +", "sort +", "gather +"):
+        assert phase in lines[1]

@@ -200,9 +200,8 @@ def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
         sample_without_replacement(B, N, k, seed, device, sort="radix")
 
 
-@pytest.mark.parametrize("launch", [{}, {"block_dim": 512}, {"bounds": (1024, 1)}, {"bounds": (256, 4)},
-                                    {"profile": (False, 5, 1.0)}, {"profile": (True, 5, 0.5)}],
-                         ids=["default", "uncapped", "1024x1", "256x4", "two-passes", "search-after-one-pass"])
+@pytest.mark.parametrize("launch", [{}, {"block_dim": 512}, {"bounds": (1024, 1)}, {"bounds": (256, 4)}],
+                         ids=["default", "uncapped", "1024x1", "256x4"])
 @pytest.mark.parametrize("B,N,k", [(2, 40000, 7168), (3, 20000, 1500), (2, 7000, 6000)])
 def test_one_launch_sample_on_stale_scratch(device, B, N, k, launch):
     # the one-launch form called directly on scratch left by something else (not zeros): the
@@ -220,11 +219,7 @@ def test_one_launch_sample_on_stale_scratch(device, B, N, k, launch):
     idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
     seed = 5 + k
     # launch: the default (registers capped, two 512-lane blocks an SM on CUDA), the kernel
-    # without the cap, other caps: the same code; session 22's candidates (counted, then
-    # written), and the one pass's threshold halved so that the search runs after it, on the
-    # row and counter the pass left (what about one cloud in 10^5 meets)
-    if "profile" in launch:
-        launch = {"kernel": samplesort.profile_kernel(*launch["profile"])}
+    # without the cap, other caps: the same code
     src = torch.randn((B, N, 6), device=dev)
     points = torch.full((B, k, 6), -9.0, device=dev)
     samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)),
