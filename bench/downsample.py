@@ -159,11 +159,14 @@ def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list
     points = torch.empty((B, M, 6), device=dev)
     gather = dict(src=tb.as_warp(rows, dtype=vec6), points=tb.as_warp(points, dtype=vec6))
     want_rows = rows.gather(1, want.unsqueeze(-1).expand(B, M, 6))
-    t = timeit(lambda: samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev),
-                                                       block_dim=samplesort.BLOCK_DIM, **gather), dev, repeats)
-    same = torch.equal(idx, want) and torch.equal(points, want_rows)
-    out.append(f"fused launched alone at {samplesort.BLOCK_DIM} lanes with the gather {t * 1e3:.3f} ms"
-               f"{'' if same else ' (ROWS DIFFER)'}")
+    try:  # the uncapped kernel at its module's width: a form the registers may refuse (session 23's mask form)
+        t = timeit(lambda: samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev),
+                                                           block_dim=samplesort.BLOCK_DIM, **gather), dev, repeats)
+        same = torch.equal(idx, want) and torch.equal(points, want_rows)
+        out.append(f"fused launched alone at {samplesort.BLOCK_DIM} lanes with the gather {t * 1e3:.3f} ms"
+                   f"{'' if same else ' (ROWS DIFFER)'}")
+    except Exception as exc:
+        out.append(f"fused at {samplesort.BLOCK_DIM} lanes with the gather failed: {type(exc).__name__}: {exc}")
     for bounds in samplesort.BOUNDED:  # registers capped so that more blocks share an SM (the default first)
         for how, kw in (("", {}), (" with the gather", gather)):
             points.zero_()
