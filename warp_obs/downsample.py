@@ -293,7 +293,7 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
 # session 22 (500 x 61,200 -> 4,096, the call with its gather a launch of its own): "fused"
 # 0.377 ms a call against the counting sort's four launches' 0.429 (indices 0.311 against 0.334);
 # with the gather in the launch and the registers capped (kernels/samplesort.py), H200: the
-# call 0.323 ms against 0.433
+# call 0.323 ms against 0.433 (session 23, float32 buckets: 0.286 against 0.396)
 CUDA_SORT = "fused"
 # whether downsample_pcd's one-launch sample also gathers the rows (else a launch of its own;
 # H100, session 22, uncapped: the call 0.384 against 0.397 ms; H200, capped: 0.323 against 0.342)
