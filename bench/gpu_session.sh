@@ -21,6 +21,8 @@
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
 #            tests and the job, NVDEC against CPU decoding
 #   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
+#   nvdec_workers: the carry of nvdec_e2e: the node's rate with 1-8 episodes converting at once,
+#            and the job's episode through the loaders alone
 #   fuse_quick: the kernels' carry: fuse + crop and its host work (about two minutes)
 #   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
 #            will do): one stream in 1-14 threads by PyNvVideoCodec and PyAV, decoder use logged
@@ -29,7 +31,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -90,6 +92,13 @@ wait_torch_cluster() {
 
 # the CUDA tests of the files (and pytest options) given, for at most $1 seconds, the last $2
 # lines of their log shown
+# Warp's CPU compiler, left out of the bundle: back in place when the call carries it
+cpu_backend() {
+  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
+    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
+  fi
+}
+
 pytest_cuda() {
   local t=$1 n=$2
   shift 2
@@ -120,9 +129,7 @@ nvdec_e2e)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
   # NVDEC's tests, then the job with NVDEC and with CPU decoding (session 21 ran the job's kernels
   # on a stream of their own against torch's default one here: no gain, so it was not kept)
-  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
-    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
-  fi
+  cpu_backend
   if [[ ${NVDEC_TESTS:-1} == 1 ]]; then  # NVDEC_TESTS=0: the job alone (tests already run on this code)
     step "pytest: NVDEC against CPU decoding"
     within 150 python -m pytest -q -p no:cacheprovider tests/test_nvdec.py 2>&1 | tee "$OUT/pytest_video.log" | tail -8
@@ -134,11 +141,24 @@ nvdec_e2e)
 nvdec_loaders)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
   # The job's six loaders without the job (NVDEC and CPU decoding), and an NVDEC thread's steps
-  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
-    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
-  fi
+  cpu_backend
   step "the loaders alone (one stream, an episode's six; NVDEC, CPU)"
   within "${LOADERS_S:-240}" python -m warp_obs.bench.nvdec_loaders --frames "${FRAMES:-600}" 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
+nvdec_workers)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # The node's rate with several episodes converting at once (K worker processes on the GPU),
+  # NVDEC and CPU decoding; then the job's own streams through the six loaders alone, against
+  # the probe's streams (the job ran 4x slower than its loaders alone, with either decoder)
+  cpu_backend
+  step "bench e2e_workers (1000-frame episodes; NVDEC: 1, 2, 4, 8 workers; CPU decoding: 1, 2, 4)"
+  within 230 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 8 \
+    --decoders nvdec 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  within 120 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 \
+    --decoders cpu 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the loaders alone on the job's episode (its head camera and a wrist)"
+  within "${LOADERS_S:-150}" python -m warp_obs.bench.nvdec_loaders --episode /tmp/e2e 2>&1 |
     grep -v Deprecation | tee "$OUT/loaders.log"
   ;;
 fuse_quick)
@@ -287,9 +307,7 @@ fps)
 nvdec)
   # a short lease after `fps` on the same machine (Warp installed there): NVDEC alone. Carry
   # .gpu-extra/warp-clang.so.xz too: the CPU-decoding side of the comparison runs Warp on the CPU
-  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
-    xz -dc .gpu-extra/warp-clang.so.xz >/tmp/site/warp/bin/warp-clang.so
-  fi
+  cpu_backend
   # session 10: NVDEC opens and is exact, but six streams from one context gave 441 episode
   # frames/s against 1,330-2,812 a stream alone: the probes first (opening apart from decoding,
   # six streams in threads and in processes; then NVIDIA's own binding, PyNvVideoCodec, the
@@ -309,10 +327,7 @@ nvdec)
   within 40 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"
   ;;
 video)
-  site=/tmp/site
-  if [[ -f .gpu-extra/warp-clang.so.xz && ! -f $site/warp/bin/warp-clang.so ]]; then
-    xz -dc .gpu-extra/warp-clang.so.xz >"$site/warp/bin/warp-clang.so"
-  fi
+  cpu_backend
   python -c "import warp as wp; wp.init(); print('warp cpu backend:', wp.is_cpu_available())" | tee -a "$OUT/summary.txt"
   step "NVDEC in torch's context (no Warp: PyAV, torch and CuPy only)"
   within 60 python bench/nvdec_context.py 2>&1 | grep -v Deprecation | tee "$OUT/nvdec_context.log"

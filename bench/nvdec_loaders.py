@@ -10,7 +10,11 @@ here. (Session 21's run used the loaders' default stride of 1, overlapping batch
 rates counted every window and are void; its step times stand, with the main thread's extra
 work a batch competing for the interpreter.)
 
-    python -m warp_obs.bench.nvdec_loaders [--frames 600] [--batch 50]
+    python -m warp_obs.bench.nvdec_loaders [--frames 600] [--batch 50] [--episode DIR]
+
+``--episode DIR``: the streams of the synthetic episode that bench/e2e.py writes (``--data DIR``),
+head camera and one wrist, instead of the probe's own: the job's content, so that the loaders'
+rate here and the job's compare.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
+import os
 import threading
 import time
 
@@ -68,6 +73,27 @@ class StepTimes:
                          for k in self.totals)
 
 
+def episode_streams(folder: str, episode: int = 10) -> dict:
+    """The four kinds of stream from a written episode: the head camera's and a wrist's."""
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.constants import ROBOT_CAMERA_NAMES
+
+    videos = EpisodePaths.of(folder, 0, episode).videos
+    wrist = next(c for c in ROBOT_CAMERA_NAMES["R1Pro"] if c != "head")
+    return {"rgb": videos[("head", "rgb")], "depth": videos[("head", "depth_linear")],
+            "rgb480": videos[(wrist, "rgb")], "depth480": videos[(wrist, "depth_linear")]}
+
+
+def describe(files: dict) -> None:
+    """Each stream's frames and coded bytes a frame (decoding time follows the bitstream)."""
+    import av
+
+    for kind, path in files.items():
+        with av.open(path) as c:
+            n = c.streams.video[0].frames
+        print(f"{kind}: {n} frames, {os.path.getsize(path) / max(n, 1) / 1e3:.1f} kB a frame ({path})", flush=True)
+
+
 def _sync() -> None:
     if torch.cuda.is_available():
         torch.cuda.synchronize()
@@ -113,11 +139,13 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--batch", type=int, default=50)
+    p.add_argument("--episode", default=None, help="the folder of bench/e2e.py's episode (its --data)")
     a = p.parse_args(argv)
     cuda = torch.cuda.is_available()
     _sync()
     print(f"GPU {torch.cuda.get_device_name(0)}" if cuda else "no GPU: CPU decoding only", flush=True)
-    files = write_streams(a.frames)
+    files = episode_streams(a.episode) if a.episode else write_streams(a.frames)
+    describe(files)
     episode = [KINDS[0], KINDS[1], KINDS[2], KINDS[3], KINDS[2], KINDS[3]]
     for decoder in ("nvdec", "cpu") if cuda else ("cpu",):
         for kind in KINDS:

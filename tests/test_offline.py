@@ -31,8 +31,8 @@ def test_rgbd_vid_to_pcd_layout_and_values(episode, tmp_path, device):
     assert res["path"] == os.path.join(folder, "pcd_vid", "task-0000", f"episode_{ep.episode_id:08d}.hdf5")
     assert res["frames"] == 12
     t = res["timing"]
-    assert set(t) == {"decode_wait", "transfer", "kernels", "download", "hdf5_write"}
-    assert all(v >= 0 for v in t.values()) and t["kernels"] > 0 and t["decode_wait"] > 0
+    assert set(t) == {"open", "decode_wait", "transfer", "kernels", "download", "hdf5_write"}
+    assert all(v >= 0 for v in t.values()) and t["kernels"] > 0 and t["decode_wait"] > 0 and t["open"] > 0
     assert sum(t.values()) <= res["seconds"]
     with h5py.File(res["path"]) as f:
         d = f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"]

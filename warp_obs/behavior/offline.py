@@ -141,7 +141,9 @@ def _publish(tmp_path: str, out_path: str) -> None:
 class _StepClock:
     """The opt-in time split of ``rgbd_vid_to_pcd``: seconds a step, summed over batches."""
 
-    STEPS = ("decode_wait", "transfer", "kernels", "download", "hdf5_write")
+    # open: the six loaders opened and checked (on NVDEC each one's decoder is opened twice:
+    # the probe of its first frame, then for the decoding thread)
+    STEPS = ("open", "decode_wait", "transfer", "kernels", "download", "hdf5_write")
     # steps that end with device work in flight: timed to its end
     SYNCED = ("transfer", "kernels")
 
@@ -215,7 +217,8 @@ def rgbd_vid_to_pcd(
     -------
     dict with ``path``, ``frames``, ``seconds``, ``frames_per_s``, ``device`` and ``timing``:
     None, or with ``timing=True`` the seconds spent waiting for decoded frames, in host->device
-    transfer, in kernels, in device->host copies and waiting for the HDF5 writer.
+    transfer, in kernels, in device->host copies and waiting for the HDF5 writer, and opening
+    the loaders.
     """
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
@@ -233,8 +236,10 @@ def rgbd_vid_to_pcd(
     clock = _StepClock(dev) if timing else None
 
     with contextlib.ExitStack() as stack:
+        _lap(clock, None)
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
                                             decoder)
+        _lap(clock, "open")
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
         tmp_path = claims.temp_path(paths.out)
         bar = None

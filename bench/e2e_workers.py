@@ -1,0 +1,110 @@
+"""The offline job as a node runs it: K worker processes converting episodes at once on one GPU
+(as K CLI workers sharing a job through its claims, or Ray tasks), NVDEC against CPU decoding.
+
+One episode's ``rgbd_vid_to_pcd`` is bound by its six decoding threads (bench/e2e.py: on an
+H200 about 257 frames/s with NVDEC, 564 with CPU decoding); the GPU's seven NVDEC engines and
+its SMs are far from busy. A node converting thousands of episodes runs several at once, so
+this measures the node's frames/s with 1, 2, 4... workers: each worker process converts a short
+episode first (untimed: CUDA, Warp and NVDEC's first opening), waits for the others, then
+converts the full episode into an output of its own; the rate is every worker's frames over
+the wall time from the common start to the last worker's end.
+
+    python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import tempfile
+import time
+
+import torch
+
+from .common import best_device
+
+EPISODE, WARMUP_EPISODE = 10, 11
+
+
+def _worker(folder: str, device: str, decoder: str, index: int, ready, go, results) -> None:
+    try:
+        from warp_obs.behavior.offline import rgbd_vid_to_pcd
+
+        out = os.path.join(folder, f"out-{decoder}-w{index}")
+        rgbd_vid_to_pcd(folder, 0, WARMUP_EPISODE, WARMUP_EPISODE, device=device, progress=False, decoder=decoder,
+                        out_dir=out)
+        ready.put(index)
+        go.wait()
+        t0 = time.time()
+        res = rgbd_vid_to_pcd(folder, 0, EPISODE, EPISODE, device=device, progress=False, decoder=decoder,
+                              out_dir=out)
+        results.put((index, t0, time.time(), res["frames"], ""))
+    except BaseException as exc:  # reported by the parent
+        ready.put(index)
+        results.put((index, 0.0, 0.0, 0, f"{type(exc).__name__}: {exc}"))
+
+
+def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float = 600.0) -> str:
+    """K workers at once; the line the parent prints (frames/s of the node, and of each worker)."""
+    ctx = mp.get_context("spawn")  # CUDA in the parent: children must not fork it
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_worker, args=(folder, device, decoder, i, ready, go, results), daemon=True)
+             for i in range(k)]
+    for p in procs:
+        p.start()
+    try:
+        for _ in procs:
+            ready.get(timeout=timeout_s)
+        go.set()
+        got = [results.get(timeout=timeout_s) for _ in procs]
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    errors = [e for *_, e in got if e]
+    if errors:
+        line = f"{k} workers, decoder {decoder}: FAILED ({errors[0]})"
+    else:
+        start, end = min(g[1] for g in got), max(g[2] for g in got)
+        frames = sum(g[3] for g in got)
+        each = ", ".join(f"{g[3] / (g[2] - g[1]):.0f}" for g in sorted(got))
+        line = (f"{k} workers, decoder {decoder}: {frames / (end - start):.1f} frames/s on the node "
+                f"({frames} frames in {end - start:.2f} s; a worker's own rate {each})")
+    print(line, flush=True)
+    return line
+
+
+def main(argv=None) -> list:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--device", default=None)
+    p.add_argument("--data", default=None, help="reuse (or create) the synthetic episodes in this folder")
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
+    a = p.parse_args(argv)
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.demo.synthetic import write_episode
+
+    dev = torch.device(a.device) if a.device else best_device()
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
+    print(f"device {dev} ({name}), {os.cpu_count()} CPUs", flush=True)
+    folder = a.data or tempfile.mkdtemp(prefix="warp-obs-workers-")
+    render = "cuda:0" if dev.type == "cuda" else "cpu"
+    for ep, frames in ((EPISODE, a.frames), (WARMUP_EPISODE, 30)):
+        if not os.path.exists(EpisodePaths.of(folder, 0, ep).parquet):
+            t0 = time.perf_counter()
+            write_episode(folder, frames=frames, episode_id=ep, device=render)
+            print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
+    lines = []
+    for decoder in a.decoders:
+        if decoder == "nvdec" and dev.type != "cuda":
+            continue
+        for k in a.workers:
+            lines.append(run_workers(folder, str(dev), decoder, k))
+    return lines
+
+
+if __name__ == "__main__":
+    main()
