@@ -255,10 +255,11 @@ sampling)
   # widths) tested on CUDA, timed, laid out on a kernel timeline and under ncu
   step "pytest on CUDA (random sampling, replayed calls, streams)"
   pytest_cuda 80 12 tests/test_downsample.py tests/test_plans.py tests/test_cuda_streams.py
-  step "bench sample_phases (the one-launch sample step by step, then the library's kernel)"
-  within 60 python -m warp_obs.bench.sample_phases --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  # the goal's figure (the call) before the steps, for a lease cut short
   step "bench random sampling (every ordering, the call with each counting sort)"
   within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
+  step "bench sample_phases (the one-launch sample step by step, then the library's kernel)"
+  within 60 python -m warp_obs.bench.sample_phases --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (the pose check after the launches, on a side stream)"
   bench_fuse 45 20
   step "kernel timelines (random sampling by each counting sort, fuse + crop)"
