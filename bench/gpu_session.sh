@@ -258,6 +258,8 @@ sampling)
   # the goal's figure (the call) before the steps, for a lease cut short
   step "bench random sampling (every ordering, the call with each counting sort)"
   within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
+  step "bench h5_write (the offline job's HDF5 writer alone, on the node's CPUs)"
+  within 25 python -m warp_obs.bench.h5_write 2>&1 | tee -a "$OUT/bench.log"
   step "bench sample_phases (the one-launch sample step by step, then the library's kernel)"
   within 60 python -m warp_obs.bench.sample_phases --device cuda 2>&1 | tee -a "$OUT/bench.log"
   step "bench fused, host_overhead (the pose check after the launches, on a side stream)"

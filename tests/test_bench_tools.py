@@ -128,3 +128,15 @@ def test_sample_phases_builds_each_step_and_checks_the_whole():
     assert len(lines) == 3 and not any("DIFFER" in line for line in lines), lines
     for phase in ("candidates +", "count +", "scatter +", "sort +", "gather +"):
         assert phase in lines[1]
+
+
+def test_h5_write_reads_back_what_it_timed():
+    # bench/h5_write.py: the writer process's file holds the frames it was given (checked
+    # inside run), split by call, and the line names every batch's write
+    from warp_obs.bench import h5_write
+
+    lines = h5_write.run(n=25, batch=10, points=64, rounds=1)
+    assert len(lines) == 1 and "writes " in lines[0] and lines[0].count("/") >= 2
+    data = h5_write.frames(3, 8)
+    assert data.shape == (3, 8, 6) and data[..., 3:].max() <= 1.0 and data[..., 0].min() >= -0.2
+    assert np.unique(data[..., 0]).size == 24  # random frames, not constants
