@@ -149,8 +149,8 @@ nvdec_loaders)
 nvdec_workers)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
   # The node's rate with several episodes converting at once (K worker processes on the GPU),
-  # NVDEC and CPU decoding; then the job's own streams through the six loaders alone, against
-  # the probe's streams (the job ran 4x slower than its loaders alone, with either decoder)
+  # NVDEC and CPU decoding; then the job's own streams through the six loaders alone (their
+  # rate bounds one episode: session 22, 1,318 frames/s in all, 220 an episode, the job 257)
   cpu_backend
   step "bench e2e_workers (1000-frame episodes; NVDEC: 1, 2, 4, 8 workers; CPU decoding: 1, 2, 4)"
   within 230 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 8 \
