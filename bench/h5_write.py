@@ -70,7 +70,8 @@ def run(n: int = 1000, batch: int = 500, points: int = 4096, rounds: int = 2) ->
             line = (f"HDF5 writer, {n} x {points} x 6 float32 ({mb:.0f} MB) in batches of {batch}, round {r + 1}: "
                     f"{n / t['total']:.0f} frames/s ({t['total']:.2f} s: open {t['open']:.2f}, writes "
                     + "/".join(f"{w:.2f}" for w in t["writes"]) + f", close (last batch + fsync) {t['close']:.2f}; "
-                    f"compressed to {os.path.getsize(path) / data.nbytes:.0%}) | seed's way (h5py in the caller, no overlap) "
+                    f"compressed to {os.path.getsize(path) / data.nbytes:.0%}) | "
+                    f"seed's way (h5py in the caller, no overlap) "
                     f"{n / seed:.0f} frames/s ({seed:.2f} s)")
             print(line, flush=True)
             lines.append(line)
