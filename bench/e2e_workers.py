@@ -9,7 +9,7 @@ episode first (untimed: CUDA, Warp and NVDEC's first opening), waits for the oth
 converts the full episode into an output of its own; the rate is every worker's frames over
 the wall time from the common start to the last worker's end.
 
-    python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu]
+    python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu] [--data DIR]
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def main(argv=None) -> list:
     print(f"device {dev} ({name}), {os.cpu_count()} CPUs", flush=True)
     folder = a.data or tempfile.mkdtemp(prefix="warp-obs-workers-")
     render = "cuda:0" if dev.type == "cuda" else "cpu"
-    for ep, frames in ((EPISODE, a.frames), (WARMUP_EPISODE, 30)):
+    for ep, frames in ((EPISODE, a.frames), (WARMUP_EPISODE, min(30, a.frames))):
         if not os.path.exists(EpisodePaths.of(folder, 0, ep).parquet):
             t0 = time.perf_counter()
             write_episode(folder, frames=frames, episode_id=ep, device=render)

@@ -90,8 +90,6 @@ wait_torch_cluster() {
   tail -2 "$OUT/torch_cluster_build.log" | tee -a "$OUT/summary.txt"
 }
 
-# the CUDA tests of the files (and pytest options) given, for at most $1 seconds, the last $2
-# lines of their log shown
 # Warp's CPU compiler, left out of the bundle: back in place when the call carries it
 cpu_backend() {
   if [[ -f .gpu-extra/warp-clang.so.xz && ! -f /tmp/site/warp/bin/warp-clang.so ]]; then
@@ -99,6 +97,8 @@ cpu_backend() {
   fi
 }
 
+# the CUDA tests of the files (and pytest options) given, for at most $1 seconds, the last $2
+# lines of their log shown
 pytest_cuda() {
   local t=$1 n=$2
   shift 2

@@ -140,3 +140,21 @@ def test_h5_write_reads_back_what_it_timed():
     data = h5_write.frames(3, 8)
     assert data.shape == (3, 8, 6) and data[..., 3:].max() <= 1.0 and data[..., 0].min() >= -0.2
     assert np.unique(data[..., 0]).size == 24  # random frames, not constants
+
+
+def test_e2e_workers_counts_every_workers_frames(tmp_path):
+    # bench/e2e_workers.py on the CPU: two worker processes convert the episode at once, each
+    # into an output of its own holding every frame, and the node's line counts both
+    from warp_obs.bench import e2e_workers
+    from warp_obs.behavior.offline import dataset_name
+
+    import h5py
+
+    lines = e2e_workers.main(["--frames", "3", "--workers", "2", "--decoders", "cpu", "nvdec", "--device", "cpu",
+                              "--data", str(tmp_path)])
+    assert len(lines) == 1 and lines[0].startswith("2 workers, decoder cpu: ") and "(6 frames in " in lines[0]
+    for w in range(2):
+        out = tmp_path / f"out-cpu-w{w}" / "task-0000" / "episode_00000010.hdf5"
+        with h5py.File(out) as f:
+            d = f[dataset_name(10)]
+            assert d.shape == (3, 4096, 6) and np.abs(d[...]).sum() > 0
