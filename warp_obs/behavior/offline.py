@@ -236,7 +236,6 @@ def rgbd_vid_to_pcd(
     clock = _StepClock(dev) if timing else None
 
     with contextlib.ExitStack() as stack:
-        _lap(clock, None)
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
                                             decoder)
         _lap(clock, "open")
