@@ -156,6 +156,9 @@ def _pcd(args) -> int:
     from .behavior.offline import JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
+    if args.ray is None and args.episodes_per_gpu != 1:
+        return _fail("--episodes-per-gpu needs --ray; without Ray, start that many `warp-obs pcd` workers "
+                     "a GPU on the same --out (the claims split the episodes)")
     data_dir = task_data_folder(args.data, args.task)
     if not os.path.isdir(os.path.join(args.data, DATASET_DIR)):
         return _fail(f"--data {args.data}: no {DATASET_DIR}/ folder in it")
@@ -246,6 +249,7 @@ def _pcd_ray(args, episodes, job) -> int:
     address = None if args.ray == "local" else args.ray
     try:
         summary = rgbd_vid_to_pcd_ray(args.data, args.task, episodes, address=address, progress=not args.quiet,
+                                      episodes_per_gpu=args.episodes_per_gpu,
                                       on_result=lambda r: _say(result_line(r)), **job)
     except KeyboardInterrupt:
         print("warp-obs: interrupted; the Ray tasks were cancelled, rerun the same command to resume",
@@ -295,6 +299,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
+    p.add_argument("--episodes-per-gpu", type=_positive, default=1, metavar="K",
+                   help="with --ray: convert K episodes at once on each GPU (1/K GPU a task; default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

@@ -2,12 +2,14 @@
 
 Each task runs ``convert_episode``, the plain job's step (done-check, claim, atomic write,
 release), so a Ray run, plain ``warp-obs pcd`` workers and reruns can share one output folder.
-Where the cluster has GPUs a task asks for one (``num_gpus=1``: Ray places one episode per GPU
-and sets ``CUDA_VISIBLE_DEVICES``) and a share of the node's CPUs for video decoding; on a
-CPU-only cluster it asks for ``cpus_per_task`` CPUs. A worker killed mid-episode (or a node
-lost) makes Ray run the task again (``max_retries``); the new attempt takes over the dead
-worker's stale claim and removes its temporary file. An episode that fails its checks is
-reported as failed, not retried.
+Where the cluster has GPUs a task asks for ``1 / episodes_per_gpu`` of one (Ray places that many
+episodes on each GPU at once and sets ``CUDA_VISIBLE_DEVICES``) and a share of the node's CPUs
+for video decoding; on a CPU-only cluster it asks for ``cpus_per_task`` CPUs. More than one
+episode a GPU pays where one episode cannot fill the GPU: its six video streams decode one frame
+at a time each, so a node with CPUs (or video engines) to spare converts more at once.
+A worker killed mid-episode (or a node lost) makes Ray run the task again (``max_retries``);
+the new attempt takes over the dead worker's stale claim and removes its temporary file. An
+episode that fails its checks is reported as failed, not retried.
 """
 
 from __future__ import annotations
@@ -36,9 +38,28 @@ def _convert_task(data_folder, task_id, episode, kwargs) -> dict:
     return asdict(convert_episode(data_folder, task_id, episode, progress=False, **kwargs))
 
 
+def task_resources(cluster: dict, episodes_per_gpu: int = 1, cpus_per_task: Optional[float] = None) -> dict:
+    """Ray options (``num_gpus``, ``num_cpus``) of one episode's task on a cluster of ``cluster``'s resources.
+
+    ``cluster`` is ``ray.cluster_resources()``. With GPUs: ``1 / episodes_per_gpu`` GPU and, unless
+    ``cpus_per_task`` is given, the node's CPUs per GPU shared among its episodes (at least 1, at
+    most 8 a task: the six streams' decoding threads and the writer). Without GPUs: 2 CPUs.
+    """
+    if isinstance(episodes_per_gpu, bool) or not isinstance(episodes_per_gpu, int) or episodes_per_gpu < 1:
+        raise ValueError(f"episodes_per_gpu: expected an int >= 1, got {episodes_per_gpu!r}")
+    if cpus_per_task is not None and not cpus_per_task > 0:
+        raise ValueError(f"cpus_per_task: expected a number > 0, got {cpus_per_task!r}")
+    gpus = int(cluster.get("GPU", 0))
+    cpus = float(cluster.get("CPU", 1))
+    if gpus:
+        share = max(1.0, min(8.0, (cpus // gpus) // episodes_per_gpu))
+        return dict(num_gpus=1.0 / episodes_per_gpu, num_cpus=cpus_per_task if cpus_per_task is not None else share)
+    return dict(num_gpus=0, num_cpus=cpus_per_task if cpus_per_task is not None else min(2.0, cpus))
+
+
 def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int], *, address: Optional[str] = None,
                         num_cpus: Optional[int] = None, cpus_per_task: Optional[float] = None,
-                        max_retries: int = 3, progress: bool = True,
+                        episodes_per_gpu: int = 1, max_retries: int = 3, progress: bool = True,
                         on_result: Optional[Callable[[EpisodeResult], None]] = None, **kwargs) -> JobSummary:
     """Convert ``episodes`` of ``task_id`` on a Ray cluster and return the job's summary.
 
@@ -50,7 +71,12 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
         machine (``num_cpus`` limits it). An already initialised Ray is used as it is.
     cpus_per_task : float, optional
         CPUs a task asks for (its video decoding threads). Default: on GPU clusters the CPUs per
-        GPU (at most 8), with one GPU a task; on CPU-only clusters 2.
+        GPU shared by its ``episodes_per_gpu`` tasks (at least 1, at most 8); on CPU-only clusters 2.
+    episodes_per_gpu : int
+        Episodes converted at once on each GPU (a task asks for ``1 / episodes_per_gpu`` GPU; each
+        has its own CUDA context, video decoders and HDF5 writer). Default 1. Raise it where one
+        episode leaves a GPU node's CPUs or video engines idle (see bench/RESULTS.md: e2e_workers).
+        Ignored on CPU-only clusters.
     max_retries : int
         Retries of a task whose worker died (killed, node lost). Episode errors are not retried.
     on_result : callable, optional
@@ -59,6 +85,7 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
         ``convert_episode`` / ``rgbd_vid_to_pcd`` options: ``out_dir``, ``overwrite``,
         ``claim_timeout_s``, ``use_fps``, ``batch_size``, ``pcd_num_points``, ``seed``, ``device``...
     """
+    task_resources({}, episodes_per_gpu, cpus_per_task)  # bad arguments fail before Ray starts
     ray = _ray()
     if not ray.is_initialized():
         init = dict(address=address, include_dashboard=False, log_to_driver=False,
@@ -69,12 +96,7 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
         ray.init(**{k: v for k, v in init.items() if v is not None})
     resources = ray.cluster_resources()
     gpus = int(resources.get("GPU", 0))
-    cpus = float(resources.get("CPU", 1))
-    if gpus:
-        share = max(1.0, min(8.0, cpus // gpus))  # the node's CPUs per GPU, for decoding threads
-        options = dict(num_gpus=1, num_cpus=cpus_per_task if cpus_per_task is not None else share)
-    else:
-        options = dict(num_gpus=0, num_cpus=cpus_per_task if cpus_per_task is not None else min(2.0, cpus))
+    options = task_resources(resources, episodes_per_gpu, cpus_per_task)
     task = ray.remote(_convert_task).options(max_retries=max_retries, retry_exceptions=False, **options)
     summary = JobSummary(gpus=gpus)
     t0 = time.perf_counter()
