@@ -11,7 +11,9 @@ Depth: the 10-bit luma code, P010 (NVDEC's output, ``Y << 6``) or yuv420p10le, m
 the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.video.gray16_table``).
 
 Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``), straight from
-the decoder's planes in GPU memory (NVDEC). On the CPU, swscale itself is as fast.
+the decoder's planes in GPU memory (NVDEC). CPU decoding picks those pixels' Y, U and V from the
+planes in the decoding thread (a tenth of swscale's full-frame conversion there) and converts
+them with ``yuv_pick_rgb`` on the batch's device.
 """
 
 from typing import Optional, Sequence
@@ -63,6 +65,33 @@ def nv12_pick_rgb_kernel(
 
 
 @wp.kernel
+def yuv_pick_rgb_kernel(
+    # inputs: the kept pixels' (Y, U, V) (n, 3, H, W); frames whose flag is 1 hold RGB already
+    yuv: wp.array4d(dtype=wp.uint8),
+    is_rgb: wp.array(dtype=wp.int32),
+    lut_r: wp.array(dtype=wp.uint8),
+    lut_b: wp.array(dtype=wp.uint8),
+    g_class: wp.array(dtype=wp.int32),
+    lut_g: wp.array(dtype=wp.uint8),
+    # outputs
+    rgb: wp.array4d(dtype=wp.uint8),  # (n, 3, H, W)
+):
+    f, i, j = wp.tid()
+    a = yuv[f, 0, i, j]
+    b = yuv[f, 1, i, j]
+    c = yuv[f, 2, i, j]
+    if is_rgb[f] != 0:
+        rgb[f, 0, i, j] = a
+        rgb[f, 1, i, j] = b
+        rgb[f, 2, i, j] = c
+        return
+    col = yuv_to_rgb(int(a), int(b), int(c), lut_r, lut_b, g_class, lut_g)
+    rgb[f, 0, i, j] = col[0]
+    rgb[f, 1, i, j] = col[1]
+    rgb[f, 2, i, j] = col[2]
+
+
+@wp.kernel
 def p010_pick_depth_kernel(
     # inputs: one frame's 16-bit luma plane (P010 holds the 10-bit code << 6; shift 0 for *p10le)
     y_plane: wp.array2d(dtype=wp.uint16),
@@ -86,6 +115,15 @@ def launch_nv12_pick_rgb(y_plane: wp.array, uv_plane: wp.array, rows: wp.array, 
     replay.launch(nv12_pick_rgb_kernel, dim=(rows.shape[0], cols.shape[0]),
                   inputs=[y_plane, uv_plane, rows, cols, *luts, frame], outputs=[rgb], device=device, stream=stream,
                   block_dim=BLOCK_DIM)
+
+
+def launch_yuv_pick_rgb(yuv: wp.array, is_rgb: wp.array, luts: Sequence[wp.array], rgb: wp.array,
+                        device: wp.DeviceLike, stream: Optional[wp.Stream] = None) -> None:
+    """Picked (Y, U, V) frames (n, 3, H, W) uint8 -> rgb (n, 3, H, W) uint8; frames flagged in
+    ``is_rgb`` (n,) int32 are copied as they are."""
+    n, _, h, w = yuv.shape
+    replay.launch(yuv_pick_rgb_kernel, dim=(n, h, w), inputs=[yuv, is_rgb, *luts], outputs=[rgb], device=device,
+                  stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_p010_pick_depth(y_plane: wp.array, rows: wp.array, cols: wp.array, shift: int, table: wp.array, frame: int,

@@ -44,6 +44,30 @@ def test_tables_equal_swscale_on_random_frames(rng, H, W):
     assert len(lut_g) // 256 < 1024  # G over Y takes few shapes: the tables stay in cache
 
 
+def test_yuv_kernel_converts_picked_planes_and_passes_rgb_frames_through(rng, device):
+    lut_r, lut_b, g_class, lut_g = yuv_rgb_tables()
+    luts = [tb.as_warp(torch.from_numpy(t).to(device)) for t in (lut_r, lut_b, g_class, lut_g)]
+    H, W, n = 46, 30, 4
+    rows, cols = nearest_exact_index(H, 13), nearest_exact_index(W, 11)
+    yuv = np.empty((n, 3, 13, 11), np.uint8)
+    want = np.empty_like(yuv)
+    is_rgb = np.array([0, 1, 0, 1], np.int32)
+    for k in range(n):
+        Y = rng.integers(0, 256, (H, W), dtype=np.uint8)
+        U = rng.integers(0, 256, (H // 2, W // 2), dtype=np.uint8)
+        V = rng.integers(0, 256, (H // 2, W // 2), dtype=np.uint8)
+        if is_rgb[k]:  # a frame the decoding thread converted with swscale already
+            yuv[k] = want[k] = rng.integers(0, 256, (3, 13, 11), dtype=np.uint8)
+            continue
+        yuv[k] = np.stack([Y[np.ix_(rows, cols)], U[np.ix_(rows // 2, cols // 2)], V[np.ix_(rows // 2, cols // 2)]])
+        want[k] = _frame(Y, U, V).to_ndarray(format="rgb24")[np.ix_(rows, cols)].transpose(2, 0, 1)
+    src = torch.from_numpy(yuv).to(device)
+    out = torch.full_like(src, 7)
+    kcolor.launch_yuv_pick_rgb(tb.as_warp(src), tb.as_warp(torch.from_numpy(is_rgb).to(device)), luts,
+                               tb.as_warp(out), tb.wp_device(device), tb.wp_stream(device))
+    assert np.array_equal(out.cpu().numpy(), want) and want.std() > 30
+
+
 def _seed_rgb(path, size):
     out = []
     with av.open(path) as c:

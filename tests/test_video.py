@@ -54,6 +54,47 @@ def test_rgb_loader_equals_seed_decode(episode, device):
     assert got.float().std() > 10
 
 
+def _rgb_video(path, rng, codec, pix_fmt, H, W, color_range=1, colorspace=None, n=6):
+    with av.open(path, "w") as c:
+        s = c.add_stream(codec, rate=30)
+        s.width, s.height, s.pix_fmt = W, H, pix_fmt
+        s.codec_context.color_range = color_range
+        if colorspace is not None:
+            s.codec_context.colorspace = colorspace
+        if codec == "libx265":
+            s.options = {"x265-params": "log-level=none"}
+        for _ in range(n):
+            img = np.repeat(np.repeat(rng.integers(0, 256, (H // 8 + 1, W // 8 + 1, 3), dtype=np.uint8), 8, 0), 8, 1)
+            fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[:H, :W]), format="rgb24")
+            fr = fr.reformat(format=pix_fmt, dst_color_range=color_range)
+            if colorspace is not None:
+                fr.colorspace = colorspace
+            for packet in s.encode(fr):
+                c.mux(packet)
+        for packet in s.encode():
+            c.mux(packet)
+
+
+@pytest.mark.parametrize("codec,pix_fmt,color_range,colorspace,H,W,size,planes", [
+    ("libx264", "yuv420p", 1, None, 90, 64, (37, 29), True),  # odd sizes, a resize that is not a stride
+    ("libx265", "yuv420p", 1, 1, 64, 96, (16, 24), True),  # BT.709: the tables of its colour settings
+    ("libx264", "yuv444p", 1, None, 64, 64, (16, 16), False),  # other formats: swscale, as the seed
+    ("libx264", "yuv420p", 2, None, 64, 64, (32, 16), False),  # full range decodes as yuvj420p
+])
+def test_rgb_loader_equals_seed_decode_on_other_videos(tmp_path, rng, device, codec, pix_fmt, color_range,
+                                                        colorspace, H, W, size, planes):
+    path = str(tmp_path / "rgb.mp4")
+    _rgb_video(path, rng, codec, pix_fmt, H, W, color_range, colorspace)
+    loader = wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path, output_size=size,
+                               batch_size=4, stride=4, device=device)
+    assert (loader._yuv_key is not None) == planes  # the kept pixels' planes, or swscale's whole frame
+    got = torch.cat(list(loader)).cpu()
+    loader.close()
+    want = seed_frames(path, "rgb", size)
+    assert got.shape == want.shape == (6, 3, *size) and want.float().std() > 20
+    assert torch.equal(got, want)
+
+
 def test_seg_loader_recovers_ids(episode, device):
     root, ep = episode
     meta = json.load(open(ep.paths["episode_meta"]))

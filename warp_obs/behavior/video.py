@@ -157,6 +157,18 @@ def nearest_exact_index(n_in: int, n_out: int) -> np.ndarray:
     return _nearest_exact_rows(int(n_in), int(n_out))
 
 
+def _as_slice(idx: np.ndarray):
+    """``idx`` as a basic slice where it is an arithmetic progression (then numpy copies strided
+    rows instead of gathering element by element: a resize by an integer factor), else ``idx``."""
+    if len(idx) > 1:
+        step = int(idx[1] - idx[0])
+        if step > 0 and np.array_equal(idx, idx[0] + step * np.arange(len(idx))):
+            return slice(int(idx[0]), int(idx[-1]) + 1, step)
+    elif len(idx) == 1:
+        return slice(int(idx[0]), int(idx[0]) + 1)
+    return idx
+
+
 _END = object()
 DECODERS = ("cpu", "nvdec")
 _NOTICES: set = set()
@@ -360,6 +372,9 @@ class VideoLoader:
         H, W = self.stream.height, self.stream.width
         oh, ow = self.output_size if self.output_size is not None else (H, W)
         self._rows, self._cols = nearest_exact_index(H, oh), nearest_exact_index(W, ow)
+        self._take = (_as_slice(self._rows), _as_slice(self._cols))
+        # chroma of 4:2:0 frames: each kept pixel's 2 x 2 block
+        self._take_uv = (_as_slice(self._rows // 2), _as_slice(self._cols // 2))
 
     # -- GPU decoding ---------------------------------------------------------------------
     _HW_FORMATS: Tuple[str, ...] = ()  # the NVDEC surface formats a subclass converts on the GPU
@@ -468,7 +483,7 @@ class VideoLoader:
 
     def _pick(self, image: np.ndarray) -> np.ndarray:
         """The nearest-exact pixels of an (H, W, ...) image at ``output_size``."""
-        return image[self._rows][:, self._cols]
+        return image[self._take[0]][:, self._take[1]]
 
     def _cat_hw(self, raw: List[torch.Tensor]) -> torch.Tensor:
         """The decoding thread's frames (GPU memory from its stream's pool) as one batch, made on
@@ -668,10 +683,13 @@ def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
 
 class RGBVideoLoader(VideoLoader):
     """RGB batches (B, 3, H, W) uint8, equal to the seed's ``to_ndarray("rgb24")`` then
-    nearest-exact resize. On the CPU the decoding thread converts with swscale (SIMD, about
-    0.8 ms a 720x720 frame) and keeps the pixels the resize keeps. On NVDEC (``decoder="nvdec"``)
-    frames stay in GPU memory and a Warp kernel converts only the kept pixels of the NV12 planes
-    through tables read off swscale's own conversion (``yuv_rgb_tables``): the same bytes."""
+    nearest-exact resize. Only the kept pixels are converted, through tables read off swscale's
+    own conversion (``yuv_rgb_tables``), so the bytes are the same. On the CPU the decoding thread
+    copies the kept pixels' Y, U and V out of a yuv420p frame (0.1 ms a 720 x 720 frame, against
+    0.75 ms for swscale's full-frame rgb24 and the pick: the thread's serial work a frame) and a
+    Warp kernel converts the batch on ``device``; frames of other formats or colour settings go
+    through swscale. On NVDEC (``decoder="nvdec"``) frames stay in GPU memory and the kernel reads
+    the kept pixels straight from the NV12 planes."""
 
     _HW_FORMATS = ("nv12",)
 
@@ -680,14 +698,23 @@ class RGBVideoLoader(VideoLoader):
         super().__init__(*args, path=path, **kwargs)
 
     def _check_stream(self):
-        if self.hw:
-            cc = self.stream.codec_context
+        cc = self.stream.codec_context
+        # CPU decoding of yuv420p (BEHAVIOR's rgb videos): the frames' colour settings the tables are for
+        self._yuv_key = None if self.hw or cc.pix_fmt != "yuv420p" else (int(cc.colorspace), int(cc.color_range))
+        if self.hw or self._yuv_key is not None:
             self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(int(cc.colorspace),
                                                                                        int(cc.color_range))]
 
     def _decode(self, frame):
         if not self.hw:
-            return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1))
+            if self._yuv_key is not None and frame.format.name == "yuv420p" \
+                    and (int(frame.colorspace), int(frame.color_range)) == self._yuv_key:
+                out = np.empty((3, len(self._rows), len(self._cols)), np.uint8)
+                for k, plane in enumerate(frame.planes):
+                    rows, cols = self._take if k == 0 else self._take_uv
+                    out[k] = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[rows][:, cols]
+                return out, False
+            return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1)), True
         y, uv = self._hw_planes(frame)
         out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
         rows, cols = self._hw_indices()
@@ -699,7 +726,15 @@ class RGBVideoLoader(VideoLoader):
     def _finish(self, raw):
         if self.hw:
             return self._cat_hw(raw)
-        return torch.from_numpy(np.stack(raw)).to(self.device)
+        flags = [is_rgb for _, is_rgb in raw]
+        frames = torch.from_numpy(np.stack([a for a, _ in raw])).to(self.device)
+        if all(flags):
+            return frames
+        out = torch.empty_like(frames)
+        is_rgb = torch.tensor(flags, dtype=torch.int32).to(self.device)
+        kcolor.launch_yuv_pick_rgb(tb.as_warp(frames), tb.as_warp(is_rgb), [tb.as_warp(t) for t in self._luts],
+                                   tb.as_warp(out), tb.wp_device(self.device), tb.wp_stream(self.device))
+        return out
 
 
 _RGB_TABLES: Dict[tuple, tuple] = {}
