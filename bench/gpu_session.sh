@@ -152,14 +152,17 @@ nvdec_workers)
   # NVDEC and CPU decoding; then the job's own streams through the six loaders alone (their
   # rate bounds one episode: session 22, 1,318 frames/s in all, 220 an episode, the job 257)
   cpu_backend
-  step "bench e2e_workers (1000-frame episodes; NVDEC: 1, 2, 4, 8 workers; CPU decoding: 1, 2, 4)"
-  within 230 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 8 \
+  step "bench e2e_workers (1000-frame episodes; NVDEC: 1, 2, 4, 8 workers)"
+  within 200 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 8 \
     --decoders nvdec 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  # the loaders alone, CPU decoding's rgb both ways (the kept pixels' planes converted on the
+  # GPU, the default since a2d10a6, and swscale's whole frame as before)
+  step "the loaders alone on the job's episode (its head camera and a wrist)"
+  within "${LOADERS_S:-120}" python -m warp_obs.bench.nvdec_loaders --episode /tmp/e2e 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  step "bench e2e_workers (CPU decoding: 1, 2, 4 workers)"
   within 120 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 1 2 4 \
     --decoders cpu 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
-  step "the loaders alone on the job's episode (its head camera and a wrist)"
-  within "${LOADERS_S:-150}" python -m warp_obs.bench.nvdec_loaders --episode /tmp/e2e 2>&1 |
-    grep -v Deprecation | tee "$OUT/loaders.log"
   ;;
 fuse_quick)
   # a short lease: fuse + crop (the pose check's two orders), its host work, the replay tests

@@ -151,6 +151,9 @@ def main(argv=None):
         for kind in KINDS:
             run_case(files, [kind], decoder, a.batch, f"{kind[0]} alone")
         run_case(files, episode, decoder, a.batch, "an episode's six streams")
+        if decoder == "cpu":  # RGB as before a2d10a6: swscale's whole frame, then the pick
+            with setting(video.RGBVideoLoader, "cpu_planes", False):
+                run_case(files, episode, decoder, a.batch, "an episode's six streams, rgb by swscale's whole frame")
         if decoder == "nvdec":  # the default's other way: a synchronise a frame (0 in flight a thread)
             with setting(video.VideoLoader, "hw_inflight", 0):
                 run_case(files, episode, decoder, a.batch, "an episode's six streams, a synchronise a frame")

@@ -11,9 +11,9 @@ Depth: the 10-bit luma code, P010 (NVDEC's output, ``Y << 6``) or yuv420p10le, m
 the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.video.gray16_table``).
 
 Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``), straight from
-the decoder's planes in GPU memory (NVDEC). CPU decoding picks those pixels' Y, U and V from the
-planes in the decoding thread (a tenth of swscale's full-frame conversion there) and converts
-them with ``yuv_pick_rgb`` on the batch's device.
+the decoder's planes in GPU memory (NVDEC). CPU decoding for a GPU picks those pixels' Y, U and
+V from the planes in the decoding thread (a sixth of swscale's full-frame conversion and pick
+there) and converts them on the GPU with ``yuv_pick_rgb``.
 """
 
 from typing import Optional, Sequence

@@ -45,10 +45,15 @@ def test_depth_loader_equals_seed_decode(episode, device, cam, size):
     assert err.mean() < 0.02 and err.max() < 0.07, (err.mean(), err.max())
 
 
-def test_rgb_loader_equals_seed_decode(episode, device):
+@pytest.mark.parametrize("planes", [None, True, False])
+def test_rgb_loader_equals_seed_decode(episode, device, monkeypatch, planes):
     root, ep = episode
-    got = wo.RGBVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, output_size=(180, 180),
-                            device=device).frames.cpu()
+    monkeypatch.setattr(wo.RGBVideoLoader, "cpu_planes", planes)
+    loader = wo.RGBVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, output_size=(180, 180),
+                               device=device)
+    # by default (None) the planes' way for CUDA batches only
+    assert (loader._yuv_key is not None) == (planes or (planes is None and torch.device(device).type == "cuda"))
+    got = loader.frames.cpu()
     assert got.dtype == torch.uint8 and got.shape == (12, 3, 180, 180)
     assert torch.equal(got, seed_frames(ep.paths["rgb.head"], "rgb", (180, 180)))
     assert got.float().std() > 10
@@ -81,10 +86,11 @@ def _rgb_video(path, rng, codec, pix_fmt, H, W, color_range=1, colorspace=None, 
     ("libx264", "yuv444p", 1, None, 64, 64, (16, 16), False),  # other formats: swscale, as the seed
     ("libx264", "yuv420p", 2, None, 64, 64, (32, 16), False),  # full range decodes as yuvj420p
 ])
-def test_rgb_loader_equals_seed_decode_on_other_videos(tmp_path, rng, device, codec, pix_fmt, color_range,
-                                                        colorspace, H, W, size, planes):
+def test_rgb_loader_equals_seed_decode_on_other_videos(tmp_path, rng, device, monkeypatch, codec, pix_fmt,
+                                                        color_range, colorspace, H, W, size, planes):
     path = str(tmp_path / "rgb.mp4")
     _rgb_video(path, rng, codec, pix_fmt, H, W, color_range, colorspace)
+    monkeypatch.setattr(wo.RGBVideoLoader, "cpu_planes", True)  # the planes' way, which CUDA batches take
     loader = wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path, output_size=size,
                                batch_size=4, stride=4, device=device)
     assert (loader._yuv_key is not None) == planes  # the kept pixels' planes, or swscale's whole frame

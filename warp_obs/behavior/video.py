@@ -683,15 +683,24 @@ def _episode_video(data_path, task_id, camera_id, demo_id, key) -> str:
 
 class RGBVideoLoader(VideoLoader):
     """RGB batches (B, 3, H, W) uint8, equal to the seed's ``to_ndarray("rgb24")`` then
-    nearest-exact resize. Only the kept pixels are converted, through tables read off swscale's
-    own conversion (``yuv_rgb_tables``), so the bytes are the same. On the CPU the decoding thread
-    copies the kept pixels' Y, U and V out of a yuv420p frame (0.1 ms a 720 x 720 frame, against
-    0.75 ms for swscale's full-frame rgb24 and the pick: the thread's serial work a frame) and a
-    Warp kernel converts the batch on ``device``; frames of other formats or colour settings go
-    through swscale. On NVDEC (``decoder="nvdec"``) frames stay in GPU memory and the kernel reads
-    the kept pixels straight from the NV12 planes."""
+    nearest-exact resize.
+
+    - CPU decoding, batches on the CPU (and frames that are not yuv420p): swscale converts the
+      whole frame in the decoding thread, which keeps the resize's pixels.
+    - CPU decoding, batches on CUDA: the decoding thread copies only the kept pixels' Y, U and V
+      out of a yuv420p frame (0.15 ms a 720 x 720 frame, against 1.0 ms for swscale's rgb24 and
+      the pick: the thread's serial work a frame), and a Warp kernel converts the batch on the
+      GPU through tables read off swscale's own conversion (``yuv_rgb_tables``): the same bytes.
+    - NVDEC (``decoder="nvdec"``): frames stay in GPU memory and the kernel reads the kept
+      pixels straight from the NV12 planes, through the same tables.
+    """
 
     _HW_FORMATS = ("nv12",)
+    # CPU decoding, batches on a GPU: the kept pixels' planes, converted there. On a CPU device
+    # swscale's SIMD conversion in the decoding threads beats the table kernel in the caller's
+    # thread (2-core CPU, 300 frames: 176 against 160 episode frames/s), so None (auto) takes
+    # the planes on CUDA only; True or False forces one way (tests, bench/e2e.py cpu-swscale)
+    cpu_planes: Optional[bool] = None
 
     def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
         path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
@@ -700,7 +709,9 @@ class RGBVideoLoader(VideoLoader):
     def _check_stream(self):
         cc = self.stream.codec_context
         # CPU decoding of yuv420p (BEHAVIOR's rgb videos): the frames' colour settings the tables are for
-        self._yuv_key = None if self.hw or cc.pix_fmt != "yuv420p" else (int(cc.colorspace), int(cc.color_range))
+        wanted = self.device.type == "cuda" if self.cpu_planes is None else self.cpu_planes
+        planes = not self.hw and wanted and cc.pix_fmt == "yuv420p"
+        self._yuv_key = (int(cc.colorspace), int(cc.color_range)) if planes else None
         if self.hw or self._yuv_key is not None:
             self._luts = [torch.from_numpy(t).to(self.device) for t in yuv_rgb_tables(int(cc.colorspace),
                                                                                        int(cc.color_range))]
