@@ -58,9 +58,10 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
         # "nvdec-inflight": up to 3 frames a thread released on their kernel's event (hw_inflight,
         # the default since session 22); "nvdec-sync": a synchronise a frame instead (hw_inflight 0)
         inflight = {"nvdec-inflight": 3, "nvdec-sync": 0}.get(decoder, VideoLoader.hw_inflight)
-        # "cpu-swscale": CPU decoding with RGB converted as whole frames by swscale, then picked
-        # (before a2d10a6), also on CUDA, where "cpu" converts the kept pixels' planes there
-        planes = False if decoder == "cpu-swscale" else RGBVideoLoader.cpu_planes
+        # CPU decoding's RGB forced one way ("cpu" takes RGBVideoLoader's default: the kept
+        # pixels' planes for CUDA batches, swscale for CPU ones): "cpu-swscale" whole frames by
+        # swscale, then picked (before a2d10a6); "cpu-planes" the planes, converted on the device
+        planes = {"cpu-swscale": False, "cpu-planes": True}.get(decoder, RGBVideoLoader.cpu_planes)
         with setting(VideoLoader, "hw_wait", wait), setting(VideoLoader, "hw_inflight", inflight), \
                 setting(RGBVideoLoader, "cpu_planes", planes):
             # the headline run untimed (timing synchronises the device twice a batch), then a
@@ -96,7 +97,8 @@ def main(argv=None):
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episode in this folder")
     p.add_argument("--rounds", type=int, default=2, help="headline runs a decoder (the best is reported)")
     p.add_argument("--decoders", nargs="+", default=["cpu"],
-                   choices=["cpu", "cpu-swscale", "nvdec", "nvdec-device", "nvdec-inflight", "nvdec-sync"],
+                   choices=["cpu", "cpu-swscale", "cpu-planes", "nvdec", "nvdec-device", "nvdec-inflight",
+                            "nvdec-sync"],
                    help="decoders to time one after the other (nvdec needs CUDA)")
     a = p.parse_args(argv)
     run(a.frames, a.device, a.data, decoders=a.decoders, rounds=a.rounds)
