@@ -150,10 +150,20 @@ def main(argv=None):
     for decoder in ("nvdec", "cpu") if cuda else ("cpu",):
         for kind in KINDS:
             run_case(files, [kind], decoder, a.batch, f"{kind[0]} alone")
-        run_case(files, episode, decoder, a.batch, "an episode's six streams")
-        if decoder == "cpu":  # RGB as before a2d10a6: swscale's whole frame, then the pick
-            with setting(video.RGBVideoLoader, "cpu_planes", False):
-                run_case(files, episode, decoder, a.batch, "an episode's six streams, rgb by swscale's whole frame")
+        if decoder != "cpu":
+            run_case(files, episode, decoder, a.batch, "an episode's six streams")
+        else:  # a decoding thread's work a frame, RGB both ways (swscale's whole frame: before a2d10a6)
+            for planes, how in ((None, "rgb as the default takes it"), (False, "rgb by swscale's whole frame"),
+                                (True, "rgb by the kept pixels' planes")):
+                steps = StepTimes()
+                steps.wrap(video.RGBVideoLoader, "_decode", "rgb frame")
+                steps.wrap(video.DepthVideoLoader, "_decode", "depth frame")
+                try:
+                    with setting(video.RGBVideoLoader, "cpu_planes", planes):
+                        run_case(files, episode, decoder, a.batch, f"an episode's six streams, {how}")
+                finally:
+                    steps.restore()
+                print("  in the decoding threads: " + steps.line(), flush=True)
         if decoder == "nvdec":  # the default's other way: a synchronise a frame (0 in flight a thread)
             with setting(video.VideoLoader, "hw_inflight", 0):
                 run_case(files, episode, decoder, a.batch, "an episode's six streams, a synchronise a frame")
