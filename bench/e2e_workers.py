@@ -30,6 +30,13 @@ EPISODE, WARMUP_EPISODE = 10, 11
 def _worker(folder: str, device: str, decoder: str, index: int, ready, go, results) -> None:
     try:
         from warp_obs.behavior.offline import rgbd_vid_to_pcd
+        from warp_obs.behavior.video import RGBVideoLoader
+
+        # CPU decoding's RGB forced one way, as bench/e2e.py: "cpu-planes" the kept pixels'
+        # planes converted on the device, "cpu-swscale" swscale's whole frames then picked
+        if decoder in ("cpu-planes", "cpu-swscale"):
+            RGBVideoLoader.cpu_planes = decoder == "cpu-planes"
+        decoder = decoder.split("-")[0]
 
         out = os.path.join(folder, f"out-{decoder}-w{index}")
         rgbd_vid_to_pcd(folder, 0, WARMUP_EPISODE, WARMUP_EPISODE, device=device, progress=False, decoder=decoder,
@@ -82,7 +89,8 @@ def main(argv=None) -> list:
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episodes in this folder")
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
-    p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
+    p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"],
+                   choices=["nvdec", "cpu", "cpu-planes", "cpu-swscale"])
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.demo.synthetic import write_episode

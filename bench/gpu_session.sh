@@ -23,6 +23,8 @@
 #   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
 #   nvdec_workers: the carry of nvdec_e2e: the node's rate with 1-8 episodes converting at once,
 #            and the job's episode through the loaders alone
+#   workers_cli: the carry of nvdec_e2e: 6 episodes at once with CPU decoding's RGB both ways, then
+#            `warp-obs pcd` over 16 episodes one at a time, auto and 8 at once (bench/cli_workers.py)
 #   fuse_quick: the kernels' carry: fuse + crop and its host work (about two minutes)
 #   nvdec_scaling: carry .gpu/av .gpu/setup.sh .gpu-extra/pynvc.tar.xz (no Warp: a fresh machine
 #            will do): one stream in 1-14 threads by PyNvVideoCodec and PyAV, decoder use logged
@@ -31,7 +33,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -145,6 +147,18 @@ nvdec_loaders)
   step "the loaders alone (one stream, an episode's six; NVDEC, CPU)"
   within "${LOADERS_S:-240}" python -m warp_obs.bench.nvdec_loaders --frames "${FRAMES:-600}" 2>&1 |
     grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
+workers_cli)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # CPU decoding's RGB both ways with 6 episodes at once (where session 26's node stopped gaining),
+  # then the CLI as a user runs it over 16 episodes: one at a time, auto (session 26's rule), 8
+  cpu_backend
+  step "bench e2e_workers (6 workers, CPU decoding's RGB by the planes and by swscale, twice)"
+  within 150 python -m warp_obs.bench.e2e_workers --frames 1000 --data /tmp/e2e --workers 6 \
+    --decoders cpu-planes cpu-swscale cpu-planes cpu-swscale 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "bench cli_workers (warp-obs pcd over 16 copies of the 1000-frame episode: 1, auto, 8 at once)"
+  within 240 python -m warp_obs.bench.cli_workers --data /tmp/e2e --source-episode 10 --episodes 16 \
+    --at-once 1 auto 8 2>&1 | grep -v -i deprecat | tee -a "$OUT/bench.log"
   ;;
 nvdec_workers)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.

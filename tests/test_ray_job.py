@@ -137,26 +137,28 @@ def test_task_resources_share_a_gpu_and_its_cpus_among_episodes():
     assert task_resources({"GPU": 8.0, "CPU": 128.0}, 3) == dict(num_gpus=1 / 3, num_cpus=5.0)
     assert task_resources(node, 2, cpus_per_task=3.5) == dict(num_gpus=0.5, num_cpus=3.5)
     assert task_resources({"CPU": 2.0}, 4) == dict(num_gpus=0, num_cpus=2.0)
-    for bad in (0, -1, 1.5, True, "2"):
+    # auto: an episode every 3 CPUs a GPU, 1 to 8
+    assert task_resources(node, "auto") == dict(num_gpus=0.2, num_cpus=3.0)
+    assert task_resources({"GPU": 8.0, "CPU": 128.0}, "auto") == dict(num_gpus=0.2, num_cpus=3.0)
+    assert task_resources({"GPU": 1.0, "CPU": 4.0}, "auto") == dict(num_gpus=1.0, num_cpus=4.0)
+    assert task_resources({"GPU": 1.0, "CPU": 96.0}, "auto") == dict(num_gpus=0.125, num_cpus=8.0)
+    assert task_resources({"CPU": 64.0}, "auto") == dict(num_gpus=0, num_cpus=2.0)
+    for bad in (0, -1, 1.5, True, "2", "Auto", None):
         with pytest.raises(ValueError, match="episodes_per_gpu: expected an int >= 1"):
             task_resources(node, bad)
     with pytest.raises(ValueError, match="cpus_per_task: expected a number > 0"):
         task_resources(node, 1, cpus_per_task=0)
 
 
-def test_episodes_per_gpu_runs_on_a_cpu_cluster_and_is_checked_first(task, plain, tmp_path, local_ray, capsys):
-    from warp_obs.cli import main
-
+def test_episodes_per_gpu_runs_on_a_cpu_cluster_and_is_checked_first(task, plain, tmp_path, local_ray):
     out = str(tmp_path / "k2")
     s = wo.rgbd_vid_to_pcd_ray(task, 0, EPISODES, out_dir=out, seed=0, batch_size=4, progress=False,
                                episodes_per_gpu=2)
     assert s.done == 3 and all(np.array_equal(_cloud(plain, ep), _cloud(out, ep)) for ep in EPISODES)
+    s = wo.rgbd_vid_to_pcd_ray(task, 0, EPISODES, out_dir=out, progress=False, episodes_per_gpu="auto")
+    assert s.skipped == 3
     with pytest.raises(ValueError, match="episodes_per_gpu"):
         wo.rgbd_vid_to_pcd_ray(task, 0, EPISODES, out_dir=out, episodes_per_gpu=0)
-    assert main(["pcd", "--data", task, "--task", "0", "--out", str(tmp_path / "plain"), "--episodes-per-gpu", "2",
-                 "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "--episodes-per-gpu needs --ray" in err and not (tmp_path / "plain").exists()
 
 
 BLOCK_RAY = "import sys; sys.modules['ray'] = None; "

@@ -74,6 +74,15 @@ _positive = _int_at_least(1, "a positive integer")
 _non_negative = _int_at_least(0, "an integer >= 0")
 
 
+def _at_once(spec: str):
+    if spec == "auto":
+        return spec
+    try:
+        return _positive(spec)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or auto, got {spec!r}") from None
+
+
 def _shard(spec: str):
     try:
         i, n = (int(x) for x in spec.split("/"))
@@ -156,9 +165,6 @@ def _pcd(args) -> int:
     from .behavior.offline import JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
-    if args.ray is None and args.episodes_per_gpu != 1:
-        return _fail("--episodes-per-gpu needs --ray; without Ray, start that many `warp-obs pcd` workers "
-                     "a GPU on the same --out (the claims split the episodes)")
     data_dir = task_data_folder(args.data, args.task)
     if not os.path.isdir(os.path.join(args.data, DATASET_DIR)):
         return _fail(f"--data {args.data}: no {DATASET_DIR}/ folder in it")
@@ -188,6 +194,11 @@ def _pcd(args) -> int:
                decoder=args.decoder)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
+    from .behavior.workers import episodes_at_once
+
+    workers = min(episodes_at_once(args.episodes_per_gpu, dev), len(episodes))
+    if workers > 1:
+        return _pcd_workers(args, episodes, job, workers)
     summary = JobSummary()
     t_start = time.perf_counter()
     bar = None
@@ -221,6 +232,51 @@ def _pcd(args) -> int:
     if bar is not None:
         bar.close()
     summary.seconds = time.perf_counter() - t_start
+    print(summary.line(), file=sys.stderr if summary.failed else sys.stdout)
+    return 1 if summary.failed else 0
+
+
+def _pcd_workers(args, episodes, job, workers: int) -> int:
+    """The plain job in ``workers`` processes on this node (one episode at a time each)."""
+    from .behavior.offline import JobSummary, result_line
+    from .behavior.workers import EpisodeWorkers
+
+    pool = EpisodeWorkers(args.data, args.task, workers, **job)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}, {workers} at once",
+                   dynamic_ncols=True)
+    t_start = time.perf_counter()
+    seen = JobSummary()  # the results so far, for the bar
+
+    def on_result(r):
+        seen.add(r)
+        _say(result_line(r))
+        if bar is not None:
+            wall = time.perf_counter() - t_start
+            bar.set_postfix_str(f"{seen.frames / wall:.0f} frames/s, {seen.failed} failed", refresh=False)
+            bar.update(1)
+
+    old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        summary = pool.run(episodes, on_result=on_result)
+    except Interrupted as exc:
+        if bar is not None:
+            bar.close()
+        held = sorted(pool.in_flight.values())
+        names = ", ".join(f"{e:08d}" for e in held)
+        where = ("between episodes" if not held else
+                 f"during episode {names} (its temporary file and claim were removed)" if len(held) == 1 else
+                 f"during episodes {names} (their temporary files and claims were removed)")
+        print(f"warp-obs: interrupted by {exc} {where}; rerun the same command to resume", file=sys.stderr)
+        return 128 + exc.signum
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if bar is not None:
+        bar.close()
     print(summary.line(), file=sys.stderr if summary.failed else sys.stdout)
     return 1 if summary.failed else 0
 
@@ -299,8 +355,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
-    p.add_argument("--episodes-per-gpu", type=_positive, default=1, metavar="K",
-                   help="with --ray: convert K episodes at once on each GPU (1/K GPU a task; default 1)")
+    p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
+                   help="convert K episodes at once on the device (with --ray: on each GPU, 1/K GPU a task), "
+                        "each in a process of its own; default auto: one every 3 CPUs per GPU, 1 to 8")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

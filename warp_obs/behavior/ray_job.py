@@ -17,9 +17,10 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import asdict
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence, Union
 
 from .offline import EpisodeResult, JobSummary, convert_episode
+from .workers import auto_episodes_per_gpu, check_episodes_per_gpu
 
 INSTALL_HINT = "the Ray job needs Ray: pip install 'warp-obs[ray]' (or pip install 'ray>=2.60')"
 
@@ -38,28 +39,29 @@ def _convert_task(data_folder, task_id, episode, kwargs) -> dict:
     return asdict(convert_episode(data_folder, task_id, episode, progress=False, **kwargs))
 
 
-def task_resources(cluster: dict, episodes_per_gpu: int = 1, cpus_per_task: Optional[float] = None) -> dict:
+def task_resources(cluster: dict, episodes_per_gpu: Union[int, str] = 1, cpus_per_task: Optional[float] = None) -> dict:
     """Ray options (``num_gpus``, ``num_cpus``) of one episode's task on a cluster of ``cluster``'s resources.
 
-    ``cluster`` is ``ray.cluster_resources()``. With GPUs: ``1 / episodes_per_gpu`` GPU and, unless
+    ``cluster`` is ``ray.cluster_resources()``. With GPUs: ``1 / episodes_per_gpu`` GPU (``"auto"``:
+    one episode every 3 of the cluster's CPUs per GPU, 1 to 8, as ``workers.auto_episodes_per_gpu``) and, unless
     ``cpus_per_task`` is given, the node's CPUs per GPU shared among its episodes (at least 1, at
     most 8 a task: the six streams' decoding threads and the writer). Without GPUs: 2 CPUs.
     """
-    if isinstance(episodes_per_gpu, bool) or not isinstance(episodes_per_gpu, int) or episodes_per_gpu < 1:
-        raise ValueError(f"episodes_per_gpu: expected an int >= 1, got {episodes_per_gpu!r}")
+    check_episodes_per_gpu(episodes_per_gpu)
     if cpus_per_task is not None and not cpus_per_task > 0:
         raise ValueError(f"cpus_per_task: expected a number > 0, got {cpus_per_task!r}")
     gpus = int(cluster.get("GPU", 0))
     cpus = float(cluster.get("CPU", 1))
     if gpus:
-        share = max(1.0, min(8.0, (cpus // gpus) // episodes_per_gpu))
-        return dict(num_gpus=1.0 / episodes_per_gpu, num_cpus=cpus_per_task if cpus_per_task is not None else share)
+        k = auto_episodes_per_gpu(cpus // gpus) if episodes_per_gpu == "auto" else episodes_per_gpu
+        share = max(1.0, min(8.0, (cpus // gpus) // k))
+        return dict(num_gpus=1.0 / k, num_cpus=cpus_per_task if cpus_per_task is not None else share)
     return dict(num_gpus=0, num_cpus=cpus_per_task if cpus_per_task is not None else min(2.0, cpus))
 
 
 def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int], *, address: Optional[str] = None,
                         num_cpus: Optional[int] = None, cpus_per_task: Optional[float] = None,
-                        episodes_per_gpu: int = 1, max_retries: int = 3, progress: bool = True,
+                        episodes_per_gpu: Union[int, str] = 1, max_retries: int = 3, progress: bool = True,
                         on_result: Optional[Callable[[EpisodeResult], None]] = None, **kwargs) -> JobSummary:
     """Convert ``episodes`` of ``task_id`` on a Ray cluster and return the job's summary.
 
@@ -72,11 +74,12 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
     cpus_per_task : float, optional
         CPUs a task asks for (its video decoding threads). Default: on GPU clusters the CPUs per
         GPU shared by its ``episodes_per_gpu`` tasks (at least 1, at most 8); on CPU-only clusters 2.
-    episodes_per_gpu : int
+    episodes_per_gpu : int or "auto"
         Episodes converted at once on each GPU (a task asks for ``1 / episodes_per_gpu`` GPU; each
-        has its own CUDA context, video decoders and HDF5 writer). Default 1. Raise it where one
-        episode leaves a GPU node's CPUs or video engines idle (see bench/RESULTS.md: e2e_workers).
-        Ignored on CPU-only clusters.
+        has its own CUDA context, video decoders and HDF5 writer). Default 1; ``"auto"`` (the
+        CLI's default): one every 3 CPUs per GPU, 1 to 8. One episode leaves a GPU node's CPUs
+        idle (bench/RESULTS.md, session 26: 724 frames/s on a 16-CPU H200 node, 2,103 with 6 at
+        once). Ignored on CPU-only clusters.
     max_retries : int
         Retries of a task whose worker died (killed, node lost). Episode errors are not retried.
     on_result : callable, optional

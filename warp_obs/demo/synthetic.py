@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pandas as pd
@@ -19,7 +20,7 @@ import warp as wp
 from .. import _torch as tb
 from ..constants import CAMERA_INTRINSICS, MAX_DEPTH, ROBOT_CAMERA_NAMES, camera_resolution
 from . import render_kernels as krender
-from ..behavior.layout import EpisodePaths, video_path
+from ..behavior.layout import EpisodePaths, task_folder, video_path
 from ..behavior.video import create_video_writer, write_video
 
 TABLE_TOP_Z = 0.70
@@ -180,6 +181,28 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     ep.paths["parquet"] = _write_parquet(paths.parquet, poses, episode_id, task_id, frames)
     ep.paths["episode_meta"] = _write_meta(paths, unique, frames, task_id, episode_id)
     return ep
+
+
+def copy_episode(data_folder: str, episode_id: int, new_ids: Sequence[int], task_id: int = TASK_INDEX) -> List[int]:
+    """Copy an episode's parquet, videos and meta file under other ids (a many-episode task in
+    seconds, where writing each would take minutes). The copies' files hold the source's
+    episode index; the offline job reads its frames, poses and videos only. Returns ``new_ids``."""
+    src = EpisodePaths.of(data_folder, task_id, episode_id)
+    first = f"episode_{int(episode_id):08d}."
+    copies = 0
+    task = task_folder(task_id)
+    for folder, _, files in os.walk(src.root):
+        if task not in folder.split(os.sep):  # the same id in another task is another episode
+            continue
+        for f in files:
+            if f.startswith(first):
+                for ep in new_ids:
+                    shutil.copyfile(os.path.join(folder, f), os.path.join(folder, f"episode_{int(ep):08d}." +
+                                                                          f[len(first):]))
+                copies += 1
+    if not copies:
+        raise FileNotFoundError(f"episode_id: no files of episode {episode_id} under {src.root}")
+    return [int(ep) for ep in new_ids]
 
 
 def _writer(ep: Episode, key: str, cam: str, pix_fmt: str, options: dict, preset: Optional[str]):

@@ -1,0 +1,106 @@
+"""The offline job as a user runs it on a GPU node: ``warp-obs pcd`` over a task of many
+episodes, one at a time (``--episodes-per-gpu 1``) against several at once (``auto``, K), beside
+the seed's path on one of the same episodes.
+
+The task is one synthetic episode copied under ``--episodes`` ids (``copy_episode``: writing
+each would take a minute). Each run is the CLI in a fresh process into an empty output folder,
+so its frames/s (the summary's: every frame over the run's wall time, the workers' start-up,
+CUDA contexts and Warp's module loads included) is what a job of that many episodes gets.
+
+    python -m warp_obs.bench.cli_workers [--frames 1000] [--episodes 16] [--at-once 1 auto 8]
+        [--device cuda] [--data DIR [--source-episode ID]] [--no-reference]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+
+from . import reference as ref
+from .common import best_device
+
+FIRST = 100
+SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d.]+) frames/s")
+
+
+def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder: str = "cpu") -> dict:
+    """One ``warp-obs pcd`` run; its summary's figures (or ``error``)."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "warp_obs.cli", "pcd", "--data", folder, "--task", "0", "--out", out,
+           "--episodes", *map(str, episodes), "--device", device, "--episodes-per-gpu", at_once,
+           "--decoder", decoder, "--quiet"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    m = SUMMARY.search(p.stdout + p.stderr)
+    if p.returncode or not m:
+        return dict(error=(p.stderr or p.stdout).strip().splitlines()[-1:] or [f"exit {p.returncode}"])
+    return dict(done=int(m.group(1)), frames=int(m.group(2)), seconds=float(m.group(3)),
+                rate=float(m.group(4)), wall=wall)
+
+
+def main(argv=None) -> list:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--frames", type=int, default=1000, help="frames of the episode")
+    p.add_argument("--episodes", type=int, default=16, help="episodes of the task (copies of one)")
+    p.add_argument("--at-once", nargs="+", default=["1", "auto", "8"], help="--episodes-per-gpu values")
+    p.add_argument("--decoder", default="cpu", choices=["cpu", "nvdec"])
+    p.add_argument("--device", default=None)
+    p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
+    p.add_argument("--source-episode", type=int, default=None,
+                   help="copy this episode of --data (e.g. bench/e2e_workers.py's 10) instead of writing one")
+    p.add_argument("--no-reference", action="store_true", help="skip the seed's path")
+    a = p.parse_args(argv)
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.behavior.offline import parquet_rows
+    from warp_obs.behavior.workers import episodes_at_once
+    from warp_obs.demo.synthetic import copy_episode, write_episode
+
+    dev = torch.device(a.device) if a.device else best_device()
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
+    folder = a.data or tempfile.mkdtemp(prefix="warp-obs-cli-")
+    ids = list(range(FIRST, FIRST + a.episodes))
+    if a.source_episode is not None:
+        copy_episode(folder, a.source_episode, [FIRST])
+    elif not os.path.exists(EpisodePaths.of(folder, 0, FIRST).parquet):
+        t0 = time.perf_counter()
+        write_episode(folder, frames=a.frames, episode_id=FIRST, device="cuda:0" if dev.type == "cuda" else "cpu")
+        print(f"wrote a {a.frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
+    copy_episode(folder, FIRST, ids[1:])
+    frames = parquet_rows(EpisodePaths.of(folder, 0, FIRST).parquet)
+    auto = episodes_at_once("auto", dev)
+    print(f"device {dev} ({name}), {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames; "
+          f"auto = {auto} at once", flush=True)
+    t_ref = None
+    if not a.no_reference:
+        t0 = time.perf_counter()
+        ref.rgbd_vid_to_pcd(folder, 0, FIRST, FIRST, os.path.join(folder, "seed_reference.hdf5"), device=str(dev))
+        t_ref = time.perf_counter() - t0
+        print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
+    lines, base = [], None
+    for k in a.at_once:
+        r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), a.decoder)
+        if "error" in r:
+            line = f"warp-obs pcd --episodes-per-gpu {k}: FAILED ({r['error'][0]})"
+        else:
+            base = base or r["rate"]
+            vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
+            label = f"{k} (= {auto})" if k == "auto" else k
+            line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {a.decoder}: {r['rate']:.1f} frames/s "
+                    f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "
+                    f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed} | {dev} ({name})")
+        print(line, flush=True)
+        lines.append(line)
+    return lines
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Several episodes at once on one node without Ray (``--episodes-per-gpu K``): the same clouds
+as the plain job, one summary, SIGTERM stopping every worker with nothing left behind, a killed
+worker failing only its episode, and the ``auto`` rule. Workers are real spawned processes."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from warp_obs.behavior.offline import EpisodePaths, convert_episode, dataset_name, episode_done
+from warp_obs.behavior.workers import EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once
+from warp_obs.cli import main
+
+EPISODES = (10, 20, 30)
+FRAMES = {10: 3, 20: 8, 30: 8}
+
+
+LONG = tuple(range(100, 108))  # long enough that both workers are converting at some point
+LONG_FRAMES = 64
+
+
+@pytest.fixture
+def data(task, tmp_path):
+    dst = tmp_path / "data"
+    shutil.copytree(task, dst)
+    return str(dst)
+
+
+@pytest.fixture(scope="module")
+def long_task(tmp_path_factory):
+    """Eight copies of one 64-frame episode (its files under each id), written once."""
+    from warp_obs.demo.synthetic import copy_episode, write_episode
+
+    root = str(tmp_path_factory.mktemp("long"))
+    write_episode(root, frames=LONG_FRAMES, episode_id=LONG[0])
+    assert copy_episode(root, LONG[0], LONG[1:]) == list(LONG[1:])
+    return root
+
+
+@pytest.fixture
+def long_data(long_task, tmp_path):
+    dst = tmp_path / "long"
+    shutil.copytree(long_task, dst)
+    return str(dst)
+
+
+def _out(data, ep, out_dir=None):
+    return EpisodePaths.of(data, 0, ep, out_dir=out_dir).out
+
+
+def _cloud(path, ep):
+    with h5py.File(path, "r") as f:
+        return f[dataset_name(ep)][:]
+
+
+def _leftovers(folder):
+    return [f for _, _, fs in os.walk(folder) for f in fs if ".tmp-" in f or f.endswith(".claim")]
+
+
+def _cli(args):
+    code = f"import sys; from warp_obs.cli import main; sys.exit(main({args!r}))"
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_temps(p, folder, n, timeout_s=240):
+    """The claims of ``n`` episodes being converted at once (their holders' pids)."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        names = os.listdir(folder) if os.path.isdir(folder) else []
+        temps = [f for f in names if ".tmp-" in f]
+        if len(temps) >= n:
+            claims = {}
+            for f in names:
+                if f.endswith(".claim"):
+                    try:
+                        with open(os.path.join(folder, f)) as fh:
+                            claims[f] = json.load(fh)["pid"]
+                    except (OSError, ValueError, KeyError):
+                        pass  # being written
+            if len(claims) >= n:
+                return claims
+        if p.poll() is not None:
+            raise AssertionError(f"the job ended early: {p.communicate()}")
+        time.sleep(0.02)
+    p.kill()
+    raise AssertionError(f"{n} episodes never converted at once")
+
+
+def test_workers_equal_the_plain_job_and_report_every_episode(data, tmp_path, capsys):
+    plain = str(tmp_path / "plain")
+    for ep in EPISODES:
+        assert convert_episode(data, 0, ep, out_dir=plain, seed=0, batch_size=4, device="cpu").status == "done"
+    out = str(tmp_path / "k2")
+    assert main(["pcd", "--data", data, "--task", "0", "--out", out, "--device", "cpu", "--seed", "0",
+                 "--batch-size", "4", "--episodes-per-gpu", "2", "--quiet"]) == 0
+    cap = capsys.readouterr().out
+    for ep in EPISODES:
+        assert f"episode {ep:08d}: {FRAMES[ep]} frames" in cap
+        a, b = _cloud(_out(data, ep, plain), ep), _cloud(_out(data, ep, out), ep)
+        assert a.shape == (FRAMES[ep], 4096, 6) and np.abs(a).sum() > 0 and np.array_equal(a, b)
+    assert "summary: 3 done, 0 skipped (complete), 0 left to other workers, 0 failed; 19 frames" in cap
+    assert _leftovers(out) == []
+    # a rerun finds them done; the pool's summary counts them as the plain job does
+    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu").run(EPISODES)
+    assert (s.done, s.skipped, s.failed) == (0, 3, 0) and sorted(r.episode for r in s.results) == list(EPISODES)
+
+
+def test_sigterm_stops_every_worker_and_leaves_nothing(long_data):
+    data = long_data
+    p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
+              "--episodes-per-gpu", "2"])
+    pids = _wait_for_temps(p, os.path.dirname(_out(data, LONG[0])), 2)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143, (p.returncode, err[-1500:])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err and len(lines) == 1, err[-1500:]
+    m = re.search(r"interrupted by SIGTERM during episodes (\d{8}), (\d{8}) \(their temporary files and claims "
+                  r"were removed\); rerun the same command to resume", lines[0])
+    assert m, lines[0]
+    held = {int(m.group(1)), int(m.group(2))}
+    assert held <= set(LONG) and not any(os.path.exists(_out(data, ep)) for ep in held)
+    assert _leftovers(data) == []
+    done = {ep for ep in LONG if f"episode {ep:08d}: {LONG_FRAMES} frames" in out}
+    assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in done) and not done & held
+    for pid in set(pids.values()):  # the workers are gone, not orphaned
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_a_killed_worker_fails_its_episode_and_the_others_go_on(long_data):
+    data = long_data
+    p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
+              "--episodes-per-gpu", "2"])
+    claims = _wait_for_temps(p, os.path.dirname(_out(data, LONG[0])), 2)
+    name, pid = sorted(claims.items())[0]
+    victim = int(name.split("_")[1].split(".")[0])
+    os.kill(pid, signal.SIGKILL)
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 1, (p.returncode, err[-1500:])
+    assert f"episode {victim:08d}: FAILED: its worker process died (exit code -9); rerun to convert it" in err
+    others = [ep for ep in LONG if ep != victim]
+    assert all(f"episode {ep:08d}: {LONG_FRAMES} frames" in out for ep in others), out
+    assert f"summary: {len(others)} done" in err and "1 failed" in err
+    assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in others)
+    # the dead worker's temp file and claim stay until the next run takes the stale claim over
+    assert len(_leftovers(data)) == 2
+    assert main(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--episodes-per-gpu", "2"]) == 0
+    assert _leftovers(data) == [] and episode_done(_out(data, victim), victim, LONG_FRAMES, 4096)
+
+
+def test_auto_takes_an_episode_every_three_cpus_a_gpu():
+    assert [auto_episodes_per_gpu(c) for c in (1, 2, 3, 5, 6, 16, 24, 100)] == [1, 1, 1, 1, 2, 5, 8, 8]
+    assert episodes_at_once("auto", "cpu", cpus=2) == 1 and episodes_at_once("auto", "cpu", cpus=12) == 4
+    assert episodes_at_once(3, "cpu", cpus=2) == 3
+    for bad in (0, -2, 1.5, True, "2", None):
+        with pytest.raises(ValueError, match="episodes_per_gpu: expected an int >= 1 or 'auto'"):
+            episodes_at_once(bad, "cpu")
+    with pytest.raises(ValueError, match="workers: expected an int >= 1"):
+        EpisodeWorkers("x", 0, 0)
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1"])
+def test_cli_rejects_a_bad_episodes_per_gpu_in_one_line(data, tmp_path, capsys, value):
+    out = tmp_path / "o"
+    assert main(["pcd", "--data", data, "--task", "0", "--out", str(out), "--episodes-per-gpu", value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--episodes-per-gpu" in err[0] and "expected a positive integer or auto" in err[0]
+    assert not out.exists()
