@@ -137,10 +137,11 @@ def test_task_resources_share_a_gpu_and_its_cpus_among_episodes():
     assert task_resources({"GPU": 8.0, "CPU": 128.0}, 3) == dict(num_gpus=1 / 3, num_cpus=5.0)
     assert task_resources(node, 2, cpus_per_task=3.5) == dict(num_gpus=0.5, num_cpus=3.5)
     assert task_resources({"CPU": 2.0}, 4) == dict(num_gpus=0, num_cpus=2.0)
-    # auto: an episode every 3 CPUs a GPU, 1 to 8
-    assert task_resources(node, "auto") == dict(num_gpus=0.2, num_cpus=3.0)
-    assert task_resources({"GPU": 8.0, "CPU": 128.0}, "auto") == dict(num_gpus=0.2, num_cpus=3.0)
-    assert task_resources({"GPU": 1.0, "CPU": 4.0}, "auto") == dict(num_gpus=1.0, num_cpus=4.0)
+    # auto: an episode every 2 CPUs a GPU, 1 to 8
+    assert task_resources(node, "auto") == dict(num_gpus=0.125, num_cpus=2.0)
+    assert task_resources({"GPU": 8.0, "CPU": 128.0}, "auto") == dict(num_gpus=0.125, num_cpus=2.0)
+    assert task_resources({"GPU": 1.0, "CPU": 6.0}, "auto") == dict(num_gpus=1 / 3, num_cpus=2.0)
+    assert task_resources({"GPU": 2.0, "CPU": 2.0}, "auto") == dict(num_gpus=1.0, num_cpus=1.0)
     assert task_resources({"GPU": 1.0, "CPU": 96.0}, "auto") == dict(num_gpus=0.125, num_cpus=8.0)
     assert task_resources({"CPU": 64.0}, "auto") == dict(num_gpus=0, num_cpus=2.0)
     for bad in (0, -1, 1.5, True, "2", "Auto", None):

@@ -65,9 +65,10 @@ def _leftovers(folder):
     return [f for _, _, fs in os.walk(folder) for f in fs if ".tmp-" in f or f.endswith(".claim")]
 
 
-def _cli(args):
+def _cli(args, **kw):
     code = f"import sys; from warp_obs.cli import main; sys.exit(main({args!r}))"
-    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            **kw)
 
 
 def _wait_for_temps(p, folder, n, timeout_s=240):
@@ -111,19 +112,30 @@ def test_workers_equal_the_plain_job_and_report_every_episode(data, tmp_path, ca
     # a rerun finds them done; the pool's summary counts them as the plain job does
     s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu").run(EPISODES)
     assert (s.done, s.skipped, s.failed) == (0, 3, 0) and sorted(r.episode for r in s.results) == list(EPISODES)
+    # one episode left: converted in this process, the others counted as complete
+    os.remove(_out(data, 10, out))
+    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", seed=0, batch_size=4).run(EPISODES)
+    assert (s.done, s.skipped, s.failed) == (1, 2, 0) and s.frames == FRAMES[10]
+    assert np.array_equal(_cloud(_out(data, 10, plain), 10), _cloud(_out(data, 10, out), 10))
 
 
-def test_sigterm_stops_every_worker_and_leaves_nothing(long_data):
+@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
+def test_sigterm_stops_every_worker_and_leaves_nothing(long_data, how):
     data = long_data
+    # ctrl-c: SIGINT to the whole process group, as a terminal sends it
     p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
-              "--episodes-per-gpu", "2"])
+              "--episodes-per-gpu", "2"], start_new_session=True)
     pids = _wait_for_temps(p, os.path.dirname(_out(data, LONG[0])), 2)
-    p.send_signal(signal.SIGTERM)
+    sig, code = (signal.SIGTERM, 143) if how == "sigterm" else (signal.SIGINT, 130)
+    if how == "sigterm":
+        p.send_signal(sig)
+    else:
+        os.killpg(p.pid, sig)
     out, err = p.communicate(timeout=120)
-    assert p.returncode == 143, (p.returncode, err[-1500:])
+    assert p.returncode == code, (p.returncode, err[-1500:])
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert "Traceback" not in err and len(lines) == 1, err[-1500:]
-    m = re.search(r"interrupted by SIGTERM during episodes (\d{8}), (\d{8}) \(their temporary files and claims "
+    m = re.search(rf"interrupted by {sig.name} during episodes (\d{{8}}), (\d{{8}}) \(their temporary files and claims "
                   r"were removed\); rerun the same command to resume", lines[0])
     assert m, lines[0]
     held = {int(m.group(1)), int(m.group(2))}
@@ -157,9 +169,9 @@ def test_a_killed_worker_fails_its_episode_and_the_others_go_on(long_data):
     assert _leftovers(data) == [] and episode_done(_out(data, victim), victim, LONG_FRAMES, 4096)
 
 
-def test_auto_takes_an_episode_every_three_cpus_a_gpu():
-    assert [auto_episodes_per_gpu(c) for c in (1, 2, 3, 5, 6, 16, 24, 100)] == [1, 1, 1, 1, 2, 5, 8, 8]
-    assert episodes_at_once("auto", "cpu", cpus=2) == 1 and episodes_at_once("auto", "cpu", cpus=12) == 4
+def test_auto_takes_an_episode_every_two_cpus_a_gpu():
+    assert [auto_episodes_per_gpu(c) for c in (1, 2, 3, 5, 6, 16, 24, 100)] == [1, 1, 1, 2, 3, 8, 8, 8]
+    assert episodes_at_once("auto", "cpu", cpus=2) == 1 and episodes_at_once("auto", "cpu", cpus=12) == 6
     assert episodes_at_once(3, "cpu", cpus=2) == 3
     for bad in (0, -2, 1.5, True, "2", None):
         with pytest.raises(ValueError, match="episodes_per_gpu: expected an int >= 1 or 'auto'"):

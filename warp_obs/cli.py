@@ -357,7 +357,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
     p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
                    help="convert K episodes at once on the device (with --ray: on each GPU, 1/K GPU a task), "
-                        "each in a process of its own; default auto: one every 3 CPUs per GPU, 1 to 8")
+                        "each in a process of its own; default auto: one every 2 CPUs per GPU, 1 to 8")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

@@ -335,6 +335,22 @@ def result_line(r: EpisodeResult) -> Tuple[str, bool]:
     return f"episode {r.episode:08d}: FAILED: {r.error}", True
 
 
+def completed(data_folder: str, task_id: int, episode: int, *, out_dir: Optional[str] = None,
+              robot_camera_names: Dict[str, str] = ROBOT_CAMERA_NAMES["R1Pro"], downsample_ratio: int = 4,
+              pcd_num_points: Optional[int] = 4096, **_) -> Optional[EpisodeResult]:
+    """The episode's "skipped" result when its output is complete (every frame of its parquet at
+    the expected point count), else None. Raises OSError / ValueError for an unreadable parquet.
+    Other ``convert_episode`` options are accepted and ignored."""
+    paths = EpisodePaths.of(data_folder, task_id, episode, robot_camera_names, out_dir)
+    if not os.path.isfile(paths.parquet):
+        return None
+    frames = parquet_rows(paths.parquet)
+    points = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
+    if episode_done(paths.out, episode, frames, points):
+        return EpisodeResult(episode, "skipped", frames=frames, path=paths.out)
+    return None
+
+
 def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Optional[str] = None,
                     overwrite: bool = False, claim_timeout_s: float = claims.DEFAULT_TIMEOUT_S,
                     robot_camera_names: Dict[str, str] = ROBOT_CAMERA_NAMES["R1Pro"], downsample_ratio: int = 4,
@@ -344,11 +360,12 @@ def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Op
     Errors of the episode are returned as status "failed"; interrupts propagate, after the temp
     file and claim are removed. ``kwargs`` go to ``rgbd_vid_to_pcd``."""
     paths = EpisodePaths.of(data_folder, task_id, episode, robot_camera_names, out_dir)
-    points = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
     try:
-        frames = parquet_rows(paths.parquet) if os.path.isfile(paths.parquet) else None
-        if not overwrite and frames is not None and episode_done(paths.out, episode, frames, points):
-            return EpisodeResult(episode, "skipped", frames=frames, path=paths.out)
+        done = None if overwrite else completed(data_folder, task_id, episode, out_dir=out_dir,
+                                                robot_camera_names=robot_camera_names,
+                                                downsample_ratio=downsample_ratio, pcd_num_points=pcd_num_points)
+        if done is not None:
+            return done
         claim = claims.try_claim(paths.out, claim_timeout_s)
         if claim is None:
             return EpisodeResult(episode, "claimed", path=paths.out,

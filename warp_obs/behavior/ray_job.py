@@ -43,7 +43,7 @@ def task_resources(cluster: dict, episodes_per_gpu: Union[int, str] = 1, cpus_pe
     """Ray options (``num_gpus``, ``num_cpus``) of one episode's task on a cluster of ``cluster``'s resources.
 
     ``cluster`` is ``ray.cluster_resources()``. With GPUs: ``1 / episodes_per_gpu`` GPU (``"auto"``:
-    one episode every 3 of the cluster's CPUs per GPU, 1 to 8, as ``workers.auto_episodes_per_gpu``) and, unless
+    one episode every 2 of the cluster's CPUs per GPU, 1 to 8, as ``workers.auto_episodes_per_gpu``) and, unless
     ``cpus_per_task`` is given, the node's CPUs per GPU shared among its episodes (at least 1, at
     most 8 a task: the six streams' decoding threads and the writer). Without GPUs: 2 CPUs.
     """
@@ -77,8 +77,8 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
     episodes_per_gpu : int or "auto"
         Episodes converted at once on each GPU (a task asks for ``1 / episodes_per_gpu`` GPU; each
         has its own CUDA context, video decoders and HDF5 writer). Default 1; ``"auto"`` (the
-        CLI's default): one every 3 CPUs per GPU, 1 to 8. One episode leaves a GPU node's CPUs
-        idle (bench/RESULTS.md, session 26: 724 frames/s on a 16-CPU H200 node, 2,103 with 6 at
+        CLI's default): one every 2 CPUs per GPU, 1 to 8. One episode leaves a GPU node's CPUs
+        idle (bench/RESULTS.md, session 26: 724 frames/s on a 16-CPU H200 node, 2,107 with 8 at
         once). Ignored on CPU-only clusters.
     max_retries : int
         Retries of a task whose worker died (killed, node lost). Episode errors are not retried.

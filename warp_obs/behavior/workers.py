@@ -1,10 +1,11 @@
 """Several episodes at once on one node without Ray: K worker processes sharing a queue of episodes.
 
 One episode's ``rgbd_vid_to_pcd`` is bound by its six decoding threads, which decode one frame
-at a time each; the GPU (and a CPU node's other cores) wait. On an H200 node of 16 CPUs with CPU
-decoding, 1 episode at a time converted 724 frames/s, 2 at once 1,107-1,203, 4 1,613, 6 2,103 and
-8 2,107 (bench/RESULTS.md, session 26, ``bench/e2e_workers.py``): the node stops gaining near 3
-CPUs an episode, which is the ``auto`` rule below.
+at a time each; the GPU (and a CPU node's other cores) wait. With CPU decoding on 16-CPU nodes
+(bench/RESULTS.md, session 26): on an H200, 1 episode at a time 724 frames/s, 2 at once
+1,107-1,203, 4 1,613, 6 2,103, 8 2,107 (``bench/e2e_workers.py``); on an H100, ``warp-obs pcd``
+over 48 episodes 1,086 frames/s with 5 at once and 1,272 with 8 (``bench/cli_workers.py``). So
+``auto`` takes an episode every 2 CPUs a GPU, at most 8.
 
 Each worker runs ``convert_episode``, the plain job's step (done-check, claim, atomic write,
 release), so these workers, other nodes' workers, Ray runs and reruns can share one output
@@ -18,13 +19,14 @@ import multiprocessing as mp
 import os
 import queue
 import signal
+import threading
 import time
 from dataclasses import asdict
 from typing import Callable, Dict, List, Optional, Sequence, Union
 
-from .offline import EpisodeResult, JobSummary, convert_episode
+from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
-CPUS_AN_EPISODE = 3  # where session 26's node stopped gaining (16 CPUs: 6 episodes at once, 2,103 frames/s)
+CPUS_AN_EPISODE = 2  # session 26, 16-CPU nodes: 8 at once >= 6 (H200) and > 5 (H100, the CLI) at once
 MAX_AT_ONCE = 8  # each episode holds a CUDA context (~0.5 GB) and a batch of frames
 
 
@@ -73,11 +75,12 @@ def _raise_stop(signum, frame):
     raise _Stop(signum)
 
 
-def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int) -> None:
-    # SIGTERM (the parent's, or the batch system's) and SIGINT (Ctrl-C reaches the whole process
-    # group) end the episode in hand the way the plain job does: its temp file and claim removed
-    for s in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(s, _raise_stop)
+def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
+            parent: int) -> None:
+    # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
+    # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
+    # reaches the whole process group, and the parent answers it with SIGTERM
+    signal.signal(signal.SIGTERM, _raise_stop)
     code = 0
     try:
         import torch
@@ -86,7 +89,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
         torch.set_num_threads(threads)
         _torch.set_quiet(True)  # one Warp banner a worker would garble the parent's bar
-        while True:
+        while os.getppid() == parent:  # a parent gone (SIGKILL) takes no more results: stop
             episode = todo.get()
             if episode is None:
                 break
@@ -94,8 +97,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
             result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
             events.put(("result", index, asdict(result)))
     except _Stop as exc:
-        for s in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C and then the parent's SIGTERM: stop once
-            signal.signal(s, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # stop once
         code = 128 + exc.signum
     events.put(("exit", index, code))
     events.close()
@@ -124,8 +126,35 @@ class EpisodeWorkers:
         held (its stale claim is taken over by the next run); the others go on. An exception in
         the caller's thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker with SIGTERM
         and propagates once they have cleaned up."""
+        summary = JobSummary()
+        self.in_flight = {}
+        t0 = time.perf_counter()
         episodes = [int(e) for e in episodes]
-        k = min(self.workers, max(1, len(episodes)))
+        if not self.kwargs.get("overwrite"):  # complete outputs need no worker (a rerun starts none)
+            todo_eps = []
+            for ep in episodes:
+                try:
+                    done = completed(self.data_folder, self.task_id, ep, **self.kwargs)
+                except (OSError, ValueError):
+                    done = None  # the worker's convert_episode reports it
+                if done is None:
+                    todo_eps.append(ep)
+                else:
+                    summary.add(done)
+                    if on_result is not None:
+                        on_result(done)
+            episodes = todo_eps
+        if len(episodes) <= 1:  # one episode gains nothing from a process of its own
+            for ep in episodes:
+                self.in_flight[0] = ep
+                r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **self.kwargs)
+                del self.in_flight[0]
+                summary.add(r)
+                if on_result is not None:
+                    on_result(r)
+            summary.seconds = time.perf_counter() - t0
+            return summary
+        k = min(self.workers, len(episodes))
         ctx = mp.get_context("spawn")
         todo, events = ctx.Queue(), ctx.Queue()
         for ep in episodes:
@@ -134,12 +163,11 @@ class EpisodeWorkers:
             todo.put(None)
         threads = max(1, node_cpus() // k)
         procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                             args=(i, self.data_folder, self.task_id, todo, events, self.kwargs, threads))
+                             args=(i, self.data_folder, self.task_id, todo, events, self.kwargs, threads,
+                                   os.getpid()))
                  for i in range(k)]
-        summary = JobSummary()
         left = set(episodes)
         ended: set = set()
-        self.in_flight = {}
 
         def report(r: EpisodeResult) -> None:
             left.discard(r.episode)
@@ -156,10 +184,17 @@ class EpisodeWorkers:
             else:
                 ended.add(i)
 
-        t0 = time.perf_counter()
         try:
-            for p in procs:
-                p.start()
+            # started with SIGINT ignored, which they inherit through exec (Python then installs no
+            # KeyboardInterrupt handler): a Ctrl-C during their start-up prints no tracebacks
+            main = threading.current_thread() is threading.main_thread()  # signal.signal's rule
+            sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+            try:
+                for p in procs:
+                    p.start()
+            finally:
+                if main:
+                    signal.signal(signal.SIGINT, sigint)
             while len(ended) < k:
                 try:
                     handle(*events.get(timeout=0.5))
