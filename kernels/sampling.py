@@ -116,6 +116,24 @@ def first_limit(n: int, k: int) -> wp.float64:
 
 
 @wp.func
+def count_below(key: wp.uint32, n: int, lane: int, width: int, limit: wp.uint32) -> int:
+    # this lane's points (lane, lane + width, ...) whose key is below limit, two an iteration:
+    # their hashes are independent chains the SM can overlap (one chain a lane stalls on each
+    # multiply's latency: ncu's top stall of the candidate pass, H100, session 26)
+    mine = int(0)
+    j = lane
+    while j + width < n:
+        r0 = draw_at(key, j) >> wp.uint32(1)
+        r1 = draw_at(key, j + width) >> wp.uint32(1)
+        mine += wp.where(r0 < limit, 1, 0) + wp.where(r1 < limit, 1, 0)
+        j += 2 * width
+    if j < n:
+        if (draw_at(key, j) >> wp.uint32(1)) < limit:
+            mine += 1
+    return mine
+
+
+@wp.func
 def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
                     keys: wp.array(dtype=wp.int64), base: int):
     """The block's search for a cloud's threshold: (limit, total, mine, written). ``limit``
@@ -133,13 +151,16 @@ def candidate_limit(key: wp.uint32, n: int, k: int, lane: int, width: int,
     for _attempt in range(64):
         limit = wp.uint32(wp.int64(t))
         mine = int(0)
-        for j in range(lane, n, width):
-            r = draw_at(key, j) >> wp.uint32(1)
-            if r < limit:
-                if width == 1 and mine < CAP:
-                    # one lane (the CPU): write while counting, saving the second pass
-                    keys[base + mine] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
-                mine += 1
+        if width == 1:
+            for j in range(n):
+                r = draw_at(key, j) >> wp.uint32(1)
+                if r < limit:
+                    if mine < CAP:
+                        # one lane (the CPU): write while counting, saving the second pass
+                        keys[base + mine] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
+                    mine += 1
+        else:
+            mine = count_below(key, n, lane, width, limit)
         total = wp.tile_extract(wp.tile_sum(wp.tile(mine)), 0)
         if total >= k and total <= CAP:
             written = width == 1
@@ -162,11 +183,22 @@ def write_candidates(key: wp.uint32, n: int, lane: int, width: int, limit: wp.ui
                      keys: wp.array(dtype=wp.int64), base: int):
     """Each lane writes its survivors after those of the lanes before it (cooperative)."""
     offset = wp.untile(wp.tile_scan_exclusive(wp.tile(mine)))
-    for j in range(lane, n, width):
+    # two points an iteration, in the order of the one-at-a-time loop (see count_below)
+    j = lane
+    while j + width < n:
+        r0 = draw_at(key, j) >> wp.uint32(1)
+        r1 = draw_at(key, j + width) >> wp.uint32(1)
+        if r0 < limit:
+            keys[base + offset] = wp.int64(r0) * KEY_SHIFT + wp.int64(j)
+            offset += 1
+        if r1 < limit:
+            keys[base + offset] = wp.int64(r1) * KEY_SHIFT + wp.int64(j + width)
+            offset += 1
+        j += 2 * width
+    if j < n:
         r = draw_at(key, j) >> wp.uint32(1)
         if r < limit:
             keys[base + offset] = wp.int64(r) * KEY_SHIFT + wp.int64(j)
-            offset += 1
 
 
 @wp.kernel
