@@ -17,7 +17,9 @@ gather 61. Tried and slower as a whole (bench/RESULTS.md, session 23): one hashi
 block counter handing out the slots (candidates 127 us), a survivor mask so that the second pass
 hashes only the survivors (candidates 97 us but the kernel 0.284-0.337 ms: its local memory), the
 buckets sorted in shared memory (0.377), four gathered rows in flight a lane (0.297). Session
-21's staging-row forms were slower too (275-302 us on an H200).
+21's staging-row forms were slower too (275-302 us on an H200). Session 26, H100: two points a
+lane an iteration in both hashing passes (``sampling.count_below``) took the candidates from 112
+to 95 us and the kernel from 0.305 to 0.293 ms (the ``downsample_pcd`` call 0.312 -> 0.303 ms).
 """
 
 import functools

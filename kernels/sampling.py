@@ -118,8 +118,10 @@ def first_limit(n: int, k: int) -> wp.float64:
 @wp.func
 def count_below(key: wp.uint32, n: int, lane: int, width: int, limit: wp.uint32) -> int:
     # this lane's points (lane, lane + width, ...) whose key is below limit, two an iteration:
-    # their hashes are independent chains the SM can overlap (one chain a lane stalls on each
-    # multiply's latency: ncu's top stall of the candidate pass, H100, session 26)
+    # their hashes are independent chains the SM can overlap (one chain a lane stalled on each
+    # multiply's fixed latency, ncu's top stall of the candidate pass). H100, session 26: the
+    # candidates 112 -> 95 us of the one-launch sample; four an iteration gained nothing more
+    # (97 us)
     mine = int(0)
     j = lane
     while j + width < n:
