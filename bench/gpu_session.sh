@@ -23,6 +23,7 @@
 #   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
 #   nvdec_workers: the carry of nvdec_e2e: the node's rate with 1-8 episodes converting at once,
 #            and the job's episode through the loaders alone
+#   memory:  the carry of nvdec_e2e: one episode's GPU memory (a worker's), then the GPU's with 8 at once
 #   workers_cli: the carry of nvdec_e2e: 6 episodes at once with CPU decoding's RGB both ways, then
 #            `warp-obs pcd` over 16 episodes one at a time, auto and 8 at once (bench/cli_workers.py)
 #   fuse_quick: the kernels' carry: fuse + crop and its host work (about two minutes)
@@ -33,7 +34,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -147,6 +148,21 @@ nvdec_loaders)
   step "the loaders alone (one stream, an episode's six; NVDEC, CPU)"
   within "${LOADERS_S:-240}" python -m warp_obs.bench.nvdec_loaders --frames "${FRAMES:-600}" 2>&1 |
     grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
+memory)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # what one episode's conversion holds on the GPU (a worker of --episodes-per-gpu), then the node's
+  # GPU memory while `warp-obs pcd` converts 8 episodes at once
+  cpu_backend
+  step "bench gpu_memory (one 500-frame episode: CPU decoding, NVDEC, the seed's path)"
+  within 150 python -m warp_obs.bench.gpu_memory --data /tmp/mem 2>&1 | grep -v -i deprecat | tee -a "$OUT/bench.log"
+  step "the GPU's memory while warp-obs pcd converts 8 copies at once"
+  nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -lms 250 >"$OUT/memory_used.log" &
+  SMI=$!
+  within 150 python -m warp_obs.bench.cli_workers --data /tmp/mem --source-episode 10 --episodes 8 \
+    --at-once 8 --no-reference 2>&1 | grep -v -i deprecat | tee -a "$OUT/bench.log"
+  kill "$SMI"
+  echo "peak memory.used while 8 converted: $(sort -n "$OUT/memory_used.log" | tail -1) MiB" | tee -a "$OUT/summary.txt"
   ;;
 workers_cli)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
