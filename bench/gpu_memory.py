@@ -55,6 +55,7 @@ def main(argv=None) -> list:
     from warp_obs.demo.synthetic import write_episode
 
     dev = torch.device("cuda:0")
+    torch.empty(1, device=dev)  # CUDA up: the peak statistics need an initialised device
     folder = a.data or tempfile.mkdtemp(prefix="warp-obs-mem-")
     if not os.path.exists(EpisodePaths.of(folder, 0, a.episode).parquet):
         write_episode(folder, frames=a.frames, episode_id=a.episode, device="cuda:0")
