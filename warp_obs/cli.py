@@ -196,7 +196,7 @@ def _pcd(args) -> int:
         return _pcd_ray(args, episodes, job)
     from .behavior.workers import episodes_at_once
 
-    workers = min(episodes_at_once(args.episodes_per_gpu, dev), len(episodes))
+    workers = min(episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size), len(episodes))
     if workers > 1:
         return _pcd_workers(args, episodes, job, workers)
     summary = JobSummary()

@@ -51,9 +51,20 @@ def check_episodes_per_gpu(value) -> Union[int, str]:
     raise ValueError(f"episodes_per_gpu: expected an int >= 1 or 'auto', got {value!r}")
 
 
-def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None) -> int:
+def worker_gpu_bytes(batch_size: int = 500) -> int:
+    """GPU memory to allow a worker: session 26's H100 measured 1,036 MiB for one episode at
+    batches of 500 with CPU decoding (1,156 with NVDEC; torch's peak 0.33 GiB of it, the rest the
+    CUDA context and Warp's modules; 8 at once 8,338 MiB in all, ``bench/gpu_memory.py``), so
+    0.75 GiB plus 0.5 GiB a 500-frame batch, a margin on both."""
+    return int((0.75 + 0.5 * batch_size / 500) * 2 ** 30)
+
+
+def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, batch_size: int = 500,
+                     gpus: Optional[int] = None, gpu_bytes: Optional[int] = None) -> int:
     """The number of local workers for ``episodes_per_gpu`` (an int, or ``"auto"``: from the CPUs
-    per CUDA device of this node, or all of its CPUs for a CPU device)."""
+    per CUDA device of this node, or all of its CPUs for a CPU device, and on CUDA no more than
+    80% of the device's memory holds at ``worker_gpu_bytes(batch_size)`` a worker). ``cpus``,
+    ``gpus`` and ``gpu_bytes`` (the device's memory) default to this machine's."""
     check_episodes_per_gpu(episodes_per_gpu)
     if episodes_per_gpu != "auto":
         return episodes_per_gpu
@@ -61,8 +72,15 @@ def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None) 
     import torch
 
     on_cuda = (torch.device(device).type == "cuda") if device is not None else torch.cuda.is_available()
-    gpus = torch.cuda.device_count() if on_cuda else 1
-    return auto_episodes_per_gpu(cpus / max(1, gpus))
+    if gpus is None:
+        gpus = torch.cuda.device_count() if on_cuda else 1
+    k = auto_episodes_per_gpu(cpus / max(1, gpus))
+    if on_cuda:
+        if gpu_bytes is None:
+            dev = torch.device(device) if device is not None else torch.device("cuda")
+            gpu_bytes = torch.cuda.get_device_properties(dev.index or 0).total_memory
+        k = min(k, max(1, int(0.8 * gpu_bytes // worker_gpu_bytes(batch_size))))
+    return k
 
 
 class _Stop(BaseException):
