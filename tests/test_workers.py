@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from warp_obs.behavior.offline import EpisodePaths, convert_episode, dataset_name, episode_done
-from warp_obs.behavior.workers import EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once
+from warp_obs.behavior.workers import EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once, gpu_slots, visible_gpus
 from warp_obs.cli import main
 
 EPISODES = (10, 20, 30)
@@ -195,3 +195,19 @@ def test_cli_rejects_a_bad_episodes_per_gpu_in_one_line(data, tmp_path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--episodes-per-gpu" in err[0] and "expected a positive integer or auto" in err[0]
     assert not out.exists()
+
+
+def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatch):
+    # a worker pinned to a GPU gets CUDA_VISIBLE_DEVICES naming only it (there are no GPUs here,
+    # so each converts on the CPU: the pinning is what is checked, by what the workers saw)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "GPU-aaaa,GPU-bbbb")
+    assert visible_gpus() == ["GPU-aaaa", "GPU-bbbb"]
+    assert gpu_slots(5, ["0", "1"]) == ["0", "1", "0", "1", "0"] and gpu_slots(2, []) == [None, None]
+    pool = EpisodeWorkers(long_data, 0, 2, gpus=["GPU-aaaa", "GPU-bbbb"], batch_size=16)
+    s = pool.run(LONG)
+    assert (s.done, s.failed) == (len(LONG), 0)
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
+    assert set(pool.placed) == set(LONG) and set(pool.placed.values()) == {"GPU-aaaa", "GPU-bbbb"}
+    assert os.environ["CUDA_VISIBLE_DEVICES"] == "GPU-aaaa,GPU-bbbb"  # the parent's own is back
+    with pytest.raises(ValueError, match="gpus, device: give one"):
+        EpisodeWorkers(long_data, 0, 2, gpus=["0"], device="cuda:0")

@@ -194,11 +194,14 @@ def _pcd(args) -> int:
                decoder=args.decoder)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
-    from .behavior.workers import episodes_at_once
+    from .behavior.workers import episodes_at_once, visible_gpus
 
-    workers = min(episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size), len(episodes))
+    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size)
+    # no --device on a node of several GPUs: the workers spread over all of them
+    gpus = visible_gpus()[:_cuda_count()] if dev is None and _cuda_count() > 1 else []
+    workers = min(per_gpu * max(1, len(gpus)), len(episodes))
     if workers > 1:
-        return _pcd_workers(args, episodes, job, workers)
+        return _pcd_workers(args, episodes, job, workers, gpus)
     summary = JobSummary()
     t_start = time.perf_counter()
     bar = None
@@ -236,17 +239,25 @@ def _pcd(args) -> int:
     return 1 if summary.failed else 0
 
 
-def _pcd_workers(args, episodes, job, workers: int) -> int:
-    """The plain job in ``workers`` processes on this node (one episode at a time each)."""
+def _cuda_count() -> int:
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
+    """The plain job in ``workers`` processes on this node (one episode at a time each), on the
+    job's device or spread over ``gpus``."""
     from .behavior.offline import JobSummary, result_line
     from .behavior.workers import EpisodeWorkers
 
-    pool = EpisodeWorkers(args.data, args.task, workers, **job)
+    pool = EpisodeWorkers(args.data, args.task, workers, gpus=gpus or None, **job)
     bar = None
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}, {workers} at once",
+        where = f" on {len(gpus)} GPUs" if gpus else ""
+        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}, {workers} at once{where}",
                    dynamic_ncols=True)
     t_start = time.perf_counter()
     seen = JobSummary()  # the results so far, for the bar
@@ -356,8 +367,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
     p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
-                   help="convert K episodes at once on the device (with --ray: on each GPU, 1/K GPU a task), "
-                        "each in a process of its own; default auto: one every 2 CPUs per GPU, 1 to 8")
+                   help="convert K episodes at once on each GPU (without --device: on every GPU of the node; "
+                        "with --ray: 1/K GPU a task), each in a process of its own; default auto: one every 2 "
+                        "CPUs per GPU, 1 to 8, within the GPU's memory")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

@@ -83,6 +83,23 @@ def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, 
     return k
 
 
+def visible_gpus() -> List[str]:
+    """This process's GPUs as ``CUDA_VISIBLE_DEVICES`` names them (indices or UUIDs), in torch's
+    order: what a worker pinned to one of them is given."""
+    named = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if named is not None:
+        return [g.strip() for g in named.split(",") if g.strip()]
+    import torch
+
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
+def gpu_slots(workers: int, gpus: Sequence[str]) -> List[Optional[str]]:
+    """The GPU each of ``workers`` workers is pinned to: round robin over ``gpus`` (None, not
+    pinned, where there are none)."""
+    return [gpus[i % len(gpus)] if gpus else None for i in range(workers)]
+
+
 class _Stop(BaseException):
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -111,7 +128,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
             episode = todo.get()
             if episode is None:
                 break
-            events.put(("start", index, episode))
+            events.put(("start", index, (episode, os.environ.get("CUDA_VISIBLE_DEVICES"))))
             result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
             events.put(("result", index, asdict(result)))
     except _Stop as exc:
@@ -124,18 +141,26 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
 
 class EpisodeWorkers:
-    """K worker processes converting a task's episodes on one device.
+    """K worker processes converting a task's episodes on one device, or spread over ``gpus``
+    (``CUDA_VISIBLE_DEVICES`` names, round robin: each worker sees only its GPU, as cuda:0, and
+    ``kwargs`` must then leave ``device`` unset).
 
     ``in_flight`` holds the episodes being converted (worker index -> episode): after an
     interrupt it names those whose temporary files and claims the workers removed.
     """
 
-    def __init__(self, data_folder: str, task_id: int, workers: int, **kwargs):
+    def __init__(self, data_folder: str, task_id: int, workers: int, gpus: Optional[Sequence[str]] = None,
+                 **kwargs):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
+        if gpus is not None and kwargs.get("device") is not None:
+            raise ValueError("gpus, device: give one (gpus pins each worker to one of them; device puts them all "
+                             "on one)")
         self.data_folder, self.task_id = os.fspath(data_folder), int(task_id)
         self.workers, self.kwargs = workers, kwargs
+        self.gpus = list(gpus) if gpus else []
         self.in_flight: Dict[int, int] = {}
+        self.placed: Dict[int, Optional[str]] = {}  # episode -> its worker's CUDA_VISIBLE_DEVICES
 
     def run(self, episodes: Sequence[int], on_result: Optional[Callable[[EpisodeResult], None]] = None,
             stop_timeout_s: float = 60.0) -> JobSummary:
@@ -174,6 +199,7 @@ class EpisodeWorkers:
             return summary
         k = min(self.workers, len(episodes))
         ctx = mp.get_context("spawn")
+        slots = gpu_slots(k, self.gpus)
         todo, events = ctx.Queue(), ctx.Queue()
         for ep in episodes:
             todo.put(ep)
@@ -195,7 +221,9 @@ class EpisodeWorkers:
 
         def handle(kind: str, i: int, payload) -> None:
             if kind == "start":
-                self.in_flight[i] = payload
+                episode, seen = payload
+                self.in_flight[i] = episode
+                self.placed[episode] = seen
             elif kind == "result":
                 self.in_flight.pop(i, None)
                 report(EpisodeResult(**payload))
@@ -207,10 +235,19 @@ class EpisodeWorkers:
             # KeyboardInterrupt handler): a Ctrl-C during their start-up prints no tracebacks
             main = threading.current_thread() is threading.main_thread()  # signal.signal's rule
             sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+            visible = os.environ.get("CUDA_VISIBLE_DEVICES")
             try:
-                for p in procs:
+                for p, gpu in zip(procs, slots):
+                    # a worker pinned to one GPU sees only it, as cuda:0 (Ray's way): every path,
+                    # FFmpeg's NVDEC context included, then takes the worker's GPU by default
+                    if gpu is not None:
+                        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
                     p.start()
             finally:
+                if visible is None:
+                    os.environ.pop("CUDA_VISIBLE_DEVICES", None)
+                else:
+                    os.environ["CUDA_VISIBLE_DEVICES"] = visible
                 if main:
                     signal.signal(signal.SIGINT, sigint)
             while len(ended) < k:
