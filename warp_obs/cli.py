@@ -162,7 +162,6 @@ def _task_episodes(data_dir: str):
 
 def _pcd(args) -> int:
     from .behavior.layout import DATASET_DIR, task_data_folder
-    from .behavior.offline import JobSummary, convert_episode, result_line
 
     dev = _device(args.device)
     data_dir = task_data_folder(args.data, args.task)
@@ -199,44 +198,8 @@ def _pcd(args) -> int:
     per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size)
     # no --device on a node of several GPUs: the workers spread over all of them
     gpus = visible_gpus()[:_cuda_count()] if dev is None and _cuda_count() > 1 else []
-    workers = min(per_gpu * max(1, len(gpus)), len(episodes))
-    if workers > 1:
-        return _pcd_workers(args, episodes, job, workers, gpus)
-    summary = JobSummary()
-    t_start = time.perf_counter()
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}", dynamic_ncols=True)
-    current = None
-    old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        for ep in episodes:
-            current = ep
-            res = convert_episode(args.data, args.task, ep, progress=False, **job)
-            summary.add(res)
-            _say(result_line(res))
-            if bar is not None:
-                wall = time.perf_counter() - t_start
-                bar.set_postfix_str(f"{summary.frames / wall:.0f} frames/s, {summary.failed} failed", refresh=False)
-                bar.update(1)
-            current = None
-    except Interrupted as exc:
-        if bar is not None:
-            bar.close()
-        where = f"during episode {current:08d} (its temporary file and claim were removed)" if current is not None \
-            else "between episodes"
-        print(f"warp-obs: interrupted by {exc} {where}; rerun the same command to resume", file=sys.stderr)
-        return 128 + exc.signum
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    if bar is not None:
-        bar.close()
-    summary.seconds = time.perf_counter() - t_start
-    print(summary.line(), file=sys.stderr if summary.failed else sys.stdout)
-    return 1 if summary.failed else 0
+    workers = max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
+    return _pcd_workers(args, episodes, job, workers, gpus)
 
 
 def _cuda_count() -> int:
@@ -246,8 +209,8 @@ def _cuda_count() -> int:
 
 
 def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
-    """The plain job in ``workers`` processes on this node (one episode at a time each), on the
-    job's device or spread over ``gpus``."""
+    """The plain job: one episode after another in this process (``workers`` 1), or in
+    ``workers`` processes on this node, on the job's device or spread over ``gpus``."""
     from .behavior.offline import JobSummary, result_line
     from .behavior.workers import EpisodeWorkers
 
@@ -257,8 +220,8 @@ def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
         from tqdm import tqdm
 
         where = f" on {len(gpus)} GPUs" if gpus else ""
-        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}, {workers} at once{where}",
-                   dynamic_ncols=True)
+        at_once = f", {workers} at once{where}" if workers > 1 else ""
+        bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}{at_once}", dynamic_ncols=True)
     t_start = time.perf_counter()
     seen = JobSummary()  # the results so far, for the bar
 

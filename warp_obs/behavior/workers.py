@@ -187,7 +187,7 @@ class EpisodeWorkers:
                     if on_result is not None:
                         on_result(done)
             episodes = todo_eps
-        if len(episodes) <= 1:  # one episode gains nothing from a process of its own
+        if self.workers == 1 or len(episodes) <= 1:  # one at a time, or one left: in this process
             for ep in episodes:
                 self.in_flight[0] = ep
                 r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **self.kwargs)
