@@ -197,7 +197,8 @@ def _pcd(args) -> int:
 
     per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size)
     # no --device on a node of several GPUs: the workers spread over all of them
-    gpus = visible_gpus()[:_cuda_count()] if dev is None and _cuda_count() > 1 else []
+    cuda = _cuda_count()
+    gpus = visible_gpus()[:cuda] if dev is None and cuda > 1 else []
     workers = max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
     return _pcd_workers(args, episodes, job, workers, gpus)
 

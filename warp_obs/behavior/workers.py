@@ -27,7 +27,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Union
 from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
 CPUS_AN_EPISODE = 2  # session 26, 16-CPU nodes: 8 at once >= 6 (H200) and > 5 (H100, the CLI) at once
-MAX_AT_ONCE = 8  # each episode holds a CUDA context (~0.5 GB) and a batch of frames
+MAX_AT_ONCE = 8  # where the measurements stop (each worker also holds ~1 GiB of GPU memory: worker_gpu_bytes)
 
 
 def node_cpus() -> int:
