@@ -171,16 +171,23 @@ def test_a_killed_worker_fails_its_episode_and_the_others_go_on(long_data):
 
 def test_auto_takes_an_episode_every_two_cpus_a_gpu():
     assert [auto_episodes_per_gpu(c) for c in (1, 2, 3, 5, 6, 16, 24, 100)] == [1, 1, 1, 2, 3, 8, 8, 8]
-    assert episodes_at_once("auto", "cpu", cpus=2) == 1 and episodes_at_once("auto", "cpu", cpus=12) == 6
+    big = 2 ** 40
+    assert episodes_at_once("auto", "cpu", cpus=2, ram_bytes=big) == 1
+    assert episodes_at_once("auto", "cpu", cpus=12, ram_bytes=big) == 6
     assert episodes_at_once(3, "cpu", cpus=2) == 3
     # on CUDA also what the GPU's memory holds: 80% of it at worker_gpu_bytes a worker
     gib = 2 ** 30
-    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib) == 8
-    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib) == 5  # 6.4 / 1.25
-    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib, batch_size=1000) == 3  # / 1.75
-    assert episodes_at_once("auto", "cuda", cpus=128, gpus=8, gpu_bytes=gib) == 1
-    assert episodes_at_once("auto", "cuda", cpus=12, gpus=2, gpu_bytes=80 * gib) == 3
+    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib, ram_bytes=big) == 8
+    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib, ram_bytes=big) == 5  # 6.4 / 1.25
+    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib, batch_size=1000, ram_bytes=big) == 3
+    assert episodes_at_once("auto", "cuda", cpus=128, gpus=8, gpu_bytes=gib, ram_bytes=big) == 1
+    assert episodes_at_once("auto", "cuda", cpus=12, gpus=2, gpu_bytes=80 * gib, ram_bytes=big) == 3
     assert episodes_at_once(8, "cuda", cpus=2, gpus=1, gpu_bytes=gib) == 8  # an explicit K is the user's
+    # and what the RAM holds: 80% of the available at 1.5 GiB a worker, shared by the GPUs
+    assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=8 * gib) == 4
+    assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=64 * gib) == 8
+    assert episodes_at_once("auto", "cuda", cpus=64, gpus=4, gpu_bytes=80 * gib, ram_bytes=30 * gib) == 4
+    assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=gib) == 1
     for bad in (0, -2, 1.5, True, "2", None):
         with pytest.raises(ValueError, match="episodes_per_gpu: expected an int >= 1 or 'auto'"):
             episodes_at_once(bad, "cpu")

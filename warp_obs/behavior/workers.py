@@ -59,12 +59,30 @@ def worker_gpu_bytes(batch_size: int = 500) -> int:
     return int((0.75 + 0.5 * batch_size / 500) * 2 ** 30)
 
 
+WORKER_HOST_BYTES = int(1.5 * 2 ** 30)  # a worker's RAM: 344 MiB after the imports, 622 at the peak of
+# a CPU-device episode in batches of 64 (this project's CPU, session 26), about 1 GiB at 500; a margin
+
+
+def available_ram() -> Optional[int]:
+    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, batch_size: int = 500,
-                     gpus: Optional[int] = None, gpu_bytes: Optional[int] = None) -> int:
+                     gpus: Optional[int] = None, gpu_bytes: Optional[int] = None,
+                     ram_bytes: Optional[int] = None) -> int:
     """The number of local workers for ``episodes_per_gpu`` (an int, or ``"auto"``: from the CPUs
-    per CUDA device of this node, or all of its CPUs for a CPU device, and on CUDA no more than
-    80% of the device's memory holds at ``worker_gpu_bytes(batch_size)`` a worker). ``cpus``,
-    ``gpus`` and ``gpu_bytes`` (the device's memory) default to this machine's."""
+    per CUDA device of this node, or all of its CPUs for a CPU device; no more than 80% of the
+    available RAM holds at ``WORKER_HOST_BYTES`` a worker, and on CUDA than 80% of the device's
+    memory holds at ``worker_gpu_bytes(batch_size)``). ``cpus``, ``gpus``, ``gpu_bytes`` (the
+    device's memory) and ``ram_bytes`` (the RAM available) default to this machine's."""
     check_episodes_per_gpu(episodes_per_gpu)
     if episodes_per_gpu != "auto":
         return episodes_per_gpu
@@ -75,6 +93,9 @@ def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, 
     if gpus is None:
         gpus = torch.cuda.device_count() if on_cuda else 1
     k = auto_episodes_per_gpu(cpus / max(1, gpus))
+    ram_bytes = available_ram() if ram_bytes is None else ram_bytes
+    if ram_bytes is not None:  # a share of it: the node's GPUs each take k
+        k = min(k, max(1, int(0.8 * ram_bytes / max(1, gpus) // WORKER_HOST_BYTES)))
     if on_cuda:
         if gpu_bytes is None:
             dev = torch.device(device) if device is not None else torch.device("cuda")
