@@ -20,18 +20,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-class Interrupted(BaseException):
-    """SIGTERM (what SLURM and Kubernetes send) or SIGINT, raised where the job is."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _raise_interrupted(signum, frame):
-    raise Interrupted(signum)
-
-
 def _fail(msg: str) -> int:
     print(f"warp-obs: error: {msg}", file=sys.stderr)
     return 2
@@ -212,8 +200,8 @@ def _cuda_count() -> int:
 def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
     """The plain job: one episode after another in this process (``workers`` 1), or in
     ``workers`` processes on this node, on the job's device or spread over ``gpus``."""
-    from .behavior.offline import JobSummary, result_line
-    from .behavior.workers import EpisodeWorkers
+    from .behavior.offline import result_line
+    from .behavior.workers import EpisodeWorkers, Interrupted, raise_interrupted
 
     pool = EpisodeWorkers(args.data, args.task, workers, gpus=gpus or None, **job)
     bar = None
@@ -224,17 +212,16 @@ def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
         at_once = f", {workers} at once{where}" if workers > 1 else ""
         bar = tqdm(total=len(episodes), unit="episode", desc=f"task {args.task:04d}{at_once}", dynamic_ncols=True)
     t_start = time.perf_counter()
-    seen = JobSummary()  # the results so far, for the bar
 
     def on_result(r):
-        seen.add(r)
         _say(result_line(r))
         if bar is not None:
             wall = time.perf_counter() - t_start
-            bar.set_postfix_str(f"{seen.frames / wall:.0f} frames/s, {seen.failed} failed", refresh=False)
+            bar.set_postfix_str(f"{pool.summary.frames / wall:.0f} frames/s, {pool.summary.failed} failed",
+                                refresh=False)
             bar.update(1)
 
-    old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
+    old = {s: signal.signal(s, raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         summary = pool.run(episodes, on_result=on_result)
     except Interrupted as exc:

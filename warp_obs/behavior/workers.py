@@ -121,14 +121,17 @@ def gpu_slots(workers: int, gpus: Sequence[str]) -> List[Optional[str]]:
     return [gpus[i % len(gpus)] if gpus else None for i in range(workers)]
 
 
-class _Stop(BaseException):
+class Interrupted(BaseException):
+    """SIGTERM (what SLURM and Kubernetes send) or SIGINT, raised where the job is: in the command
+    (``raise_interrupted`` as its handler) and in each worker."""
+
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
 
 
-def _raise_stop(signum, frame):
-    raise _Stop(signum)
+def raise_interrupted(signum, frame):
+    raise Interrupted(signum)
 
 
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
@@ -136,7 +139,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
-    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGTERM, raise_interrupted)
     code = 0
     try:
         import torch
@@ -152,7 +155,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
             events.put(("start", index, (episode, os.environ.get("CUDA_VISIBLE_DEVICES"))))
             result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
             events.put(("result", index, asdict(result)))
-    except _Stop as exc:
+    except Interrupted as exc:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # stop once
         code = 128 + exc.signum
     events.put(("exit", index, code))
@@ -167,7 +170,8 @@ class EpisodeWorkers:
     ``kwargs`` must then leave ``device`` unset).
 
     ``in_flight`` holds the episodes being converted (worker index -> episode): after an
-    interrupt it names those whose temporary files and claims the workers removed.
+    interrupt it names those whose temporary files and claims the workers removed. ``summary``
+    is the running job's summary.
     """
 
     def __init__(self, data_folder: str, task_id: int, workers: int, gpus: Optional[Sequence[str]] = None,
@@ -182,6 +186,7 @@ class EpisodeWorkers:
         self.gpus = list(gpus) if gpus else []
         self.in_flight: Dict[int, int] = {}
         self.placed: Dict[int, Optional[str]] = {}  # episode -> its worker's CUDA_VISIBLE_DEVICES
+        self.summary = JobSummary()  # run's results so far (on_result sees them counted)
 
     def run(self, episodes: Sequence[int], on_result: Optional[Callable[[EpisodeResult], None]] = None,
             stop_timeout_s: float = 60.0) -> JobSummary:
@@ -190,32 +195,33 @@ class EpisodeWorkers:
         held (its stale claim is taken over by the next run); the others go on. An exception in
         the caller's thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker with SIGTERM
         and propagates once they have cleaned up."""
-        summary = JobSummary()
+        summary = self.summary = JobSummary()
         self.in_flight = {}
         t0 = time.perf_counter()
         episodes = [int(e) for e in episodes]
+        left = set(episodes)
+
+        def report(r: EpisodeResult) -> None:
+            left.discard(r.episode)
+            summary.add(r)
+            if on_result is not None:
+                on_result(r)
+
         if not self.kwargs.get("overwrite"):  # complete outputs need no worker (a rerun starts none)
-            todo_eps = []
             for ep in episodes:
                 try:
                     done = completed(self.data_folder, self.task_id, ep, **self.kwargs)
                 except (OSError, ValueError):
                     done = None  # the worker's convert_episode reports it
-                if done is None:
-                    todo_eps.append(ep)
-                else:
-                    summary.add(done)
-                    if on_result is not None:
-                        on_result(done)
-            episodes = todo_eps
+                if done is not None:
+                    report(done)
+            episodes = [ep for ep in episodes if ep in left]
         if self.workers == 1 or len(episodes) <= 1:  # one at a time, or one left: in this process
             for ep in episodes:
                 self.in_flight[0] = ep
                 r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **self.kwargs)
                 del self.in_flight[0]
-                summary.add(r)
-                if on_result is not None:
-                    on_result(r)
+                report(r)
             summary.seconds = time.perf_counter() - t0
             return summary
         k = min(self.workers, len(episodes))
@@ -231,14 +237,7 @@ class EpisodeWorkers:
                              args=(i, self.data_folder, self.task_id, todo, events, self.kwargs, threads,
                                    os.getpid()))
                  for i in range(k)]
-        left = set(episodes)
         ended: set = set()
-
-        def report(r: EpisodeResult) -> None:
-            left.discard(r.episode)
-            summary.add(r)
-            if on_result is not None:
-                on_result(r)
 
         def handle(kind: str, i: int, payload) -> None:
             if kind == "start":
