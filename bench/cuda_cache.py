@@ -21,7 +21,7 @@ import tempfile
 
 
 # module -> block sizes bench/fps_tune.py and bench/downsample.py launch it with besides its own
-EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "samplesort": (128, 256, 1024)}
+EXTRA_BLOCK_DIMS = {"fps_rounds": (128,), "fps_coop": (256,), "samplesort": (128, 256, 1024)}
 # samplesort.profile_kernel's arguments of the kernels bench/sample_phases.py launches (each a
 # module of its own)
 PROFILE_KERNELS = [(upto,) for upto in range(1, 6)]

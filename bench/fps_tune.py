@@ -1,10 +1,11 @@
 """Farthest point sampling plans (kernels/fps_plan.py): the kernel (lane, block, grid), bucket
 size, buckets per super-bucket, refresh chunk, blocks a cloud and block size, on 500 (CUDA) or 1
-(CPU) clouds of 61,200 points -> 4,096. Prints one line a plan and the time of the set-up apart
+(CPU) clouds of 61,200 points -> 4,096, surface clouds or fused synthetic R1Pro frames (the
+offline job's, with their many duplicate zero points). Prints one line a plan and the time of the set-up apart
 from the greedy loop. Indices must not depend on the plan; each line says whether they equal
 the default plan's.
 
-    python -m warp_obs.bench.fps_tune [--device D] [--clouds B] [--points N] [--budget S]
+    python -m warp_obs.bench.fps_tune [--device D] [--clouds B] [--points N] [--budget S] [--cloud fused]
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from warp_obs.downsample import fps_plan, run_fps
 from warp_obs.kernels import fps_grid, fps_rounds, fps_warp
 from warp_obs.kernels.fps_plan import ROUNDS_MIN_BLOCKS, FpsPlan
 
-from .common import best_device, device_name, timeit
+from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, synthetic_r1pro_obs, timeit
 from .downsample import surface_cloud
 
 
@@ -64,7 +65,7 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
     plans += [FpsPlan("grid", blocks=w, block_dim=128) for w in widths]
     # the block kernel with one-barrier block operations, then Warp's tile operations
     plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k, native_sync=True)
-              for b, g, c, k in itertools.product((64, 32), (4, 8), (4,), (256,))]
+              for b, g, c, k in itertools.product((64, 32), (4, 8), (4,), (128, 256))]
     plans += [FpsPlan("block", bucket=b, group=g, chunk=c, block_dim=k)
               for b, g, c, k in itertools.product((32, 64, 128), (4, 8), (4, 8), (128, 256))]
     plans += [FpsPlan("lane", bucket=16, group=16, block_dim=256), FpsPlan("lane", bucket=64, group=4, block_dim=256)]
@@ -72,19 +73,25 @@ def sweep(dev: torch.device, B: int, points: int) -> list[FpsPlan]:
 
 
 def run(clouds: int | None = None, device: str | None = None, repeats: int = 3, budget_s: float = 45.0,
-        points: int = 61200) -> list[str]:
+        points: int = 61200, cloud: str = "surface") -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     B = clouds or (500 if dev.type == "cuda" else 1)
     N, M = points, 4096
-    base = torch.tensor(np.stack([surface_cloud(N, s) for s in range(min(B, 16))]), device=dev)
-    g = torch.Generator(device=dev).manual_seed(0)
-    xyz = base[torch.arange(B, device=dev) % base.shape[0]]
-    xyz = (xyz + 1e-3 * torch.randn(xyz.shape, generator=g, device=dev)).contiguous()
+    if cloud == "fused":
+        # the three cameras at 1/4 resolution: 61,200 points a frame whatever --points says
+        obs = synthetic_r1pro_obs(B, dev)
+        xyz = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)[..., 3:].contiguous()
+        N = xyz.shape[1]
+    else:
+        base = torch.tensor(np.stack([surface_cloud(N, s) for s in range(min(B, 16))]), device=dev)
+        g = torch.Generator(device=dev).manual_seed(0)
+        xyz = base[torch.arange(B, device=dev) % base.shape[0]]
+        xyz = (xyz + 1e-3 * torch.randn(xyz.shape, generator=g, device=dev)).contiguous()
     start = torch.zeros(B, dtype=torch.int64, device=dev)
     default = fps_plan(B, N, dev)
     ref_idx = run_fps(xyz, M, start)[0]
-    lines = [f"FPS {B} x {N} -> {M} on {device_name(dev)}: default plan {default}"]
+    lines = [f"FPS {B} x {N} -> {M}, {cloud} clouds, on {device_name(dev)}: default plan {default}"]
     print(lines[0], flush=True)
     t_end = time.perf_counter() + budget_s
     for plan in sweep(dev, B, N):
@@ -108,8 +115,9 @@ def main(argv=None):
     p.add_argument("--clouds", type=int, default=None)
     p.add_argument("--points", type=int, default=61200)
     p.add_argument("--budget", type=float, default=45.0, help="seconds for the sweep (settings past it are skipped)")
+    p.add_argument("--cloud", choices=("surface", "fused"), default="surface")
     a = p.parse_args(argv)
-    run(a.clouds, a.device, budget_s=a.budget, points=a.points)
+    run(a.clouds, a.device, budget_s=a.budget, points=a.points, cloud=a.cloud)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@
 #            CUDA tests (no av, no Warp CPU backend), then every kernel benchmark beside its
 #            reference (torch_cluster's FPS operator JIT-built from its sdist in the background)
 #   fps:     the same carry as kernels: the goals, the FPS tests and planner sweeps (a short lease)
+#   fps500:  the same carry: the kernels tested (no av), the 500-frame FPS and the online step timed,
+#            the block kernel's plans swept and profiled
 #   short:   the same carry: the replay tests and the goals without torch_cluster (four minutes)
 #   quick:   the same carry: the defaults the last sweep chose, tested, and the goals they move
 #   sampling: the same carry (torch_cluster not needed): random sampling's orderings, tested,
@@ -34,7 +36,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -306,6 +308,31 @@ sampling)
       python -m warp_obs.bench.profile_cuda >"$OUT/ncu_sampling.txt" 2>&1
     grep -iE "sample_|count_k|offsets_k|scatter_k|sort_buckets|gather_rows|Duration|Throughput|Occupancy|Registers|Shared Memory|Block Size|Stall|ERR" \
       "$OUT/ncu_sampling.txt" | cut -c1-200 | head -120
+  fi
+  ;;
+fps500)
+  # the 500-frame FPS (the block kernel): every kernel test file that needs no av on CUDA, the
+  # FPS timed beside the plain torch FPS, the online step (the grid kernels share its relax),
+  # the block kernel's plans swept on the same fused frames, then the kernel under ncu, all
+  # 4,096 steps (a prefix of them would over-weight the first steps, which refresh the most)
+  step "pytest on CUDA (every kernel test file that needs no av)"
+  pytest_cuda 150 12 tests/test_downsample.py tests/test_pointcloud.py tests/test_segmentation.py \
+    tests/test_transforms_depth.py tests/test_blockreduce.py tests/test_replay.py tests/test_cuda_streams.py \
+    tests/test_views.py tests/test_fps_plans.py tests/test_plans.py
+  step "bench FPS, 500 fused frames (torch FPS beside it)"
+  within 90 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
+  step "bench online"
+  within 80 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  step "bench fps_tune (500 fused frames, the block kernel's plans)"
+  within 60 python -m warp_obs.bench.fps_tune --device cuda --cloud fused --budget 25 2>&1 | tee -a "$OUT/bench.log"
+  if command -v ncu >/dev/null; then
+    step "ncu: the block FPS kernel, 500 fused frames, 4,096 steps"
+    within 120 ncu --profile-from-start off --section SpeedOfLight --section WarpStateStats --section Occupancy \
+      --section LaunchStats --section InstructionStats \
+      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" -k "regex:fps_coop" \
+      python -m warp_obs.bench.profile_cuda --fps-only 500 4096 >"$OUT/ncu_fps500.txt" 2>&1
+    grep -iE "fps_coop|Duration|Throughput|stalled|Warp Cycles|Registers|Occupancy|Executed Instructions|ERR" \
+      "$OUT/ncu_fps500.txt" | cut -c1-160 | head -60
   fi
   ;;
 fps)

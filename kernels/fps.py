@@ -238,14 +238,21 @@ def near(always: bool, c: wp.vec3, c_ok: bool, lo: wp.vec3, hi: wp.vec3, bound: 
 
 
 @wp.func
-def relax(b: int, j: int, cur: int, c: wp.vec3, c_ok: bool, pd: wp.array2d(dtype=wp.vec4)) -> wp.float32:
-    # point j's running distance once c (at sorted position cur) is chosen; -1 marks chosen
-    q = pd[b, j]
+def relaxed(q: wp.vec4, j: int, cur: int, c: wp.vec3, c_ok: bool) -> wp.float32:
+    # the running distance of point q (sorted position j) once c (at cur) is chosen; -1 marks chosen
     d = q[3]
     if j == cur:
         d = wp.float32(-1.0)
     elif d > wp.float32(0.0) and c_ok:
         d = wp.min(d, wp.length_sq(xyz_of(q) - c))
+    return d
+
+
+@wp.func
+def relax(b: int, j: int, cur: int, c: wp.vec3, c_ok: bool, pd: wp.array2d(dtype=wp.vec4)) -> wp.float32:
+    # relaxed, stored back where it changed
+    q = pd[b, j]
+    d = relaxed(q, j, cur, c, c_ok)
     if d != q[3]:
         pd[b, j] = wp.vec4(q[0], q[1], q[2], d)
     return d

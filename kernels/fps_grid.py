@@ -47,7 +47,7 @@ from typing import Optional
 import warp as wp
 
 from . import blockreduce as br
-from .fps import INF, finite3, relax, xyz_of
+from .fps import INF, finite3, relax, relaxed, xyz_of
 from . import replay
 
 # 256 lanes: measured on an H100 (bench/fps_tune.py, 1 x 172,800 -> 4,096 on 132 blocks),
@@ -269,11 +269,7 @@ def make_step_point(read_point):
 @wp.func
 def relax_value(q: wp.vec3, d: wp.float32, j: int, cur: int, c: wp.vec3, c_ok: bool) -> wp.float32:
     # fps.relax on a point held in registers: the same arithmetic, so the same bits
-    if j == cur:
-        return wp.float32(-1.0)
-    if d > wp.float32(0.0) and c_ok:
-        return wp.min(d, wp.length_sq(q - c))
-    return d
+    return relaxed(wp.vec4(q[0], q[1], q[2], d), j, cur, c, c_ok)
 
 
 @wp.func

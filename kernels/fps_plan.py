@@ -136,9 +136,11 @@ class FpsPlan:
 
 # measured with bench/fps_tune.py: on the CPU one lane walks every super-bucket, so small
 # buckets in wide groups; on CUDA the block refreshes 4 points a lane in a row (H100, 500 x
-# 61,200 -> 4,096: 54.0 ms with 64-point buckets in groups of 4, 57.4 ms with 32 x 8)
+# 61,200 -> 4,096: 54.0 ms with 64-point buckets in groups of 4, 57.4 ms with 32 x 8), its
+# scans and max blockreduce's (session 27, 500 fused frames: 37.4 ms against 40.0 with Warp's
+# tile operations; 128 lanes against 256: 37.4 against 54.6)
 CPU_PLAN = FpsPlan("lane", bucket=16, group=32)
-CUDA_PLAN = FpsPlan("block", bucket=64, group=4, chunk=4)
+CUDA_PLAN = FpsPlan("block", bucket=64, group=4, chunk=4, native_sync=True)
 
 
 def grid_blocks(sms: int, clouds: int, points: int) -> int:

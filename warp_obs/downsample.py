@@ -168,11 +168,12 @@ def _fps_bucketed(xyz, num_points, start, plan, idx, picked) -> None:
         bmax=None if block else new(B, nb, **f32), smax=None if block else new(B, ns, **f32),
         stamp=new(B, ns, fill=-1, **i32) if block else None, todo=new(B, nb, **i32) if block else None,
     )
-    kfps.launch_sort(tb.as_warp(xyz, dtype=wp.vec3), tb.as_warp(start), state, wdev, stream)
+    xyz_wp = tb.as_warp(xyz, dtype=wp.vec3)
+    kfps.launch_sort(xyz_wp, tb.as_warp(start), state, wdev, stream)
     kfps.launch_bucket_bounds(state, plan.bucket, plan.group, wdev, stream)
     out = (tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
     if block:
-        kfps_coop.launch_fps_coop(state, num_points, plan.bucket, plan.group, plan.chunk, *out,
+        kfps_coop.launch_fps_coop(state, xyz_wp, num_points, plan.bucket, plan.group, plan.chunk, *out,
                                   block_dim=plan.block_dim, native_sync=plan.native_sync)
     else:
         kfps.launch_fps(state, num_points, plan.bucket, plan.group, *out, block_dim=plan.block_dim)
