@@ -314,12 +314,15 @@ fps500)
   # the 500-frame FPS (the block kernel): every kernel test file that needs no av on CUDA, the
   # FPS timed beside the plain torch FPS, the online step (the grid kernels share its relax),
   # the block kernel's plans swept on the same fused frames, then the kernel under ncu, all
-  # 4,096 steps (a prefix of them would over-weight the first steps, which refresh the most)
+  # 4,096 steps (a prefix of them would over-weight the first steps, which refresh the most);
+  # torch_cluster (when carried) JIT-builds meanwhile, for the 10x goal in the same run
+  start_torch_cluster
   step "pytest on CUDA (every kernel test file that needs no av)"
   pytest_cuda 150 12 tests/test_downsample.py tests/test_pointcloud.py tests/test_segmentation.py \
     tests/test_transforms_depth.py tests/test_blockreduce.py tests/test_replay.py tests/test_cuda_streams.py \
     tests/test_views.py tests/test_fps_plans.py tests/test_plans.py
-  step "bench FPS, 500 fused frames (torch FPS beside it)"
+  wait_torch_cluster 60
+  step "bench FPS, 500 fused frames (torch FPS and torch_cluster beside it)"
   within 90 python -m warp_obs.bench.downsample --device cuda --only fps 2>&1 | tee -a "$OUT/bench.log"
   step "bench online"
   within 80 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
