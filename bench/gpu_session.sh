@@ -10,6 +10,8 @@
 #            the block kernel's plans swept and profiled
 #   short:   the same carry: the replay tests and the goals without torch_cluster (four minutes)
 #   quick:   the same carry: the defaults the last sweep chose, tested, and the goals they move
+#   sampling_ab: the same carry, with .gpu-extra/old/ (kernels/sampling.py, samplesort.py before
+#            the change) and .gpu-extra/cuda-cache-old.tar.xz: the random sample new against old
 #   sampling: the same carry (torch_cluster not needed): random sampling's orderings, tested,
 #            timed, on a kernel timeline and under ncu; fuse + crop and its host work (about
 #            five minutes)
@@ -36,7 +38,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -284,6 +286,30 @@ short)
   bench_fuse 40 20
   within 30 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | tee -a "$OUT/bench.log"
   within 50 python -m warp_obs.bench.online --device cuda 2>&1 | tee -a "$OUT/bench.log"
+  ;;
+sampling_ab)
+  # the random sample's kernels as they are against the files in .gpu-extra/old/ (carried:
+  # kernels/sampling.py and samplesort.py of the commit before), in one run: the CUDA tests,
+  # then the call and its steps timed new, old, new (the old modules' cubins from
+  # .gpu-extra/cuda-cache-old.tar.xz where carried), then the registers and stack as compiled
+  if [[ -f .gpu-extra/cuda-cache-old.tar.xz ]]; then
+    tar -C "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -xJf .gpu-extra/cuda-cache-old.tar.xz
+  fi
+  step "pytest on CUDA (random sampling, replayed calls, streams)"
+  pytest_cuda 80 12 tests/test_downsample.py tests/test_plans.py tests/test_cuda_streams.py tests/test_replay.py
+  mkdir -p /tmp/new_kernels && cp kernels/sampling.py kernels/samplesort.py /tmp/new_kernels/
+  for form in new old new; do
+    if [[ $form == old ]]; then cp .gpu-extra/old/sampling.py .gpu-extra/old/samplesort.py kernels/;
+    else cp /tmp/new_kernels/sampling.py /tmp/new_kernels/samplesort.py kernels/; fi
+    step "bench random sampling and its steps: $form kernels"
+    within 40 python -m warp_obs.bench.downsample --device cuda --only random 2>&1 | sed "s/^/[$form] /" | tee -a "$OUT/bench.log"
+    within 60 python -m warp_obs.bench.sample_phases --device cuda 2>&1 | sed "s/^/[$form] /" | tee -a "$OUT/bench.log"
+  done
+  if command -v cuobjdump >/dev/null; then
+    find "${WARP_CACHE_PATH:-$HOME/.cache/warp}" -name "*.cubin" -path "*samplesort*" |
+      while read -r f; do echo "$f"; cuobjdump --dump-resource-usage "$f" 2>&1 | grep -E "Function|REG" | head -12; done \
+      >"$OUT/resource_usage.txt"
+  fi
   ;;
 sampling)
   # a short lease: random sampling's orderings (four launches, or one a sample at three block

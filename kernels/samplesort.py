@@ -20,6 +20,12 @@ buckets sorted in shared memory (0.377), four gathered rows in flight a lane (0.
 21's staging-row forms were slower too (275-302 us on an H200). Session 26, H100: two points a
 lane an iteration in both hashing passes (``sampling.count_below``) took the candidates from 112
 to 95 us and the kernel from 0.305 to 0.293 ms (the ``downsample_pcd`` call 0.312 -> 0.303 ms).
+Session 28, H100, tried and not kept: the count's outcomes for a lane's first 128 points in two
+64-bit words, so that the write hashes again only the survivors (found by their lowest set bit):
+the candidates 102 -> 85-91 us, but the kernel 0.299 -> 0.296-0.302 ms and the call 0.310 ->
+0.311 (`bench/gpu_session.sh sampling_ab`, new, old, new in one run): it took the capped
+kernels from a 32- to a 624-byte stack and the uncapped one from 116 to 240 registers, past what a
+512-lane launch may use.
 """
 
 import functools
