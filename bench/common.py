@@ -128,3 +128,16 @@ def report(name: str, ref_s: float, ours_s: float, extra: str = "") -> str:
             f"speed-up {ref_s / ours_s:.1f}x{extra}")
     print(line, flush=True)
     return line
+
+
+def add_episode_args(p) -> None:
+    """The synthetic episode's look, for benchmarks that write one: ``--detail`` (its surfaces'
+    texture, 0 flat) and ``--preset`` (x265's; "default" is x265's own, which BEHAVIOR's videos use)."""
+    p.add_argument("--detail", type=float, default=0.0,
+                   help="texture amplitude of the synthetic episode's surfaces (0: flat colours)")
+    p.add_argument("--preset", default="ultrafast", help='x265 preset of its videos ("default": x265\'s own)')
+
+
+def episode_style(a) -> dict:
+    """write_episode's keywords from ``add_episode_args``' arguments."""
+    return dict(detail=a.detail, preset=None if a.preset == "default" else a.preset)

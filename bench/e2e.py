@@ -2,7 +2,10 @@
 clouds in HDF5, the seed's path (PyAV decode on one thread, torch ops) against
 rgbd_vid_to_pcd, in one process. Prints frames/s and where warp-obs' time goes.
 
-    python -m warp_obs.bench.e2e [--frames 1000] [--device D] [--data DIR]
+    python -m warp_obs.bench.e2e [--frames 1000] [--device D] [--data DIR] [--detail 0.3 --preset default]
+
+``--detail``/``--preset``: the episode's surfaces textured and its videos at x265's default
+preset (BEHAVIOR's), rgb streams with residuals to decode (the default: flat colours, "ultrafast").
 """
 
 from __future__ import annotations
@@ -15,11 +18,11 @@ import time
 import torch
 
 from . import reference as ref
-from .common import best_device, setting
+from .common import add_episode_args, best_device, episode_style, setting
 
 
 def run(frames: int | None = None, device: str | None = None, data: str | None = None, keep: bool = False,
-        decoders=("cpu",), rounds: int = 2) -> list[str]:
+        decoders=("cpu",), rounds: int = 2, style: dict | None = None) -> list[str]:
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import rgbd_vid_to_pcd
     from warp_obs.demo.synthetic import write_episode
@@ -35,7 +38,8 @@ def run(frames: int | None = None, device: str | None = None, data: str | None =
     if not os.path.exists(marker):
         t0 = time.perf_counter()
         # rendered on the GPU when there is one (Warp's CPU backend is one thread); encoded on the CPU
-        write_episode(folder, frames=frames, episode_id=ep_id, device="cuda:0" if dev.type == "cuda" else "cpu")
+        write_episode(folder, frames=frames, episode_id=ep_id, device="cuda:0" if dev.type == "cuda" else "cpu",
+                      **(style or {}))
         print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
     out_ref = os.path.join(folder, "seed_reference.hdf5")
     t0 = time.perf_counter()
@@ -100,8 +104,9 @@ def main(argv=None):
                    choices=["cpu", "cpu-swscale", "cpu-planes", "nvdec", "nvdec-device", "nvdec-inflight",
                             "nvdec-sync"],
                    help="decoders to time one after the other (nvdec needs CUDA)")
+    add_episode_args(p)
     a = p.parse_args(argv)
-    run(a.frames, a.device, a.data, decoders=a.decoders, rounds=a.rounds)
+    run(a.frames, a.device, a.data, decoders=a.decoders, rounds=a.rounds, style=episode_style(a))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ converts the full episode into an output of its own; the rate is every worker's 
 the wall time from the common start to the last worker's end.
 
     python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu] [--data DIR]
+        [--detail 0.3 --preset default]
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import time
 
 import torch
 
-from .common import best_device
+from .common import add_episode_args, best_device, episode_style
 
 EPISODE, WARMUP_EPISODE = 10, 11
 
@@ -91,6 +92,7 @@ def main(argv=None) -> list:
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"],
                    choices=["nvdec", "cpu", "cpu-planes", "cpu-swscale"])
+    add_episode_args(p)
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.demo.synthetic import write_episode
@@ -103,7 +105,7 @@ def main(argv=None) -> list:
     for ep, frames in ((EPISODE, a.frames), (WARMUP_EPISODE, min(30, a.frames))):
         if not os.path.exists(EpisodePaths.of(folder, 0, ep).parquet):
             t0 = time.perf_counter()
-            write_episode(folder, frames=frames, episode_id=ep, device=render)
+            write_episode(folder, frames=frames, episode_id=ep, device=render, **episode_style(a))
             print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
     lines = []
     for decoder in a.decoders:

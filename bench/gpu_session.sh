@@ -22,6 +22,8 @@
 #            --platform manylinux_2_28_x86_64 PyNvVideoCodec==2.2.4`, its PyNvVideoCodec/ (the cp312
 #            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
+#   textured: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC
+#            against CPU decoding on a textured episode encoded at x265's default preset
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
 #            tests and the job, NVDEC against CPU decoding
 #   nvdec_loaders: the carry of nvdec_e2e: the job's six loaders without the job, NVDEC's steps
@@ -38,7 +40,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -132,6 +134,28 @@ ncu_rounds() {
 }
 
 case "$MODE" in
+textured)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
+  # NVDEC against CPU decoding where the rgb videos carry residuals: an episode whose surfaces
+  # are textured (--detail), encoded with x265's default preset as BEHAVIOR's are (the other
+  # modes' episodes are flat colours at "ultrafast", the cheapest streams to decode on a CPU)
+  cpu_backend
+  FR=${FRAMES:-500}
+  TEX="--data /tmp/tex --frames $FR --detail ${DETAIL:-0.3} --preset default"
+  step "bench e2e_workers on the textured episode (written first), CPU decoding: ${WORKERS:-1 8} workers"
+  within 200 python -m warp_obs.bench.e2e_workers $TEX --workers ${WORKERS:-1 8} --decoders cpu 2>&1 |
+    grep -v Deprecation | tee -a "$OUT/bench.log"
+  find /tmp/tex -name "episode_00000010.mp4" -printf "%s bytes %p\n" | sed "s|/tmp/tex/||" | tee -a "$OUT/summary.txt"
+  step "bench e2e_workers on the textured episode, NVDEC: ${WORKERS:-1 8} workers"
+  within 150 python -m warp_obs.bench.e2e_workers $TEX --workers ${WORKERS:-1 8} --decoders nvdec 2>&1 |
+    grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the loaders alone on the textured episode"
+  within 90 python -m warp_obs.bench.nvdec_loaders --episode /tmp/tex --frames "$FR" 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  step "bench e2e on the textured episode (the split; the seed's path beside it)"
+  within 120 python -m warp_obs.bench.e2e --device cuda $TEX --decoders nvdec cpu --rounds 1 2>&1 |
+    tee -a "$OUT/bench.log"
+  ;;
 nvdec_e2e)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
   # NVDEC's tests, then the job with NVDEC and with CPU decoding (session 21 ran the job's kernels

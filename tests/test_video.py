@@ -241,3 +241,23 @@ def test_nvdec_settings_try_torchs_context_first():
         other = "primary_ctx" if label == "current_ctx" else "current_ctx"
         assert make.keywords["options"] == {label: "1", other: "0"} and make.keywords["is_hw_owned"]
         assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]
+
+
+def test_render_detail_textures_surfaces_only():
+    # the benchmarks' textured episodes: the same geometry and ids, the surfaces' shading scaled
+    # by 1 + detail * t with t in [-0.75, 0.75), the background (no hit) left alone
+    poses, K = camera_poses(6)["head"][[0, 5]], CAMERA_INTRINSICS["R1Pro"]["head"]
+    depth0, rgb0, ids0 = render(poses, K, (720, 720))
+    depth1, rgb1, ids1 = render(poses, K, (720, 720), detail=0.4)
+    assert np.array_equal(depth0, depth1) and np.array_equal(ids0, ids1)
+    sky = ids0 == 0
+    assert np.array_equal(rgb0[sky], rgb1[sky]) and (~sky).mean() > 0.5
+    flat, tex = rgb0[~sky].astype(np.float64), rgb1[~sky].astype(np.float64)
+    bright = flat > 40  # where 8-bit rounding is small against the ratio
+    ratio = tex[bright] / flat[bright]
+    assert ratio.min() > 1 - 0.75 * 0.4 - 0.03 and ratio.max() < 1 + 0.75 * 0.4 + 0.03, (ratio.min(), ratio.max())
+    assert ratio.std() > 0.05 and (rgb0 != rgb1).mean() > 0.3
+    with pytest.raises(ValueError, match="detail"):
+        from warp_obs.demo.synthetic import write_episode
+
+        write_episode("/nonexistent", frames=2, detail=1.5)

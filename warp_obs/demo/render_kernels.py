@@ -1,6 +1,7 @@
 """A small ray caster for synthetic BEHAVIOR episodes: a floor plane, axis-aligned boxes and
-spheres, Lambert shading. Writes linear depth (distance along the optical axis, what
-``depth_linear`` holds), rgb and the instance id of every pixel of a pinhole camera."""
+spheres, Lambert shading, optionally a fine texture fixed on the surfaces. Writes linear depth
+(distance along the optical axis, what ``depth_linear`` holds), rgb and the instance id of every
+pixel of a pinhole camera."""
 
 from typing import Optional, Sequence
 
@@ -11,6 +12,13 @@ BLOCK_DIM = 256
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 FAR = wp.constant(1.0e9)
+# the texture's hash: the cell's coordinates by three primes, then lowbias32's odd multipliers
+# (typed constants: a bare literal above 2**31 would be an int32)
+P1 = wp.constant(wp.uint32(73856093))
+P2 = wp.constant(wp.uint32(19349663))
+P3 = wp.constant(wp.uint32(83492791))
+M1 = wp.constant(wp.uint32(0x7FEB352D))
+M2 = wp.constant(wp.uint32(0x846CA68B))
 
 
 @wp.func
@@ -58,6 +66,27 @@ def hit_sphere(o: wp.vec3, d: wp.vec3, c: wp.vec3, r: wp.float32) -> wp.vec4:
     return wp.vec4(t, n[0], n[1], n[2])
 
 
+@wp.func
+def cell_value(p: wp.vec3, scale: wp.float32) -> wp.float32:
+    # a value in [-0.5, 0.5) for p's cell of a lattice of 1 / scale metres (a hash of the cell)
+    x = wp.uint32(int(wp.floor(p[0] * scale))) * P1
+    x = x ^ (wp.uint32(int(wp.floor(p[1] * scale))) * P2)
+    x = x ^ (wp.uint32(int(wp.floor(p[2] * scale))) * P3)
+    x = x ^ (x >> wp.uint32(16))
+    x = x * M1
+    x = x ^ (x >> wp.uint32(15))
+    x = x * M2
+    x = x ^ (x >> wp.uint32(16))
+    return wp.float32(x >> wp.uint32(8)) / wp.float32(16777216.0) - wp.float32(0.5)
+
+
+@wp.func
+def texture(p: wp.vec3) -> wp.float32:
+    # 2-cm and 5-mm cells fixed on the surfaces, as a rendered scene's textures are: a moving
+    # camera's rgb frames then carry residuals to decode, where flat colours leave almost none
+    return cell_value(p, wp.float32(50.0)) + wp.float32(0.5) * cell_value(p, wp.float32(200.0))
+
+
 @wp.kernel
 def render_kernel(
     # inputs
@@ -73,6 +102,7 @@ def render_kernel(
     sph_id: wp.array(dtype=wp.int32),
     floor_id: int,
     far_depth: wp.float32,
+    detail: wp.float32,  # the texture's amplitude (0: flat colours)
     # outputs
     depth: wp.array3d(dtype=wp.float32),
     rgb: wp.array4d(dtype=wp.uint8),
@@ -115,6 +145,8 @@ def render_kernel(
     n = wp.vec3(best[1], best[2], best[3])
     light = wp.normalize(wp.vec3(0.3, 0.2, 1.0))
     shade = wp.float32(0.35) + wp.float32(0.65) * wp.abs(wp.dot(n, light))
+    if detail > wp.float32(0.0):
+        shade = shade * (wp.float32(1.0) + detail * texture(o + best[0] * d))
     depth[f, v, u] = best[0]
     ids[f, v, u] = hit_id
     for c in range(3):
@@ -123,10 +155,12 @@ def render_kernel(
 
 def launch_render(rot: wp.array, pos: wp.array, boxes: Sequence[wp.array], spheres: Sequence[wp.array], floor_id: int,
                   far_depth: float, depth: wp.array, rgb: wp.array, ids: wp.array, device: wp.DeviceLike,
-                  stream: Optional[wp.Stream] = None) -> None:
+                  stream: Optional[wp.Stream] = None, detail: float = 0.0) -> None:
     """rot (F,) mat33 = R_base_optical @ inv(K), pos (F,) vec3; boxes = (lo, hi, color, id) and
     spheres = (center, radius, color, id) arrays; outputs depth (F, H, W) float32, rgb
-    (F, H, W, 3) uint8, ids (F, H, W) int32."""
+    (F, H, W, 3) uint8, ids (F, H, W) int32. ``detail``: the surfaces' texture amplitude (0:
+    flat colours; the shading is scaled by 1 + detail * t, t in [-0.75, 0.75))."""
     wp.launch(render_kernel, dim=depth.shape,
-              inputs=[rot, pos, *boxes, *spheres, int(floor_id), float(far_depth)], outputs=[depth, rgb, ids],
+              inputs=[rot, pos, *boxes, *spheres, int(floor_id), float(far_depth), float(detail)],
+              outputs=[depth, rgb, ids],
               device=device, stream=stream, block_dim=BLOCK_DIM)

@@ -114,9 +114,10 @@ def _scene_arrays(device):
 
 
 def render(poses: np.ndarray, K: np.ndarray, resolution: Tuple[int, int],
-           device: str = "cpu") -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+           device: str = "cpu", detail: float = 0.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast frames: poses (F, 7), K (3, 3) -> depth (F, H, W) float32 m, rgb (F, H, W, 3)
-    uint8, ids (F, H, W) int32."""
+    uint8, ids (F, H, W) int32. ``detail``: the surfaces' texture amplitude (see
+    ``render_kernels.launch_render``); depth and ids do not depend on it."""
     tb._init()
     from ..transforms import quat2mat
 
@@ -130,7 +131,7 @@ def render(poses: np.ndarray, K: np.ndarray, resolution: Tuple[int, int],
     ids = wp.empty((F, H, W), dtype=wp.int32, device=device)
     krender.launch_render(wp.array(M, dtype=wp.mat33, device=device),
                           wp.array(poses[:, :3], dtype=wp.vec3, device=device),
-                          boxes, spheres, FLOOR_ID, MAX_DEPTH, depth, rgb, ids, device)
+                          boxes, spheres, FLOOR_ID, MAX_DEPTH, depth, rgb, ids, device, detail=detail)
     return depth.numpy(), rgb.numpy(), ids.numpy()
 
 
@@ -149,15 +150,19 @@ DEPTH_OPTIONS = {"x265-params": "lossless=1:log-level=none"}
 
 def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX, episode_id: Optional[int] = None,
                   device: str = "cpu", preset: Optional[str] = "ultrafast", chunk: int = 30,
-                  progress: bool = False) -> Episode:
+                  progress: bool = False, detail: float = 0.0) -> Episode:
     """Write a complete synthetic episode under ``data_folder/2025-challenge-demos``.
 
     Videos use BEHAVIOR's codecs and pixel formats (see warp_obs.behavior.video); ``preset``
     (x265 speed preset, "ultrafast" by default so generation is quick on small machines; None
     for x265's default) only changes compression, not what a decoder returns for depth
-    (lossless) or the layout. ``progress`` shows a bar over the rendering and encoding. Returns
-    the Episode with every written path.
+    (lossless) or the layout. ``progress`` shows a bar over the rendering and encoding.
+    ``detail`` > 0 textures the surfaces (``render``): rgb frames that cost a decoder about what
+    a rendered scene's do, where flat colours compress to a few kB. Returns the Episode with
+    every written path.
     """
+    if not (np.isfinite(detail) and 0.0 <= detail <= 1.0):
+        raise ValueError(f"detail: expected a texture amplitude in [0, 1], got {detail}")
     if frames < 2:
         raise ValueError(f"frames: expected at least 2 (FFmpeg's MP4 muxer refuses a one-frame HEVC stream), "
                          f"got {frames}")
@@ -174,7 +179,7 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     unique = {}
     try:
         for cam in cams:
-            unique[cam] = _write_camera_videos(ep, cam, poses[cam], device, preset, chunk, bar)
+            unique[cam] = _write_camera_videos(ep, cam, poses[cam], device, preset, chunk, bar, detail)
     finally:
         if bar is not None:
             bar.close()
@@ -222,7 +227,7 @@ def _close(writer) -> None:
 
 
 def _write_camera_videos(ep: Episode, cam: str, poses: np.ndarray, device: str, preset: Optional[str], chunk: int,
-                         bar) -> list:
+                         bar, detail: float = 0.0) -> list:
     """Render the camera once, chunk by chunk: rgb and depth are encoded at once; the instance
     ids wait as uint8 codes (0.5 MB a 720 x 720 frame) because the seg video's palette is the
     sorted set of ids the camera saw (the episode meta's unique_ins_ids), known only at the end.
@@ -234,7 +239,8 @@ def _write_camera_videos(ep: Episode, cam: str, poses: np.ndarray, device: str, 
     depth_w = _writer(ep, "depth", cam, "yuv420p10le", DEPTH_OPTIONS, preset)
     codes, seen = [], np.zeros(len(ids_known), dtype=bool)
     for i in range(0, len(poses), chunk):
-        depth, rgb, ids = render(poses[i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], camera_resolution(cam), device)
+        depth, rgb, ids = render(poses[i:i + chunk], CAMERA_INTRINSICS["R1Pro"][cam], camera_resolution(cam), device,
+                                 detail)
         write_video(rgb, rgb_w, mode="rgb")
         write_video(depth, depth_w, mode="depth")
         codes.append(code_of[ids])
