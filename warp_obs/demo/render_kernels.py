@@ -7,18 +7,17 @@ from typing import Optional, Sequence
 
 import warp as wp
 
+from ..kernels.sampling import mix32
+
 BLOCK_DIM = 256
 
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 FAR = wp.constant(1.0e9)
-# the texture's hash: the cell's coordinates by three primes, then lowbias32's odd multipliers
-# (typed constants: a bare literal above 2**31 would be an int32)
+# the texture's cell key: the cell's coordinates by three primes (then the sampling draws' mix32)
 P1 = wp.constant(wp.uint32(73856093))
 P2 = wp.constant(wp.uint32(19349663))
 P3 = wp.constant(wp.uint32(83492791))
-M1 = wp.constant(wp.uint32(0x7FEB352D))
-M2 = wp.constant(wp.uint32(0x846CA68B))
 
 
 @wp.func
@@ -71,12 +70,7 @@ def cell_value(p: wp.vec3, scale: wp.float32) -> wp.float32:
     # a value in [-0.5, 0.5) for p's cell of a lattice of 1 / scale metres (a hash of the cell)
     x = wp.uint32(int(wp.floor(p[0] * scale))) * P1
     x = x ^ (wp.uint32(int(wp.floor(p[1] * scale))) * P2)
-    x = x ^ (wp.uint32(int(wp.floor(p[2] * scale))) * P3)
-    x = x ^ (x >> wp.uint32(16))
-    x = x * M1
-    x = x ^ (x >> wp.uint32(15))
-    x = x * M2
-    x = x ^ (x >> wp.uint32(16))
+    x = mix32(x ^ (wp.uint32(int(wp.floor(p[2] * scale))) * P3))
     return wp.float32(x >> wp.uint32(8)) / wp.float32(16777216.0) - wp.float32(0.5)
 
 
