@@ -239,3 +239,16 @@ def pad_indices(B, N, k, seed):
         h = _mix32((cloud + i * np.uint64(0x85EBCA6B)) & _MASK)
         out[b] = np.where(i < N, i, (h * np.uint64(N)) >> np.uint64(32)).astype(np.int64)
     return out
+
+
+def texture(p):
+    """The synthetic scene's surface texture at points p (..., 3) float64 metres: a hashed
+    2-cm lattice plus half a 5-mm one, each cell's value in [-0.5, 0.5) (demo/render_kernels.py)."""
+    def cell(scale):
+        c = (np.floor(p * scale + 0.37).astype(np.int64) & 0xFFFFFFFF).astype(np.uint64)
+        x = (c[..., 0] * np.uint64(73856093)) & _MASK
+        x = x ^ ((c[..., 1] * np.uint64(19349663)) & _MASK)
+        x = x ^ ((c[..., 2] * np.uint64(83492791)) & _MASK)
+        return (_mix32(x) >> np.uint64(8)).astype(np.float64) / 16777216.0 - 0.5
+
+    return cell(50.0) + 0.5 * cell(200.0)

@@ -10,6 +10,8 @@ import warp_obs as wo
 from warp_obs.constants import CAMERA_INTRINSICS
 from warp_obs.demo.synthetic import camera_poses, render
 
+import oracle
+
 DEMO = "00000010"
 
 
@@ -257,6 +259,22 @@ def test_render_detail_textures_surfaces_only():
     ratio = tex[bright] / flat[bright]
     assert ratio.min() > 1 - 0.75 * 0.4 - 0.03 and ratio.max() < 1 + 0.75 * 0.4 + 0.03, (ratio.min(), ratio.max())
     assert ratio.std() > 0.05 and (rgb0 != rgb1).mean() > 0.3
+    # the texture is the surfaces' (a float64 oracle of the hashed lattice at each pixel's hit
+    # point, the ray scaled by the depth), away from cell boundaries, where float32 may differ
+    from warp_obs.transforms import quat2mat
+
+    R = quat2mat(torch.tensor(poses[:, 3:], dtype=torch.float64)).numpy() @ np.diag([1.0, -1.0, -1.0])
+    v, u = np.mgrid[0:720, 0:720]
+    rays = np.einsum("fij,hwj->fhwi", R @ np.linalg.inv(np.asarray(K, np.float64)),
+                     np.stack([u, v, np.ones_like(u)], -1).astype(np.float64))
+    hit = poses[:, None, None, :3] + depth0[..., None].astype(np.float64) * rays
+    clear = ~sky & (rgb0.min(-1) > 40)
+    for scale in (50.0, 200.0):
+        frac = hit * scale + 0.37 - np.floor(hit * scale + 0.37)
+        clear &= (np.abs(frac - 0.5) < 0.45).all(-1)
+    assert clear.sum() > 10000, clear.sum()
+    want = np.minimum(255, rgb0[clear].astype(np.float64) * (1 + 0.4 * oracle.texture(hit[clear]))[:, None])
+    assert np.abs(rgb1[clear] - want).max() < 2.5, np.abs(rgb1[clear] - want).max()
     with pytest.raises(ValueError, match="detail"):
         from warp_obs.demo.synthetic import write_episode
 

@@ -18,6 +18,9 @@ FAR = wp.constant(1.0e9)
 P1 = wp.constant(wp.uint32(73856093))
 P2 = wp.constant(wp.uint32(19349663))
 P3 = wp.constant(wp.uint32(83492791))
+# the lattice's offset, in cells: the scene's faces lie on a 5-mm grid, so an unshifted lattice
+# would put them on cell boundaries, where float error flips a face's cell from pixel to pixel
+CELL_SHIFT = wp.constant(0.37)
 
 
 @wp.func
@@ -68,9 +71,9 @@ def hit_sphere(o: wp.vec3, d: wp.vec3, c: wp.vec3, r: wp.float32) -> wp.vec4:
 @wp.func
 def cell_value(p: wp.vec3, scale: wp.float32) -> wp.float32:
     # a value in [-0.5, 0.5) for p's cell of a lattice of 1 / scale metres (a hash of the cell)
-    x = wp.uint32(int(wp.floor(p[0] * scale))) * P1
-    x = x ^ (wp.uint32(int(wp.floor(p[1] * scale))) * P2)
-    x = mix32(x ^ (wp.uint32(int(wp.floor(p[2] * scale))) * P3))
+    x = wp.uint32(int(wp.floor(p[0] * scale + CELL_SHIFT))) * P1
+    x = x ^ (wp.uint32(int(wp.floor(p[1] * scale + CELL_SHIFT))) * P2)
+    x = mix32(x ^ (wp.uint32(int(wp.floor(p[2] * scale + CELL_SHIFT))) * P3))
     return wp.float32(x >> wp.uint32(8)) / wp.float32(16777216.0) - wp.float32(0.5)
 
 
