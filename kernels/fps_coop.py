@@ -158,6 +158,7 @@ def make_coop_kernel(native_sync: bool):
         cur = start[b]
         o = orig[b, cur]
         low = ~wp.uint64(0) >> wp.uint64(64 - wp.min(group, 64))  # a super-bucket's bits in `marks`
+        turns = 64 // group  # the super-buckets a lane's `marks` holds
         chosen_dist = INF
         for i in range(num_points):
             if lane == 0:
@@ -175,7 +176,7 @@ def make_coop_kernel(native_sync: bool):
             marks = wp.uint64(0)
             turn = int(0)
             for g in range(lane, ns, width):
-                kept = turn * group + group <= 64
+                kept = turn < turns
                 if near(i == 0 or g == cur_group, c, c_ok, sbox_lo[b, g], sbox_hi[b, g], packed_dist(skey[b, g])):
                     for k in range(g * group, wp.min(nb, (g + 1) * group)):
                         if near(i == 0 or k == cur_bucket, c, c_ok, box_lo[b, k], box_hi[b, k],
@@ -189,7 +190,7 @@ def make_coop_kernel(native_sync: bool):
             total = prefix[1]
             turn = int(0)
             for g in range(lane, ns, width):
-                if turn * group + group <= 64:
+                if turn < turns:
                     for k in range(g * group, wp.min(nb, (g + 1) * group)):
                         if (marks >> wp.uint64(turn * group + k - g * group)) & wp.uint64(1) != wp.uint64(0):
                             todo[b, slot] = k
@@ -222,7 +223,7 @@ def make_coop_kernel(native_sync: bool):
             for g in range(lane, ns, width):
                 key = skey[b, g]
                 visited = False
-                if turn * group + group <= 64:
+                if turn < turns:
                     visited = (marks >> wp.uint64(turn * group)) & low != wp.uint64(0)
                 else:
                     visited = stamp[b, g] == i
