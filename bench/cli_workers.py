@@ -8,7 +8,7 @@ so its frames/s (the summary's: every frame over the run's wall time, the worker
 CUDA contexts and Warp's module loads included) is what a job of that many episodes gets.
 
     python -m warp_obs.bench.cli_workers [--frames 1000] [--episodes 16] [--at-once 1 auto 8]
-        [--device cuda] [--data DIR [--source-episode ID]] [--no-reference]
+        [--decoder cpu mixed nvdec] [--device cuda] [--data DIR [--source-episode ID]] [--no-reference]
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ def main(argv=None) -> list:
     p.add_argument("--frames", type=int, default=1000, help="frames of the episode")
     p.add_argument("--episodes", type=int, default=16, help="episodes of the task (copies of one)")
     p.add_argument("--at-once", nargs="+", default=["1", "auto", "8"], help="--episodes-per-gpu values")
-    p.add_argument("--decoder", default="cpu", choices=["cpu", "nvdec"])
+    p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
+                   help="each --at-once value under each decoder (mixed: every other worker on NVDEC)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
     p.add_argument("--source-episode", type=int, default=None,
@@ -86,15 +87,15 @@ def main(argv=None) -> list:
         t_ref = time.perf_counter() - t0
         print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
     lines, base = [], None
-    for k in a.at_once:
-        r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), a.decoder)
+    for decoder, k in ((d, k) for d in a.decoder for k in a.at_once):
+        r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder)
         if "error" in r:
             line = f"warp-obs pcd --episodes-per-gpu {k}: FAILED ({r['error'][0]})"
         else:
             base = base or r["rate"]
             vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
             label = f"{k} (= {auto})" if k == "auto" else k
-            line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {a.decoder}: {r['rate']:.1f} frames/s "
+            line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "
                     f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed} | {dev} ({name})")
         print(line, flush=True)

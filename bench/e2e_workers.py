@@ -9,8 +9,11 @@ episode first (untimed: CUDA, Warp and NVDEC's first opening), waits for the oth
 converts the full episode into an output of its own; the rate is every worker's frames over
 the wall time from the common start to the last worker's end.
 
-    python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu] [--data DIR]
-        [--detail 0.3 --preset default]
+    python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu mixed]
+        [--data DIR] [--detail 0.3 --preset default] [--sched auto blocking]
+
+``mixed`` puts even workers on NVDEC and odd ones on the CPU (the node's two kinds of decoder at
+once); ``--sched`` runs each case under each WARP_OBS_CUDA_SCHED.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
+from typing import Optional
 
 import torch
 
@@ -53,14 +57,27 @@ def _worker(folder: str, device: str, decoder: str, index: int, ready, go, resul
         results.put((index, 0.0, 0.0, 0, f"{type(exc).__name__}: {exc}"))
 
 
-def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float = 600.0) -> str:
-    """K workers at once; the line the parent prints (frames/s of the node, and of each worker)."""
+def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float = 600.0,
+                sched: Optional[str] = None) -> str:
+    """K workers at once; the line the parent prints (frames/s of the node, and of each worker).
+    ``sched``: the workers' WARP_OBS_CUDA_SCHED (None: as this process has it)."""
     ctx = mp.get_context("spawn")  # CUDA in the parent: children must not fork it
     ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=_worker, args=(folder, device, decoder, i, ready, go, results), daemon=True)
+    # "mixed": the node's two kinds of decoder at once, even workers on NVDEC, odd ones on the CPU
+    each = [("nvdec" if i % 2 == 0 else "cpu") if decoder == "mixed" else decoder for i in range(k)]
+    procs = [ctx.Process(target=_worker, args=(folder, device, each[i], i, ready, go, results), daemon=True)
              for i in range(k)]
-    for p in procs:
-        p.start()
+    saved = os.environ.get("WARP_OBS_CUDA_SCHED")
+    if sched is not None:  # a spawned child takes the parent's environment as it starts
+        os.environ["WARP_OBS_CUDA_SCHED"] = sched
+    try:
+        for p in procs:
+            p.start()
+    finally:
+        if sched is not None:
+            os.environ.pop("WARP_OBS_CUDA_SCHED", None)
+            if saved is not None:
+                os.environ["WARP_OBS_CUDA_SCHED"] = saved
     try:
         for _ in procs:
             ready.get(timeout=timeout_s)
@@ -71,14 +88,15 @@ def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float
             p.join(timeout=30)
             if p.is_alive():
                 p.kill()
+    label = decoder if sched is None else f"{decoder}, sched {sched}"
     errors = [e for *_, e in got if e]
     if errors:
-        line = f"{k} workers, decoder {decoder}: FAILED ({errors[0]})"
+        line = f"{k} workers, decoder {label}: FAILED ({errors[0]})"
     else:
         start, end = min(g[1] for g in got), max(g[2] for g in got)
         frames = sum(g[3] for g in got)
         each = ", ".join(f"{g[3] / (g[2] - g[1]):.0f}" for g in sorted(got))
-        line = (f"{k} workers, decoder {decoder}: {frames / (end - start):.1f} frames/s on the node "
+        line = (f"{k} workers, decoder {label}: {frames / (end - start):.1f} frames/s on the node "
                 f"({frames} frames in {end - start:.2f} s; a worker's own rate {each})")
     print(line, flush=True)
     return line
@@ -91,7 +109,9 @@ def main(argv=None) -> list:
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episodes in this folder")
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"],
-                   choices=["nvdec", "cpu", "cpu-planes", "cpu-swscale"])
+                   choices=["nvdec", "cpu", "cpu-planes", "cpu-swscale", "mixed"])
+    p.add_argument("--sched", nargs="+", default=[None], choices=["auto", "spin", "yield", "blocking"],
+                   help="each case under each WARP_OBS_CUDA_SCHED (how the workers' threads wait for the GPU)")
     add_episode_args(p)
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
@@ -109,10 +129,11 @@ def main(argv=None) -> list:
             print(f"wrote a {frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
     lines = []
     for decoder in a.decoders:
-        if decoder == "nvdec" and dev.type != "cuda":
+        if decoder in ("nvdec", "mixed") and dev.type != "cuda":
             continue
-        for k in a.workers:
-            lines.append(run_workers(folder, str(dev), decoder, k))
+        for sched in a.sched:
+            for k in a.workers:
+                lines.append(run_workers(folder, str(dev), decoder, k, sched=sched))
     return lines
 
 

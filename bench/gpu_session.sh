@@ -22,6 +22,11 @@
 #            --platform manylinux_2_28_x86_64 PyNvVideoCodec==2.2.4`, its PyNvVideoCodec/ (the cp312
 #            modules, __init__.py, decoders/, transcoder/, libavformat.so.63, libavutil.so.61) and
 #            pynvvideocodec./ packed with `tar -cJf`: 3 MB against the wheel's 27)
+#   warp_tests: carry .gpu/warp.tar.xz .gpu/setup.sh: the kernels' CUDA tests (no av), then an av mode
+#   decode_ceiling: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz .gpu-extra/tex after a Warp
+#            call: the decoders alone and the job K at once on a textured episode, spin or blocking waits
+#   mixed_cli: the carry of decode_ceiling: `warp-obs pcd` over 32 textured episodes, CPU decoding,
+#            mixed and NVDEC; then the job's split and the loaders' steps on NVDEC
 #   textured: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC
 #            against CPU decoding on a textured episode encoded at x265's default preset
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
@@ -40,7 +45,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|warp_tests|decode_ceiling|mixed_cli|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -134,6 +139,62 @@ ncu_rounds() {
 }
 
 case "$MODE" in
+warp_tests)
+  # carry .gpu/warp.tar.xz .gpu/setup.sh .gpu-extra/cuda-cache.tar.xz: the kernels' CUDA tests
+  # (no av) at the code as it lands; short, and it leaves Warp on the machine for an av call
+  step "CUDA tests of the kernels (no av)"
+  pytest_cuda 200 8 tests/test_downsample.py tests/test_pointcloud.py tests/test_segmentation.py \
+    tests/test_transforms_depth.py tests/test_blockreduce.py tests/test_replay.py tests/test_cuda_streams.py \
+    tests/test_views.py tests/test_fps_plans.py tests/test_plans.py
+  ;;
+decode_ceiling)
+  # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz
+  # .gpu-extra/tex (textured episodes 10, FRAMES frames, and 11, 30 frames, written off the node:
+  # `write_episode(".gpu-extra/tex", frames=500, episode_id=10, detail=0.3, preset=None)`).
+  # What each decoder gives an episode's six streams with nothing else running (K processes at
+  # once, CPU cost beside the rate), then the job K at once, each under the driver's spinning
+  # waits and under blocking ones (WARP_OBS_CUDA_SCHED), the decoders' use logged
+  cpu_backend
+  rm -rf /tmp/tex && cp -r .gpu-extra/tex /tmp/tex
+  find /tmp/tex -name "episode_00000010.mp4" -printf "%s bytes %p\n" | sed "s|/tmp/tex/||" | tee -a "$OUT/summary.txt"
+  step "NVDEC tests (the loader's one opening, the waits' setting)"
+  pytest_cuda 120 8 tests/test_nvdec.py
+  nvidia-smi dmon -s u -d 1 -o T >"$OUT/dmon.txt" 2>&1 &
+  DMON=$!
+  step "the decoders alone: an episode's six streams in K processes at once"
+  within 170 python -m warp_obs.bench.nvdec_ceiling --episode /tmp/tex --procs ${CEIL_PROCS:-1 8} \
+    --decoders nvdec cpu --sched auto blocking 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the job on the textured episode, K at once"
+  within 200 python -m warp_obs.bench.e2e_workers --data /tmp/tex --frames "${FRAMES:-500}" --workers ${WORKERS:-1 8} \
+    --decoders cpu nvdec --sched auto blocking 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the job, both kinds of decoder at once (even workers NVDEC, odd ones CPU)"
+  within 80 python -m warp_obs.bench.e2e_workers --data /tmp/tex --frames "${FRAMES:-500}" --workers 8 \
+    --decoders mixed --sched auto blocking 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  kill "$DMON" 2>/dev/null
+  ;;
+mixed_cli)
+  # after a Warp call on the same machine: the carry of decode_ceiling. `warp-obs pcd` over 32
+  # copies of the textured episode, 8 at once, CPU decoding against both kinds at once (mixed)
+  # and NVDEC alone; mixed 12 at once; then where an NVDEC episode's time goes (the job's split,
+  # the loaders' steps a frame)
+  cpu_backend
+  rm -rf /tmp/tex && cp -r .gpu-extra/tex /tmp/tex
+  nvidia-smi dmon -s u -d 1 -o T >"$OUT/dmon.txt" 2>&1 &
+  DMON=$!
+  step "warp-obs pcd, 32 textured episodes, 8 at once: cpu, mixed, nvdec"
+  within 200 python -m warp_obs.bench.cli_workers --data /tmp/tex --source-episode 10 --episodes 32 --at-once 8 \
+    --decoder cpu mixed nvdec --no-reference 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "warp-obs pcd, the same, mixed 12 at once"
+  within 70 python -m warp_obs.bench.cli_workers --data /tmp/tex --source-episode 10 --episodes 32 --at-once 12 \
+    --decoder mixed --no-reference 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  kill "$DMON" 2>/dev/null
+  step "bench e2e on the textured episode (the split; the seed's path beside it)"
+  within 100 python -m warp_obs.bench.e2e --device cuda --data /tmp/tex --frames "${FRAMES:-500}" --detail 0.3 \
+    --preset default --decoders nvdec cpu --rounds 1 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the loaders alone on the textured episode (NVDEC's steps a frame)"
+  within 90 python -m warp_obs.bench.nvdec_loaders --episode /tmp/tex --frames "${FRAMES:-500}" 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
 textured)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
   # NVDEC against CPU decoding where the rgb videos carry residuals: an episode whose surfaces

@@ -158,3 +158,27 @@ def test_e2e_workers_counts_every_workers_frames(tmp_path):
         with h5py.File(out) as f:
             d = f[dataset_name(10)]
             assert d.shape == (3, 4096, 6) and np.abs(d[...]).sum() > 0
+
+
+def test_nvdec_ceiling_counts_every_streams_frames(tmp_path):
+    # bench/nvdec_ceiling.py on the CPU: two processes decode the episode's six videos each,
+    # and the node's line counts every frame of both (2 x 6 streams x 3 frames)
+    from warp_obs.bench import nvdec_ceiling
+    from warp_obs.demo.synthetic import write_episode
+
+    write_episode(str(tmp_path), frames=3, episode_id=nvdec_ceiling.EPISODE)
+    lines = nvdec_ceiling.main(["--episode", str(tmp_path), "--procs", "2", "--decoders", "cpu"])
+    assert len(lines) == 1 and lines[0].startswith("cpu, 2 at once, sched auto (no CUDA): ")
+    assert "; 36 frames in " in lines[0] and "CPU ms an episode frame" in lines[0]
+
+
+def test_cli_workers_runs_each_decoder(tmp_path):
+    # bench/cli_workers.py on the CPU: the CLI once a decoder, each run converting every episode
+    from warp_obs.bench import cli_workers
+
+    lines = cli_workers.main(["--frames", "3", "--episodes", "2", "--at-once", "2", "--decoder", "cpu", "mixed",
+                              "--device", "cpu", "--data", str(tmp_path), "--no-reference"])
+    assert len(lines) == 2, lines
+    for line, decoder in zip(lines, ("cpu", "mixed")):
+        assert line.startswith(f"warp-obs pcd --episodes-per-gpu 2, decoder {decoder}: ")
+        assert "(2 episodes, 6 frames" in line

@@ -41,3 +41,50 @@ def test_offline_job_with_nvdec_equals_cpu_decoding(episode, tmp_path):
         with h5py.File(res["path"]) as f:
             outs.append(f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:])
     assert (outs[0] == outs[1]).all()
+
+
+def test_nvdec_from_a_later_frame_twice(episode):
+    # the loader's decoder is the one that checked the first frame: its seek back (a later
+    # start here) and a second pass over the video give CPU decoding's frames
+    root, ep = episode
+    kw = dict(data_path="", task_id=0, camera_id="head", demo_id="", path=ep.paths["depth.head"],
+              output_size=(180, 180), batch_size=4, stride=4, start_idx=7, device="cuda")
+    hw = wo.DepthVideoLoader(decoder="nvdec", **kw)
+    assert hw.hw
+    want = torch.cat(list(wo.DepthVideoLoader(**kw)))
+    assert want.shape[0] == ep.frames - 7
+    for _ in range(2):
+        assert torch.equal(torch.cat(list(hw)), want)
+
+
+@pytest.mark.parametrize("mode,bits", [("blocking", 0x4), ("yield", 0x2), ("auto", 0x0)])
+def test_cuda_sched_reaches_the_live_context(mode, bits):
+    from warp_obs.behavior.video import set_cuda_sched
+
+    torch.zeros(1, device="cuda")  # torch's context is live: the flags go through cuCtxSetFlags
+    try:
+        assert set_cuda_sched(0, mode) & 0x7 == bits
+    finally:
+        set_cuda_sched(0, "auto")
+
+
+def test_offline_job_with_nvdec_blocking_waits(episode, tmp_path, monkeypatch):
+    # WARP_OBS_CUDA_SCHED=blocking: the job's threads sleep while they wait; the same clouds
+    from warp_obs.behavior.video import set_cuda_sched
+
+    import h5py
+
+    root, ep = episode
+    data = root.rsplit("/2025-challenge-demos", 1)[0]
+    outs = []
+    try:
+        for decoder, sched in (("cpu", None), ("nvdec", "blocking")):
+            if sched:
+                monkeypatch.setenv("WARP_OBS_CUDA_SCHED", sched)
+            res = wo.rgbd_vid_to_pcd(data, 0, ep.episode_id, ep.episode_id, device="cuda", progress=False, seed=0,
+                                     out_dir=str(tmp_path / decoder), decoder=decoder)
+            with h5py.File(res["path"]) as f:
+                outs.append(f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:])
+    finally:
+        set_cuda_sched(0, "auto")
+    assert (outs[0] == outs[1]).all()

@@ -245,6 +245,20 @@ def test_nvdec_settings_try_torchs_context_first():
         assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]
 
 
+def test_cuda_sched_checks_its_mode_and_leaves_cpu_alone(monkeypatch):
+    # the mode is checked before the driver is loaded (this machine has none); a CPU device
+    # leaves the driver alone whatever WARP_OBS_CUDA_SCHED says; the modes are cuda.h's bits
+    from warp_obs.behavior.video import CUDA_SCHED, apply_cuda_sched, set_cuda_sched
+
+    assert CUDA_SCHED == {"auto": 0, "spin": 1, "yield": 2, "blocking": 4}
+    with pytest.raises(ValueError, match=r"WARP_OBS_CUDA_SCHED.*'auto', 'blocking', 'spin', 'yield'.*'sleep'"):
+        set_cuda_sched(0, "sleep")
+    monkeypatch.setenv("WARP_OBS_CUDA_SCHED", "blocking")
+    assert apply_cuda_sched(torch.device("cpu")) is None
+    monkeypatch.setenv("WARP_OBS_CUDA_SCHED", "sleep")
+    assert apply_cuda_sched(torch.device("cpu")) is None
+
+
 def test_render_detail_textures_surfaces_only():
     # the benchmarks' textured episodes: the same geometry and ids, the surfaces' shading scaled
     # by 1 + detail * t with t in [-0.75, 0.75), the background (no hit) left alone

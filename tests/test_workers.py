@@ -218,3 +218,20 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
     assert os.environ["CUDA_VISIBLE_DEVICES"] == "GPU-aaaa,GPU-bbbb"  # the parent's own is back
     with pytest.raises(ValueError, match="gpus, device: give one"):
         EpisodeWorkers(long_data, 0, 2, gpus=["0"], device="cuda:0")
+
+
+def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
+    from warp_obs.behavior.workers import worker_decoder
+
+    assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]
+    assert worker_decoder("mixed", 0, 1) == "cpu"  # a lone worker: CPU decoding, the faster for one episode
+    assert [worker_decoder(d, 0, 8) for d in ("cpu", "nvdec")] == ["cpu", "nvdec"]
+    with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
+        EpisodeWorkers(long_data, 0, 2, decoder="gpu")
+    # on the CPU device the NVDEC worker falls back to CPU decoding with its one-line notice: one
+    # process of the two says it (each says a line once), and every episode is converted
+    s = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="mixed", batch_size=16).run(LONG)
+    assert (s.done, s.failed) == (len(LONG), 0)
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
+    notice = "decoding observation.images.rgb.head on the CPU (device cpu is not CUDA)"
+    assert capfd.readouterr().err.count(notice) == 1

@@ -309,9 +309,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--batch-size", type=_positive, default=500)
     p.add_argument("--claim-timeout", type=float, default=900.0,
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
-    p.add_argument("--decoder", choices=("cpu", "nvdec"), default="cpu",
+    p.add_argument("--decoder", choices=("cpu", "nvdec", "mixed"), default="cpu",
                    help="nvdec: decode on the GPU's video engines when --device is CUDA (CPU otherwise, with "
-                        "a notice; slower than CPU decoding on a 16-core H100 node); default cpu")
+                        "a notice; slower than CPU decoding on a 16-core H100 node); mixed: both at once, "
+                        "every other worker (Ray: every other episode) on NVDEC; default cpu")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",

@@ -26,7 +26,7 @@ from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution
 from .h5writer import EpisodeWriter
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
-from .video import OBS_LOADER_MAP
+from .video import OBS_LOADER_MAP, apply_cuda_sched
 
 logger = logging.getLogger(__name__)
 
@@ -141,8 +141,8 @@ def _publish(tmp_path: str, out_path: str) -> None:
 class _StepClock:
     """The opt-in time split of ``rgbd_vid_to_pcd``: seconds a step, summed over batches."""
 
-    # open: the six loaders opened and checked (on NVDEC each one's decoder is opened twice:
-    # the probe of its first frame, then for the decoding thread)
+    # open: the six loaders opened and checked (on NVDEC each one's first frame decoded and
+    # read on the GPU before its decoding thread starts)
     STEPS = ("open", "decode_wait", "transfer", "kernels", "download", "hdf5_write")
     # steps that end with device work in flight: timed to its end
     SYNCED = ("transfer", "kernels")
@@ -223,6 +223,7 @@ def rgbd_vid_to_pcd(
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
     _check_args(downsample_ratio, batch_size, pcd_num_points)
+    apply_cuda_sched(dev)
     paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
     for path in [paths.parquet, *paths.videos.values()]:
         if not os.path.isfile(path):

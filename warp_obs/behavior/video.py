@@ -214,6 +214,61 @@ def _bind_primary_context(index: int) -> None:
     # the retain is not released: torch holds the same context for the process's lifetime
 
 
+# cuda.h's CU_CTX_SCHED_*: how a host thread waits for the GPU in a context
+CUDA_SCHED = {"auto": 0x0, "spin": 0x1, "yield": 0x2, "blocking": 0x4}
+_SCHED_MASK = 0x7
+
+
+def set_cuda_sched(index: int, mode: str) -> int:
+    """How this process's host threads wait for device ``index``: in its primary context, the
+    one torch, Warp and the NVDEC decoders (``current_ctx``) share. ``"auto"`` is the driver's
+    default, which spins while a process has fewer contexts than the node has CPUs; a spinning
+    wait holds a CPU, and K workers each with six decoding threads waiting on their frames
+    spin on more CPUs than a node has. ``"blocking"`` sleeps on an OS primitive instead, as
+    FFmpeg's own CUDA contexts do. Works before or after torch has made the context (the
+    live context's flags through ``cuCtxSetFlags``). Returns the flags read back."""
+    import ctypes
+
+    if mode not in CUDA_SCHED:
+        raise ValueError(f"mode (WARP_OBS_CUDA_SCHED): expected one of {sorted(CUDA_SCHED)}, got {mode!r}")
+    cuda = ctypes.CDLL("libcuda.so.1")
+
+    def check(name, err):
+        if err != 0:
+            raise RuntimeError(f"{name} returned CUDA error {err}")
+
+    check("cuInit", cuda.cuInit(0))
+    dev, flags, active = ctypes.c_int(), ctypes.c_uint(), ctypes.c_int()
+    check("cuDeviceGet", cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index)))
+    check("cuDevicePrimaryCtxGetState", cuda.cuDevicePrimaryCtxGetState(dev, ctypes.byref(flags), ctypes.byref(active)))
+    want = (flags.value & ~_SCHED_MASK) | CUDA_SCHED[mode]
+    check("cuDevicePrimaryCtxSetFlags_v2", cuda.cuDevicePrimaryCtxSetFlags_v2(dev, ctypes.c_uint(want)))
+    if active.value:  # the stored flags reach a live context only through cuCtxSetFlags (CUDA 12.1)
+        ctx = ctypes.c_void_p()
+        check("cuDevicePrimaryCtxRetain", cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), dev))
+        try:
+            check("cuCtxPushCurrent_v2", cuda.cuCtxPushCurrent_v2(ctx))
+            try:
+                check("cuCtxSetFlags", cuda.cuCtxSetFlags(ctypes.c_uint(want)))
+                check("cuCtxGetFlags", cuda.cuCtxGetFlags(ctypes.byref(flags)))
+            finally:
+                cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
+        finally:
+            cuda.cuDevicePrimaryCtxRelease_v2(dev)
+        return flags.value
+    check("cuDevicePrimaryCtxGetState", cuda.cuDevicePrimaryCtxGetState(dev, ctypes.byref(flags), ctypes.byref(active)))
+    return flags.value
+
+
+def apply_cuda_sched(device: torch.device) -> Optional[int]:
+    """``set_cuda_sched`` with ``WARP_OBS_CUDA_SCHED`` (unset: the driver's default, untouched)
+    on a CUDA ``device``; the flags, or None where nothing was set."""
+    mode = os.environ.get("WARP_OBS_CUDA_SCHED")
+    if not mode or device.type != "cuda":
+        return None
+    return set_cuda_sched(_cuda_index(device), mode)
+
+
 def _open_on_device(path: str, make_accel, device: torch.device):
     """av.open on NVDEC with ``device``'s primary context current on this thread."""
     with torch.cuda.device(device):
@@ -400,17 +455,25 @@ class VideoLoader:
                 makers = []
                 tried.append(f"ImportError: {exc}")
             for label, accel in makers:
+                container = None
                 try:
-                    with _open_on_device(self.path, accel, self.device) as probe:
-                        first = next(probe.decode(video=0))
-                        fmt = getattr(first.sw_format, "name", None)
-                        if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
-                            raise ValueError(f"frames come as {first.format.name}/{fmt}, "
-                                             f"not cuda/{'|'.join(self._HW_FORMATS)}")
-                        hw_frame_planes(first, self.device)  # the planes can be read on the GPU
+                    container = _open_on_device(self.path, accel, self.device)
+                    frames = container.decode(video=0)
+                    first = next(frames)
+                    frames.close()
+                    fmt = getattr(first.sw_format, "name", None)
+                    if first.format.name != "cuda" or fmt not in self._HW_FORMATS:
+                        raise ValueError(f"frames come as {first.format.name}/{fmt}, "
+                                         f"not cuda/{'|'.join(self._HW_FORMATS)}")
+                    hw_frame_planes(first, self.device)  # the planes can be read on the GPU
+                    del first  # its surface back to the decoder's pool
                     self._hw_stream = torch.cuda.Stream(self.device)
-                    return _open_on_device(self.path, accel, self.device)
+                    # the checked container is the loader's: reset() seeks back to the start
+                    # (which flushes the decoder), so each stream's decoder is made once
+                    return container
                 except Exception as exc:  # any failure: the next setting, then the CPU
+                    if container is not None:
+                        container.close()
                     tried.append(f"{label}: {type(exc).__name__}: {exc}")
             reason = "; ".join(dict.fromkeys(tried))
         _notice_once(f"warp-obs: decoding {os.path.basename(os.path.dirname(self.path)) or self.path} on the CPU "

@@ -134,6 +134,23 @@ def raise_interrupted(signum, frame):
     raise Interrupted(signum)
 
 
+JOB_DECODERS = ("cpu", "nvdec", "mixed")
+
+
+def worker_decoder(decoder: str, index: int, workers: int) -> str:
+    """The decoder of worker ``index`` of ``workers`` in a job asked for ``decoder``. ``"mixed"``
+    runs the node's two kinds of decoder at once: even workers on NVDEC, odd ones on the CPU.
+    An NVDEC worker costs the node's CPUs about a sixth of what a CPU-decoding one does (an
+    episode's six streams decoded alone on an H100 node: 2.3 against 13.3-13.9 CPU ms an
+    episode frame), so both kinds keep busy side by side. A lone worker decodes on the CPU, the
+    faster of the two for one episode at a time (bench/RESULTS.md, session 29)."""
+    if decoder not in JOB_DECODERS:
+        raise ValueError(f"decoder: expected one of {', '.join(JOB_DECODERS)}, got {decoder!r}")
+    if decoder != "mixed":
+        return decoder
+    return "nvdec" if workers > 1 and index % 2 == 0 else "cpu"
+
+
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
             parent: int) -> None:
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
@@ -178,6 +195,7 @@ class EpisodeWorkers:
                  **kwargs):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
+        worker_decoder(kwargs.get("decoder", "cpu"), 0, workers)  # checked before any worker starts
         if gpus is not None and kwargs.get("device") is not None:
             raise ValueError("gpus, device: give one (gpus pins each worker to one of them; device puts them all "
                              "on one)")
@@ -216,10 +234,12 @@ class EpisodeWorkers:
                 if done is not None:
                     report(done)
             episodes = [ep for ep in episodes if ep in left]
+        decoder = self.kwargs.get("decoder", "cpu")
         if self.workers == 1 or len(episodes) <= 1:  # one at a time, or one left: in this process
+            one = dict(self.kwargs, decoder=worker_decoder(decoder, 0, 1)) if "decoder" in self.kwargs else self.kwargs
             for ep in episodes:
                 self.in_flight[0] = ep
-                r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **self.kwargs)
+                r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **one)
                 del self.in_flight[0]
                 report(r)
             summary.seconds = time.perf_counter() - t0
@@ -233,8 +253,10 @@ class EpisodeWorkers:
         for _ in range(k):
             todo.put(None)
         threads = max(1, node_cpus() // k)
+        each = [dict(self.kwargs, decoder=worker_decoder(decoder, i, k)) if "decoder" in self.kwargs else self.kwargs
+                for i in range(k)]
         procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                             args=(i, self.data_folder, self.task_id, todo, events, self.kwargs, threads,
+                             args=(i, self.data_folder, self.task_id, todo, events, each[i], threads,
                                    os.getpid()))
                  for i in range(k)]
         ended: set = set()
