@@ -10,10 +10,11 @@ converts the full episode into an output of its own; the rate is every worker's 
 the wall time from the common start to the last worker's end.
 
     python -m warp_obs.bench.e2e_workers [--frames 1000] [--workers 1 2 4] [--decoders nvdec cpu mixed]
-        [--data DIR] [--detail 0.3 --preset default] [--sched auto blocking]
+        [--data DIR] [--detail 0.3 --preset default] [--sched auto blocking] [--switch 0.005 0.0005]
 
 ``mixed`` puts even workers on NVDEC and odd ones on the CPU (the node's two kinds of decoder at
-once); ``--sched`` runs each case under each WARP_OBS_CUDA_SCHED.
+once); ``--sched`` and ``--switch`` run each case under each WARP_OBS_CUDA_SCHED and
+WARP_OBS_SWITCH_INTERVAL.
 """
 
 from __future__ import annotations
@@ -58,26 +59,28 @@ def _worker(folder: str, device: str, decoder: str, index: int, ready, go, resul
 
 
 def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float = 600.0,
-                sched: Optional[str] = None) -> str:
+                sched: Optional[str] = None, switch: Optional[float] = None) -> str:
     """K workers at once; the line the parent prints (frames/s of the node, and of each worker).
-    ``sched``: the workers' WARP_OBS_CUDA_SCHED (None: as this process has it)."""
+    ``sched``, ``switch``: the workers' WARP_OBS_CUDA_SCHED and WARP_OBS_SWITCH_INTERVAL (None: as
+    this process has them)."""
     ctx = mp.get_context("spawn")  # CUDA in the parent: children must not fork it
     ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
     # "mixed": the node's two kinds of decoder at once, even workers on NVDEC, odd ones on the CPU
     each = [("nvdec" if i % 2 == 0 else "cpu") if decoder == "mixed" else decoder for i in range(k)]
     procs = [ctx.Process(target=_worker, args=(folder, device, each[i], i, ready, go, results), daemon=True)
              for i in range(k)]
-    saved = os.environ.get("WARP_OBS_CUDA_SCHED")
-    if sched is not None:  # a spawned child takes the parent's environment as it starts
-        os.environ["WARP_OBS_CUDA_SCHED"] = sched
+    env = {name: str(v) for name, v in (("WARP_OBS_CUDA_SCHED", sched), ("WARP_OBS_SWITCH_INTERVAL", switch))
+           if v is not None}
+    saved = {name: os.environ.get(name) for name in env}
+    os.environ.update(env)  # a spawned child takes the parent's environment as it starts
     try:
         for p in procs:
             p.start()
     finally:
-        if sched is not None:
-            os.environ.pop("WARP_OBS_CUDA_SCHED", None)
-            if saved is not None:
-                os.environ["WARP_OBS_CUDA_SCHED"] = saved
+        for name, v in saved.items():
+            os.environ.pop(name, None)
+            if v is not None:
+                os.environ[name] = v
     try:
         for _ in procs:
             ready.get(timeout=timeout_s)
@@ -88,7 +91,8 @@ def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float
             p.join(timeout=30)
             if p.is_alive():
                 p.kill()
-    label = decoder if sched is None else f"{decoder}, sched {sched}"
+    label = decoder + (f", sched {sched}" if sched is not None else "") + \
+        (f", switch interval {switch * 1e3:g} ms" if switch is not None else "")
     errors = [e for *_, e in got if e]
     if errors:
         line = f"{k} workers, decoder {label}: FAILED ({errors[0]})"
@@ -112,6 +116,8 @@ def main(argv=None) -> list:
                    choices=["nvdec", "cpu", "cpu-planes", "cpu-swscale", "mixed"])
     p.add_argument("--sched", nargs="+", default=[None], choices=["auto", "spin", "yield", "blocking"],
                    help="each case under each WARP_OBS_CUDA_SCHED (how the workers' threads wait for the GPU)")
+    p.add_argument("--switch", type=float, nargs="+", default=[None],
+                   help="each case under each WARP_OBS_SWITCH_INTERVAL (seconds: Python's thread switch interval)")
     add_episode_args(p)
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
@@ -132,8 +138,9 @@ def main(argv=None) -> list:
         if decoder in ("nvdec", "mixed") and dev.type != "cuda":
             continue
         for sched in a.sched:
-            for k in a.workers:
-                lines.append(run_workers(folder, str(dev), decoder, k, sched=sched))
+            for switch in a.switch:
+                for k in a.workers:
+                    lines.append(run_workers(folder, str(dev), decoder, k, sched=sched, switch=switch))
     return lines
 
 

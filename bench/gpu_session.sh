@@ -27,6 +27,8 @@
 #            call: the decoders alone and the job K at once on a textured episode, spin or blocking waits
 #   mixed_cli: the carry of decode_ceiling: `warp-obs pcd` over 32 textured episodes, CPU decoding,
 #            mixed and NVDEC; then the job's split and the loaders' steps on NVDEC
+#   switch:  the carry of decode_ceiling: the NVDEC loaders and the job under Python's thread switch
+#            intervals (WARP_OBS_SWITCH_INTERVAL)
 #   textured: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC
 #            against CPU decoding on a textured episode encoded at x265's default preset
 #   nvdec_e2e: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC's
@@ -45,7 +47,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|warp_tests|decode_ceiling|mixed_cli|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|warp_tests|decode_ceiling|mixed_cli|switch|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -194,6 +196,23 @@ mixed_cli)
   step "the loaders alone on the textured episode (NVDEC's steps a frame)"
   within 90 python -m warp_obs.bench.nvdec_loaders --episode /tmp/tex --frames "${FRAMES:-500}" 2>&1 |
     grep -v Deprecation | tee "$OUT/loaders.log"
+  ;;
+switch)
+  # after a Warp call on the same machine: the carry of decode_ceiling. Python's thread switch
+  # interval (5 ms) against the NVDEC loaders' collapse (six streams 116 frames/s each where one
+  # alone gives 1,076-1,476 and the bare decoders 876): the loaders, then the job K at once
+  cpu_backend
+  rm -rf /tmp/tex && cp -r .gpu-extra/tex /tmp/tex
+  SW=${SWITCHES:-0.005 0.001 0.0002}
+  step "the loaders alone, six streams, switch intervals $SW"
+  within 120 python -m warp_obs.bench.nvdec_loaders --episode /tmp/tex --frames "${FRAMES:-500}" --switch $SW 2>&1 |
+    grep -v Deprecation | tee "$OUT/loaders.log"
+  step "the job K at once, NVDEC, switch intervals $SW"
+  within 150 python -m warp_obs.bench.e2e_workers --data /tmp/tex --frames "${FRAMES:-500}" --workers 1 8 \
+    --decoders nvdec --switch $SW 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "the job 8 at once, CPU decoding and mixed, switch intervals $SW"
+  within 150 python -m warp_obs.bench.e2e_workers --data /tmp/tex --frames "${FRAMES:-500}" --workers 8 \
+    --decoders cpu mixed --switch $SW 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
   ;;
 textured)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.

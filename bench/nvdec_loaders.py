@@ -23,6 +23,7 @@ import argparse
 import collections
 import functools
 import os
+import sys
 import threading
 import time
 
@@ -140,6 +141,8 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--batch", type=int, default=50)
     p.add_argument("--episode", default=None, help="the folder of bench/e2e.py's episode (its --data)")
+    p.add_argument("--switch", type=float, nargs="+", default=None,
+                   help="only the six streams, under each sys.setswitchinterval (seconds; Python's is 0.005)")
     a = p.parse_args(argv)
     cuda = torch.cuda.is_available()
     _sync()
@@ -147,6 +150,17 @@ def main(argv=None):
     files = episode_streams(a.episode) if a.episode else write_streams(a.frames)
     describe(files)
     episode = [KINDS[0], KINDS[1], KINDS[2], KINDS[3], KINDS[2], KINDS[3]]
+    if a.switch:  # only the six streams, under each of Python's thread switch intervals
+        saved = sys.getswitchinterval()
+        try:
+            for decoder in ("nvdec", "cpu") if cuda else ("cpu",):
+                for interval in a.switch:
+                    sys.setswitchinterval(interval)
+                    run_case(files, episode, decoder, a.batch,
+                             f"an episode's six streams, switch interval {interval * 1e3:g} ms")
+        finally:
+            sys.setswitchinterval(saved)
+        return
     for decoder in ("nvdec", "cpu") if cuda else ("cpu",):
         for kind in KINDS:
             run_case(files, [kind], decoder, a.batch, f"{kind[0]} alone")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Tuple, Union
@@ -224,6 +225,39 @@ def rgbd_vid_to_pcd(
     dev = torch.device(device) if device is not None else _default_device()
     _check_args(downsample_ratio, batch_size, pcd_num_points)
     apply_cuda_sched(dev)
+    with switch_interval():
+        return _rgbd_vid_to_pcd(data_folder, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio,
+                                pcd_range, pcd_num_points, batch_size, use_fps, dev, out_dir, overwrite, progress,
+                                seed, chunk_frames, on_batch, decoder, timing, t_start)
+
+
+@contextlib.contextmanager
+def switch_interval():
+    """Python's thread switch interval set from ``WARP_OBS_SWITCH_INTERVAL`` (seconds) for the
+    block, then restored; unset: left alone. The job's six decoding threads and its main thread
+    share one interpreter lock: a thread whose decoder call returns waits for the lock until
+    the holder gives it up, or until the interval (Python's 5 ms) forces a switch."""
+    value = os.environ.get("WARP_OBS_SWITCH_INTERVAL")
+    if not value:
+        yield
+        return
+    try:
+        interval = float(value)
+    except ValueError:
+        interval = -1.0
+    if not 0 < interval <= 1:
+        raise ValueError(f"WARP_OBS_SWITCH_INTERVAL: expected seconds in (0, 1], got {value!r}")
+    saved = sys.getswitchinterval()
+    sys.setswitchinterval(interval)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(saved)
+
+
+def _rgbd_vid_to_pcd(data_folder, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio, pcd_range,
+                     pcd_num_points, batch_size, use_fps, dev, out_dir, overwrite, progress, seed, chunk_frames,
+                     on_batch, decoder, timing, t_start) -> dict:
     paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
     for path in [paths.parquet, *paths.videos.values()]:
         if not os.path.isfile(path):
