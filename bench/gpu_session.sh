@@ -27,6 +27,7 @@
 #            call: the decoders alone and the job K at once on a textured episode, spin or blocking waits
 #   mixed_cli: the carry of decode_ceiling: `warp-obs pcd` over 32 textured episodes, CPU decoding,
 #            mixed and NVDEC; then the job's split and the loaders' steps on NVDEC
+#   mixed_long: the carry of decode_ceiling: `warp-obs pcd` over 96 textured episodes, cpu and mixed
 #   switch:  the carry of decode_ceiling: the NVDEC loaders and the job under Python's thread switch
 #            intervals (WARP_OBS_SWITCH_INTERVAL)
 #   textured: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz after a Warp call: NVDEC
@@ -47,7 +48,7 @@
 #            the NVDEC context check and probe, the end-to-end benchmark
 #
 # Usage there: . .gpu/setup.sh && python -m pip install --no-deps --no-build-isolation --no-index -q -e . &&
-#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|warp_tests|decode_ceiling|mixed_cli|switch|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
+#              BUDGET=<seconds> bash bench/gpu_session.sh kernels|video|quick|sampling|sampling_ab|warp_tests|decode_ceiling|mixed_cli|mixed_long|switch|textured|short|fps|fps500|nvdec|nvdec_e2e|nvdec_loaders|nvdec_workers|workers_cli|memory|fuse_quick|nvdec_scaling
 # BUDGET (default 540): the mode's whole time; set it to the call's limit less a margin, so that
 # a short lease still brings back the first steps (quick: a 3-minute lease's worth).
 # Logs go to $OUT (what the call brings back).
@@ -213,6 +214,19 @@ switch)
   step "the job 8 at once, CPU decoding and mixed, switch intervals $SW"
   within 150 python -m warp_obs.bench.e2e_workers --data /tmp/tex --frames "${FRAMES:-500}" --workers 8 \
     --decoders cpu mixed --switch $SW 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  ;;
+mixed_long)
+  # after a Warp call on the same machine: the carry of decode_ceiling. `warp-obs pcd` over 96
+  # copies of the textured episode (start-up and the last round weigh less than over 32): CPU
+  # decoding and mixed 8 at once, mixed 12 at once
+  cpu_backend
+  rm -rf /tmp/tex && cp -r .gpu-extra/tex /tmp/tex
+  step "warp-obs pcd, 96 textured episodes, 8 at once: cpu, mixed"
+  within 240 python -m warp_obs.bench.cli_workers --data /tmp/tex --source-episode 10 --episodes 96 --at-once 8 \
+    --decoder cpu mixed --no-reference 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
+  step "warp-obs pcd, the same, mixed 12 at once"
+  within 120 python -m warp_obs.bench.cli_workers --data /tmp/tex --source-episode 10 --episodes 96 --at-once 12 \
+    --decoder mixed --no-reference 2>&1 | grep -v Deprecation | tee -a "$OUT/bench.log"
   ;;
 textured)
   # after a Warp call on the same machine: carry .gpu/av .gpu/setup.sh .gpu-extra/warp-clang.so.xz.
