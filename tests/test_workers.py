@@ -188,6 +188,13 @@ def test_auto_takes_an_episode_every_two_cpus_a_gpu():
     assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=64 * gib) == 8
     assert episodes_at_once("auto", "cuda", cpus=64, gpus=4, gpu_bytes=80 * gib, ram_bytes=30 * gib) == 4
     assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=gib) == 1
+    # mixed decoding (half the workers on NVDEC): half as many again on CUDA, at most 12, within the
+    # same memory caps; a CPU device decodes on the CPU whatever is asked, so its rule is the CPU's
+    assert [auto_episodes_per_gpu(c, "mixed") for c in (2, 4, 6, 16, 64)] == [1, 3, 4, 12, 12]
+    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib, ram_bytes=big, decoder="mixed") == 12
+    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib, ram_bytes=big, decoder="mixed") == 5
+    assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=big, decoder="mixed") == 8
+    assert episodes_at_once(3, "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib, decoder="mixed") == 3
     for bad in (0, -2, 1.5, True, "2", None):
         with pytest.raises(ValueError, match="episodes_per_gpu: expected an int >= 1 or 'auto'"):
             episodes_at_once(bad, "cpu")

@@ -183,7 +183,7 @@ def _pcd(args) -> int:
         return _pcd_ray(args, episodes, job)
     from .behavior.workers import episodes_at_once, visible_gpus
 
-    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size)
+    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=args.decoder)
     # no --device on a node of several GPUs: the workers spread over all of them
     cuda = _cuda_count()
     gpus = visible_gpus()[:cuda] if dev is None and cuda > 1 else []
@@ -321,7 +321,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
                    help="convert K episodes at once on each GPU (without --device: on every GPU of the node; "
                         "with --ray: 1/K GPU a task), each in a process of its own; default auto: one every 2 "
-                        "CPUs per GPU, 1 to 8, within the GPU's memory")
+                        "CPUs per GPU, 1 to 8 (with --decoder mixed 1.5 times that, at most 12), within the "
+                        "GPU's memory")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

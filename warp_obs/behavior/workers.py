@@ -28,6 +28,12 @@ from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
 CPUS_AN_EPISODE = 2  # session 26, 16-CPU nodes: 8 at once >= 6 (H200) and > 5 (H100, the CLI) at once
 MAX_AT_ONCE = 8  # where the measurements stop (each worker also holds ~1 GiB of GPU memory: worker_gpu_bytes)
+# decoder "mixed": half the workers decode on NVDEC, at about a sixth of a CPU worker's decoding
+# CPU time, so the node takes half as many again (session 29, H100 node of 16 CPUs, `warp-obs pcd`
+# over 96 textured episodes: 12 at once 1,026.8 frames/s against 779.8 at 8; CPU decoding 883.6
+# and 753.4)
+MIXED_AT_ONCE = 1.5
+MAX_MIXED_AT_ONCE = 12
 
 
 def node_cpus() -> int:
@@ -38,10 +44,12 @@ def node_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def auto_episodes_per_gpu(cpus_per_device: float) -> int:
+def auto_episodes_per_gpu(cpus_per_device: float, decoder: str = "cpu") -> int:
     """Episodes to convert at once on one device that has ``cpus_per_device`` CPUs to itself:
-    one every ``CPUS_AN_EPISODE`` CPUs, at least 1, at most ``MAX_AT_ONCE``."""
-    return int(max(1, min(MAX_AT_ONCE, cpus_per_device // CPUS_AN_EPISODE)))
+    one every ``CPUS_AN_EPISODE`` CPUs, at least 1, at most ``MAX_AT_ONCE``; for ``"mixed"``
+    decoding ``MIXED_AT_ONCE`` times that, at most ``MAX_MIXED_AT_ONCE``."""
+    k = int(max(1, min(MAX_AT_ONCE, cpus_per_device // CPUS_AN_EPISODE)))
+    return min(MAX_MIXED_AT_ONCE, int(k * MIXED_AT_ONCE)) if decoder == "mixed" else k
 
 
 def check_episodes_per_gpu(value) -> Union[int, str]:
@@ -77,12 +85,13 @@ def available_ram() -> Optional[int]:
 
 def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, batch_size: int = 500,
                      gpus: Optional[int] = None, gpu_bytes: Optional[int] = None,
-                     ram_bytes: Optional[int] = None) -> int:
+                     ram_bytes: Optional[int] = None, decoder: str = "cpu") -> int:
     """The number of local workers for ``episodes_per_gpu`` (an int, or ``"auto"``: from the CPUs
     per CUDA device of this node, or all of its CPUs for a CPU device; no more than 80% of the
     available RAM holds at ``WORKER_HOST_BYTES`` a worker, and on CUDA than 80% of the device's
-    memory holds at ``worker_gpu_bytes(batch_size)``). ``cpus``, ``gpus``, ``gpu_bytes`` (the
-    device's memory) and ``ram_bytes`` (the RAM available) default to this machine's."""
+    memory holds at ``worker_gpu_bytes(batch_size)``; ``decoder="mixed"`` on CUDA takes more, see
+    ``auto_episodes_per_gpu``). ``cpus``, ``gpus``, ``gpu_bytes`` (the device's memory) and
+    ``ram_bytes`` (the RAM available) default to this machine's."""
     check_episodes_per_gpu(episodes_per_gpu)
     if episodes_per_gpu != "auto":
         return episodes_per_gpu
@@ -92,7 +101,7 @@ def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, 
     on_cuda = (torch.device(device).type == "cuda") if device is not None else torch.cuda.is_available()
     if gpus is None:
         gpus = torch.cuda.device_count() if on_cuda else 1
-    k = auto_episodes_per_gpu(cpus / max(1, gpus))
+    k = auto_episodes_per_gpu(cpus / max(1, gpus), decoder if on_cuda else "cpu")
     ram_bytes = available_ram() if ram_bytes is None else ram_bytes
     if ram_bytes is not None:  # a share of it: the node's GPUs each take k
         k = min(k, max(1, int(0.8 * ram_bytes / max(1, gpus) // WORKER_HOST_BYTES)))
