@@ -228,8 +228,13 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
 
 
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
-    from warp_obs.behavior.workers import worker_decoder
+    from warp_obs.behavior.workers import job_decoder, worker_decoder
 
+    # the CLI's default, auto: both kinds on CUDA, the CPU elsewhere; a named decoder is kept
+    assert (job_decoder("auto", True), job_decoder("auto", False)) == ("mixed", "cpu")
+    assert [job_decoder(d, True) for d in ("cpu", "nvdec", "mixed")] == ["cpu", "nvdec", "mixed"]
+    with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
+        job_decoder("gpu", True)
     assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]
     assert worker_decoder("mixed", 0, 1) == "cpu"  # a lone worker: CPU decoding, the faster for one episode
     assert [worker_decoder(d, 0, 8) for d in ("cpu", "nvdec")] == ["cpu", "nvdec"]

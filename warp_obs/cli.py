@@ -176,14 +176,17 @@ def _pcd(args) -> int:
     if problem:
         return _fail(problem)
 
+    from .behavior.workers import episodes_at_once, job_decoder, visible_gpus
+
+    # auto: mixed on CUDA for the local workers; Ray's tasks decode on the CPU unless asked
+    on_cuda = dev.type == "cuda" if dev is not None else _cuda_count() > 0
+    decoder = job_decoder(args.decoder, on_cuda and args.ray is None)
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
-               decoder=args.decoder)
+               decoder=decoder)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
-    from .behavior.workers import episodes_at_once, visible_gpus
-
-    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=args.decoder)
+    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
     # no --device on a node of several GPUs: the workers spread over all of them
     cuda = _cuda_count()
     gpus = visible_gpus()[:cuda] if dev is None and cuda > 1 else []
@@ -309,10 +312,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--batch-size", type=_positive, default=500)
     p.add_argument("--claim-timeout", type=float, default=900.0,
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
-    p.add_argument("--decoder", choices=("cpu", "nvdec", "mixed"), default="cpu",
-                   help="nvdec: decode on the GPU's video engines when --device is CUDA (CPU otherwise, with "
-                        "a notice; slower than CPU decoding on a 16-core H100 node); mixed: both at once, "
-                        "every other worker (Ray: every other episode) on NVDEC; default cpu")
+    p.add_argument("--decoder", choices=("auto", "cpu", "nvdec", "mixed"), default="auto",
+                   help="nvdec: decode on the GPU's video engines when the device is CUDA (CPU otherwise, "
+                        "with a notice; slower than CPU decoding on a 16-core H100 node); mixed: both at "
+                        "once, every other worker (Ray: every other episode) on NVDEC, a lone one on the CPU; "
+                        "default auto: mixed on CUDA (cpu with --ray), cpu on a CPU device")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",

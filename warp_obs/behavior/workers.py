@@ -146,6 +146,16 @@ def raise_interrupted(signum, frame):
 JOB_DECODERS = ("cpu", "nvdec", "mixed")
 
 
+def job_decoder(decoder: str, on_cuda: bool) -> str:
+    """The CLI's ``--decoder``, ``"auto"`` made concrete: both kinds of decoder at once
+    (``"mixed"``) where the job runs on CUDA, the fastest way measured for a GPU node's job of
+    several episodes at once (the same clouds as CPU decoding), else the CPU."""
+    if decoder == "auto":
+        return "mixed" if on_cuda else "cpu"
+    worker_decoder(decoder, 0, 1)  # the choice checked
+    return decoder
+
+
 def worker_decoder(decoder: str, index: int, workers: int) -> str:
     """The decoder of worker ``index`` of ``workers`` in a job asked for ``decoder``. ``"mixed"``
     runs the node's two kinds of decoder at once: even workers on NVDEC, odd ones on the CPU.
