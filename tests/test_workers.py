@@ -230,8 +230,10 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
     from warp_obs.behavior.workers import job_decoder, worker_decoder
 
-    # the CLI's default, auto: both kinds on CUDA, the CPU elsewhere; a named decoder is kept
-    assert (job_decoder("auto", True), job_decoder("auto", False)) == ("mixed", "cpu")
+    # the CLI's default, auto: both kinds on CUDA for a job of two episodes a worker or more, the
+    # CPU elsewhere (a CPU device, a short job, one worker); a named decoder is kept
+    assert (job_decoder("auto", True, 24, 12), job_decoder("auto", False, 24, 12)) == ("mixed", "cpu")
+    assert (job_decoder("auto", True, 23, 12), job_decoder("auto", True, 5, 1)) == ("cpu", "cpu")
     assert [job_decoder(d, True) for d in ("cpu", "nvdec", "mixed")] == ["cpu", "nvdec", "mixed"]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         job_decoder("gpu", True)

@@ -178,19 +178,24 @@ def _pcd(args) -> int:
 
     from .behavior.workers import episodes_at_once, job_decoder, visible_gpus
 
-    # auto: mixed on CUDA for the local workers; Ray's tasks decode on the CPU unless asked
-    on_cuda = dev.type == "cuda" if dev is not None else _cuda_count() > 0
-    decoder = job_decoder(args.decoder, on_cuda and args.ray is None)
+    # no --device on a node of several GPUs: the workers spread over all of them
+    cuda = _cuda_count()
+    gpus = visible_gpus()[:cuda] if dev is None and cuda > 1 else []
+    on_cuda = dev.type == "cuda" if dev is not None else cuda > 0
+
+    def workers_for(decoder: str) -> int:
+        per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
+        return max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
+
+    # auto: mixed on CUDA for a job of local workers long enough to be worth it; Ray's tasks
+    # decode on the CPU unless asked
+    decoder = job_decoder(args.decoder, on_cuda and args.ray is None, len(episodes), workers_for("mixed"))
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
                decoder=decoder)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
-    per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
-    # no --device on a node of several GPUs: the workers spread over all of them
-    cuda = _cuda_count()
-    gpus = visible_gpus()[:cuda] if dev is None and cuda > 1 else []
-    workers = max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
+    workers = workers_for(decoder)
     return _pcd_workers(args, episodes, job, workers, gpus)
 
 

@@ -146,12 +146,22 @@ def raise_interrupted(signum, frame):
 JOB_DECODERS = ("cpu", "nvdec", "mixed")
 
 
-def job_decoder(decoder: str, on_cuda: bool) -> str:
+# "auto" mixes where the job has at least this many episodes a mixed worker: an NVDEC worker
+# converts an episode more slowly than a CPU one (its first opening alone 4 s), so a job of a
+# round or two ends waiting on it (H100 node, 500-frame textured episodes, 8 at once: 32
+# episodes mixed 464.5 frames/s against CPU decoding's 436.2; 96 episodes, 12 at once, 1,026.8
+# against 883.6, session 29)
+MIXED_EPISODES_A_WORKER = 2
+
+
+def job_decoder(decoder: str, on_cuda: bool, episodes: int = 0, workers: int = 1) -> str:
     """The CLI's ``--decoder``, ``"auto"`` made concrete: both kinds of decoder at once
-    (``"mixed"``) where the job runs on CUDA, the fastest way measured for a GPU node's job of
-    several episodes at once (the same clouds as CPU decoding), else the CPU."""
+    (``"mixed"``) where the job runs on CUDA in ``workers`` workers (mixed's count) with at
+    least ``MIXED_EPISODES_A_WORKER`` of its ``episodes`` a worker, the fastest way measured for
+    a GPU node (the same clouds as CPU decoding); else the CPU."""
     if decoder == "auto":
-        return "mixed" if on_cuda else "cpu"
+        mixed = on_cuda and workers > 1 and episodes >= MIXED_EPISODES_A_WORKER * workers
+        return "mixed" if mixed else "cpu"
     worker_decoder(decoder, 0, 1)  # the choice checked
     return decoder
 
