@@ -137,7 +137,10 @@ def test_nvdec_request_falls_back_with_one_notice(episode, capsys):
     for _ in range(2):
         loader = wo.RGBVideoLoader(path=ep.paths["rgb.head"], decoder="nvdec", **kw)
         assert not loader.hw and torch.equal(loader.frames, want)
+    # another video refused for the same reason: no second line
+    depth = wo.DepthVideoLoader(path=ep.paths["depth.head"], decoder="nvdec", **kw)
+    assert not depth.hw
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "on the CPU (device cpu is not CUDA)" in err[0]
+    assert len(err) == 1 and "observation.images.rgb.head on the CPU (device cpu is not CUDA)" in err[0]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec"):
         wo.RGBVideoLoader(path=ep.paths["rgb.head"], decoder="gpu", **kw)

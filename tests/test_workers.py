@@ -243,9 +243,8 @@ def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         EpisodeWorkers(long_data, 0, 2, decoder="gpu")
     # on the CPU device the NVDEC worker falls back to CPU decoding with its one-line notice: one
-    # process of the two says it (each says a line once), and every episode is converted
+    # process of the two says it (once, for all its videos), and every episode is converted
     s = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="mixed", batch_size=16).run(LONG)
     assert (s.done, s.failed) == (len(LONG), 0)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
-    notice = "decoding observation.images.rgb.head on the CPU (device cpu is not CUDA)"
-    assert capfd.readouterr().err.count(notice) == 1
+    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 1

@@ -323,9 +323,11 @@ def hw_frame_planes(frame, device: torch.device, remember: bool = False) -> List
     return planes
 
 
-def _notice_once(line: str) -> None:
-    if line not in _NOTICES:
-        _NOTICES.add(line)
+def _notice_once(line: str, key: Optional[str] = None) -> None:
+    """Print ``line`` to stderr the first time this process meets ``key`` (default: the line)."""
+    key = line if key is None else key
+    if key not in _NOTICES:
+        _NOTICES.add(key)
         print(line, file=sys.stderr, flush=True)
 
 
@@ -476,8 +478,10 @@ class VideoLoader:
                         container.close()
                     tried.append(f"{label}: {type(exc).__name__}: {exc}")
             reason = "; ".join(dict.fromkeys(tried))
+        # once a process a reason: an episode's six loaders (and every later episode's) that fail
+        # for the same reason give one line, not one each
         _notice_once(f"warp-obs: decoding {os.path.basename(os.path.dirname(self.path)) or self.path} on the CPU "
-                     f"({reason})")
+                     f"({reason}); other videos that NVDEC cannot open for this reason too", key=reason)
         return None
 
     # How a decoding thread orders its kernel after FFmpeg's copy of the decoded picture into the
