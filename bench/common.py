@@ -24,6 +24,22 @@ def setting(owner, name: str, value):
         setattr(owner, name, saved)
 
 
+def run_together(procs, ready, go, results, timeout_s: float) -> list:
+    """Started worker processes that each put one item on ``ready`` once set up, wait for ``go``,
+    then put one result on ``results``: released together, their results collected (in arrival
+    order), and every process joined (killed if it hangs)."""
+    try:
+        for _ in procs:
+            ready.get(timeout=timeout_s)
+        go.set()
+        return [results.get(timeout=timeout_s) for _ in procs]
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+
+
 def best_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 

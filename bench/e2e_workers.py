@@ -28,7 +28,7 @@ from typing import Optional
 
 import torch
 
-from .common import add_episode_args, best_device, episode_style
+from .common import add_episode_args, best_device, episode_style, run_together
 
 EPISODE, WARMUP_EPISODE = 10, 11
 
@@ -81,16 +81,7 @@ def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float
             os.environ.pop(name, None)
             if v is not None:
                 os.environ[name] = v
-    try:
-        for _ in procs:
-            ready.get(timeout=timeout_s)
-        go.set()
-        got = [results.get(timeout=timeout_s) for _ in procs]
-    finally:
-        for p in procs:
-            p.join(timeout=30)
-            if p.is_alive():
-                p.kill()
+    got = run_together(procs, ready, go, results, timeout_s)
     label = decoder + (f", sched {sched}" if sched is not None else "") + \
         (f", switch interval {switch * 1e3:g} ms" if switch is not None else "")
     errors = [e for *_, e in got if e]

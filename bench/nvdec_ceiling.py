@@ -21,6 +21,8 @@ import os
 import threading
 import time
 
+from .common import run_together
+
 EPISODE = 10
 
 
@@ -98,16 +100,7 @@ def run(paths, decoder: str, sched: str, k: int, timeout_s: float = 300.0) -> st
              for _ in range(k)]
     for p in procs:
         p.start()
-    try:
-        for _ in procs:
-            ready.get(timeout=timeout_s)
-        go.set()
-        got = [results.get(timeout=timeout_s) for _ in procs]
-    finally:
-        for p in procs:
-            p.join(timeout=30)
-            if p.is_alive():
-                p.kill()
+    got = run_together(procs, ready, go, results, timeout_s)
     errors = [g[5] for g in got if g[5]]
     if errors:
         line = f"{decoder}, {k} at once, sched {sched}: FAILED ({errors[0]})"
