@@ -228,7 +228,7 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
 
 
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
-    from warp_obs.behavior.workers import job_decoder, worker_decoder
+    from warp_obs.behavior.workers import job_decoder, worker_decoder, worker_kwargs
 
     # the CLI's default, auto: both kinds on CUDA for a job of two episodes a worker or more, the
     # CPU elsewhere (a CPU device, a short job, one worker); a named decoder is kept
@@ -239,6 +239,11 @@ def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
         job_decoder("gpu", True)
     assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]
     assert worker_decoder("mixed", 0, 1) == "cpu"  # a lone worker: CPU decoding, the faster for one episode
+    # each worker's (Ray: each episode's task's) options: its own decoder, the rest as given
+    job = dict(decoder="mixed", seed=3)
+    assert [worker_kwargs(job, i, 3) for i in range(3)] == [dict(decoder="nvdec", seed=3), dict(decoder="cpu", seed=3),
+                                                           dict(decoder="nvdec", seed=3)]
+    assert worker_kwargs(dict(seed=3), 1, 3) == dict(seed=3) and job == dict(decoder="mixed", seed=3)
     assert [worker_decoder(d, 0, 8) for d in ("cpu", "nvdec")] == ["cpu", "nvdec"]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         EpisodeWorkers(long_data, 0, 2, decoder="gpu")

@@ -189,7 +189,9 @@ def _pcd(args) -> int:
 
     # auto: mixed on CUDA for a job of local workers long enough to be worth it; Ray's tasks
     # decode on the CPU unless asked
-    decoder = job_decoder(args.decoder, on_cuda and args.ray is None, len(episodes), workers_for("mixed"))
+    local_cuda = on_cuda and args.ray is None
+    decoder = job_decoder(args.decoder, local_cuda, len(episodes),
+                          workers_for("mixed") if args.decoder == "auto" and local_cuda else 1)
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
                decoder=decoder)

@@ -20,7 +20,7 @@ from dataclasses import asdict
 from typing import Callable, Optional, Sequence, Union
 
 from .offline import EpisodeResult, JobSummary, convert_episode
-from .workers import auto_episodes_per_gpu, check_episodes_per_gpu, worker_decoder
+from .workers import auto_episodes_per_gpu, check_episodes_per_gpu, worker_kwargs
 
 INSTALL_HINT = "the Ray job needs Ray: pip install 'warp-obs[ray]' (or pip install 'ray>=2.60')"
 
@@ -105,11 +105,8 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
     t0 = time.perf_counter()
     # "mixed": every other episode's task on NVDEC, the others on the CPU (worker_decoder's rule by
     # the episode's place in the list: Ray places tasks, not workers)
-    decoder = kwargs.get("decoder", "cpu")
-    each = [dict(kwargs, decoder=worker_decoder(decoder, i, len(episodes))) if "decoder" in kwargs else kwargs
-            for i in range(len(episodes))]
-    pending = {task.remote(os.fspath(data_folder), int(task_id), int(ep), each[i]): int(ep)
-               for i, ep in enumerate(episodes)}
+    pending = {task.remote(os.fspath(data_folder), int(task_id), int(ep), worker_kwargs(kwargs, i, len(episodes))):
+               int(ep) for i, ep in enumerate(episodes)}
     bar = None
     if progress:
         from tqdm import tqdm

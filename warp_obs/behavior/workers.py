@@ -154,6 +154,14 @@ JOB_DECODERS = ("cpu", "nvdec", "mixed")
 MIXED_EPISODES_A_WORKER = 2
 
 
+def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
+    """A job's ``convert_episode`` options as worker ``index`` of ``workers`` takes them: its own
+    decoder where the job names one (``worker_decoder``)."""
+    if "decoder" not in kwargs:
+        return kwargs
+    return dict(kwargs, decoder=worker_decoder(kwargs["decoder"], index, workers))
+
+
 def job_decoder(decoder: str, on_cuda: bool, episodes: int = 0, workers: int = 1) -> str:
     """The CLI's ``--decoder``, ``"auto"`` made concrete: both kinds of decoder at once
     (``"mixed"``) where the job runs on CUDA in ``workers`` workers (mixed's count) with at
@@ -263,9 +271,8 @@ class EpisodeWorkers:
                 if done is not None:
                     report(done)
             episodes = [ep for ep in episodes if ep in left]
-        decoder = self.kwargs.get("decoder", "cpu")
         if self.workers == 1 or len(episodes) <= 1:  # one at a time, or one left: in this process
-            one = dict(self.kwargs, decoder=worker_decoder(decoder, 0, 1)) if "decoder" in self.kwargs else self.kwargs
+            one = worker_kwargs(self.kwargs, 0, 1)
             for ep in episodes:
                 self.in_flight[0] = ep
                 r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **one)
@@ -282,11 +289,9 @@ class EpisodeWorkers:
         for _ in range(k):
             todo.put(None)
         threads = max(1, node_cpus() // k)
-        each = [dict(self.kwargs, decoder=worker_decoder(decoder, i, k)) if "decoder" in self.kwargs else self.kwargs
-                for i in range(k)]
         procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                             args=(i, self.data_folder, self.task_id, todo, events, each[i], threads,
-                                   os.getpid()))
+                             args=(i, self.data_folder, self.task_id, todo, events, worker_kwargs(self.kwargs, i, k),
+                                   threads, os.getpid()))
                  for i in range(k)]
         ended: set = set()
 
