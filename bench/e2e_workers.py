@@ -63,10 +63,12 @@ def run_workers(folder: str, device: str, decoder: str, k: int, timeout_s: float
     """K workers at once; the line the parent prints (frames/s of the node, and of each worker).
     ``sched``, ``switch``: the workers' WARP_OBS_CUDA_SCHED and WARP_OBS_SWITCH_INTERVAL (None: as
     this process has them)."""
+    from warp_obs.behavior.workers import worker_decoder
+
     ctx = mp.get_context("spawn")  # CUDA in the parent: children must not fork it
     ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-    # "mixed": the node's two kinds of decoder at once, even workers on NVDEC, odd ones on the CPU
-    each = [("nvdec" if i % 2 == 0 else "cpu") if decoder == "mixed" else decoder for i in range(k)]
+    # "mixed": the node's two kinds of decoder at once, by the CLI's own rule (worker_decoder)
+    each = [worker_decoder(decoder, i, k) if decoder == "mixed" else decoder for i in range(k)]
     procs = [ctx.Process(target=_worker, args=(folder, device, each[i], i, ready, go, results), daemon=True)
              for i in range(k)]
     env = {name: str(v) for name, v in (("WARP_OBS_CUDA_SCHED", sched), ("WARP_OBS_SWITCH_INTERVAL", switch))

@@ -31,8 +31,7 @@ def _decode_all(path: str, decoder: str, device, opened, go, counts, i) -> None:
 
     from warp_obs.behavior import video as v
 
-    if decoder == "nvdec":
-        v._bind_primary_context(device.index or 0)
+    if decoder == "nvdec":  # the loaders' opening: torch's context bound on this thread, then each setting
         container = None
         for _label, accel in v._hw_accels(device):
             try:
