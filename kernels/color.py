@@ -8,12 +8,12 @@ The tables are read off one conversion of a frame holding every (Y, U, V): R[Y, 
 a class per (U, V) and G2[class, Y]. All fit in cache; the result equals swscale bit for bit.
 
 Depth: the 10-bit luma code, P010 (NVDEC's output, ``Y << 6``) or yuv420p10le, maps through
-the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.video.gray16_table``).
+the 1,024-entry table dequantize_depth(gray16le(code)) (``warp_obs.behavior.video.tables.gray16_table``).
 
 Kernels read only the pixels the nearest-exact resize keeps (``rows``, ``cols``), straight from
 the decoder's planes in GPU memory (NVDEC). CPU decoding for a GPU picks those pixels' Y, U and
-V from the planes in the decoding thread (a sixth of swscale's full-frame conversion and pick
-there) and converts them on the GPU with ``yuv_pick_rgb``.
+V from the planes in the decoding thread (far less work there than swscale's full-frame
+conversion and a pick) and converts them on the GPU with ``yuv_pick_rgb``.
 """
 
 from typing import Optional, Sequence

@@ -259,9 +259,9 @@ CROP_XYZ_POINTS = {t: wp.overload(crop_xyz_points_kernel, {"pcd": wp.array3d(dty
 GATHER_POINTS = {t: wp.overload(gather_points_kernel, {"pcd": wp.array3d(dtype=t)}) for t in RGB_DTYPES}
 
 
-# pixels a CUDA thread takes from its row, read at each launch; bench/fused.py sweeps it on the
-# GPU. H100, session 20 (500 fused frames, clouds equal): 1: 0.588 ms a call, 0.423 ms as a
-# graph; 2: 0.556 / 0.395; 4: 0.559 / 0.401; 8: 0.668 / 0.510
+# pixels a CUDA thread takes from its row: enough to amortise the thread's launch-index
+# divisions and its frame's transform, few enough to keep every SM busy; the value changes no
+# bit of the output (see docs/design/torch-boundary.md). Read at each launch.
 CUDA_PIXELS_PER_THREAD = 2
 
 

@@ -1,12 +1,12 @@
 """Kernel launches through a recorded command whose parameters are rewritten in place.
 
-``wp.launch`` converts and checks every argument on every call (``pack_arg``: about 9 of a
-~18 us launch of a nine-argument kernel on this project's CPU). The launchers here call a
-kernel again and again with arguments of the same kinds: ``launch`` records Warp's ``Launch``
-once for a kernel, launch shape, block size, device and argument signature (each array's
-dtype, dimensions and device; each other value's type) through ``wp.launch``, which checks
-them, and afterwards copies each argument's packed bytes over the command's parameter (an
-array's descriptor, a scalar's value, a vector's or matrix's bytes) and launches it: ~8 us.
+``wp.launch`` converts and checks every argument on every call (``pack_arg``), much of a
+launch's host time. The launchers here call a kernel again and again with arguments of the
+same kinds: ``launch`` records Warp's ``Launch`` once for a kernel, launch shape, block size,
+device and argument signature (each array's dtype, dimensions and device; each other value's
+type) through ``wp.launch``, which checks them, and afterwards copies each argument's packed
+bytes over the command's parameter (an array's descriptor, a scalar's value, a vector's or
+matrix's bytes) and launches it (see docs/design/torch-boundary.md).
 The command's parameters are its own copies (Warp's are the arguments' objects: an array's
 cached descriptor, shared by every view of that memory; the caller's vector). CUDA copies a
 launch's parameters when it is issued (or captured into a graph) and a CPU launch runs before

@@ -12,6 +12,7 @@ import torch
 
 import warp_obs as wo
 from warp_obs import _plans
+from warp_obs import _pointcloud_plans as pcp
 from warp_obs import pointcloud as pc
 import oracle
 from test_pointcloud import BOUNDS, _check_fused, _obs
@@ -132,10 +133,8 @@ def test_replayed_call_still_checks_its_poses(device, rng):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("side", [False, True])
-@pytest.mark.parametrize("check_on_side_stream", [True, False])
-def test_pose_check_waits_for_the_poses_producer(rng, side, check_on_side_stream, monkeypatch):
+def test_pose_check_waits_for_the_poses_producer(rng, side):
     # the check runs on its own stream: it must still see a NaN written behind queued work
-    monkeypatch.setattr(pc, "CHECK_ON_SIDE_STREAM", check_on_side_stream)
     dev = torch.device("cuda")
     obs, intr, _, _ = _obs(rng, dev, (2,), SIZES)
     wo.process_fused_point_cloud(obs, intr, BOUNDS)
@@ -153,11 +152,36 @@ def test_pose_check_waits_for_the_poses_producer(rng, side, check_on_side_stream
 
 def test_host_value_keys():
     K = torch.eye(3)
-    assert pc._host_value(K) == pc._host_value(K.clone())
-    assert pc._host_value(K) != pc._host_value(K.double())
-    assert pc._host_value(K.numpy()) == pc._host_value(K.numpy().copy())
-    assert pc._host_value(K.to(torch.bfloat16)) is None  # numpy has no bfloat16: a full call
-    assert pc._host_value([[1, 0, 0], [0, 1, 0], [0, 0, 1]]) is None
+    assert pcp.host_value(K) == pcp.host_value(K.clone())
+    assert pcp.host_value(K) != pcp.host_value(K.double())
+    assert pcp.host_value(K.numpy()) == pcp.host_value(K.numpy().copy())
+    assert pcp.host_value(K.to(torch.bfloat16)) is None  # numpy has no bfloat16: a full call
+    assert pcp.host_value([[1, 0, 0], [0, 1, 0], [0, 0, 1]]) is None
+
+
+def test_disabled_runs_in_full_on_its_thread_only(device, rng, full_calls):
+    # inside disabled() a call neither replays a stored plan nor stores one; other threads, and
+    # this one after the block (nested blocks included), plan as before
+    obs, intr, _, _ = _obs(rng, device, (2,), SIZES)
+    half = {k: v[:1] for k, v in obs.items()}
+    want = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    assert len(full_calls) == 1 and len(_plans.plans()) == 1
+    seen = []
+    with _plans.disabled():
+        with _plans.disabled():
+            assert not _plans.active()
+        assert not _plans.active()
+        thread = threading.Thread(target=lambda: seen.append(_plans.active()))
+        thread.start()
+        thread.join()
+        for _ in range(2):
+            assert torch.equal(wo.process_fused_point_cloud(obs, intr, BOUNDS), want)
+        wo.process_fused_point_cloud(half, intr, BOUNDS)
+        assert len(full_calls) == 4 and len(_plans.plans()) == 1
+    assert _plans.active() and seen == [True]
+    assert torch.equal(wo.process_fused_point_cloud(obs, intr, BOUNDS), want)
+    wo.process_fused_point_cloud(half, intr, BOUNDS)
+    assert len(full_calls) == 5 and len(_plans.plans()) == 2
 
 
 def test_threads_replay_their_own_plans(device, rng):
@@ -277,16 +301,17 @@ def test_depth_to_pcd_replays_on_new_memory(device, rng, monkeypatch, lead):
     assert len(full) == 3  # another K: another structure
 
 
-# ---- downsample_pcd replayed: the random sample (through the counting sort) and the padding
+# ---- downsample_pcd replayed: the random sample (the one-launch path) and the padding
 
 
-@pytest.fixture(params=["bucket", "fused"])
-def counting_sort(monkeypatch, request):
+@pytest.fixture
+def counting_sort(monkeypatch):
     # the CPU's candidates are put in order by torch's sort, which a replay cannot relaunch;
-    # the counting sorts (CUDA's: four launches, or one) make the CPU call replayable, as CUDA's is
+    # CUDA's one-launch sample (candidates and counting sort), put on the CPU, makes the CPU
+    # call replayable, as CUDA's is
     from warp_obs import downsample
 
-    monkeypatch.setattr(downsample, "_auto_sort", lambda device: request.param)
+    monkeypatch.setattr(downsample, "_one_launch_sample", lambda device: True)
 
 
 def _expected_sample(B, N, k, seed):

@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
 import warp_obs as wo
 from warp_obs.constants import DEFAULT_PCD_RANGE
@@ -304,3 +305,75 @@ def test_row_split_over_threads_changes_no_bit(device, rng, monkeypatch, per_thr
     torch.testing.assert_close(fused, base_fused, rtol=0, atol=0)
     torch.testing.assert_close(points, base_points, rtol=0, atol=0, equal_nan=True)
     torch.testing.assert_close(fps, base_fps, rtol=0, atol=0)
+
+
+def test_warmup_takes_one_device_or_several(monkeypatch):
+    # a device string is one device, not a sequence of one-letter devices ("Invalid device
+    # identifier: c"); every listed module is loaded once a device, for its BLOCK_DIM
+    import importlib
+
+    warmup_module = importlib.import_module("warp_obs.warmup")
+    modules = [importlib.import_module(f"warp_obs.kernels.{name}") for name in warmup_module.KERNEL_MODULES]
+    loaded = []
+    monkeypatch.setattr(wp, "load_module", lambda module, device, block_dim: loaded.append(
+        (module.__name__, str(device), block_dim)))
+    for devices, names in (("cpu", ["cpu"]), (["cpu"], ["cpu"]), (("cpu", "cpu"), ["cpu", "cpu"])):
+        loaded.clear()
+        assert wo.warmup(devices) >= 0
+        assert loaded == [(m.__name__, d, m.BLOCK_DIM) for m in modules for d in names]
+    loaded.clear()
+    with pytest.raises(ValueError, match="Invalid device identifier"):
+        wo.warmup(("cpu", "no-such-device"))
+    for bad in (7, ["cpu", None]):
+        with pytest.raises(TypeError, match="devices"):
+            wo.warmup(bad)
+    assert loaded == []  # nothing loaded before the devices are known
+
+
+@pytest.mark.skipif(not wp.is_cpu_available(), reason="needs Warp's CPU backend")
+def test_warmup_loads_a_module_on_the_cpu(monkeypatch):
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("warp_obs.warmup"), "KERNEL_MODULES", ("geometry",))
+    assert wo.warmup("cpu") >= 0
+
+
+def test_warmup_loads_only_modules_the_library_imports():
+    # warmup compiles what the library launches: each listed module is imported by the library
+    # (warp_obs outside its demo, and the kernel modules those import), at module level or lazily
+    import ast
+    import importlib
+    import pathlib
+
+    import warp_obs
+
+    root = pathlib.Path(warp_obs.__file__).parent
+    kernels = pathlib.Path(importlib.import_module("warp_obs.kernels").__file__).parent
+
+    def module_name(path):
+        base, parts = (root, ["warp_obs"]) if path.is_relative_to(root) else (kernels, ["warp_obs", "kernels"])
+        rel = path.relative_to(base).with_suffix("").parts
+        return ".".join(parts + [p for p in rel if p != "__init__"])
+
+    def imported(path):
+        package = module_name(path) if path.name == "__init__.py" else module_name(path).rpartition(".")[0]
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
+                mod = ".".join(base + ([node.module] if node.module else []))
+                names |= {mod} | {f"{mod}.{a.name}" for a in node.names}
+        return names
+
+    files = {module_name(p): p for p in [*root.rglob("*.py"), *kernels.rglob("*.py")]}
+    todo = [m for m in files if m.startswith("warp_obs.") and not m.startswith(("warp_obs.demo", "warp_obs.kernels"))]
+    seen = set(todo)
+    while todo:
+        for name in imported(files[todo.pop()]) & set(files):
+            if name not in seen:
+                seen.add(name)
+                todo.append(name)
+    warmed = {f"warp_obs.kernels.{name}" for name in importlib.import_module("warp_obs.warmup").KERNEL_MODULES}
+    assert warmed <= seen, sorted(warmed - seen)

@@ -20,6 +20,9 @@ of intrinsics) the plan keeps alive. A scalar argument that changes from call to
 sampling seed) is bound by its kernel argument's name and rewritten each call; the scratch a
 call allocates is allocated again by a replay from the ``Scratch`` specs the first call left.
 Plans are per thread, as the recorded commands are rewritten in place.
+
+This module is the machinery; a planned function's key and replay live beside it (the fused
+cloud's in warp_obs/_pointcloud_plans.py). See docs/design/torch-boundary.md.
 """
 
 from __future__ import annotations
@@ -35,18 +38,24 @@ from .kernels import replay
 
 _LOCAL = threading.local()
 PLANS_MAX = 16
-ENABLED = True  # False: every call runs in full (bench/host_overhead.py times both)
+
+
+def active() -> bool:
+    """Whether this thread's calls may replay and record plans: True but inside ``disabled()``.
+    A planned function computes no key (so neither finds nor stores a plan) where it is False."""
+    return not getattr(_LOCAL, "disabled", False)
 
 
 @contextlib.contextmanager
 def disabled():
-    """Every call in the block runs in full (the benchmarks time both ways in one process)."""
-    global ENABLED
-    saved, ENABLED = ENABLED, False
+    """Every call this thread makes in the block runs in full, as a call of a structure that
+    cannot be keyed does: a benchmark times both ways in one process, a test compares them."""
+    saved = getattr(_LOCAL, "disabled", False)
+    _LOCAL.disabled = True
     try:
         yield
     finally:
-        ENABLED = saved
+        _LOCAL.disabled = saved
 
 
 class Unplannable(Exception):

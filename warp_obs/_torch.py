@@ -10,8 +10,10 @@ Every public function converts its tensors here and nowhere else. Conventions:
   synchronisation, so the calls order correctly under ``torch.cuda.stream(s)`` and can be
   captured in a CUDA graph.
 - CPU tensors run the same kernels through Warp's CPU backend. The first call of each
-  kernel module in a process compiles it (or loads it from Warp's kernel cache, ~0.1-0.5 s
-  when warm on disk; several seconds the very first time on a machine); see ``warmup``.
+  kernel module in a process compiles it (or loads it from Warp's kernel cache, far quicker);
+  see ``warmup``.
+
+See docs/design/torch-boundary.md.
 """
 
 from __future__ import annotations
@@ -186,9 +188,9 @@ def warp_stream(stream: "torch.cuda.Stream") -> wp.Stream:
 # metadata, so an equal key is an equal view. The kept template holds no tensor (it keeps no
 # memory alive); each call returns a shallow copy that holds its tensor, as ``from_torch``'s
 # view does. A policy loop's or a batch job's tensors come back at the same addresses from
-# torch's caching allocator, and a view found costs ~1.5 us instead of ``from_torch``'s ~6 (18
-# of them a fused call). A plain dict, emptied when full: its get and set are atomic under the
-# GIL (writer and decode threads).
+# torch's caching allocator, so a call's views are found, not converted again (see
+# docs/design/torch-boundary.md). A plain dict, emptied when full: its get and set are atomic
+# under the GIL (writer and decode threads).
 _VIEWS: dict = {}
 _VIEWS_MAX = 1024
 
