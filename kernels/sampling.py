@@ -98,14 +98,19 @@ def launch_pad_indices(seed: int, n: int, idx: wp.array, device: wp.DeviceLike,
 # is the num_points smallest keys (ties to the lower index), in key order: a uniformly random
 # ordered subset, the distribution of the seed's randperm(N)[:num_points]. Instead of sorting
 # all N keys, a first pass keeps the points whose key is below a threshold chosen so that
-# comfortably more than num_points (and at most CAP) survive; the survivors are sorted in
-# shared memory. The threshold is re-chosen in the kernel until the count fits, so the result
-# is exact for every seed. The shared-memory sort lives in kernels/tilesort.py.
+# comfortably more than num_points (and at most CAP) survive, and only the survivors are put in
+# key order: on CUDA in the same launch (samplesort.py), on the CPU by torch's sort of the
+# candidate rows (downsample.sample_without_replacement). The threshold is re-chosen in the
+# kernel until the count fits, so the result is exact for every seed. See
+# docs/design/sampling.md.
 
-CAP = wp.constant(8192)
-MAX_SAMPLE = 7168  # largest num_points for which CAP leaves a safe margin
-KEY_SHIFT = wp.constant(wp.int64(4294967296))
-EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))
+CAP = wp.constant(8192)  # a cloud's candidate slots
+# the largest num_points whose expected survivors (first_limit's k + 4 sqrt(k) + 32) stay more
+# than 7 standard deviations below CAP, so that the first threshold almost always fits; larger
+# samples sort every point's key (launch_point_keys)
+MAX_SAMPLE = 7168
+KEY_SHIFT = wp.constant(wp.int64(4294967296))  # a key is r << 32 | j: random part, then index
+EMPTY_KEY = wp.constant(wp.int64(9223372036854775807))  # a free slot: sorts after every key
 
 
 @wp.func
@@ -118,10 +123,8 @@ def first_limit(n: int, k: int) -> wp.float64:
 @wp.func
 def count_below(key: wp.uint32, n: int, lane: int, width: int, limit: wp.uint32) -> int:
     # this lane's points (lane, lane + width, ...) whose key is below limit, two an iteration:
-    # their hashes are independent chains the SM can overlap (one chain a lane stalled on each
-    # multiply's fixed latency, ncu's top stall of the candidate pass). H100, session 26: the
-    # candidates 112 -> 95 us of the one-launch sample; four an iteration gained nothing more
-    # (97 us)
+    # their hashes are independent chains the SM can overlap (one chain a lane stalls on each
+    # multiply's fixed latency); four an iteration gain nothing more (docs/design/sampling.md)
     mine = int(0)
     j = lane
     while j + width < n:
@@ -226,14 +229,13 @@ def sample_candidates_kernel(
         limits[b] = wp.int64(limit)
 
 
-def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, device: wp.DeviceLike,
-                             stream: Optional[wp.Stream] = None, limits: Optional[wp.array] = None) -> None:
+def launch_sample_candidates(seed: int, n: int, k: int, keys: wp.array, limits: wp.array, device: wp.DeviceLike,
+                             stream: Optional[wp.Stream] = None) -> None:
     """keys (B * CAP,) int64: row b gets cloud b's candidate keys (random key << 32 | index),
-    k <= count <= CAP of them, then EMPTY_KEY padding. limits (B,) int64, when given: each
-    cloud's final threshold (its candidates' random keys are below it)."""
+    k <= count <= CAP of them, then EMPTY_KEY padding (the CPU's path: torch's sort of each row
+    puts its first k keys in key order). limits (B,) int64: each cloud's final threshold (its
+    candidates' random keys are below it)."""
     B = keys.shape[0] // CAP
-    if limits is None:
-        limits = wp.empty(B, dtype=wp.int64, device=device)
     replay.launch_tiled(sample_candidates_kernel, dim=[B], inputs=[wp.uint32(seed), n, k], outputs=[keys, limits],
                         device=device, stream=stream, block_dim=BLOCK_DIM)
 

@@ -102,15 +102,16 @@ def test_downsampled_points_are_the_indexed_rows(device, rng, channels, dtype):
         np.testing.assert_array_equal(pts.reshape(6, 300, channels).cpu().numpy(), want)
 
 
-@pytest.mark.parametrize("order", ["bucket", "fused"])
+@pytest.mark.parametrize("one_launch", [False, True], ids=["device_rule", "one_launch"])
 @pytest.mark.parametrize("channels", [6, 7])
-def test_downsample_pcd_by_each_cuda_ordering(device, rng, monkeypatch, order, channels):
-    # the orderings sort="auto" may take on CUDA, forced on every device: the oracle's sample,
-    # its rows (the one-launch form gathers six float32 channels in its own launch, NaN kept),
+def test_downsample_pcd_gives_the_oracle_sample(device, rng, monkeypatch, one_launch, channels):
+    # the device's path, and CUDA's one-launch path forced on every device: the oracle's sample,
+    # its rows (the one-launch path gathers six float32 channels in its own launch, NaN kept),
     # in full and replayed, on output left stale by the call before
     from warp_obs import downsample
 
-    monkeypatch.setattr(downsample, "_auto_sort", lambda device: order)
+    if one_launch:
+        monkeypatch.setattr(downsample, "_one_launch_sample", lambda device: True)
     B, N, k, seed = 3, 20000, 1500, 41
     pcd = torch.tensor(rng.standard_normal((B, N, channels)), dtype=torch.float32, device=device)
     pcd[1, rng.choice(N, 300, replace=False), 2] = float("nan")
@@ -170,9 +171,11 @@ def test_random_sampling_is_uniform(device):
 def test_cpu_and_cuda_draw_the_same_random_sample():
     if not torch.cuda.is_available():
         pytest.skip("needs CUDA")
+    # the CPU's path (candidates, then torch's sort) and CUDA's one launch: the oracle's indices
     a = wo.downsample_pcd(torch.zeros(4, 61200, 6), 4096, use_fps=False, seed=9)[1]
     b = wo.downsample_pcd(torch.zeros(4, 61200, 6, device="cuda"), 4096, use_fps=False, seed=9)[1].cpu()
     assert torch.equal(a, b)
+    assert np.array_equal(a.numpy(), oracle.sample_without_replacement(4, 61200, 4096, 9))
 
 
 def test_downsample_bad_inputs():
@@ -188,45 +191,49 @@ def test_downsample_bad_inputs():
         wo.farthest_point_sampling(torch.zeros(1, 10, 3), 11)
 
 
-@pytest.mark.parametrize("sort", ["bucket", "fused", "tile", "torch"])
-@pytest.mark.parametrize("B,N,k", [(3, 20000, 1500), (2, 61200, 4096), (2, 5000, 4990), (1, 40000, 7168)])
-def test_every_candidate_sort_gives_the_oracle_sample(device, sort, B, N, k):
-    from warp_obs.downsample import sample_without_replacement
+@pytest.mark.parametrize("one_launch", [False, True], ids=["device_rule", "one_launch"])
+@pytest.mark.parametrize("B,N,k", [(3, 20000, 1500), (2, 61200, 4096), (2, 5000, 4990), (1, 40000, 7168),
+                                   (2, 9000, 8000)])
+def test_sample_without_replacement_gives_the_oracle_sample(device, monkeypatch, one_launch, B, N, k):
+    # the device's path (the CPU: candidates, then torch's sort) and the one-launch path forced on
+    # every device; k > MAX_SAMPLE sorts every point's key on both
+    from warp_obs import downsample
 
+    if one_launch:
+        monkeypatch.setattr(downsample, "_one_launch_sample", lambda device: True)
     seed = 77 + k
-    got = sample_without_replacement(B, N, k, seed, device, sort=sort).cpu().numpy()
+    got = downsample.sample_without_replacement(B, N, k, seed, device).cpu().numpy()
     assert np.array_equal(got, oracle.sample_without_replacement(B, N, k, seed))
-    with pytest.raises(ValueError, match="sort"):
-        sample_without_replacement(B, N, k, seed, device, sort="radix")
 
 
-@pytest.mark.parametrize("launch", [{}, {"block_dim": 512}, {"bounds": (1024, 1)}, {"bounds": (256, 4)}],
-                         ids=["default", "uncapped", "1024x1", "256x4"])
+@pytest.mark.parametrize("gather", [True, False], ids=["rows", "indices"])
 @pytest.mark.parametrize("B,N,k", [(2, 40000, 7168), (3, 20000, 1500), (2, 7000, 6000)])
-def test_one_launch_sample_on_stale_scratch(device, B, N, k, launch):
-    # the one-launch form called directly on scratch left by something else (not zeros): the
-    # oracle's sample, and each cloud's threshold lets at least k and at most CAP keys through
+def test_one_launch_sample_on_stale_scratch(device, B, N, k, gather):
+    # the one-launch kernel called directly on scratch left by something else (not zeros): the
+    # oracle's sample (and its rows, where asked), and each cloud's threshold lets at least k and
+    # at most CAP keys through
     from warp_obs import _torch as tb
-    from warp_obs.kernels import bucketsort, samplesort
+    from warp_obs.kernels import samplesort
     from warp_obs.kernels import pointcloud as kpc
     from warp_obs.kernels.sampling import CAP
 
     dev = torch.device(device)
     keys = torch.full((B, int(CAP)), -7, dtype=torch.int64, device=dev)
-    cursor = torch.full((B, int(bucketsort.NB)), 99, dtype=torch.int32, device=dev)
+    cursor = torch.full((B, int(samplesort.NB)), 99, dtype=torch.int32, device=dev)
     ordered = torch.full((B, int(CAP)), -3, dtype=torch.int64, device=dev)
     limits = torch.zeros(B, dtype=torch.int64, device=dev)
     idx = torch.full((B, k), -1, dtype=torch.int64, device=dev)
     seed = 5 + k
-    # launch: the default (registers capped, two 512-lane blocks an SM on CUDA), the kernel
-    # without the cap, other caps: the same code
     src = torch.randn((B, N, 6), device=dev)
     points = torch.full((B, k, 6), -9.0, device=dev)
+    rows = dict(src=tb.as_warp(src, dtype=kpc.vec6), points=tb.as_warp(points, dtype=kpc.vec6)) if gather else {}
     samplesort.launch_sample_sorted(seed, N, *(tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)),
-                                    tb.wp_device(dev), tb.wp_stream(dev), **launch,
-                                    src=tb.as_warp(src, dtype=kpc.vec6), points=tb.as_warp(points, dtype=kpc.vec6))
+                                    tb.wp_device(dev), tb.wp_stream(dev), **rows)
     want = oracle.sample_without_replacement(B, N, k, seed)
     assert np.array_equal(idx.cpu().numpy(), want)
-    np.testing.assert_array_equal(points.cpu().numpy(), src.cpu().numpy()[np.arange(B)[:, None], want])
+    if gather:
+        np.testing.assert_array_equal(points.cpu().numpy(), src.cpu().numpy()[np.arange(B)[:, None], want])
+    else:
+        assert (points == -9.0).all()
     through = (oracle.sample_keys(B, N, seed) < limits.cpu().numpy().astype(np.uint64)[:, None]).sum(axis=1)
     assert ((through >= k) & (through <= int(CAP))).all(), through

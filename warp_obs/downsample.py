@@ -12,14 +12,14 @@ import warp as wp
 
 from . import _plans
 from . import _torch as tb
-from .kernels import fps as kfps
-from .kernels import fps_coop as kfps_coop
-from .kernels import fps_grid as kgrid
-from .kernels import fps_plan as kplan
-from .kernels import fps_rounds as krounds
-from .kernels import fps_warp as kwarp
 from .kernels import pointcloud as kpc
-from .kernels.fps_plan import FpsPlan
+from .kernels.fps import block as kblock
+from .kernels.fps import common as kfps
+from .kernels.fps import grid as kgrid
+from .kernels.fps import lane as klane
+from .kernels.fps import plan as kplan
+from .kernels.fps import rounds as krounds
+from .kernels.fps.plan import FpsPlan
 from .kernels import replay
 from .kernels import sampling as ksamp
 
@@ -48,7 +48,7 @@ def _starts(B: int, N: int, random_start: bool, seed: int, device) -> torch.Tens
 
 def fps_plan(B: int, N: int, device: torch.device) -> FpsPlan:
     """The FPS kernel and launch parameters for B clouds of N points on ``device``
-    (``kernels/fps_plan.py``)."""
+    (``kernels/fps/plan.py``)."""
     return kplan.plan(tb.wp_device(device), B, N)
 
 
@@ -64,7 +64,7 @@ def run_fps(xyz: torch.Tensor, num_points: int, start: torch.Tensor,
     plan = plan or fps_plan(B, N, xyz.device)
     idx = torch.empty((B, num_points), dtype=torch.int64, device=xyz.device)
     picked = torch.empty((B, num_points), dtype=torch.float32, device=xyz.device)
-    if plan.kernel == "grid":
+    if plan.split:
         ran = _fps_grid(xyz, num_points, start, plan, idx, picked)
         if ran:
             return idx, picked
@@ -81,9 +81,10 @@ _grid_verified: dict = {}
 
 
 def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
-    """The grid kernel (several blocks a cloud). True: done; False: a block gave up waiting for
-    the others; None: not run, because a CUDA graph is being captured and this device has not
-    yet run a grid this wide outside one (the check reads a flag back, which a capture forbids)."""
+    """The grid or rounds kernel (several blocks a cloud). True: done; False: a block gave up
+    waiting for the others; None: not run, because a CUDA graph is being captured and this device
+    has not yet run a grid this wide outside one (the check reads a flag back, which a capture
+    forbids)."""
     B, N, _ = xyz.shape
     device = xyz.device
     capturing = device.type == "cuda" and torch.cuda.is_current_stream_capturing()
@@ -91,46 +92,38 @@ def _fps_grid(xyz, num_points, start, plan, idx, picked) -> Optional[bool]:
         return None
     wdev, stream = tb.wp_device(device), tb.wp_stream(device)
     pd = torch.empty((B, N, 4), dtype=torch.float32, device=device)
-    rounds = plan.exchange == "rounds"
-    words = krounds.WORDS if rounds else kgrid.WORDS[plan.exchange]
+    rounds = plan.kernel == "rounds"
+    words = krounds.WORDS if rounds else 1
     slots = torch.empty((2, B, plan.blocks * words), dtype=torch.int64, device=device)
-    for buf, value in enumerate(kgrid.SLOT_INIT):
+    for buf, value in enumerate(kfps.SLOT_INIT):
         slots[buf] = value
     failed = torch.zeros(1, dtype=torch.int32, device=device)
     pd_wp = tb.as_warp(pd, dtype=wp.vec4)
     kgrid.launch_init(tb.as_warp(xyz, dtype=wp.vec3), pd_wp, wdev, stream)
-    args = (tb.as_warp(start), pd_wp, tb.as_warp(slots), tb.as_warp(failed), tb.as_warp(idx), tb.as_warp(picked),
-            wdev, stream)
-    kw = dict(block_dim=plan.block_dim, resident=plan.resident, poll=plan.poll)
+    out = (tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
     if rounds:
         state = torch.zeros((B, plan.blocks, 2), dtype=torch.int32, device=device)
-        args = args[:3] + (tb.as_warp(state),) + args[3:]
-        if plan.picker == "warp":
-            del kw["resident"]
-            # per-block scratch rows: the round's entrants and its picks (no initial value)
-            shapes = kwarp.scratch_shapes(B, plan.blocks, wdev, plan.block_dim)
-            scratch = tuple(tb.as_warp(torch.empty((*s, 4), dtype=torch.int64, device=device),
-                                       dtype=kwarp.SCRATCH_DTYPE)
-                            for s in shapes)
-            args = args[:5] + scratch + args[5:]
-            launch = kwarp.launch_fps_warp_rounds
-        else:
-            kw["picks"] = plan.picks
-            launch = krounds.launch_fps_rounds
+        # per-block scratch rows: the round's entrants and its picks (no initial value)
+        stage, picks = (tb.as_warp(torch.empty((*s, 4), dtype=torch.int64, device=device), dtype=krounds.SCRATCH_DTYPE)
+                        for s in krounds.scratch_shapes(B, plan.blocks, wdev))
+        args = (tb.as_warp(start), pd_wp, tb.as_warp(slots), tb.as_warp(state), tb.as_warp(failed), stage, picks,
+                *out)
         if plan.step_launches:
             # a round a launch until every pick is made (at least one a round); the host reads
             # the progress back each time, which only the tests' step launches do
             for _ in range(num_points):
-                launch(*args, max_rounds=1, **kw)
+                krounds.launch_fps_rounds(*args, max_rounds=1)
                 if int(state[..., 0].min()) >= num_points or failed.item():
                     break
         else:
-            launch(*args, **kw)
-    elif plan.step_launches:
-        for i in range(num_points):
-            kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, exchange=plan.exchange, **kw)
+            krounds.launch_fps_rounds(*args)
     else:
-        kgrid.launch_fps_grid(*args, exchange=plan.exchange, **kw)
+        args = (tb.as_warp(start), pd_wp, tb.as_warp(slots), tb.as_warp(failed), *out)
+        if plan.step_launches:
+            for i in range(num_points):
+                kgrid.launch_fps_grid(*args, step_begin=i, step_end=i + 1, resident=plan.resident)
+        else:
+            kgrid.launch_fps_grid(*args, resident=plan.resident)
     if capturing:
         return True
     # one small read back: a grid whose blocks could not all be resident must not pass silently
@@ -173,10 +166,9 @@ def _fps_bucketed(xyz, num_points, start, plan, idx, picked) -> None:
     kfps.launch_bucket_bounds(state, plan.bucket, plan.group, wdev, stream)
     out = (tb.as_warp(idx), tb.as_warp(picked), wdev, stream)
     if block:
-        kfps_coop.launch_fps_coop(state, xyz_wp, num_points, plan.bucket, plan.group, plan.chunk, *out,
-                                  block_dim=plan.block_dim, native_sync=plan.native_sync)
+        kblock.launch_fps_block(state, xyz_wp, num_points, plan.bucket, plan.group, plan.chunk, *out)
     else:
-        kfps.launch_fps(state, num_points, plan.bucket, plan.group, *out, block_dim=plan.block_dim)
+        klane.launch_fps(state, num_points, plan.bucket, plan.group, *out)
 
 
 def farthest_point_sampling(
@@ -234,7 +226,7 @@ def downsample_pcd(
         With N <= num_points: all N points in order, then uniform draws with replacement (as
         the seed).
     """
-    key = _downsample_key(color_pcd, num_points, use_fps) if _plans.ENABLED else None
+    key = _downsample_key(color_pcd, num_points, use_fps) if _plans.active() else None
     if key is not None:
         plan = _plans.find(key)
         if plan is not None:
@@ -250,8 +242,8 @@ def downsample_pcd(
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
     scratch = _plans.Scratch(device)
     with replay.recording() if key is not None else contextlib.nullcontext() as rec:
-        if (not use_fps and num_points < N and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) == "fused"
-                and FUSED_GATHER and _plain_rows(flat)):
+        if (not use_fps and num_points < N and num_points <= ksamp.MAX_SAMPLE and _one_launch_sample(device)
+                and _plain_rows(flat)):
             # the one-launch sample gathers its rows in the same launch
             idx, points = _sample_sorted(B, N, num_points, _seed(seed), device, scratch, rows=flat)
         else:
@@ -277,8 +269,8 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
     B, N, C = flat.shape
     num_points = idx.shape[1]
     if _plain_rows(flat):
-        # the common cloud, [r, g, b, x, y, z] float32: a point a lane (sampling less its indices,
-        # mostly torch's gather through an expanded index: 0.12 ms for 500 x 4,096 on an H100)
+        # the common cloud, [r, g, b, x, y, z] float32: a point a lane, where torch's gather goes
+        # through an expanded index (docs/design/sampling.md)
         points = scratch.empty((B, num_points, 6), torch.float32)
         kpc.launch_gather_rows(tb.as_warp(idx), tb.as_warp(flat, dtype=kpc.vec6), tb.as_warp(points, dtype=kpc.vec6),
                                tb.wp_device(flat.device), tb.wp_stream(flat.device))
@@ -290,29 +282,20 @@ def _gather(flat: torch.Tensor, idx: torch.Tensor, scratch: "_plans.Scratch") ->
 # call is a recorded launch and every host decision follows from the key
 
 
-# the candidate ordering sort="auto" takes on CUDA (bench/downsample.py times them all). H100,
-# session 22 (500 x 61,200 -> 4,096, the call with its gather a launch of its own): "fused"
-# 0.377 ms a call against the counting sort's four launches' 0.429 (indices 0.311 against 0.334);
-# with the gather in the launch and the registers capped (kernels/samplesort.py), H200: the
-# call 0.323 ms against 0.433 (session 23, float32 buckets: 0.286 against 0.396)
-CUDA_SORT = "fused"
-# whether downsample_pcd's one-launch sample also gathers the rows (else a launch of its own;
-# H100, session 22, uncapped: the call 0.384 against 0.397 ms; H200, capped: 0.323 against 0.342)
-FUSED_GATHER = True
-
-
-def _auto_sort(device: torch.device) -> str:
-    """The candidate sort ``sort="auto"`` takes: torch's on the CPU (one lane a block; sorting
-    the rows beats the counting sort's four launches there), ``CUDA_SORT`` on CUDA."""
-    return "torch" if device.type == "cpu" else CUDA_SORT
+def _one_launch_sample(device: torch.device) -> bool:
+    """The device's rule for the random sample (num_points <= ``MAX_SAMPLE``): on CUDA the
+    one-launch kernel (``kernels/samplesort.py``, with ``downsample_pcd``'s gather); on the CPU,
+    where a block is one lane, the candidate pass, then torch's sort of the candidate rows (see
+    docs/design/sampling.md). Both give the same indices; tests put CUDA's path on the CPU here."""
+    return device.type != "cpu"
 
 
 def _replayable(device: torch.device, N: int, num_points: int, use_fps: bool) -> bool:
-    """Whether sampling num_points of N is launches alone: the padding rule, or the random
-    sample through the counting sort (torch's sort, or FPS's host decisions, are not)."""
+    """Whether sampling num_points of N is launches alone: the padding rule, or the one-launch
+    random sample (torch's sort, or FPS's host decisions, are not)."""
     if N <= num_points:
         return True
-    return not use_fps and num_points <= ksamp.MAX_SAMPLE and _auto_sort(device) in ("bucket", "fused")
+    return not use_fps and num_points <= ksamp.MAX_SAMPLE and _one_launch_sample(device)
 
 
 def _downsample_key(color_pcd, num_points, use_fps):
@@ -326,8 +309,7 @@ def _downsample_key(color_pcd, num_points, use_fps):
                 color_pcd.device, color_pcd.shape[-2], num_points, use_fps):
             return None
         return ("downsample_pcd", color_pcd.shape, color_pcd.stride(), color_pcd.dtype, color_pcd.device,
-                num_points, bool(use_fps), _auto_sort(color_pcd.device), FUSED_GATHER,
-                getattr(wp.config, "enable_cpu_blocks", False))
+                num_points, bool(use_fps), getattr(wp.config, "enable_cpu_blocks", False))
     except Exception:
         return None
 
@@ -370,17 +352,17 @@ def _sample_indices(B: int, N: int, num_points: int, seed: int, device, scratch:
 
 def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: "_plans.Scratch",
                    rows: Optional[torch.Tensor] = None):
-    """sort="fused": the candidates and their counting sort in one launch (kernels/samplesort.py).
-    With ``rows`` ((B, N, 6) float32, contiguous, B > 0), also their sampled rows from the same
-    launch: (idx, points (B, num_points, 6)); else idx."""
-    from .kernels import bucketsort, samplesort
+    """The one-launch sample (kernels/samplesort.py): the candidates and their counting sort in
+    a block a cloud. With ``rows`` ((B, N, 6) float32, contiguous, B > 0), also their sampled rows
+    from the same launch: (idx, points (B, num_points, 6)); else idx."""
+    from .kernels import samplesort
 
     idx = scratch.empty((B, num_points), torch.int64)
     points = scratch.empty((B, num_points, 6), torch.float32) if rows is not None else None
     if B:
         # the launch's scratch in one allocation (a call's host work before its launch is part of
         # its latency): keys and ordered (B, CAP) int64, limits (B,) int64, cursor (B, NB) int32
-        cap, nb = int(ksamp.CAP), int(bucketsort.NB)
+        cap, nb = int(ksamp.CAP), int(samplesort.NB)
         work = scratch.empty((B * (2 * cap + 1) + (B * nb + 1) // 2,), torch.int64)
         keys, ordered = work[:B * cap].view(B, cap), work[B * cap:2 * B * cap].view(B, cap)
         limits = work[2 * B * cap:2 * B * cap + B]
@@ -393,61 +375,26 @@ def _sample_sorted(B: int, N: int, num_points: int, seed: int, device, scratch: 
     return idx if rows is None else (idx, points)
 
 
-_tile_sort_ok: dict = {}
-SORTS = ("auto", "bucket", "fused", "tile", "torch")
-
-
 def sample_without_replacement(B: int, N: int, num_points: int, seed: int, device: torch.device,
-                               sort: str = "auto", scratch: Optional["_plans.Scratch"] = None) -> torch.Tensor:
-    """(B, num_points) int64: per cloud, the num_points smallest random keys in key order.
+                               scratch: Optional["_plans.Scratch"] = None) -> torch.Tensor:
+    """(B, num_points) int64: per cloud of N > num_points points, the point indices of the
+    num_points smallest random keys, in key order.
 
-    The survivors of the candidate pass are put in key order by a counting sort on CUDA
-    ("bucket", ``kernels/bucketsort.py``), or by torch's sort of the (B, CAP) rows on the CPU,
-    where a block is one lane ("torch"); "tile" sorts them in shared memory; "fused" runs the
-    candidate pass and the counting sort in one launch (``kernels/samplesort.py``). The same
-    result. ``scratch``: where the counting sorts' paths allocate (a call that is to be replayed)."""
-    if sort not in SORTS:
-        raise ValueError(f"sort: expected one of {', '.join(map(repr, SORTS))}, got {sort!r}")
+    Up to ``MAX_SAMPLE`` points, the device's rule (``_one_launch_sample``): on CUDA the
+    one-launch kernel; on the CPU the candidate pass, then torch's sort of the (B, CAP) candidate
+    rows. Larger samples sort every point's key. The same indices on every device.
+    ``scratch``: where the kernels' buffers are allocated (a call that is to be replayed)."""
     scratch = scratch or _plans.Scratch(device)
     if num_points <= ksamp.MAX_SAMPLE:
-        cap = int(ksamp.CAP)
-        if sort == "auto":
-            sort = _auto_sort(device)
-        if sort == "fused":
+        if _one_launch_sample(device):
             return _sample_sorted(B, N, num_points, seed, device, scratch)
+        cap = int(ksamp.CAP)
         keys = scratch.empty((B * cap,), torch.int64)
         if B:
-            wdev, stream = tb.wp_device(device), tb.wp_stream(device)
             limits = scratch.empty((B,), torch.int64)
-            ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), wdev, stream,
-                                           limits=tb.as_warp(limits))
-            if sort == "tile" and not _tile_sort_ok.get(wdev, True):
-                sort = "torch"
-            if sort == "bucket":
-                from .kernels import bucketsort
-
-                nb = int(bucketsort.NB)
-                counts = scratch.zeros((B, nb), torch.int32)
-                cursor = scratch.empty((B, nb), torch.int32)
-                ordered = scratch.empty((B, cap), torch.int64)
-                idx = scratch.empty((B, num_points), torch.int64)
-                bucketsort.launch_sort_candidates(tb.as_warp(keys.view(B, cap)), tb.as_warp(limits),
-                                                  tb.as_warp(counts), tb.as_warp(cursor), tb.as_warp(ordered),
-                                                  tb.as_warp(idx), wdev, stream)
-                return idx
-            if sort == "tile":
-                try:
-                    from .kernels import tilesort
-
-                    order = torch.empty(B * cap, dtype=torch.int32, device=device)
-                    tilesort.launch_sort_candidates(tb.as_warp(keys), tb.as_warp(order), wdev, stream)
-                except Exception as exc:  # a device without the shared memory: same result via torch
-                    warnings.warn(f"shared-memory candidate sort unavailable on {wdev} ({exc}); using torch.sort",
-                                  stacklevel=2)
-                    _tile_sort_ok[wdev] = False
-                    sort = "torch"
-            if sort == "torch":
-                keys = torch.sort(keys.view(B, cap), dim=1).values
+            ksamp.launch_sample_candidates(seed, N, num_points, tb.as_warp(keys), tb.as_warp(limits),
+                                           tb.wp_device(device), tb.wp_stream(device))
+            keys = torch.sort(keys.view(B, cap), dim=1).values
         return keys.view(B, cap)[:, :num_points] & 0xFFFFFFFF
     # very large samples: the same keys for every point, sorted whole
     keys = torch.empty((B, N), dtype=torch.int64, device=device)
