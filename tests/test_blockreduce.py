@@ -1,14 +1,15 @@
-"""kernels/blockreduce.py: the one-barrier block max (with its payload) and scan against numpy, a
-fresh input every round so that a race between consecutive reductions (the double-buffered
-partials) shows. On CUDA a block is 256 lanes; on the CPU one lane (the functions return their
-input; the CPU's cooperative blocks take Warp's tile reductions, tests/test_cpu_blocks.py)."""
+"""The block reductions of kernels/fps/common.py: the one-barrier block max (with its payload)
+and scan against numpy, a fresh input every round so that a race between consecutive reductions
+(the double-buffered partials) shows. On CUDA a block is 256 lanes; on the CPU one lane (the
+functions return their input; the CPU's cooperative blocks take Warp's tile reductions,
+tests/test_cpu_blocks.py)."""
 
 import numpy as np
 import pytest
 import warp as wp
 
 from warp_obs import _torch as wo_torch
-from warp_obs.kernels import blockreduce as br
+from warp_obs.kernels.fps import common as br
 
 ROUNDS = 6
 BLOCKS = 5

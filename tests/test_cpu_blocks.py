@@ -1,4 +1,4 @@
-"""The CUDA code paths (256-lane blocks: block reductions, the shared-memory sort, lane-strided
+"""The CUDA code paths (256-lane blocks: block reductions, the one-launch random sample, lane-strided
 loops, CUDA's FPS bucket layout) run here on the CPU through Warp's cooperative CPU blocks
 (``wp.config.enable_cpu_blocks``), in a subprocess because the flag is process-wide. Their
 results must equal the one-lane CPU results index for index."""
@@ -18,14 +18,14 @@ from warp_obs.downsample import sample_without_replacement
 import oracle
 
 # every launch of the subprocess a 128- or 256-lane cooperative block, FPS in CUDA's kernel and
-# layout (the grid kernel, a launch a step, is asked for by name below)
+# layout (the grid and rounds kernels, a launch a step, are asked for by name below)
 PREAMBLE = textwrap.dedent(
     """
     import warp as wp
 
     wp.config.enable_cpu_blocks = True
     import warp_obs.downsample as ds
-    from warp_obs.kernels import fps_plan as kplan
+    from warp_obs.kernels.fps import plan as kplan
 
     ds.fps_plan = lambda B, N, device: kplan.CUDA_PLAN
     """
@@ -44,7 +44,7 @@ SCRIPT = """
     import torch
 
     import warp_obs as wo
-    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+    from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
     from warp_obs.downsample import sample_without_replacement
 
     d = dict(np.load(sys.argv[1]))
@@ -56,26 +56,12 @@ SCRIPT = """
         "grid": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
                         kplan.FpsPlan("grid", blocks=6, step_launches=True))[0].numpy(),
         "resident": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                               kplan.FpsPlan("grid", blocks=6, step_launches=True, resident=True,
-                                             block_dim=256))[0].numpy(),
-        "point": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                            kplan.FpsPlan("grid", blocks=6, step_launches=True, resident=True, block_dim=256,
-                                          exchange="point", poll="volatile"))[0].numpy(),
+                               kplan.FpsPlan("grid", blocks=6, step_launches=True, resident=True))[0].numpy(),
         "rounds": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                             kplan.FpsPlan("grid", blocks=6, step_launches=True, resident=True, block_dim=256,
-                                           exchange="rounds", poll="volatile"))[0].numpy(),
-        "rounds_key_first": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                                       kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
-                                                     exchange="rounds", poll="key_first"))[0].numpy(),
-        "rounds_loop": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                                  kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
-                                                exchange="rounds", picks=32))[0].numpy(),
-        "rounds_warp": ds.run_fps(xyz, int(d["m"]), torch.tensor([0, 1, 2]),
-                                  kplan.FpsPlan("grid", blocks=6, step_launches=True, block_dim=256,
-                                                exchange="rounds", poll="key_first", picker="warp"))[0].numpy(),
-        "tile": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="tile").numpy(),
-        "bucket": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="bucket").numpy(),
-        "fused": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"), sort="fused").numpy(),
+                             kplan.FpsPlan("rounds", blocks=6, step_launches=True))[0].numpy(),
+        "candidates": sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu")).numpy(),
+        "fused": ds._sample_sorted(3, 20000, 1500, 77, torch.device("cpu"),
+                                   ds._plans.Scratch(torch.device("cpu"))).numpy(),
         "rand": wo.downsample_pcd(torch.cat([xyz, xyz], -1), int(d["m"]), use_fps=False, seed=8)[1].numpy(),
         "fused_fps": wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE, pcd_num_points=512,
                                                   use_fps=True, seed=2).numpy(),
@@ -98,21 +84,18 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
     assert np.array_equal(got["fps"], wo.farthest_point_sampling(t, m, seed=4).numpy())
     assert np.array_equal(got["fps0"], wo.farthest_point_sampling(t, m, random_start=False).numpy())
     assert np.array_equal(got["grid"], ds.run_fps(t, m, torch.tensor([0, 1, 2]))[0].numpy())
-    assert np.array_equal(got["resident"], got["grid"])
-    assert np.array_equal(got["point"], got["grid"])  # the blocks' points through tile reductions
-    assert np.array_equal(got["rounds"], got["grid"])  # several picks a round, 256-lane blocks
-    assert np.array_equal(got["rounds_key_first"], got["grid"])  # the keys polled first
-    assert np.array_equal(got["rounds_loop"], got["grid"])  # up to 32 picks a round, loops not unrolled
-    # the round's picks made by a unit of 256 lanes through tile reductions (a warp's shuffles on CUDA)
-    assert np.array_equal(got["rounds_warp"], got["grid"])
+    assert np.array_equal(got["resident"], got["grid"])  # 256-lane blocks, slices in registers
+    # several picks a round, made by a unit of 256 lanes through tile reductions (a warp's
+    # shuffles on CUDA), the block scan and barriers through tile operations
+    assert np.array_equal(got["rounds"], got["grid"])
     for b in (0, 2):
         oracle.fps_check(xyz[b], got["fps0"][b])
-    assert np.array_equal(got["tile"], sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu"),
-                                                                   sort="torch").numpy())
-    assert np.array_equal(got["bucket"], got["tile"])  # the flat counting sort after 256-lane candidate blocks
-    assert np.array_equal(got["fused"], got["tile"])  # candidates and counting sort in one 512-lane block
+    want = sample_without_replacement(3, 20000, 1500, 77, torch.device("cpu")).numpy()
+    assert np.array_equal(want, oracle.sample_without_replacement(3, 20000, 1500, 77))
+    assert np.array_equal(got["candidates"], want)  # 256-lane candidate blocks, then torch's sort
+    assert np.array_equal(got["fused"], want)  # candidates and counting sort in one 512-lane block
     assert np.array_equal(got["rand"], wo.downsample_pcd(torch.cat([t, t], -1), m, use_fps=False, seed=8)[1].numpy())
-    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+    from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 
     obs = synthetic_r1pro_obs(2, torch.device("cpu"), seed=3)
     for use_fps in (True, False):

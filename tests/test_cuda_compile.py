@@ -42,6 +42,8 @@ def test_every_kernel_module_is_warmed_and_compiled():
     import warp_obs.kernels
 
     here = pathlib.Path(warp_obs.kernels.__file__).parent
-    # a kernel by the decorator, or by wp.kernel(f, ...) (samplesort's forms of one function)
-    with_kernels = {p.stem for p in here.glob("*.py") if re.search(r"@wp\.kernel|\bwp\.kernel\(", p.read_text())}
+    # a kernel by the decorator (with or without arguments), or by wp.kernel(f, ...)
+    # (subpackages' modules dotted: "fps.lane")
+    with_kernels = {".".join(p.relative_to(here).with_suffix("").parts) for p in here.rglob("*.py")
+                    if re.search(r"@wp\.kernel|\bwp\.kernel\(", p.read_text())}
     assert with_kernels == set(KERNEL_MODULES)

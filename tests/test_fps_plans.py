@@ -1,8 +1,7 @@
-"""The three FPS kernels (lane, block, grid: kernels/fps_plan.py) choose the same points, index
-for index and distance for distance, on every device; and the planner picks the grid kernel
-for a few large clouds on a GPU."""
+"""The four FPS kernels (lane, block, grid, rounds: kernels/fps/plan.py) choose the same points,
+index for index and distance for distance, on every device; and the planner picks the split
+kernels (grid, rounds) for a few large clouds on a GPU."""
 
-import dataclasses
 import warnings
 
 import numpy as np
@@ -12,66 +11,45 @@ import warp as wp
 
 import warp_obs as wo
 from warp_obs import downsample as ds
-from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
-from warp_obs.kernels import fps_grid, fps_rounds
-from warp_obs.kernels import fps_plan as kplan
-from warp_obs.kernels.fps_plan import FpsPlan
+from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+from warp_obs.kernels.fps import common as kfps
+from warp_obs.kernels.fps import grid as kgrid
+from warp_obs.kernels.fps import plan as kplan
+from warp_obs.kernels.fps import rounds as krounds
+from warp_obs.kernels.fps.plan import FpsPlan
 
 import oracle
 from test_downsample import surface_cloud
 
 
 def _lanes(device):
-    return fps_grid.BLOCK_DIM if device.type == "cuda" or wp.config.enable_cpu_blocks else 1
+    return kgrid.BLOCK_DIM if device.type == "cuda" or wp.config.enable_cpu_blocks else 1
 
 
 def plans(device, points):
-    """Every kernel in a few layouts for clouds of ``points`` points; on the CPU the grid
-    kernel runs a launch a step."""
+    """Every kernel in a few layouts for clouds of ``points`` points; on the CPU the grid and
+    rounds kernels run a launch a step (a round)."""
     cpu = device.type == "cpu"
     out = [FpsPlan("lane", bucket=16, group=32), FpsPlan("lane", bucket=64, group=4),
            FpsPlan("block", bucket=32, group=8, chunk=4), FpsPlan("block", bucket=16, group=16, chunk=8),
-           FpsPlan("block", bucket=64, group=4, chunk=4, native_sync=True)]
+           FpsPlan("block", bucket=64, group=4, chunk=4)]
     for blocks in (1, 3, 8):
-        out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, block_dim=fps_grid.BLOCK_DIM))
+        out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu))
     # the resident grid kernel wherever a slice fits its registers (on the CPU a block is one
     # lane unless cooperative blocks are on: 16 points a slice, 250 blocks for 4,000 points)
     lanes = _lanes(device)
     for blocks in ((250,) if lanes == 1 else (2, 16, 40)):
-        if fps_grid.fits_registers(points, blocks, lanes):
-            out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, resident=True,
-                               block_dim=fps_grid.BLOCK_DIM))
-    # the slots read and written by volatile loads and stores instead of atomics, both forms
-    grids = [p for p in out if p.kernel == "grid" and p.blocks == 3 or p.resident][:2]
-    out += [dataclasses.replace(p, poll="volatile") for p in grids]
-    # the blocks exchanging their best points (one-barrier reductions on CUDA), both forms, both polls
-    out += [dataclasses.replace(p, exchange="point") for p in grids]
-    out += [dataclasses.replace(p, exchange="line", poll="volatile") for p in grids]
-    # the keys polled alone first, the points read once they carry the step's tag
-    out += [dataclasses.replace(p, exchange="point", poll="key_first") for p in grids[:1]]
-    # several proven picks a round (fps_rounds.py): at most 8 blocks a lane, slices in memory,
-    # and where a block has many lanes in registers too
-    out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds"),
-            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile"),
-            FpsPlan("grid", blocks=5, step_launches=cpu, exchange="rounds", poll="key_first"),
-            # up to LOOP_PICKS picks a round, its loops not unrolled
-            FpsPlan("grid", blocks=4, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
-            FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile",
-                    picks=fps_rounds.LOOP_PICKS)]
+        if kgrid.fits_registers(points, blocks, lanes):
+            out.append(FpsPlan("grid", blocks=blocks, step_launches=cpu, resident=True))
     if not (cpu and lanes > 1):
-        # the round's picks made by one warp (fps_warp.py; a one-lane CPU block is a unit of one
+        # several proven picks a round, made by one warp (a one-lane CPU block is a unit of one
         # lane: its rounds mostly take the one-pick path of more entrants than lanes). The CPU's
         # 256-lane blocks run it in test_cpu_blocks.py alone: a tile reduction a pick is slow there
-        out += [FpsPlan("grid", blocks=3, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp"),
-                FpsPlan("grid", blocks=8, step_launches=cpu, exchange="rounds", poll="volatile", picker="warp")]
-    if lanes > 1:
-        out += [FpsPlan("grid", blocks=w, step_launches=cpu, exchange="rounds", resident=True, poll=poll,
-                        block_dim=fps_grid.BLOCK_DIM)
-                for w, poll in ((16, "atomic"), (40, "volatile"), (7, "key_first"))
-                if fps_grid.fits_registers(points, w, lanes)]
+        out += [FpsPlan("rounds", blocks=blocks, step_launches=cpu) for blocks in (3, 5, 8)]
     if not cpu:
-        out.append(FpsPlan("grid", blocks=5, step_launches=True))
-        out.append(FpsPlan("grid", blocks=16, step_launches=True, resident=True, block_dim=fps_grid.BLOCK_DIM))
+        out += [FpsPlan("grid", blocks=5, step_launches=True),
+                FpsPlan("grid", blocks=16, step_launches=True, resident=True),
+                FpsPlan("rounds", blocks=5, step_launches=True)]
     return out
 
 
@@ -122,17 +100,8 @@ def test_grid_kernel_orders_ties_by_index(device):
     cpu = device.type == "cpu"
     # 7 blocks; the resident kernel (one lane a block on the CPU: 16-point slices) too
     for plan in (FpsPlan("grid", blocks=7, step_launches=cpu),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, poll="volatile"),
-                 FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
-                         block_dim=fps_grid.BLOCK_DIM, poll="volatile"),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="point"),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="line", poll="volatile"),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds"),
-                 FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", picks=fps_rounds.LOOP_PICKS),
-                 *([FpsPlan("grid", blocks=7, step_launches=cpu, exchange="rounds", poll="key_first", picker="warp")]
-                   if _lanes(device) == 1 or not cpu else []),
-                 FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True,
-                         block_dim=fps_grid.BLOCK_DIM, exchange="point", poll="volatile")):
+                 FpsPlan("grid", blocks=188 if _lanes(device) == 1 else 7, step_launches=cpu, resident=True),
+                 *([FpsPlan("rounds", blocks=7, step_launches=cpu)] if _lanes(device) == 1 or not cpu else [])):
         idx = ds.run_fps(xyz, 600, torch.zeros(1, dtype=torch.int64, device=device), plan)[0][0].cpu().tolist()
         assert set(idx[:20]) == set(range(20)), plan
         assert idx[20:] == [i for i in range(3000) if i not in set(idx[:20])][:580], plan
@@ -145,99 +114,77 @@ def test_grid_kernel_falls_back_when_blocks_cannot_meet():
     xyz = torch.rand(2, 3000, 3)
     start = torch.tensor([5, 9])
     want = ds.run_fps(xyz, 200, start, kplan.CPU_PLAN)
-    for exchange, picker in (("key", "block"), ("rounds", "block"), ("rounds", "warp")):
+    for kernel in kplan.SPLIT:
         with pytest.warns(RuntimeWarning, match="not resident together"):
-            got = ds.run_fps(xyz, 200, start, FpsPlan("grid", blocks=3, exchange=exchange, poll="volatile",
-                                                      picker=picker))
+            got = ds.run_fps(xyz, 200, start, FpsPlan(kernel, blocks=3))
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
 @pytest.mark.skipif(not wp.is_cpu_available() or wp.config.enable_cpu_blocks, reason="needs one-lane CPU blocks")
 def test_rounds_kernel_names_too_many_blocks_a_lane():
-    # a one-lane block reads the candidates of at most fps_rounds.LANE_BLOCKS blocks
+    # a one-lane block reads the candidates of at most rounds.LANE_BLOCKS blocks
     xyz = torch.rand(1, 400, 3)
     with pytest.raises(ValueError, match="9 blocks a cloud exceed 8 blocks x 1 lanes"):
-        ds.run_fps(xyz, 20, torch.zeros(1, dtype=torch.int64), FpsPlan("grid", blocks=9, step_launches=True,
-                                                                       exchange="rounds"))
-
-
-def test_planner_block_picker(monkeypatch):
-    monkeypatch.setattr(kplan, "ROUNDS_PICKER", "block")
-    one = kplan.choose(132, 1, 61200)
-    assert one.blocks == 60 and one.exchange == "rounds" and one.picker == "block"  # no slice under 1,024
-    assert kplan.choose(132, 1, 172800).blocks == 132
+        ds.run_fps(xyz, 20, torch.zeros(1, dtype=torch.int64), FpsPlan("rounds", blocks=9, step_launches=True))
 
 
 def test_planner_choice():
     assert kplan.choose(0, 1, 172800) == kplan.CPU_PLAN
     online = kplan.choose(132, 1, 172800)  # the online step: several proven picks a round, 132 blocks
-    assert online.kernel == "grid" and online.exchange == "rounds" and online.blocks == 132
-    assert not online.resident and not online.step_launches and online.poll == kplan.ROUNDS_POLL
-    assert online.block_dim == fps_grid.BLOCK_DIM
-    eight = kplan.choose(132, 8, 61200)  # 16 blocks a cloud: the key exchange, polled volatile
+    assert online.kernel == "rounds" and online.blocks == 132 and online.split
+    assert not online.resident and not online.step_launches
+    assert online.block_dim == kgrid.BLOCK_DIM == krounds.BLOCK_DIM
+    eight = kplan.choose(132, 8, 61200)  # 16 blocks a cloud: the grid kernel
     assert eight.kernel == "grid" and eight.blocks == 16 and eight.resident  # 3,825 points a slice
-    assert eight.exchange == "key" and eight.poll == "volatile"
-    assert online.picker == kplan.ROUNDS_PICKER == "warp"
-    one = kplan.choose(132, 1, 61200)  # the warp picks: 464-point slices, a block an SM
-    assert one.blocks == 132 and one.exchange == "rounds" and one.picker == "warp" and not one.resident
+    one = kplan.choose(132, 1, 61200)  # 464-point slices, a block an SM
+    assert one.blocks == 132 and one.kernel == "rounds" and not one.resident
     assert kplan.choose(132, 1, 40000).blocks == 90  # slices of ROUNDS_MIN_SLICE points at least
     assert kplan.choose(132, 4, 61200).blocks == 33  # a block an SM at most
-    assert kplan.choose(132, 4, 61200).exchange == "rounds"  # 33 blocks
+    assert kplan.choose(132, 4, 61200).kernel == "rounds"  # 33 blocks
     two = kplan.choose(132, 2, 172800)
-    assert two.blocks == 66 and two.exchange == "rounds" and not two.resident
-    assert kplan.choose(132, 5, 172800).blocks == 26 and kplan.choose(132, 5, 172800).exchange == "key"
+    assert two.blocks == 66 and two.kernel == "rounds" and not two.resident
+    assert kplan.choose(132, 5, 172800).blocks == 26 and kplan.choose(132, 5, 172800).kernel == "grid"
     sixteen = kplan.choose(132, 16, 61200)
-    assert sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
+    assert sixteen.kernel == "grid" and sixteen.blocks == 8 and not sixteen.resident  # 7,650 points: past 16 a lane
     assert kplan.choose(132, 32, 61200) == kplan.CUDA_PLAN  # slices past GRID_MAX_SLICE
     assert kplan.choose(132, 1, 10**6).blocks == 132  # 7,576 points a block
     assert kplan.choose(132, 500, 61200) == kplan.CUDA_PLAN  # a block a cloud fills the GPU
     assert kplan.choose(132, 100, 61200) == kplan.CUDA_PLAN  # one SM a cloud
     assert kplan.choose(132, 1, 3000).blocks == 3  # no slice under GRID_MIN_SLICE
     assert kplan.choose(132, 1, 900) == kplan.CUDA_PLAN
-    assert kplan.choose(132, 1, fps_grid.MAX_POINTS + 1) == kplan.CUDA_PLAN  # past the key's index field
+    assert kplan.choose(132, 1, kfps.MAX_POINTS + 1) == kplan.CUDA_PLAN  # past the key's index field
     for sms, b, n in [(132, 3, 10**5), (114, 7, 61200), (16, 2, 6 * 10**4)]:
         p = kplan.choose(sms, b, n)
-        assert p.kernel == "grid" and p.blocks * b <= sms, "every block of a grid launch must be resident"
+        assert p.split and p.blocks * b <= sms, "every block of a split launch must be resident"
+    assert kplan.CPU_PLAN.block_dim == kplan.CUDA_PLAN.block_dim == kfps.BLOCK_DIM
     with pytest.raises(ValueError, match="kernel"):
         FpsPlan("warp")
+    with pytest.raises(ValueError, match="bucket, group"):
+        FpsPlan("lane", bucket=16)
     with pytest.raises(ValueError, match="chunk"):
         FpsPlan("block", bucket=32, group=8)
-    with pytest.raises(ValueError, match="resident"):
-        FpsPlan("block", bucket=32, group=8, chunk=4, resident=True)
-    with pytest.raises(ValueError, match="poll: expected one of"):
-        FpsPlan("grid", blocks=4, poll="spin")
-    with pytest.raises(ValueError, match="poll: only the grid kernel"):
-        FpsPlan("block", bucket=32, group=8, chunk=4, poll="volatile")
-    with pytest.raises(ValueError, match="native_sync"):
-        FpsPlan("grid", blocks=4, native_sync=True)
-    with pytest.raises(ValueError, match="exchange: expected one of"):
-        FpsPlan("grid", blocks=4, exchange="coords")
-    with pytest.raises(ValueError, match="exchange: only the grid kernel"):
-        FpsPlan("lane", bucket=16, group=32, exchange="point")
-    with pytest.raises(ValueError, match="picker: expected"):
-        FpsPlan("grid", blocks=4, exchange="rounds", picker="lane")
-    for bad in (dict(exchange="key"), dict(resident=True), dict(poll="atomic"), dict(picks=fps_rounds.LOOP_PICKS)):
-        with pytest.raises(ValueError, match="picker: the warp picker"):
-            FpsPlan("grid", blocks=4, **{"exchange": "rounds", "poll": "volatile", "picker": "warp", **bad})
+    with pytest.raises(ValueError, match="blocks"):
+        FpsPlan("rounds", blocks=0)
+    for kernel in ("block", "rounds"):
+        with pytest.raises(ValueError, match="resident"):
+            FpsPlan(kernel, bucket=32, group=8, chunk=4, resident=True)
+    with pytest.raises(ValueError, match="step_launches"):
+        FpsPlan("lane", bucket=16, group=32, step_launches=True)
     assert kplan.plan("cpu", 1, 172800) == kplan.CPU_PLAN
 
 
-def test_warp_rounds_check_their_scratch_rows():
-    from warp_obs.kernels import fps_warp
-
-    assert fps_warp.scratch_shapes(2, 5, "cpu") == ((2, 5, 1 if not wp.config.enable_cpu_blocks else 256),
-                                                    (2, 5, fps_warp.MAX_PICKS + 1))
+def test_rounds_kernel_checks_its_scratch_rows():
+    assert krounds.scratch_shapes(2, 5, "cpu") == ((2, 5, 1 if not wp.config.enable_cpu_blocks else 256),
+                                                   (2, 5, krounds.MAX_PICKS + 1))
     z = dict(device="cpu")
-    arr = {k: wp.zeros(s, dtype=fps_warp.SCRATCH_DTYPE, **z)
-           for k, s in zip(("stage", "picks"), fps_warp.scratch_shapes(1, 2, "cpu"))}
+    arr = {k: wp.zeros(s, dtype=krounds.SCRATCH_DTYPE, **z)
+           for k, s in zip(("stage", "picks"), krounds.scratch_shapes(1, 2, "cpu"))}
     args = dict(start=wp.zeros(1, dtype=wp.int64, **z), pd=wp.zeros((1, 10), dtype=wp.vec4, **z),
                 slots=wp.zeros((2, 1, 2 * 16), dtype=wp.int64, **z), state=wp.zeros((1, 2, 2), dtype=wp.int32, **z),
                 failed=wp.zeros(1, dtype=wp.int32, **z), out_idx=wp.zeros((1, 4), dtype=wp.int64, **z),
                 out_dist=wp.zeros((1, 4), dtype=wp.float32, **z), device="cpu")
     with pytest.raises(ValueError, match="stage, picks: expected shapes"):
-        fps_warp.launch_fps_warp_rounds(stage=arr["picks"], picks=arr["picks"], **args)
-    with pytest.raises(ValueError, match="poll: expected one of"):
-        fps_warp.launch_fps_warp_rounds(stage=arr["stage"], picks=arr["picks"], poll="atomic", **args)
+        krounds.launch_fps_rounds(stage=arr["picks"], picks=arr["picks"], **args)
 
 
 def test_online_step_on_cpu_and_cuda():
@@ -263,7 +210,7 @@ def test_online_step_on_cpu_and_cuda():
     cloud = wo.process_fused_point_cloud(obs, K, PCD_RANGE)
     cloud_cuda = wo.process_fused_point_cloud(cuda, K, PCD_RANGE)
     same(cloud_cuda, cloud, "fused cloud")
-    assert ds.fps_plan(1, 172800, torch.device("cuda")).kernel == "grid"
+    assert ds.fps_plan(1, 172800, torch.device("cuda")).split
     start = torch.tensor([777])
     xyz = cloud[..., 3:].contiguous()
     with warnings.catch_warnings():
@@ -278,7 +225,6 @@ def test_online_step_on_cpu_and_cuda():
 def test_resident_grid_refuses_a_slice_past_its_registers(device):
     xyz = torch.rand(1, 20000, 3, device=device)  # 10,000 points a block: past 16 x 256
     start = torch.zeros(1, dtype=torch.int64, device=device)
-    plan = FpsPlan("grid", blocks=2, step_launches=device.type == "cpu", resident=True,
-                   block_dim=fps_grid.BLOCK_DIM)
+    plan = FpsPlan("grid", blocks=2, step_launches=device.type == "cpu", resident=True)
     with pytest.raises(ValueError, match="resident: a slice of 10000 points"):
         ds.run_fps(xyz, 10, start, plan)

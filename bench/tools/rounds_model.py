@@ -1,9 +1,11 @@
-"""How many exchanges the rounds FPS (kernels/fps_rounds.py) needs: a float64 numpy model of its
-rule on the online cloud (1 x 172,800 from three R1Pro cameras at 240 x 240) or one fused frame
-at 1/4 (61,200 points), for a few block counts and picks per round. No GPU needed; checks the
-model's picks against ``farthest_point_sampling`` for the first ``--check`` picks.
+"""How many exchanges the rounds FPS kernel (kernels/fps/rounds.py) needs: a float64 numpy model
+of its rule on the online cloud (1 x 172,800 from three R1Pro cameras at 240 x 240) or one fused
+frame at 1/4 (61,200 points), for a few block counts and most picks a round (the kernel's:
+``rounds.MAX_PICKS``; it also makes one pick alone in a round with more entrants than a warp has
+lanes, which the model leaves out). No GPU needed; checks the model's picks against
+``farthest_point_sampling`` for the first ``--check`` picks.
 
-    python -m warp_obs.bench.rounds_model [--cloud online|frame] [--blocks 66 132] [--picks 8 16]
+    python bench/tools/rounds_model.py [--cloud online|frame] [--blocks 66 132] [--picks 8 32]
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import numpy as np
 import torch
 
 import warp_obs as wo
-
-from .common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+from warp_obs.kernels.fps.rounds import MAX_PICKS
 
 
 def cloud(kind: str) -> np.ndarray:
@@ -74,8 +76,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--cloud", choices=("online", "frame"), default="online")
     p.add_argument("--points", type=int, default=4096, help="picks to make")
-    p.add_argument("--blocks", type=int, nargs="+", default=[66])
-    p.add_argument("--picks", type=int, nargs="+", default=[8])
+    p.add_argument("--blocks", type=int, nargs="+", default=[132])
+    p.add_argument("--picks", type=int, nargs="+", default=[MAX_PICKS])
     p.add_argument("--check", type=int, default=300, help="picks compared with farthest_point_sampling")
     a = p.parse_args(argv)
     xyz = cloud(a.cloud)
