@@ -314,7 +314,7 @@ def test_pcd_shows_overall_progress_and_a_summary(data):
 # 9. silent wrong results in the API -------------------------------------------------------------------
 
 def test_camera_order_warns_and_bad_K_or_pose_raise():
-    from warp_obs.bench.common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
+    from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 
     obs = synthetic_r1pro_obs(2, torch.device("cpu"))
     intr = r1pro_intrinsics()

@@ -9,16 +9,12 @@ import warp_obs as wo
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
 
-@pytest.mark.parametrize("inflight", [0, 3])
-@pytest.mark.parametrize("wait", ["event", "device"])
 @pytest.mark.parametrize("kind,cam,size", [("rgb", "head", (180, 180)), ("depth", "head", (180, 180)),
                                            ("rgb", "left_wrist", (120, 120)), ("depth", "right_wrist", (53, 53))])
-def test_nvdec_equals_cpu_decoding(episode, kind, cam, size, wait, inflight, monkeypatch):
-    # inflight: frames released on their kernel's event, the batch's stream waiting on it
+def test_nvdec_equals_cpu_decoding(episode, kind, cam, size):
+    # frames released on their kernel's event, the batch's stream waiting on it
     root, ep = episode
     cls = wo.RGBVideoLoader if kind == "rgb" else wo.DepthVideoLoader
-    monkeypatch.setattr(cls, "hw_wait", wait)
-    monkeypatch.setattr(cls, "hw_inflight", inflight)
     kw = dict(data_path="", task_id=0, camera_id=cam, demo_id="", path=ep.paths[f"{kind}.{cam}"], output_size=size,
               batch_size=5, stride=5, device="cuda")
     hw = cls(decoder="nvdec", **kw)
@@ -56,35 +52,3 @@ def test_nvdec_from_a_later_frame_twice(episode):
     for _ in range(2):
         assert torch.equal(torch.cat(list(hw)), want)
 
-
-@pytest.mark.parametrize("mode,bits", [("blocking", 0x4), ("yield", 0x2), ("auto", 0x0)])
-def test_cuda_sched_reaches_the_live_context(mode, bits):
-    from warp_obs.behavior.video import set_cuda_sched
-
-    torch.zeros(1, device="cuda")  # torch's context is live: the flags go through cuCtxSetFlags
-    try:
-        assert set_cuda_sched(0, mode) & 0x7 == bits
-    finally:
-        set_cuda_sched(0, "auto")
-
-
-def test_offline_job_with_nvdec_blocking_waits(episode, tmp_path, monkeypatch):
-    # WARP_OBS_CUDA_SCHED=blocking: the job's threads sleep while they wait; the same clouds
-    from warp_obs.behavior.video import set_cuda_sched
-
-    import h5py
-
-    root, ep = episode
-    data = root.rsplit("/2025-challenge-demos", 1)[0]
-    outs = []
-    try:
-        for decoder, sched in (("cpu", None), ("nvdec", "blocking")):
-            if sched:
-                monkeypatch.setenv("WARP_OBS_CUDA_SCHED", sched)
-            res = wo.rgbd_vid_to_pcd(data, 0, ep.episode_id, ep.episode_id, device="cuda", progress=False, seed=0,
-                                     out_dir=str(tmp_path / decoder), decoder=decoder)
-            with h5py.File(res["path"]) as f:
-                outs.append(f[f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"][:])
-    finally:
-        set_cuda_sched(0, "auto")
-    assert (outs[0] == outs[1]).all()

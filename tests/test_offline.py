@@ -87,26 +87,6 @@ def test_overwrite_flag(episode, tmp_path):
         wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, overwrite=False)
 
 
-def test_switch_interval_for_the_job_then_restored(episode, tmp_path, monkeypatch):
-    # WARP_OBS_SWITCH_INTERVAL holds for the job's batches, Python's own comes back after it;
-    # a value out of range is refused before anything is read or written
-    import sys
-
-    folder, ep = _copy(episode, tmp_path)
-    before, seen = sys.getswitchinterval(), []
-    monkeypatch.setenv("WARP_OBS_SWITCH_INTERVAL", "0.0005")
-    res = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, batch_size=5, device="cpu", progress=False,
-                             on_batch=lambda n: seen.append(sys.getswitchinterval()))
-    assert res["frames"] == ep.frames and len(seen) == -(-ep.frames // 5)
-    assert seen == [pytest.approx(0.0005)] * len(seen) and sys.getswitchinterval() == before
-    for bad in ("0", "2", "fast"):
-        monkeypatch.setenv("WARP_OBS_SWITCH_INTERVAL", bad)
-        with pytest.raises(ValueError, match=rf"WARP_OBS_SWITCH_INTERVAL: expected seconds in \(0, 1\], got '{bad}'"):
-            wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False,
-                               out_dir=str(tmp_path / "bad"))
-        assert not (tmp_path / "bad").exists() and sys.getswitchinterval() == before
-
-
 def _video(folder, ep, key):
     return ep.paths[key].replace(ep.root, os.path.join(folder, "2025-challenge-demos"))
 

@@ -119,7 +119,7 @@ def test_depth_writer_feeds_the_seeds_codes(tmp_path, rng, monkeypatch):
     # what write_video hands the encoder, compared with the seed's quantization of the same frames
     # (comparing two encodes would not do: FFmpeg's encode-side gray16le -> yuv420p10le conversion
     # varies between runs here, 3 of 32 identical encodes differed)
-    import warp_obs.behavior.video as wv
+    import warp_obs.behavior.video.writer as wv
 
     fed = []
     real = wv._encode

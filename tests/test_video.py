@@ -49,11 +49,13 @@ def test_depth_loader_equals_seed_decode(episode, device, cam, size):
 
 @pytest.mark.parametrize("planes", [None, True, False])
 def test_rgb_loader_equals_seed_decode(episode, device, monkeypatch, planes):
+    # None: the device's rule (the kept pixels' planes for CUDA batches, swscale for CPU ones);
+    # True / False: each form on every device
     root, ep = episode
-    monkeypatch.setattr(wo.RGBVideoLoader, "cpu_planes", planes)
+    if planes is not None:
+        monkeypatch.setattr(wo.RGBVideoLoader, "_planes_to_device", lambda self: planes)
     loader = wo.RGBVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, output_size=(180, 180),
                                device=device)
-    # by default (None) the planes' way for CUDA batches only
     assert (loader._yuv_key is not None) == (planes or (planes is None and torch.device(device).type == "cuda"))
     got = loader.frames.cpu()
     assert got.dtype == torch.uint8 and got.shape == (12, 3, 180, 180)
@@ -92,7 +94,7 @@ def test_rgb_loader_equals_seed_decode_on_other_videos(tmp_path, rng, device, mo
                                                         color_range, colorspace, H, W, size, planes):
     path = str(tmp_path / "rgb.mp4")
     _rgb_video(path, rng, codec, pix_fmt, H, W, color_range, colorspace)
-    monkeypatch.setattr(wo.RGBVideoLoader, "cpu_planes", True)  # the planes' way, which CUDA batches take
+    monkeypatch.setattr(wo.RGBVideoLoader, "_planes_to_device", lambda self: True)  # CUDA batches' way
     loader = wo.RGBVideoLoader(data_path="", task_id=0, camera_id="", demo_id="", path=path, output_size=size,
                                batch_size=4, stride=4, device=device)
     assert (loader._yuv_key is not None) == planes  # the kept pixels' planes, or swscale's whole frame
@@ -235,7 +237,7 @@ def test_nvdec_settings_try_torchs_context_first():
     # primary context; current_ctx with that context bound on the thread goes first, with
     # primary_ctx named off (PyAV turns it on for hardware-owned frames; both: EINVAL)
     pytest.importorskip("av.codec.hwaccel")
-    from warp_obs.behavior.video import _hw_accels
+    from warp_obs.behavior.video.nvdec import _hw_accels
 
     makers = _hw_accels(torch.device("cuda", 1))
     assert [label for label, _ in makers] == ["current_ctx", "primary_ctx"]
@@ -243,20 +245,6 @@ def test_nvdec_settings_try_torchs_context_first():
         other = "primary_ctx" if label == "current_ctx" else "current_ctx"
         assert make.keywords["options"] == {label: "1", other: "0"} and make.keywords["is_hw_owned"]
         assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]
-
-
-def test_cuda_sched_checks_its_mode_and_leaves_cpu_alone(monkeypatch):
-    # the mode is checked before the driver is loaded (this machine has none); a CPU device
-    # leaves the driver alone whatever WARP_OBS_CUDA_SCHED says; the modes are cuda.h's bits
-    from warp_obs.behavior.video import CUDA_SCHED, apply_cuda_sched, set_cuda_sched
-
-    assert CUDA_SCHED == {"auto": 0, "spin": 1, "yield": 2, "blocking": 4}
-    with pytest.raises(ValueError, match=r"WARP_OBS_CUDA_SCHED.*'auto', 'blocking', 'spin', 'yield'.*'sleep'"):
-        set_cuda_sched(0, "sleep")
-    monkeypatch.setenv("WARP_OBS_CUDA_SCHED", "blocking")
-    assert apply_cuda_sched(torch.device("cpu")) is None
-    monkeypatch.setenv("WARP_OBS_CUDA_SCHED", "sleep")
-    assert apply_cuda_sched(torch.device("cpu")) is None
 
 
 def test_render_detail_textures_surfaces_only():

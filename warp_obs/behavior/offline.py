@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Tuple, Union
@@ -27,10 +26,9 @@ from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution
 from .h5writer import EpisodeWriter
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
-from .video import OBS_LOADER_MAP, apply_cuda_sched
+from .video import OBS_LOADER_MAP
 
 logger = logging.getLogger(__name__)
-
 
 
 def dataset_name(episode_id: int) -> str:
@@ -208,9 +206,9 @@ def rgbd_vid_to_pcd(
     after each written batch (progress, claim refresh). ``decoder="nvdec"`` decodes the rgb and
     depth videos on the GPU's video engines when ``device`` is CUDA and the hardware opens the
     stream (frames stay in GPU memory; Warp kernels convert them exactly as the CPU path does),
-    and on the CPU otherwise, with a one-line notice; on an H100 node with 16 CPU cores it was
-    the slower of the two (265 against 612 frames/s end to end, bench/RESULTS.md, session 10),
-    so CPU decoding is the default. ``timing=True`` splits the time by step;
+    and on the CPU otherwise, with a one-line notice; for one episode at a time it is the slower
+    of the two on the GPU nodes measured (docs/design/gpu-decoding.md), so CPU decoding is the
+    default. ``timing=True`` splits the time by step;
     on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
     by default.
 
@@ -224,40 +222,6 @@ def rgbd_vid_to_pcd(
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
     _check_args(downsample_ratio, batch_size, pcd_num_points)
-    apply_cuda_sched(dev)
-    with switch_interval():
-        return _rgbd_vid_to_pcd(data_folder, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio,
-                                pcd_range, pcd_num_points, batch_size, use_fps, dev, out_dir, overwrite, progress,
-                                seed, chunk_frames, on_batch, decoder, timing, t_start)
-
-
-@contextlib.contextmanager
-def switch_interval():
-    """Python's thread switch interval set from ``WARP_OBS_SWITCH_INTERVAL`` (seconds) for the
-    block, then restored; unset: left alone. The job's six decoding threads and its main thread
-    share one interpreter lock: a thread whose decoder call returns waits for the lock until
-    the holder gives it up, or until the interval (Python's 5 ms) forces a switch."""
-    value = os.environ.get("WARP_OBS_SWITCH_INTERVAL")
-    if not value:
-        yield
-        return
-    try:
-        interval = float(value)
-    except ValueError:
-        interval = -1.0
-    if not 0 < interval <= 1:
-        raise ValueError(f"WARP_OBS_SWITCH_INTERVAL: expected seconds in (0, 1], got {value!r}")
-    saved = sys.getswitchinterval()
-    sys.setswitchinterval(interval)
-    try:
-        yield
-    finally:
-        sys.setswitchinterval(saved)
-
-
-def _rgbd_vid_to_pcd(data_folder, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio, pcd_range,
-                     pcd_num_points, batch_size, use_fps, dev, out_dir, overwrite, progress, seed, chunk_frames,
-                     on_batch, decoder, timing, t_start) -> dict:
     paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
     for path in [paths.parquet, *paths.videos.values()]:
         if not os.path.isfile(path):

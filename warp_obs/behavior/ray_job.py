@@ -77,9 +77,8 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
     episodes_per_gpu : int or "auto"
         Episodes converted at once on each GPU (a task asks for ``1 / episodes_per_gpu`` GPU; each
         has its own CUDA context, video decoders and HDF5 writer). Default 1; ``"auto"`` (the
-        CLI's default): one every 2 CPUs per GPU, 1 to 8. One episode leaves a GPU node's CPUs
-        idle (bench/RESULTS.md, session 26: 724 frames/s on a 16-CPU H200 node, 2,107 with 8 at
-        once). Ignored on CPU-only clusters.
+        CLI's default): one every 2 CPUs per GPU, 1 to 8. One episode at a time leaves a GPU
+        node's CPUs idle (docs/design/offline-job.md). Ignored on CPU-only clusters.
     max_retries : int
         Retries of a task whose worker died (killed, node lost). Episode errors are not retried.
     on_result : callable, optional

@@ -1,11 +1,9 @@
 """Several episodes at once on one node without Ray: K worker processes sharing a queue of episodes.
 
 One episode's ``rgbd_vid_to_pcd`` is bound by its six decoding threads, which decode one frame
-at a time each; the GPU (and a CPU node's other cores) wait. With CPU decoding on 16-CPU nodes
-(bench/RESULTS.md, session 26): on an H200, 1 episode at a time 724 frames/s, 2 at once
-1,107-1,203, 4 1,613, 6 2,103, 8 2,107 (``bench/e2e_workers.py``); on an H100, ``warp-obs pcd``
-over 48 episodes 1,086 frames/s with 5 at once and 1,272 with 8 (``bench/cli_workers.py``). So
-``auto`` takes an episode every 2 CPUs a GPU, at most 8.
+at a time each; the GPU (and a CPU node's other cores) wait. So a node converts several
+episodes at once, and ``auto`` sizes that from its CPUs, GPUs, GPU memory and RAM
+(``episodes_at_once``; the measurements behind the rule: docs/design/offline-job.md).
 
 Each worker runs ``convert_episode``, the plain job's step (done-check, claim, atomic write,
 release), so these workers, other nodes' workers, Ray runs and reruns can share one output
@@ -26,12 +24,13 @@ from typing import Callable, Dict, List, Optional, Sequence, Union
 
 from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
-CPUS_AN_EPISODE = 2  # session 26, 16-CPU nodes: 8 at once >= 6 (H200) and > 5 (H100, the CLI) at once
-MAX_AT_ONCE = 8  # where the measurements stop (each worker also holds ~1 GiB of GPU memory: worker_gpu_bytes)
-# decoder "mixed": half the workers decode on NVDEC, at about a sixth of a CPU worker's decoding
-# CPU time, so the node takes half as many again (session 29, H100 node of 16 CPUs, `warp-obs pcd`
-# over 96 textured episodes: 12 at once 1,026.8 frames/s against 779.8 at 8; CPU decoding 883.6
-# and 753.4)
+# auto: an episode every 2 CPUs a GPU, at most 8 at once: on the 16-CPU GPU nodes measured, 8
+# at once beat 5 and matched 6, and no more than 8 was measured (docs/design/offline-job.md)
+CPUS_AN_EPISODE = 2
+MAX_AT_ONCE = 8
+# decoder "mixed": half the workers decode on NVDEC, which costs the node's CPUs a fraction of
+# what CPU decoding does, so the node takes 1.5 times as many workers, at most 12 (the most
+# measured, and the fastest: docs/design/offline-job.md)
 MIXED_AT_ONCE = 1.5
 MAX_MIXED_AT_ONCE = 12
 
@@ -60,15 +59,14 @@ def check_episodes_per_gpu(value) -> Union[int, str]:
 
 
 def worker_gpu_bytes(batch_size: int = 500) -> int:
-    """GPU memory to allow a worker: session 26's H100 measured 1,036 MiB for one episode at
-    batches of 500 with CPU decoding (1,156 with NVDEC; torch's peak 0.33 GiB of it, the rest the
-    CUDA context and Warp's modules; 8 at once 8,338 MiB in all, ``bench/gpu_memory.py``), so
-    0.75 GiB plus 0.5 GiB a 500-frame batch, a margin on both."""
+    """GPU memory to allow a worker: its CUDA context and Warp's modules, a fixed part, and
+    torch's working set, which grows with the batch: 0.75 GiB plus 0.5 GiB a 500-frame batch, a
+    margin over what a worker was measured to hold on both (docs/design/offline-job.md)."""
     return int((0.75 + 0.5 * batch_size / 500) * 2 ** 30)
 
 
-WORKER_HOST_BYTES = int(1.5 * 2 ** 30)  # a worker's RAM: 344 MiB after the imports, 622 at the peak of
-# a CPU-device episode in batches of 64 (this project's CPU, session 26), about 1 GiB at 500; a margin
+# a worker's RAM: a margin over its measured peak (docs/design/offline-job.md)
+WORKER_HOST_BYTES = int(1.5 * 2 ** 30)
 
 
 def available_ram() -> Optional[int]:
@@ -147,10 +145,8 @@ JOB_DECODERS = ("cpu", "nvdec", "mixed")
 
 
 # "auto" mixes where the job has at least this many episodes a mixed worker: an NVDEC worker
-# converts an episode more slowly than a CPU one (its first opening alone 4 s), so a job of a
-# round or two ends waiting on it (H100 node, 500-frame textured episodes, 8 at once: 32
-# episodes mixed 464.5 frames/s against CPU decoding's 436.2; 96 episodes, 12 at once, 1,026.8
-# against 883.6, session 29)
+# converts an episode more slowly than a CPU one (its first opening alone takes seconds), so a
+# job of a round or two ends waiting on it (docs/design/offline-job.md)
 MIXED_EPISODES_A_WORKER = 2
 
 
@@ -177,10 +173,9 @@ def job_decoder(decoder: str, on_cuda: bool, episodes: int = 0, workers: int = 1
 def worker_decoder(decoder: str, index: int, workers: int) -> str:
     """The decoder of worker ``index`` of ``workers`` in a job asked for ``decoder``. ``"mixed"``
     runs the node's two kinds of decoder at once: even workers on NVDEC, odd ones on the CPU.
-    An NVDEC worker costs the node's CPUs about a sixth of what a CPU-decoding one does (an
-    episode's six streams decoded alone on an H100 node: 2.3 against 13.3-13.9 CPU ms an
-    episode frame), so both kinds keep busy side by side. A lone worker decodes on the CPU, the
-    faster of the two for one episode at a time (bench/RESULTS.md, session 29)."""
+    An NVDEC worker costs the node's CPUs a fraction of what a CPU-decoding one does, so both
+    kinds keep busy side by side. A lone worker decodes on the CPU, the faster of the two for
+    one episode at a time (docs/design/gpu-decoding.md)."""
     if decoder not in JOB_DECODERS:
         raise ValueError(f"decoder: expected one of {', '.join(JOB_DECODERS)}, got {decoder!r}")
     if decoder != "mixed":

@@ -1,0 +1,41 @@
+"""Video I/O with BEHAVIOR's encodings (PyAV): writers, and loaders with the seed's iteration
+semantics that decode in a background thread and finish each batch in a Warp kernel on the
+target device.
+
+- ``writer``: ``create_video_writer``, ``write_video`` (BEHAVIOR's encodings).
+- ``loader``: ``VideoLoader``, the background decoding thread and the seed's batch iteration.
+- ``loaders``: ``RGBVideoLoader``, ``DepthVideoLoader``, ``SegVideoLoader``, ``OBS_LOADER_MAP``.
+- ``nvdec``: GPU decoding (PyAV's CUDA hwaccel in torch's context, the frames' planes in GPU
+  memory, the fallback notice); see docs/design/gpu-decoding.md.
+- ``tables``: the tables that reproduce FFmpeg's conversions (swscale's yuv420p -> rgb24,
+  luma -> gray16le) in Warp kernels.
+- ``resize``: nearest-exact resizing as the seed's ``F.interpolate`` does it.
+"""
+
+from .loader import DECODERS, VideoLoader
+from .loaders import OBS_LOADER_MAP, DepthVideoLoader, RGBVideoLoader, SegVideoLoader
+from .nvdec import FRAMES_IN_FLIGHT, hw_frame_planes, open_nvdec
+from .nvdec import _NOTICES as _NOTICES
+from .nvdec import _hw_accels as _hw_accels
+from .nvdec import _open_on_device as _open_on_device
+from .resize import nearest_exact_index
+from .tables import gray16_table, luma_bits, yuv_rgb_tables
+from .writer import create_video_writer, write_video
+
+__all__ = [
+    "DECODERS",
+    "FRAMES_IN_FLIGHT",
+    "OBS_LOADER_MAP",
+    "DepthVideoLoader",
+    "RGBVideoLoader",
+    "SegVideoLoader",
+    "VideoLoader",
+    "create_video_writer",
+    "gray16_table",
+    "hw_frame_planes",
+    "luma_bits",
+    "nearest_exact_index",
+    "open_nvdec",
+    "write_video",
+    "yuv_rgb_tables",
+]
