@@ -1,6 +1,7 @@
-"""Benchmarks: the seed's torch code paths (``reference``) against warp-obs, side by side in
-one process. Installed as ``warp_obs.bench``; run with ``warp-obs bench`` or
-``python -m warp_obs.bench.<name>``."""
+"""The user-facing benchmarks (bench/README.md): warp-obs against the seed's torch code paths
+(``reference``), side by side in one process. Installed as ``warp_obs.bench``; run with
+``warp-obs bench`` or ``python -m warp_obs.bench.<name>``. The tuning tools of bench/tools/ are
+not installed."""
 
 from __future__ import annotations
 

@@ -8,7 +8,11 @@ so its frames/s (the summary's: every frame over the run's wall time, the worker
 CUDA contexts and Warp's module loads included) is what a job of that many episodes gets.
 
     python -m warp_obs.bench.cli_workers [--frames 1000] [--episodes 16] [--at-once 1 auto 8]
-        [--decoder cpu mixed nvdec] [--device cuda] [--data DIR [--source-episode ID]] [--no-reference]
+        [--decoder cpu mixed nvdec] [--device cuda] [--data DIR [--source-episode ID]]
+        [--detail 0.3 --preset default] [--no-reference] [--record [PATH]]
+
+``--detail``/``--preset``: the look of the episode it writes (bench/e2e.py); with
+``--source-episode`` give those of the episode copied, which its records then name.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import time
 import torch
 
 from . import reference as ref
-from .common import best_device
+from .common import add_episode_args, add_record_arg, best_device, card, episode_style, record, record_path
 
 FIRST = 100
 SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d.]+) frames/s")
@@ -57,8 +61,10 @@ def main(argv=None) -> list:
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
     p.add_argument("--source-episode", type=int, default=None,
-                   help="copy this episode of --data (e.g. bench/e2e_workers.py's 10) instead of writing one")
+                   help="copy this episode of --data (e.g. 10, the episode bench/e2e.py writes) instead of writing one")
     p.add_argument("--no-reference", action="store_true", help="skip the seed's path")
+    add_episode_args(p)
+    add_record_arg(p)
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import parquet_rows
@@ -66,14 +72,15 @@ def main(argv=None) -> list:
     from warp_obs.demo.synthetic import copy_episode, write_episode
 
     dev = torch.device(a.device) if a.device else best_device()
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
+    name = card(dev)
     folder = a.data or tempfile.mkdtemp(prefix="warp-obs-cli-")
     ids = list(range(FIRST, FIRST + a.episodes))
     if a.source_episode is not None:
         copy_episode(folder, a.source_episode, [FIRST])
     elif not os.path.exists(EpisodePaths.of(folder, 0, FIRST).parquet):
         t0 = time.perf_counter()
-        write_episode(folder, frames=a.frames, episode_id=FIRST, device="cuda:0" if dev.type == "cuda" else "cpu")
+        write_episode(folder, frames=a.frames, episode_id=FIRST, device="cuda:0" if dev.type == "cuda" else "cpu",
+                      **episode_style(a))
         print(f"wrote a {a.frames}-frame synthetic episode in {time.perf_counter() - t0:.1f} s", flush=True)
     copy_episode(folder, FIRST, ids[1:])
     frames = parquet_rows(EpisodePaths.of(folder, 0, FIRST).parquet)
@@ -98,6 +105,12 @@ def main(argv=None) -> list:
             line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "
                     f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed} | {dev} ({name})")
+            if a.record is not None:
+                params = dict(episodes=a.episodes, frames=frames, workers=auto if k == "auto" else int(k),
+                              decoder=decoder, detail=a.detail, preset=a.preset)
+                record("cli workers", params, frames / t_ref if t_ref else None, r["rate"], unit="frames/s",
+                       path=record_path(a.record), reference_name="the seed's path, one episode" if t_ref else None,
+                       device=dev)
         print(line, flush=True)
         lines.append(line)
     return lines

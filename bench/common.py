@@ -1,16 +1,24 @@
-"""Timing and synthetic R1Pro inputs shared by the benchmarks."""
+"""What the benchmarks share: timing (CUDA events after a warm-up on GPU), the card's name, the
+line each prints, and the results record (``--record``). The synthetic R1Pro inputs are the
+package's (``warp_obs.demo.obs``), re-exported here."""
 
 from __future__ import annotations
 
 import contextlib
+import datetime
+import json
+import os
+import pathlib
+import shlex
 import statistics
+import subprocess
+import sys
 import time
+from typing import Optional
 
 import torch
 
-from warp_obs.constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, downsampled_size, scaled_intrinsics
-
-PCD_RANGE = DEFAULT_PCD_RANGE
+from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs  # noqa: F401 (the benchmarks')
 
 
 @contextlib.contextmanager
@@ -104,39 +112,150 @@ def graph_time(fn, device: torch.device, repeats: int = 10) -> float:
 
 
 def device_name(dev: torch.device) -> str:
-    return f"{dev} ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else f"{dev} (cpu)"
+    """The device and its card, for a benchmark's line: "cuda (NVIDIA H100 80GB HBM3)"."""
+    return f"{dev} ({card(dev)})"
 
 
-def _ratio(downsample_ratio, cam_id: str) -> int:
-    # one ratio for every camera, or a {camera id: ratio} dict (the online case: 240 x 240 each)
-    return downsample_ratio[cam_id] if isinstance(downsample_ratio, dict) else downsample_ratio
+# ---- results records: one JSON line a figure, appended to bench/results.jsonl ----------------
+
+# where ``--record`` without a path appends: the checkout's results file (a wheel has none: the
+# working directory's then, never a file inside site-packages)
+RESULTS = pathlib.Path(__file__).resolve().with_name("results.jsonl")
+UNITS = ("s", "frames/s", "MiB")
+HIGHER_IS_BETTER = ("frames/s",)
 
 
-def r1pro_intrinsics(downsample_ratio: int | dict = 4) -> dict:
-    out = {}
-    for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
-        out[name] = torch.from_numpy(scaled_intrinsics(cam_id, _ratio(downsample_ratio, cam_id)))
-    return out
+def default_results_path() -> pathlib.Path:
+    return RESULTS if RESULTS.exists() else pathlib.Path.cwd() / "warp-obs-results.jsonl"
 
 
-def synthetic_r1pro_obs(frames: int, device: torch.device, downsample_ratio: int | dict = 4, seed: int = 0) -> dict:
-    """Random R1Pro frames shaped as rgbd_vid_to_pcd feeds them: rgb (B, 3, H, W) uint8 moved to
-    (B, H, W, 3) (a strided view), depth (B, H, W) float32, cam_rel_poses (B, 21)."""
-    g = torch.Generator().manual_seed(seed)
-    obs = {}
-    poses = []
-    for cam_id, name in ROBOT_CAMERA_NAMES["R1Pro"].items():
-        H, W = downsampled_size(cam_id, _ratio(downsample_ratio, cam_id))
-        rgb = torch.randint(0, 256, (frames, 3, H, W), generator=g, dtype=torch.uint8)
-        obs[f"{name}::rgb"] = rgb.to(device).movedim(-3, -1)
-        obs[f"{name}::depth_linear"] = (torch.rand((frames, H, W), generator=g) * 3.0 + 0.2).to(device)
-        # cameras look forward-down from about 1.2 m: quaternion of a pitch near 35 degrees
-        pitch = 0.6 + 0.05 * torch.randn(frames, generator=g)
-        q = torch.stack([torch.zeros(frames), torch.sin(pitch / 2), torch.zeros(frames), torch.cos(pitch / 2)], -1)
-        t = torch.tensor([0.1, 0.0, 1.2]) + 0.05 * torch.randn(frames, 3, generator=g)
-        poses.append(torch.cat([t, q], -1))
-    obs["cam_rel_poses"] = torch.cat(poses, -1).float().to(device)
-    return obs
+def add_record_arg(p) -> None:
+    """``--record [PATH]``: append the run's headline figures to PATH (bench/results.jsonl by
+    default). Off unless given: a benchmark writes nothing into the checkout unless asked."""
+    p.add_argument("--record", nargs="?", const="", default=None, metavar="PATH",
+                   help="append the headline figures as JSON lines to PATH (default: bench/results.jsonl)")
+
+
+def record_path(value: Optional[str]) -> Optional[pathlib.Path]:
+    """``--record``'s value as a path: None (not recording), "" (the default file) or a path."""
+    if value is None:
+        return None
+    return pathlib.Path(value) if value else default_results_path()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo) and this machine's CPU count."""
+    name = None
+    with contextlib.suppress(OSError):
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    return f"{name or 'CPU'} ({os.cpu_count()} cores)"
+
+
+def card(device: Optional[torch.device] = None) -> str:
+    """What ran the figures: the GPU's name for a CUDA device, the CPU's model for a CPU device;
+    with no device (a benchmark of host work, or of processes it starts), the first GPU where
+    there is one, else the CPU."""
+    if device is None:
+        device = best_device()
+    device = torch.device(device)
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model()
+
+
+def driver() -> Optional[str]:
+    """The NVIDIA driver's version (nvidia-smi), None without one."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    lines = out.stdout.strip().splitlines()
+    return lines[0].strip() if out.returncode == 0 and lines else None
+
+
+def commit() -> Optional[str]:
+    """The checkout's commit (``git rev-parse --short HEAD``, "-dirty" after it where tracked
+    files differ from it), else the installed package's version ("warp-obs 0.1.0"), else None."""
+    root = pathlib.Path(__file__).resolve().parent.parent
+    git = ["git", "-C", str(root)]
+    try:
+        # only a checkout's bench/ lies beside pyproject.toml (an installed copy lies in
+        # site-packages/warp_obs, which some other repository may hold)
+        out = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=30) \
+            if (root / "pyproject.toml").exists() else None
+        if out is not None and out.returncode == 0 and out.stdout.strip():
+            dirty = subprocess.run([*git, "diff", "--quiet", "HEAD"], capture_output=True, timeout=60).returncode
+            return out.stdout.strip() + ("-dirty" if dirty == 1 else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        from importlib.metadata import version
+
+        return f"warp-obs {version('warp-obs')}"
+    except Exception:  # not installed: nothing names the code
+        return None
+
+
+def ratio(reference: Optional[float], warp_obs: float, unit: str = "s") -> Optional[float]:
+    """How many times better warp-obs is: reference / warp-obs for a time or a size, warp-obs /
+    reference for a rate; None without a reference."""
+    if reference is None or not warp_obs or not reference:
+        return None
+    r = warp_obs / reference if unit in HIGHER_IS_BETTER else reference / warp_obs
+    return float(f"{r:.4g}")
+
+
+def command_line() -> str:
+    """This process's command as typed: ``python -m warp_obs.bench.fused --device cuda``."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    head = sys.argv[0] if sys.argv else ""
+    if spec is not None and spec.name and spec.name != "__main__":
+        words = ["python", "-m", spec.name.removesuffix(".__main__")]
+    else:
+        words = ["python", head] if head.endswith(".py") or head.startswith("-") else [os.path.basename(head)]
+    return shlex.join(words + sys.argv[1:])
+
+
+def _figure(v):
+    return None if v is None else float(f"{v:.6g}")
+
+
+def record(benchmark: str, params: dict, reference: Optional[float], warp_obs: float, *,
+           path: Optional[pathlib.Path], unit: str = "s", reference_name: Optional[str] = None,
+           extra: Optional[dict] = None, device: Optional[torch.device] = None,
+           command: Optional[str] = None) -> dict:
+    """One results record: date (UTC), commit, card, driver, the benchmark, its parameters, the
+    reference's and warp-obs' figures in ``unit`` (seconds, frames/s or MiB), their ratio
+    (``ratio``), other figures of the run in the same unit (``extra``) and the command. Appended
+    to ``path`` as one JSON line; ``path`` None: returned only."""
+    if unit not in UNITS:
+        raise ValueError(f"unit: expected one of {', '.join(UNITS)}, got {unit!r}")
+    gpu = torch.device(device).type == "cuda" if device is not None else torch.cuda.is_available()
+    rec = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": commit(),
+        "card": card(device),
+        "driver": driver() if gpu else None,
+        "cpus": os.cpu_count(),
+        "benchmark": benchmark,
+        "parameters": params,
+        "unit": unit,
+        "reference_name": reference_name,
+        "reference": _figure(reference),
+        "warp_obs": _figure(warp_obs),
+        "ratio": ratio(reference, warp_obs, unit),
+        "extra": {k: _figure(v) for k, v in (extra or {}).items() if v is not None},
+        "command": command if command is not None else command_line(),
+    }
+    if path is not None:
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        print(f"recorded {benchmark} in {path}", flush=True)
+    return rec
 
 
 def report(name: str, ref_s: float, ours_s: float, extra: str = "") -> str:

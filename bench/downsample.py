@@ -1,8 +1,14 @@
-"""Farthest point sampling and random sampling, warp-obs against the references in one run:
-the seed's randperm loop, a plain batched torch FPS, torch_cluster.fps and fpsample when
-importable (neither is a dependency).
+"""Farthest point sampling and random sampling of B clouds of 61,200 points (500 on CUDA; on the
+CPU 1 for FPS, 20 for random sampling) to 4,096, warp-obs against the references in one run:
+for FPS a plain batched torch FPS (its indices compared), and where importable torch_cluster.fps
+(the seed's, on CUDA) and fpsample (on the CPU; neither is a dependency); for random sampling
+the seed's randperm loop.
 
     python -m warp_obs.bench.downsample [--device D] [--clouds B] [--only fps|random]
+        [--torch-cluster-src DIR] [--record [PATH]]
+
+``--torch-cluster-src``: torch_cluster's sdist, its FPS operator built from it where
+torch_cluster is not installed (bench/tc_fps.py).
 """
 
 from __future__ import annotations
@@ -14,13 +20,11 @@ import numpy as np
 import torch
 
 import warp_obs as wo
-from warp_obs import _plans
-from warp_obs import downsample as ds
 from warp_obs.downsample import sample_without_replacement
 
 from . import reference as ref
-from .common import (PCD_RANGE, best_device, device_name, graph_time, r1pro_intrinsics, report, setting,
-                     synthetic_r1pro_obs, timeit)
+from .common import (PCD_RANGE, add_record_arg, best_device, device_name, graph_time, r1pro_intrinsics, record,
+                     record_path, report, synthetic_r1pro_obs, timeit)
 
 
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
@@ -51,13 +55,16 @@ def _fpsample():
         return None
 
 
-def _torch_cluster_fps():
+def _torch_cluster_fps(src: str | None = None):
     from .tc_fps import torch_cluster_fps
 
-    return torch_cluster_fps()
+    return torch_cluster_fps(src)
 
 
-def run(frames: int | None = None, device: str | None = None, repeats: int = 5, only: str | None = None) -> list[str]:
+def run(frames: int | None = None, device: str | None = None, repeats: int = 5, only: str | None = None,
+        record_to=None, torch_cluster_src: str | None = None) -> list[str]:
+    """The benchmark's lines; ``record_to``: a results file to append its figures to (None: none);
+    ``torch_cluster_src``: torch_cluster's sdist for its FPS where it is not installed."""
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     lines = []
@@ -70,7 +77,9 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
         obs = synthetic_r1pro_obs(B, dev)
         fused = wo.process_fused_point_cloud(obs, r1pro_intrinsics(), PCD_RANGE)
         clouds["fused synthetic R1Pro frame"] = fused[..., 3:].contiguous()
+    tc = _torch_cluster_fps(torch_cluster_src) if only != "random" and dev.type == "cuda" else None
     for name, xyz in clouds.items():
+        others = {}
         ours = timeit(lambda: wo.farthest_point_sampling(xyz, M, random_start=False), dev, repeats, warmup=1)
         # plain batched torch FPS: one full pass per step (slow: timed once)
         _sync(dev)
@@ -81,107 +90,43 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5, 
         a = wo.farthest_point_sampling(xyz, M, random_start=False)
         agree = (a == b).float().mean().item()
         extra = f" | {B} x {N} -> {M} on {device_name(dev)}, indices equal to torch FPS {agree:.1%}"
-        tc = _torch_cluster_fps()
-        if tc is not None and dev.type == "cuda":
+        if tc is not None:
             flat = xyz.reshape(-1, 3)
             batch = torch.arange(B, device=dev).repeat_interleave(N)
-            t_tc = timeit(lambda: tc(flat, batch, ratio=M / N, random_start=False), dev, repeats, warmup=1)
+            t_tc = others["torch_cluster.fps"] = timeit(lambda: tc(flat, batch, ratio=M / N, random_start=False), dev,
+                                                        repeats, warmup=1)
             extra += f"; torch_cluster.fps {t_tc * 1e3:.1f} ms ({t_tc / ours:.1f}x slower than warp-obs)"
         fs = _fpsample()
         if fs is not None and dev.type == "cpu" and B == 1:
             pts = xyz[0].cpu().numpy()
-            t_fs = timeit(lambda: fs.bucket_fps_kdline_sampling(pts, M, h=7), dev, repeats, warmup=1)
+            t_fs = others["fpsample"] = timeit(lambda: fs.bucket_fps_kdline_sampling(pts, M, h=7), dev, repeats,
+                                               warmup=1)
             extra += f"; fpsample bucket_fps_kdline {t_fs * 1e3:.1f} ms (warp-obs / fpsample = {ours / t_fs:.2f})"
         lines.append(report(f"FPS ({name})", t_ref, ours, extra))
+        if record_to is not None:
+            cloud = "fused R1Pro frames" if name.startswith("fused") else "surface clouds"
+            record("fps", dict(clouds=B, points=N, num=M, cloud=cloud), t_ref, ours, path=record_to,
+                   reference_name="plain torch FPS", extra=others, device=dev)
     if only == "fps":
         return lines
     # random sampling without replacement
     pcd = torch.zeros(B if dev.type == "cuda" else 20, N, 6, device=dev)
     t_ref = timeit(lambda: ref.downsample_pcd_random(pcd, M), dev, repeats)
     ours = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-    idx_only = timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)
-    with _plans.disabled():  # the same call run in full every time (CUDA's call is replayed: _plans)
-        full = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-    extra = f" | run in full every call {full * 1e3:.3f} ms; indices alone {idx_only * 1e3:.3f} ms"
+    others = {"indices alone": timeit(lambda: sample_without_replacement(pcd.shape[0], N, M, 0, dev), dev, repeats)}
+    extra = f" | indices alone {others['indices alone'] * 1e3:.3f} ms"
     if dev.type == "cuda":
         try:
-            t_graph = graph_time(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, 20)
-            extra += f"; the call replayed as a CUDA graph {t_graph * 1e3:.3f} ms"
+            others["CUDA graph"] = graph_time(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, 20)
+            extra += f"; the call replayed as a CUDA graph {others['CUDA graph'] * 1e3:.3f} ms"
         except Exception as exc:  # report it, and keep the run's other figures
             extra += f"; CUDA graph failed: {type(exc).__name__}: {exc}"
-        for other in ("bucket", "fused"):
-            if other != ds.CUDA_SORT:
-                with setting(ds, "CUDA_SORT", other):
-                    t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-                extra += f"; the call with the {other!r} ordering {t * 1e3:.3f} ms"
-        if ds.CUDA_SORT == "fused":
-            with setting(ds, "FUSED_GATHER", not ds.FUSED_GATHER):
-                t = timeit(lambda: wo.downsample_pcd(pcd, M, use_fps=False, seed=0), dev, repeats)
-            extra += f"; the call with the gather {'in a launch of its own' if ds.FUSED_GATHER else 'in the sample'}" \
-                f" {t * 1e3:.3f} ms"
-        extra += f"; the indices by each candidate ordering (default {ds._auto_sort(dev)!r}): " + \
-            ", ".join(_sort_sweep(pcd.shape[0], N, M, dev, repeats))
     extra += f", on {device_name(dev)}"
     lines.append(report(f"random sampling {pcd.shape[0]} x {N} -> {M}", t_ref, ours, extra))
+    if record_to is not None:
+        record("random sampling", dict(clouds=pcd.shape[0], points=N, num=M), t_ref, ours, path=record_to,
+               reference_name="the seed's randperm loop", extra=others, device=dev)
     return lines
-
-
-def _sort_sweep(B: int, N: int, M: int, dev: torch.device, repeats: int) -> list:
-    """The indices alone, by every candidate ordering, and the one-launch form at other block
-    widths (its lanes a cloud), each checked against the default's indices."""
-    from warp_obs import _torch as tb
-    from warp_obs.kernels import bucketsort, samplesort
-    from warp_obs.kernels.pointcloud import vec6
-    from warp_obs.kernels.sampling import CAP
-
-    want = sample_without_replacement(B, N, M, 0, dev)
-    out = []
-    for sort in ("bucket", "fused", "tile", "torch"):
-        t = timeit(lambda: sample_without_replacement(B, N, M, 0, dev, sort=sort), dev, repeats)
-        same = torch.equal(sample_without_replacement(B, N, M, 0, dev, sort=sort), want)
-        out.append(f"{sort} {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
-    keys = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
-    cursor = torch.empty((B, int(bucketsort.NB)), dtype=torch.int32, device=dev)
-    ordered = torch.empty((B, int(CAP)), dtype=torch.int64, device=dev)
-    limits = torch.empty(B, dtype=torch.int64, device=dev)
-    idx = torch.empty((B, M), dtype=torch.int64, device=dev)
-    args = [tb.as_warp(a) for a in (keys, cursor, ordered, limits, idx)]
-    for width in (128, 256, 512, 1024):
-        def run():
-            samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), block_dim=width)
-        try:
-            t = timeit(run, dev, repeats)
-            same = torch.equal(idx, want)
-            out.append(f"fused launched alone at {width} lanes {t * 1e3:.3f} ms{'' if same else ' (INDICES DIFFER)'}")
-        except Exception as exc:  # a width the device refuses: report it, keep the others
-            out.append(f"fused at {width} lanes failed: {type(exc).__name__}: {exc}")
-    rows = torch.randn((B, N, 6), device=dev)
-    points = torch.empty((B, M, 6), device=dev)
-    gather = dict(src=tb.as_warp(rows, dtype=vec6), points=tb.as_warp(points, dtype=vec6))
-    want_rows = rows.gather(1, want.unsqueeze(-1).expand(B, M, 6))
-    try:  # the uncapped kernel at its module's width: a form the registers may refuse (session 23's mask form)
-        t = timeit(lambda: samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev),
-                                                           block_dim=samplesort.BLOCK_DIM, **gather), dev, repeats)
-        same = torch.equal(idx, want) and torch.equal(points, want_rows)
-        out.append(f"fused launched alone at {samplesort.BLOCK_DIM} lanes with the gather {t * 1e3:.3f} ms"
-                   f"{'' if same else ' (ROWS DIFFER)'}")
-    except Exception as exc:
-        out.append(f"fused at {samplesort.BLOCK_DIM} lanes with the gather failed: {type(exc).__name__}: {exc}")
-    for bounds in samplesort.BOUNDED:  # registers capped so that more blocks share an SM (the default first)
-        for how, kw in (("", {}), (" with the gather", gather)):
-            points.zero_()
-            idx.zero_()
-
-            def run():
-                samplesort.launch_sample_sorted(0, N, *args, tb.wp_device(dev), tb.wp_stream(dev), bounds=bounds, **kw)
-            try:
-                t = timeit(run, dev, repeats)
-                same = torch.equal(idx, want) and (not kw or torch.equal(points, want_rows))
-                out.append(f"fused at {bounds[0]} lanes, {bounds[1]} blocks an SM{how} {t * 1e3:.3f} ms"
-                           f"{'' if same else ' (DIFFER)'}")
-            except Exception as exc:
-                out.append(f"fused at {bounds} failed: {type(exc).__name__}: {exc}")
-    return out
 
 
 def main(argv=None):
@@ -189,8 +134,11 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--clouds", type=int, default=None)
     p.add_argument("--only", choices=("fps", "random"), default=None)
+    p.add_argument("--torch-cluster-src", default=None, metavar="DIR",
+                   help="torch_cluster's sdist: its FPS operator built from it where torch_cluster is not installed")
+    add_record_arg(p)
     a = p.parse_args(argv)
-    run(a.clouds, a.device, only=a.only)
+    run(a.clouds, a.device, only=a.only, record_to=record_path(a.record), torch_cluster_src=a.torch_cluster_src)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ and writes one batch while the job computes the next, so its rate is a ceiling f
 at a time; the batch it is given last is not overlapped (the tail). Frames are a fused cloud's
 layout (xyz in metres, rgb in [0, 1]) from a seeded generator.
 
-    python -m warp_obs.bench.h5_write [--frames 1000] [--batch 500] [--points 4096]
+    python -m warp_obs.bench.h5_write [--frames 1000] [--batch 500] [--points 4096] [--record [PATH]]
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import h5py
 import numpy as np
 
 from warp_obs.behavior.h5writer import EpisodeWriter
+
+from .common import add_record_arg, card, record, record_path
 
 
 def frames(n: int, points: int, seed: int = 0) -> np.ndarray:
@@ -54,7 +56,9 @@ def time_seed_way(path: str, data: np.ndarray, chunk: int = 10) -> float:
     return time.perf_counter() - t0
 
 
-def run(n: int = 1000, batch: int = 500, points: int = 4096, rounds: int = 2) -> list:
+def run(n: int = 1000, batch: int = 500, points: int = 4096, rounds: int = 2, record_to=None) -> list:
+    """The benchmark's lines, a round each (the first also starts the writer process);
+    ``record_to``: a results file to append its figures to (None: none)."""
     data = frames(n, points)
     folder = tempfile.mkdtemp(prefix="warp-obs-h5-")
     lines = []
@@ -72,9 +76,13 @@ def run(n: int = 1000, batch: int = 500, points: int = 4096, rounds: int = 2) ->
                     + "/".join(f"{w:.2f}" for w in t["writes"]) + f", close (last batch + fsync) {t['close']:.2f}; "
                     f"compressed to {os.path.getsize(path) / data.nbytes:.0%}) | "
                     f"seed's way (h5py in the caller, no overlap) "
-                    f"{n / seed:.0f} frames/s ({seed:.2f} s)")
+                    f"{n / seed:.0f} frames/s ({seed:.2f} s) | {card()}")
             print(line, flush=True)
             lines.append(line)
+            if record_to is not None:
+                record("h5 write", dict(frames=n, batch=batch, points=points, round=r + 1), n / seed,
+                       n / t["total"], unit="frames/s", path=record_to,
+                       reference_name="the seed's way: h5py in the caller")
     finally:
         import shutil
 
@@ -88,8 +96,9 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=500)
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--rounds", type=int, default=2)
+    add_record_arg(p)
     a = p.parse_args(argv)
-    run(a.frames, a.batch, a.points, a.rounds)
+    run(a.frames, a.batch, a.points, a.rounds, record_to=record_path(a.record))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 same resources (Ray limited to the CPUs, and GPUs, the plain job uses): frames/s of each and
 Ray's overhead per episode, as a share of an episode's time (goal: under 5%).
 
-    python -m warp_obs.bench.ray_job [--episodes 4] [--frames 150] [--data DIR] [--gpus 0|1]
+    python -m warp_obs.bench.ray_job [--episodes 4] [--frames 150] [--data DIR] [--gpus 0|1] [--record [PATH]]
 
 Ray's workers are started and warmed (imports, kernel cache) before the timed run, as they
 are once per worker on a cluster; the cold figure is printed too.
@@ -17,6 +17,8 @@ import time
 
 import torch
 
+from .common import add_record_arg, record, record_path
+
 
 def _write(data: str, episodes, frames: int) -> None:
     from warp_obs.behavior.offline import EpisodePaths
@@ -30,8 +32,9 @@ def _write(data: str, episodes, frames: int) -> None:
 
 
 def run(frames: int | None = None, device: str | None = None, episodes: int = 4, data: str | None = None,
-        gpus: int | None = None) -> list[str]:
-    """``frames`` per episode (150); ``device`` "cpu" or "cuda" picks Ray's GPUs (0 or 1)."""
+        gpus: int | None = None, record_to=None) -> list[str]:
+    """``frames`` per episode (150); ``device`` "cpu" or "cuda" picks Ray's GPUs (0 or 1);
+    ``record_to``: a results file to append the figures to (None: none)."""
     import ray
 
     import warp_obs as wo
@@ -82,6 +85,9 @@ def run(frames: int | None = None, device: str | None = None, episodes: int = 4,
             f"first pass (worker start, imports, kernel load) took {t_cold:.1f} s; warm pass task times "
             f"{', '.join(f'{t:.2f}' for t in task_s)} s against {t_plain / episodes:.2f} s an episode in the plain job")
     print(line, flush=True)
+    if record_to is not None:
+        record("ray job", dict(episodes=episodes, frames=frames, gpus=gpus), n_frames / t_plain, n_frames / t_ray,
+               unit="frames/s", path=record_to, reference_name="the plain job", device=torch.device(device))
     return [line]
 
 
@@ -91,8 +97,9 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--data", default=None, help="reuse (or create) the synthetic episodes in this folder")
     p.add_argument("--gpus", type=int, default=None, help="GPUs for Ray (default: 1 if CUDA, else 0)")
+    add_record_arg(p)
     a = p.parse_args(argv)
-    run(a.frames, None, a.episodes, a.data, a.gpus)
+    run(a.frames, None, a.episodes, a.data, a.gpus, record_to=record_path(a.record))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
-"""instance_to_bbox (the seed's per-id loops vs one Warp pass) and instance_to_semantic
-(torch's table indexing vs the Warp lookup kernel, with GB/s against a device copy).
+"""instance_to_bbox (the seed's per-id loops vs one Warp pass) and instance_to_semantic (the
+seed's whole function vs the Warp lookup kernel, with GB/s against a device copy), after
+checking both give the same result.
 
-    python -m warp_obs.bench.segmentation [--device D]
+    python -m warp_obs.bench.segmentation [--device D] [--frames 500] [--record [PATH]]
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import torch
 import warp_obs as wo
 
 from . import reference as ref
-from .common import best_device, device_name, report, timeit
+from .common import add_record_arg, best_device, device_name, record, record_path, report, timeit
 
 
 def _ids(frames, H, W, n_ids, device, seed=0):
@@ -24,7 +25,8 @@ def _ids(frames, H, W, n_ids, device, seed=0):
     return torch.tensor(img, dtype=torch.int64, device=device)
 
 
-def run(frames: int | None = None, device: str | None = None, repeats: int = 5) -> list[str]:
+def run(frames: int | None = None, device: str | None = None, repeats: int = 5, record_to=None) -> list[str]:
+    """The benchmark's lines; ``record_to``: a results file to append its figures to (None: none)."""
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
     lines = []
@@ -38,6 +40,9 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
     t_tensor = timeit(lambda: wo.instance_to_bbox_tensor(obs, mapping, unique), dev, repeats)
     lines.append(report("instance_to_bbox 100x180x180, 40 ids", t_ref, t_list,
                         f" | tensor variant {t_tensor * 1e3:.3f} ms ({t_ref / t_tensor:.0f}x), on {device_name(dev)}"))
+    if record_to is not None:
+        record("instance_to_bbox", dict(frames=100, size="180x180", ids=40), t_ref, t_list, path=record_to,
+               reference_name="the seed's per-id loops", extra={"tensor variant": t_tensor}, device=dev)
     # semantic lookup: 500x180x180 ids
     n = frames or (500 if dev.type == "cuda" else 50)
     obs = _ids(n, 180, 180, 40, dev)
@@ -59,6 +64,10 @@ def run(frames: int | None = None, device: str | None = None, repeats: int = 5) 
                         f" | torch indexing a prebuilt table alone {t_index * 1e3:.3f} ms "
                         f"(ours {t_index / t_ours:.2f}x faster than it); {moved / t_ours / 1e9:.0f} GB/s "
                         f"vs device copy {moved / copy_s / 1e9:.0f} GB/s, on {device_name(dev)}"))
+    if record_to is not None:
+        record("instance_to_semantic", dict(frames=n, size="180x180", ids=40), t_ref, t_ours, path=record_to,
+               reference_name="the seed's whole function", extra={"torch indexing a prebuilt table": t_index},
+               device=dev)
     return lines
 
 
@@ -66,8 +75,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--device", default=None)
     p.add_argument("--frames", type=int, default=None)
+    add_record_arg(p)
     a = p.parse_args(argv)
-    run(a.frames, a.device)
+    run(a.frames, a.device, record_to=record_path(a.record))
 
 
 if __name__ == "__main__":

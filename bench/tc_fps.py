@@ -1,12 +1,13 @@
 """torch_cluster.fps, the seed's FPS, built from the FPS sources of its sdist alone.
 
 torch_cluster has no wheel for every torch, and its full sdist build (nine operators, CUDA)
-takes longer than a GPU call can wait. The benchmarks need only ``fps``: this JIT-builds
+takes many minutes. The benchmarks need only ``fps``: this JIT-builds
 ``csrc/fps.cpp``, ``csrc/cpu/fps_cpu.cpp`` and, with CUDA, ``csrc/cuda/fps_cuda.cu`` through
 ``torch.utils.cpp_extension`` (which registers ``torch.ops.torch_cluster.fps`` on load), and
 calls the operator as ``torch_cluster.fps`` does for a batch vector.
 
-    WARP_OBS_TORCH_CLUSTER_SRC=/path/to/torch_cluster-1.6.3 python -m warp_obs.bench.downsample
+    python -m warp_obs.bench.downsample --torch-cluster-src /path/to/torch_cluster-1.6.3
+    python -m warp_obs.bench.online --torch-cluster-src /path/to/torch_cluster-1.6.3
     python -m warp_obs.bench.tc_fps /path/to/torch_cluster-1.6.3   # build (and cache) only
 """
 
@@ -51,8 +52,8 @@ def fps(src: torch.Tensor, batch: torch.Tensor, ratio: float, random_start: bool
     return torch.ops.torch_cluster.fps(src, ptr, r, random_start)
 
 
-def torch_cluster_fps() -> Optional[Callable]:
-    """torch_cluster.fps where importable, else the JIT build from $WARP_OBS_TORCH_CLUSTER_SRC,
+def torch_cluster_fps(src: Optional[str] = None) -> Optional[Callable]:
+    """torch_cluster.fps where importable, else the JIT build from the sdist folder ``src``,
     else None."""
     try:
         from torch_cluster import fps as tc
@@ -60,7 +61,6 @@ def torch_cluster_fps() -> Optional[Callable]:
         return tc
     except ImportError:
         pass
-    src = os.environ.get("WARP_OBS_TORCH_CLUSTER_SRC")
     if not src:
         return None
     try:

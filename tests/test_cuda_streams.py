@@ -12,7 +12,7 @@ BOUNDS = DEFAULT_PCD_RANGE
 
 
 def _obs(frames=8):
-    from warp_obs.bench.common import r1pro_intrinsics, synthetic_r1pro_obs
+    from warp_obs.demo.obs import r1pro_intrinsics, synthetic_r1pro_obs
 
     obs = synthetic_r1pro_obs(frames, torch.device("cuda"))
     intr = {k: v.cuda() for k, v in r1pro_intrinsics().items()}
@@ -72,7 +72,7 @@ def test_fps_and_sampling_on_a_side_stream():
 
 def test_online_step_with_fps_graph_captures():
     # the online policy step (B = 1 -> the grid FPS kernel) captured once, replayed on new inputs
-    from warp_obs.bench.common import synthetic_r1pro_obs
+    from warp_obs.demo.obs import synthetic_r1pro_obs
 
     obs, intr = _obs(frames=1)
     static = {k: v.clone() for k, v in obs.items()}

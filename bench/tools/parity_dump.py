@@ -1,8 +1,8 @@
 """CPU against CUDA, stage by stage, across machines: dump the online step's stages on one
 device, compare them with the same stages computed on another.
 
-    python -m warp_obs.bench.parity_dump --device cuda --out cuda.npz   # on the GPU node
-    python -m warp_obs.bench.parity_dump --device cpu --compare cuda.npz  # here
+    python bench/tools/parity_dump.py --device cuda --out cuda.npz     # on a GPU node
+    python bench/tools/parity_dump.py --device cpu --compare cuda.npz  # on any machine
 
 The stages: the folded camera transforms (rot, pos), the fused cropped cloud, FPS from a fixed
 start on that cloud, and the whole sampled step. For each, the number of differing values and
@@ -17,10 +17,9 @@ import numpy as np
 import torch
 
 import warp_obs as wo
+from warp_obs._fusion import camera_to_base
+from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 from warp_obs.downsample import run_fps
-from warp_obs.pointcloud import _camera_to_base
-
-from .common import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 
 RATIOS = {"head": 3, "left_wrist": 2, "right_wrist": 2}
 
@@ -31,9 +30,9 @@ def stages(device: torch.device) -> dict:
     obs = {k: v.to(device) for k, v in obs.items()}
     K = r1pro_intrinsics(RATIOS)
     out = {}
-    rot, pos = _camera_to_base(obs["cam_rel_poses"].reshape(1, -1).float(),
-                               torch.stack([torch.as_tensor(k, dtype=torch.float32) for k in K.values()]).to(device),
-                               device)
+    rot, pos = camera_to_base(obs["cam_rel_poses"].reshape(1, -1).float(),
+                              torch.stack([torch.as_tensor(k, dtype=torch.float32) for k in K.values()]).to(device),
+                              device)
     for i, cam in enumerate(K):
         out[f"rot.{cam}"], out[f"pos.{cam}"] = rot[i].cpu().numpy(), pos[i].cpu().numpy()
     cloud = wo.process_fused_point_cloud(obs, K, PCD_RANGE)

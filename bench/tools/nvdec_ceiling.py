@@ -4,13 +4,11 @@ decoded and dropped (no kernel, no copy), by NVDEC (PyAV's CUDA hwaccel, the loa
 opening) or by the CPU (FFmpeg's frame threads, as the loaders). It bounds the job: no NVDEC
 run of ``rgbd_vid_to_pcd`` can pass what the engines give here, and CPU decoding's job cannot
 pass its own line. Each process also reports its CPU seconds over the timed window, so the
-CPU cost of an episode frame is read beside the rate. ``--sched`` runs each case under each
-``WARP_OBS_CUDA_SCHED`` (how host threads wait for the GPU: the driver's spin, or blocking).
+CPU cost of an episode frame is read beside the rate.
 
-    python -m warp_obs.bench.nvdec_ceiling --episode DIR [--procs 1 4 8] [--decoders nvdec cpu]
-        [--sched auto blocking]
+    python bench/tools/nvdec_ceiling.py --episode DIR [--procs 1 4 8] [--decoders nvdec cpu] [--record [PATH]]
 
-DIR holds a synthetic episode 10 (``bench/e2e_workers.py --data DIR`` writes it).
+DIR holds a synthetic episode 10 (``bench/tools/e2e_workers.py --data DIR`` writes it).
 """
 
 from __future__ import annotations
@@ -21,7 +19,7 @@ import os
 import threading
 import time
 
-from .common import run_together
+from warp_obs.bench.common import add_record_arg, record, record_path, run_together
 
 EPISODE = 10
 
@@ -29,7 +27,7 @@ EPISODE = 10
 def _decode_all(path: str, decoder: str, device, opened, go, counts, i) -> None:
     import av
 
-    from warp_obs.behavior import video as v
+    from warp_obs.behavior.video import nvdec as v
 
     if decoder == "nvdec":  # the loaders' opening: torch's context bound on this thread, then each setting
         container = None
@@ -55,15 +53,12 @@ def _decode_all(path: str, decoder: str, device, opened, go, counts, i) -> None:
         counts[i] = n
 
 
-def _process(paths, decoder: str, sched: str, ready, go, results) -> None:
+def _process(paths, decoder: str, ready, go, results) -> None:
     try:
         import torch
 
-        from warp_obs.behavior.video import set_cuda_sched
-
-        device, flags = torch.device("cuda", 0), -1
+        device = torch.device("cuda", 0)
         if decoder == "nvdec" or torch.cuda.is_available():  # a CPU-only machine: CPU decoding, no context
-            flags = set_cuda_sched(0, sched)
             torch.zeros(1, device=device)  # the context made before the threads bind it
         counts = [0] * len(paths)
         opened, start = threading.Barrier(len(paths) + 1), threading.Event()
@@ -86,35 +81,37 @@ def _process(paths, decoder: str, sched: str, ready, go, results) -> None:
         start.set()
         for t in threads:
             t.join()
-        results.put((t0, time.time(), time.process_time() - c0, sum(counts), flags, "; ".join(errors)))
+        results.put((t0, time.time(), time.process_time() - c0, sum(counts), "; ".join(errors)))
     except BaseException as exc:  # reported by the parent
         ready.put("failed")
-        results.put((0.0, 0.0, 0.0, 0, -1, f"{type(exc).__name__}: {exc}"))
+        results.put((0.0, 0.0, 0.0, 0, f"{type(exc).__name__}: {exc}"))
 
 
-def run(paths, decoder: str, sched: str, k: int, timeout_s: float = 300.0) -> str:
+def run(paths, decoder: str, k: int, timeout_s: float = 300.0) -> tuple:
+    """K processes at once: the line printed and the episode frames/s (None where one failed)."""
     ctx = mp.get_context("spawn")
     ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=_process, args=(paths, decoder, sched, ready, go, results), daemon=True)
+    procs = [ctx.Process(target=_process, args=(paths, decoder, ready, go, results), daemon=True)
              for _ in range(k)]
     for p in procs:
         p.start()
     got = run_together(procs, ready, go, results, timeout_s)
-    errors = [g[5] for g in got if g[5]]
+    errors = [g[4] for g in got if g[4]]
+    rate = None
     if errors:
-        line = f"{decoder}, {k} at once, sched {sched}: FAILED ({errors[0]})"
+        line = f"{decoder}, {k} at once: FAILED ({errors[0]})"
     else:
         wall = max(g[1] for g in got) - min(g[0] for g in got)
         frames = sum(g[3] for g in got)
         episode_frames = frames / len(paths)
         cpu = sum(g[2] for g in got)
-        flags = f"flags {got[0][4]:#x}" if got[0][4] >= 0 else "no CUDA"
-        line = (f"{decoder}, {k} at once, sched {sched} ({flags}): "
-                f"{episode_frames / wall:.1f} episode frames/s on the node ({frames / wall:.0f} video frames/s; "
+        rate = episode_frames / wall
+        line = (f"{decoder}, {k} at once: "
+                f"{rate:.1f} episode frames/s on the node ({frames / wall:.0f} video frames/s; "
                 f"{frames} frames in {wall:.2f} s), CPU {cpu / wall:.1f} cores busy, "
                 f"{1e3 * cpu / episode_frames:.2f} CPU ms an episode frame")
     print(line, flush=True)
-    return line
+    return line, rate
 
 
 def main(argv=None) -> list:
@@ -122,7 +119,7 @@ def main(argv=None) -> list:
     p.add_argument("--episode", required=True, help="folder holding synthetic episode 10")
     p.add_argument("--procs", type=int, nargs="+", default=[1, 4, 8])
     p.add_argument("--decoders", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
-    p.add_argument("--sched", nargs="+", default=["auto"], choices=["auto", "spin", "yield", "blocking"])
+    add_record_arg(p)
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
 
@@ -131,9 +128,12 @@ def main(argv=None) -> list:
           f"{os.cpu_count()} CPUs", flush=True)
     lines = []
     for decoder in a.decoders:
-        for sched in a.sched:
-            for k in a.procs:
-                lines.append(run(paths, decoder, sched, k))
+        for k in a.procs:
+            line, rate = run(paths, decoder, k)
+            lines.append(line)
+            if rate is not None and a.record is not None:
+                record("nvdec ceiling", dict(procs=k, decoder=decoder), None, rate, unit="frames/s",
+                       path=record_path(a.record))
     return lines
 
 

@@ -2,7 +2,7 @@
 (61,200 points each), from torch.profiler (CUPTI): each kernel's start, duration and the gap
 before it. ncu times kernels one by one; this shows where a call's time goes between them.
 
-    python -m warp_obs.bench.profile_timeline [--device cuda]
+    python bench/tools/profile_timeline.py [--device cuda] [--frames 500]
 """
 
 from __future__ import annotations
@@ -14,9 +14,8 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import warp_obs as wo
-from warp_obs import downsample as ds
-
-from .common import PCD_RANGE, best_device, device_name, r1pro_intrinsics, setting, synthetic_r1pro_obs
+from warp_obs.bench.common import best_device, device_name
+from warp_obs.demo.obs import PCD_RANGE, r1pro_intrinsics, synthetic_r1pro_obs
 
 
 def timeline(fn, device: torch.device) -> list[tuple[str, float, float]]:
@@ -52,11 +51,6 @@ def report(label: str, events: list[tuple[str, float, float]]) -> str:
     return "\n".join(lines)
 
 
-def _sample(fused: torch.Tensor, sort: str | None) -> None:
-    with setting(ds, "CUDA_SORT", sort or ds.CUDA_SORT):
-        wo.downsample_pcd(fused, 4096, use_fps=False, seed=0)
-
-
 def run(device: str | None = None, frames: int = 500) -> list[str]:
     dev = torch.device(device) if device else best_device()
     wo.warmup((wo._torch.wp_device(dev),))
@@ -64,11 +58,8 @@ def run(device: str | None = None, frames: int = 500) -> list[str]:
     intr = r1pro_intrinsics()
     fused = wo.process_fused_point_cloud(obs, intr, PCD_RANGE)
     lines = [f"kernel timelines on {device_name(dev)}, {frames} frames"]
-    calls = []
-    for sort in dict.fromkeys((ds.CUDA_SORT, "bucket", "fused")) if dev.type == "cuda" else (None,):
-        calls.append((f"random sampling to 4,096 (downsample_pcd{f', candidates ordered by {sort!r}' if sort else ''})",
-                      functools.partial(_sample, fused, sort)))
-    for label, fn in (*calls,
+    for label, fn in (("random sampling to 4,096 (downsample_pcd)",
+                       functools.partial(wo.downsample_pcd, fused, 4096, use_fps=False, seed=0)),
                       ("fuse + crop (process_fused_point_cloud)",
                        lambda: wo.process_fused_point_cloud(obs, intr, PCD_RANGE))):
         lines.append(report(label, timeline(fn, dev)))
