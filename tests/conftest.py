@@ -19,7 +19,7 @@ DEVICES = _devices()
 
 @pytest.fixture(scope="session", autouse=True)
 def _warm_kernels():
-    # one kernel-cache warm-up per test session, on every device under test
+    # one kernel-cache warm-up per test run (per xdist worker), on every device under test
     warp_obs.warmup(tuple("cuda:0" if d == "cuda" else d for d in DEVICES))
 
 

@@ -12,7 +12,7 @@ import warp as wp
 from . import _torch as tb
 
 # every module of warp_obs.kernels that holds a kernel the library launches, one group a line
-# (tests/test_cuda_compile.py checks the list against the package)
+# (tests/kernels/test_cuda_compile.py checks the list against the package)
 KERNEL_MODULES = (
     "geometry", "pointcloud", "depth", "color", "segmentation",
     "fps.common", "fps.lane", "fps.block", "fps.grid", "fps.rounds",

@@ -343,7 +343,7 @@ def test_camera_order_warns_and_bad_K_or_pose_raise():
 
 
 def test_gitignore_holds_the_demo_folder():
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert "warp-obs-demo/" in open(os.path.join(root, ".gitignore")).read().split()
 
 

@@ -106,15 +106,16 @@ def test_multi_lane_blocks_equal_one_lane(tmp_path, rng):
 
 def test_kernel_suites_pass_with_multi_lane_blocks():
     # the oracle-checked kernel suites once more, under the same preamble
-    here = os.path.dirname(os.path.abspath(__file__))
+    tests = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     boot = """
         import sys
         import pytest
 
         sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
         """
-    files = [os.path.join(here, f) for f in ("test_downsample.py", "test_fps_plans.py", "test_pointcloud.py",
-                                             "test_segmentation.py", "test_transforms_depth.py")]
-    res = _run_with_cpu_blocks(boot, *files, cwd=os.path.dirname(here), capture=True)
+    files = [os.path.join(tests, f) for f in ("core/test_downsample.py", "kernels/test_fps_plans.py",
+                                              "core/test_pointcloud.py", "core/test_segmentation.py",
+                                              "core/test_transforms_depth.py")]
+    res = _run_with_cpu_blocks(boot, *files, cwd=os.path.dirname(tests), capture=True)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert " passed" in res.stdout and "failed" not in res.stdout

@@ -19,7 +19,7 @@ def test_no_top_level_kernels_package(tmp_path):
 
 def test_wheel_layout(tmp_path):
     pytest.importorskip("setuptools")
-    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    root = __import__("pathlib").Path(__file__).resolve().parents[2]
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
                         "-w", str(tmp_path), str(root)], capture_output=True, text=True)
     if r.returncode != 0 and "No module named" in r.stderr:

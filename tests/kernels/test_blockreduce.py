@@ -2,7 +2,7 @@
 and scan against numpy, a fresh input every round so that a race between consecutive reductions
 (the double-buffered partials) shows. On CUDA a block is 256 lanes; on the CPU one lane (the
 functions return their input; the CPU's cooperative blocks take Warp's tile reductions,
-tests/test_cpu_blocks.py)."""
+tests/kernels/test_cpu_blocks.py)."""
 
 import numpy as np
 import pytest

@@ -14,7 +14,7 @@ import pytest
 import torch
 import warp as wp
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
