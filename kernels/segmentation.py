@@ -1,5 +1,7 @@
 """Segmentation kernels: id -> id table lookups, per-(frame, id) bounding boxes, and decoding
-palette colours back to ids."""
+palette colours back to ids. The lookups come in two forms: a dense table indexed by the id (one
+load a pixel, for small non-negative ids) and a sorted list of the ids, binary-searched (any
+int64 ids, memory proportional to the number of ids)."""
 
 from typing import Any
 
@@ -67,6 +69,73 @@ def bbox_kernel(
                 wp.atomic_max(boxes, f, k, 3, y)
 
 
+@wp.func
+def sorted_index(keys: wp.array(dtype=wp.int64), x: wp.int64) -> int:
+    """The index of ``x`` in ``keys`` (sorted, ascending, unique), or -1."""
+    lo = int(0)
+    hi = keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    r = int(-1)
+    if lo < keys.shape[0]:  # nested: Warp's `and` evaluates both sides, keys[n] would be read
+        if keys[lo] == x:
+            r = lo
+    return r
+
+
+@wp.kernel
+def lookup_sorted_ids_kernel(
+    # inputs
+    ids: wp.array(dtype=Any),
+    keys: wp.array(dtype=wp.int64),
+    values: wp.array(dtype=wp.int64),
+    # outputs
+    out: wp.array(dtype=wp.int64),
+):
+    i = wp.tid()
+    k = sorted_index(keys, wp.int64(ids[i]))
+    r = wp.int64(-1)
+    if k >= 0:
+        r = values[k]
+    out[i] = r
+
+
+@wp.kernel
+def bbox_sorted_kernel(
+    # inputs
+    ids: wp.array3d(dtype=Any),
+    keys: wp.array(dtype=wp.int64),
+    slot: wp.array(dtype=wp.int32),
+    run: int,
+    # outputs
+    boxes: wp.array3d(dtype=wp.int32),
+):
+    # bbox_kernel with the id's column found in sorted ``keys`` (slot[j]: column of keys[j]),
+    # one search per run of equal ids
+    f, y, j = wp.tid()
+    W = ids.shape[2]
+    u0 = j * run
+    u1 = wp.min(W, u0 + run)
+    u = u0
+    while u < u1:
+        x = wp.int64(ids[f, y, u])
+        start = u
+        u += 1
+        while u < u1 and wp.int64(ids[f, y, u]) == x:
+            u += 1
+        i = sorted_index(keys, x)
+        if i >= 0:
+            k = slot[i]
+            wp.atomic_min(boxes, f, k, 0, start)
+            wp.atomic_min(boxes, f, k, 1, y)
+            wp.atomic_max(boxes, f, k, 2, u - 1)
+            wp.atomic_max(boxes, f, k, 3, y)
+
+
 @wp.kernel
 def nearest_palette_kernel(
     # inputs
@@ -98,6 +167,8 @@ def nearest_palette_kernel(
 ID_DTYPES = (wp.uint8, wp.int16, wp.int32, wp.int64)
 LOOKUP_IDS = {t: wp.overload(lookup_ids_kernel, {"ids": wp.array(dtype=t)}) for t in ID_DTYPES}
 BBOX = {t: wp.overload(bbox_kernel, {"ids": wp.array3d(dtype=t)}) for t in ID_DTYPES}
+LOOKUP_SORTED_IDS = {t: wp.overload(lookup_sorted_ids_kernel, {"ids": wp.array(dtype=t)}) for t in ID_DTYPES}
+BBOX_SORTED = {t: wp.overload(bbox_sorted_kernel, {"ids": wp.array3d(dtype=t)}) for t in ID_DTYPES}
 
 
 def launch_lookup_ids(ids: wp.array, table: wp.array, out: wp.array, device: wp.DeviceLike,
@@ -115,6 +186,24 @@ def launch_bbox(ids: wp.array, slot: wp.array, boxes: Sequence[wp.array], device
     run = W if wp.get_device(device).is_cpu else 32
     replay.launch(BBOX[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, slot, run], outputs=[boxes],
                   device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_lookup_sorted_ids(ids: wp.array, keys: wp.array, values: wp.array, out: wp.array, device: wp.DeviceLike,
+                             stream: Optional[wp.Stream] = None) -> None:
+    """out[i] = values[j] where keys[j] == ids[i], or -1 where ids[i] is not in keys. ids (N,)
+    integer; keys (K,) int64 sorted ascending, unique; values (K,) int64."""
+    replay.launch(LOOKUP_SORTED_IDS[ids.dtype], dim=ids.shape[0], inputs=[ids, keys, values], outputs=[out],
+                  device=device, stream=stream, block_dim=BLOCK_DIM)
+
+
+def launch_bbox_sorted(ids: wp.array, keys: wp.array, slot: wp.array, boxes: wp.array, device: wp.DeviceLike,
+                       stream: Optional[wp.Stream] = None) -> None:
+    """``launch_bbox`` for ids of any int64 value: keys (K,) int64 sorted ascending, unique;
+    slot (K,) int32 the box column of keys[j]."""
+    N, H, W = ids.shape
+    run = W if wp.get_device(device).is_cpu else 32
+    replay.launch(BBOX_SORTED[ids.dtype], dim=(N, H, (W + run - 1) // run), inputs=[ids, keys, slot, run],
+                  outputs=[boxes], device=device, stream=stream, block_dim=BLOCK_DIM)
 
 
 def launch_nearest_palette(rgb: wp.array, palette: wp.array, id_list: wp.array, ids: wp.array, device: wp.DeviceLike,

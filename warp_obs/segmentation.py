@@ -43,9 +43,44 @@ def _unique_ids(unique_ins_ids) -> List[int]:
     ids = [int(i) for i in unique_ins_ids]
     if not ids:
         raise ValueError("unique_ins_ids: expected at least one id")
-    if min(ids) < 0:
-        raise ValueError(f"unique_ins_ids: expected non-negative ids, got {min(ids)}")
+    # any integer an int64 holds: the lookups below never size anything by an id's value
+    lo, hi = min(ids), max(ids)
+    if lo < -2**63 or hi >= 2**63:
+        raise ValueError(f"unique_ins_ids: expected ids in the int64 range, got {lo if lo < -2**63 else hi}")
     return ids
+
+
+# Id lookups take one of two forms, chosen by this rule: a dense table indexed by the id (one
+# load a pixel) while every listed id is non-negative and the largest is below
+# max(DENSE_MIN_ENTRIES, pixels // 8), so the table (8 bytes an entry) takes at most 512 KiB or a
+# byte a pixel, whichever is more; otherwise (ids near 2**40, negative ids, any int64) the sorted
+# ids, binary-searched for each run of pixels, in memory proportional to the number of ids.
+# Both give -1 for an id that is not listed; the dense table is the same one as before for
+# small ids, so their results do not depend on the form.
+DENSE_MIN_ENTRIES = 1 << 16
+
+
+def _dense(ids: Sequence[int], pixels: int) -> bool:
+    return min(ids) >= 0 and max(ids) < max(DENSE_MIN_ENTRIES, pixels // 8)
+
+
+def _lookup(name: str, obs: torch.Tensor, values: Dict[int, int], ids: Sequence[int]) -> torch.Tensor:
+    """out = values[obs] (int64), -1 for ids not in ``values``; ``ids`` (the listed ids, a
+    superset of values' keys) choose the form (see DENSE_MIN_ENTRIES)."""
+    if _dense(ids, obs.numel()):
+        table = np.full(max(ids) + 1, -1, dtype=np.int64)
+        for k, v in values.items():
+            table[k] = v
+        return _apply_table(name, obs, table)
+    flat = obs.reshape(-1)
+    out = torch.full(flat.shape, -1, dtype=torch.int64, device=obs.device)
+    if flat.numel() and values:
+        keys = np.array(sorted(values), dtype=np.int64)
+        vals = np.array([values[k] for k in keys.tolist()], dtype=np.int64)
+        keys_t, vals_t = tb.device_copy(keys, obs.device), tb.device_copy(vals, obs.device)
+        kseg.launch_lookup_sorted_ids(tb.as_warp(flat, name=name), tb.as_warp(keys_t), tb.as_warp(vals_t),
+                                      tb.as_warp(out), tb.wp_device(obs.device), tb.wp_stream(obs.device))
+    return out.reshape(obs.shape)
 
 
 def _apply_table(name: str, obs: torch.Tensor, table: np.ndarray) -> torch.Tensor:
@@ -86,7 +121,9 @@ def instance_id_to_instance(
     -------
     instance_seg : torch.Tensor, (N, H, W) int64 on obs's device
         0 background, 1 unlabelled, 2.. objects; -1 for ids outside ``unique_ins_ids``
-        (also ids beyond the table, where the seed raises IndexError, and negative ids).
+        (where the seed raises IndexError or wraps a negative id around). Ids are any int64
+        values, negative ones and ones near 2**63 included: memory follows the number of ids,
+        not their size.
     instance_mapping : dict {instance id: object name}
         Objects are numbered in sorted name order, the same in every process (the seed's
         numbering follows a Python set's order).
@@ -100,12 +137,12 @@ def instance_id_to_instance(
     instance_mapping.update({k + 2: name for k, name in enumerate(sorted(set(id_to_name.values())))})
     name_to_instance = {v: k for k, v in instance_mapping.items()}
     id_to_name.update({0: "background", 1: "unlabelled"})
-    table = np.full(max(ids) + 1, -1, dtype=np.int64)
+    values = {}
     for i in ids:
         if i not in id_to_name:
             raise KeyError(f"instance_id_mapping: no entry for instance id {i} listed in unique_ins_ids")
-        table[i] = name_to_instance[id_to_name[i]]
-    return _apply_table("obs", obs, table), instance_mapping
+        values[i] = name_to_instance[id_to_name[i]]
+    return _lookup("obs", obs, values, ids), instance_mapping
 
 
 def _semantic_name(name: str) -> str:
@@ -131,7 +168,8 @@ def instance_to_semantic(
     -------
     torch.Tensor, (N, H, W) int64: ``semantic_class_name_to_id()[category]`` per pixel
     ("agent" for names containing "robot"). As in the seed, ids 0 and 1 and ids without a
-    mapping entry give -1, as do ids beyond the table and negative ids.
+    mapping entry give -1, as do ids outside ``unique_ins_ids``. Ids are any int64 values, as
+    in ``instance_id_to_instance``.
     """
     obs = _ids_tensor("obs", obs)
     ids = _unique_ids(unique_ins_ids)
@@ -140,10 +178,8 @@ def instance_to_semantic(
     if is_instance_id:
         names = {k: _object_name(v, k) for k, v in names.items()}
     class_ids = semantic_class_name_to_id()
-    table = np.full(max(ids) + 1, -1, dtype=np.int64)
-    for k, v in names.items():
-        table[k] = class_ids[_semantic_name(v)]
-    return _apply_table("obs", obs, table)
+    values = {k: class_ids[_semantic_name(v)] for k, v in names.items()}
+    return _lookup("obs", obs, values, ids)
 
 
 class BBoxes(NamedTuple):
@@ -177,12 +213,18 @@ def instance_to_bbox_tensor(
     boxes[..., :2] = int(kseg.EMPTY_MIN)
     boxes[..., 2:] = int(kseg.EMPTY_MAX)
     ids_t = torch.tensor(valid_ids, dtype=torch.int64).to(device, non_blocking=True)
-    if K and obs.numel():
+    if K and obs.numel() and _dense(valid_ids, obs.numel()):  # the lookup's rule, DENSE_MIN_ENTRIES
         slot = np.full(max(valid_ids) + 1, -1, dtype=np.int32)
         slot[valid_ids] = np.arange(K, dtype=np.int32)
         slot_t = torch.from_numpy(slot).to(device, non_blocking=True)
         kseg.launch_bbox(tb.as_warp(obs, name="obs"), tb.as_warp(slot_t), tb.as_warp(boxes),
                          tb.wp_device(device), tb.wp_stream(device))
+    elif K and obs.numel():
+        order = np.argsort(np.array(valid_ids, dtype=np.int64), kind="stable")
+        keys_t = torch.from_numpy(np.array(valid_ids, dtype=np.int64)[order]).to(device, non_blocking=True)
+        slot_t = torch.from_numpy(order.astype(np.int32)).to(device, non_blocking=True)
+        kseg.launch_bbox_sorted(tb.as_warp(obs, name="obs"), tb.as_warp(keys_t), tb.as_warp(slot_t),
+                                tb.as_warp(boxes), tb.wp_device(device), tb.wp_stream(device))
     return BBoxes(boxes, boxes[..., 2] >= 0, ids_t)
 
 

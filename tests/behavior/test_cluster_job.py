@@ -140,9 +140,10 @@ def test_claims_live_stale_and_taken_over(tmp_path):
     c.release()
     assert not os.path.exists(c.path)
     # a holder on this host that no longer runs: taken over, with the temp files it left
+    dead = _dead_pid()
     with open(f"{out}.claim", "w") as f:
-        json.dump({"host": socket.gethostname(), "pid": _dead_pid(), "started": 0, "token": "x"}, f)
-    orphan = f"{out}.tmp-{socket.gethostname()}-1-deadbeef"
+        json.dump({"host": socket.gethostname(), "pid": dead, "started": 0, "token": "x"}, f)
+    orphan = f"{out}.tmp-{socket.gethostname()}-{dead}-deadbeef"
     open(orphan, "w").close()
     c = claims.try_claim(out)
     assert c is not None and not os.path.exists(orphan)
@@ -174,9 +175,9 @@ def test_two_workers_on_one_task_split_it(data):
 
 # 5. signals ----------------------------------------------------------------------------------
 
-def _start_and_wait_for_temp(data, ep):
+def _start_and_wait_for_temp(data, ep, **kw):
     p = _cli(["pcd", "--data", data, "--task", "0", "--episodes", str(ep), "--device", "cpu", "--quiet",
-              "--batch-size", "1"])
+              "--batch-size", "1"], **kw)
     folder = os.path.dirname(_out(data, ep))
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -202,8 +203,9 @@ def test_sigterm_and_sigint_clean_up_and_exit(data, sig, code):
 
 
 def test_sigkill_orphans_are_cleaned_by_the_next_run(data):
-    p = _start_and_wait_for_temp(data, 20)
-    p.kill()
+    # SIGKILL to the process group, the command and its HDF5 writer process: nobody cleans up
+    p = _start_and_wait_for_temp(data, 20, start_new_session=True)
+    os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     assert len(_leftovers(data)) == 2  # the temp file and the claim
     assert main(["pcd", "--data", data, "--task", "0", "--episodes", "20", "--device", "cpu", "--quiet"]) == 0

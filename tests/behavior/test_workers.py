@@ -163,8 +163,9 @@ def test_a_killed_worker_fails_its_episode_and_the_others_go_on(long_data):
     assert all(f"episode {ep:08d}: {LONG_FRAMES} frames" in out for ep in others), out
     assert f"summary: {len(others)} done" in err and "1 failed" in err
     assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in others)
-    # the dead worker's temp file and claim stay until the next run takes the stale claim over
-    assert len(_leftovers(data)) == 2
+    # the dead worker's writer process removed its temp file (its input ended); the claim stays
+    # until the next run takes the stale claim over
+    assert len(_leftovers(data)) == 1 and _leftovers(data)[0].endswith(".claim")
     assert main(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--episodes-per-gpu", "2"]) == 0
     assert _leftovers(data) == [] and episode_done(_out(data, victim), victim, LONG_FRAMES, 4096)
 

@@ -199,3 +199,111 @@ def test_id_tables_are_copied_once_by_value(device):
     for i in range(tb._HOST_COPIES.size + 3):  # a bounded cache
         tb.device_copy(np.arange(i + 10, dtype=np.int64), device)
     assert len(tb._HOST_COPIES) == tb._HOST_COPIES.size
+
+
+# ids of any int64 value: near 2**40, near 2e9 (int32's top), negative, int64's ends. The seed's
+# table of max(id) + 1 entries would be 8 TiB for 2**40 (16 GB for 2e9): memory must follow the
+# number of ids, not their size, with results equal to the numpy oracle's `obs == id` masks
+LARGE_IDS = {torch.int64: [2**40 - 3, 2**40 + 11, 2_000_000_011, -7, -2**63 + 5, 2**63 - 2, 5],
+             torch.int32: [2_000_000_011, 2_147_483_000, -7, -2_147_483_000, 5]}
+
+
+def _large_scene(rng, dtype):
+    ids = LARGE_IDS[dtype]
+    objs = ["apple_abc_0", "robot_r1", "coffee_table_xy_1", "floors_q_2"]
+    mapping = {0: "/World/scene_0/background", 1: "/World/scene_0/unlabelled"}
+    for i in ids:
+        mapping[i] = f"/World/scene_0/{objs[int(rng.integers(len(objs)))]}/visual_mesh_{i % 3}"
+    unique = [0, 1] + [i for i in ids if i != ids[1]]  # one mapped id the camera did not list
+    # pixels also hold ids nobody lists, beyond every table and below zero
+    pool = list(mapping) + [ids[0] + 1, -8, 6, 2_000_000_012]
+    return mapping, unique, pool
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64])
+def test_large_and_negative_ids_are_exact_in_little_memory(device, rng, dtype):
+    import tracemalloc
+
+    mapping, unique, pool = _large_scene(rng, dtype)
+    obs = random_ids(rng, np.array(pool, dtype=np.int64), (3, 21, 26))
+    t = torch.tensor(obs, device=device).to(dtype)
+    tracemalloc.start()
+    try:
+        got, got_map = wo.instance_id_to_instance(t, mapping, unique)
+        sem = wo.instance_to_semantic(t, mapping, unique)
+        boxes = wo.instance_to_bbox(t, mapping, unique)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * 2**20, f"{peak} bytes traced: a table sized by the ids' values?"
+    want, want_map = oracle.instance_seg(obs, mapping, unique)
+    assert got_map == want_map
+    np.testing.assert_array_equal(got.cpu().numpy(), want)
+    np.testing.assert_array_equal(sem.cpu().numpy(), oracle.semantic_seg(obs, mapping, unique))
+    assert boxes == [[tuple(int(v) for v in b) for b in frame] for frame in oracle.bboxes(obs, mapping, unique)]
+    assert (want >= 2).any() and (want == -1).any() and any(b[4] < 0 for f in boxes for b in f)
+
+
+def test_instance_id_near_2e9_without_a_2e9_table(device):
+    # one 2e9 id in a 1x1 image: the seed's lookup (2e9 + 1 int64) took 16 GB
+    obs = torch.tensor([[[2_000_000_000, 0]]], device=device)
+    m = {0: "/W/s/background", 2_000_000_000: "/W/s/apple_b_1/m"}
+    seg, names = wo.instance_id_to_instance(obs, m, [0, 2_000_000_000])
+    assert seg.cpu().tolist() == [[[2, 0]]] and names[2] == "apple_b_1"
+    assert wo.instance_to_bbox(obs, {2**40: "x", 2_000_000_000: "y"}, [2**40, 2_000_000_000]) == [
+        [(0, 0, 0, 0, 2_000_000_000)]]
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.int32, torch.int64])
+def test_sorted_and_dense_lookups_agree_on_small_ids(device, rng, dtype, monkeypatch):
+    from warp_obs import segmentation as seg
+
+    mapping = random_scene(rng)
+    unique = [i for i in mapping if i in (0, 1) or rng.random() < 0.8]
+    obs = torch.tensor(random_ids(rng, list(mapping) + [max(mapping) + 5], (2, 6, 9)), device=device).to(dtype)
+    dense = (wo.instance_id_to_instance(obs, mapping, unique)[0], wo.instance_to_semantic(obs, mapping, unique),
+             wo.instance_to_bbox(obs, mapping, unique))
+    monkeypatch.setattr(seg, "DENSE_MIN_ENTRIES", 0)  # obs.numel() // 8 < max id: the sorted form
+    assert not seg._dense(unique, obs.numel())
+    sorted_ = (wo.instance_id_to_instance(obs, mapping, unique)[0], wo.instance_to_semantic(obs, mapping, unique),
+               wo.instance_to_bbox(obs, mapping, unique))
+    assert torch.equal(dense[0], sorted_[0]) and torch.equal(dense[1], sorted_[1]) and dense[2] == sorted_[2]
+
+
+def test_ids_outside_int64_are_refused():
+    with pytest.raises(ValueError, match="unique_ins_ids.*int64"):
+        wo.instance_to_semantic(torch.zeros(1, 2, 2, dtype=torch.int64), {}, [0, 2**63])
+
+
+def test_palette_to_ids_large_and_negative_ids(device):
+    ids = torch.tensor([2**40 + 1, -3, 2_000_000_000, 2**63 - 1])
+    pal = wo.generate_yuv_palette(4)
+    rgb = torch.tensor(pal[[[3, 0], [1, 2]]][None], device=device)  # (1, 2, 2, 3)
+    assert wo.palette_to_ids(rgb, ids).cpu().tolist() == [[[2**63 - 1, 2**40 + 1], [-3, 2_000_000_000]]]
+
+
+def test_register_semantic_class_names_takes_a_string_as_one_name():
+    from warp_obs import semantics
+
+    wo.register_semantic_class_names("kitchen_island_test")
+    back = wo.semantic_class_id_to_name()
+    assert back[oracle.md5_class_id("kitchen_island_test")] == "kitchen_island_test"
+    assert "k" not in semantics._REGISTERED and "kitchen_island_test" in semantics._REGISTERED
+    assert wo.semantic_class_id_to_name("sink_test")[oracle.md5_class_id("sink_test")] == "sink_test"
+    with pytest.raises(TypeError, match=r"names\[1\]"):
+        wo.register_semantic_class_names(["ok_name", 7])
+    with pytest.raises(TypeError, match="names"):
+        wo.register_semantic_class_names(5)
+
+
+def test_strict_semantic_class_lookup_raises_like_omnigibson():
+    strict = wo.semantic_class_name_to_id(strict=True)
+    assert strict["agent"] == oracle.md5_class_id("agent")  # special classes are always known
+    wo.semantic_class_name_to_id()["looked_up_only_test"]  # the md5 default answers and remembers...
+    with pytest.raises(KeyError, match="looked_up_only_test.*not registered"):
+        strict["looked_up_only_test"]  # ...but only registered names pass the strict lookup
+    wo.register_semantic_class_names(["registered_test"])
+    assert strict["registered_test"] == oracle.md5_class_id("registered_test") and "registered_test" in strict
+    assert "never_test" not in strict and strict.get("never_test") is None
+    with pytest.raises(TypeError, match="strict"):
+        wo.semantic_class_name_to_id(strict="yes")

@@ -1,7 +1,9 @@
 """The HDF5 writer process (see h5writer.py), run as a plain script so that it imports h5py and
 numpy only. It writes one episode file at a time for its parent and, after any error, reports
 it and leaves through os._exit without freeing HDF5's ids (freeing them after a failed write
-crashes HDF5 2.0)."""
+crashes HDF5 2.0). On an error, and when its parent is gone (its input ends), it first removes
+the file it was writing: the parent renames a finished file, so a file still under its
+temporary name when the parent is gone is one nobody will publish."""
 
 import os
 import signal
@@ -10,6 +12,14 @@ import sys
 sys.path.pop(0)  # this folder holds warp_obs' modules, not packages to import here
 
 from multiprocessing.connection import Connection  # noqa: E402
+
+
+def _discard(path) -> None:
+    if path is not None:
+        try:
+            os.remove(path)
+        except OSError:  # renamed into place already, or never created
+            pass
 
 
 def main(fd: int) -> None:
@@ -27,7 +37,8 @@ def main(fd: int) -> None:
         while True:
             try:
                 msg = conn.recv()
-            except EOFError:  # the parent is gone
+            except EOFError:  # the parent is gone (or done: then path was renamed away or is None)
+                _discard(path)
                 os._exit(2)
             op = msg[0]
             if op == "open":
@@ -50,6 +61,7 @@ def main(fd: int) -> None:
                     os.close(fd_)
                 conn.send(("closed",))
     except BaseException as exc:
+        _discard(path)
         try:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
         except BaseException:

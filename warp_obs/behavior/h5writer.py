@@ -6,11 +6,19 @@ that episode and go on with the next. The child reports the error and exits with
 anything; the parent raises a plain ``OSError`` naming the file. The child also compresses
 (lzf) and writes one batch while the parent decodes and computes the next. One child serves a
 process's episodes in turn and is started again after an error.
+
+The child is reaped on every path: after an error, when aborted, and at the interpreter's exit
+(``shutdown``, registered with atexit). A child whose parent is gone (its socket ends) removes
+the file it was writing before it exits, so a parent killed outright leaves no temporary file
+either.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -38,6 +46,51 @@ class _Child:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def reap(self, timeout_s: float = 5.0) -> Optional[int]:
+        """Wait for the child to end (killed after ``timeout_s``); its exit code."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM wait for the end of the block, then their Python handlers run: cleanup
+    that must finish (stop the writer, remove its file) is not cut short by a second Ctrl-C or
+    SIGTERM. Only where Python runs handlers (the main thread) and where one is installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got, saved = [], {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(signum)
+        if callable(handler):
+            saved[signum] = signal.signal(signum, lambda n, frame: got.append((n, frame)))
+    try:
+        yield
+    finally:
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
+        for n, frame in got:
+            saved[n](n, frame)
+
+
+def shutdown() -> None:
+    """Stop this process's writer child, if any, and reap it (atexit does this at exit)."""
+    global _shared
+    with _lock:
+        c, _shared = _shared, None
+    if c is None:
+        return
+    with contextlib.suppress(OSError):
+        c.conn.close()  # the child reads the end of its input and exits
+    c.reap()
+
+
+atexit.register(shutdown)
+
 
 def _child() -> _Child:
     global _shared
@@ -59,7 +112,13 @@ class EpisodeWriter:
         self.path = path
         self.shape = tuple(int(s) for s in shape)
         self._c = _child()
-        self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks)), expect="ready")
+        try:
+            self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks)), expect="ready")
+        except BaseException:
+            # an interrupt (or error) while the child creates the file: the child is stopped
+            # before the caller removes the file, so the file cannot appear after its removal
+            self.abort()
+            raise
 
     def _fail(self, what: str):
         # the child reports its error before it exits: read it, else say how it ended
@@ -69,11 +128,7 @@ class EpisodeWriter:
                 msg = self._c.conn.recv()
         except (EOFError, OSError):
             pass
-        try:
-            code = self._c.proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self._c.proc.kill()
-            code = self._c.proc.wait()
+        code = self._c.reap()
         if msg is not None and msg[0] == "error":
             raise OSError(f"{self.path}: {msg[1]}") from None
         raise OSError(f"{self.path}: the HDF5 writer process ended (exit code {code}) while {what}") from None
@@ -88,7 +143,7 @@ class EpisodeWriter:
             self._fail(msg[0])
         if expect and reply[0] != expect:
             if reply[0] == "error":
-                self._c.proc.wait(timeout=5)
+                self._c.reap()
                 raise OSError(f"{self.path}: {reply[1]}")
             raise OSError(f"{self.path}: HDF5 writer answered {reply[0]!r}, expected {expect!r}")
 
@@ -105,7 +160,7 @@ class EpisodeWriter:
         """Stop writing: the child is killed (a message cut short by an interrupt would leave
         the protocol out of step) and the next episode starts a fresh one."""
         global _shared
-        with _lock:
+        with signals_held(), _lock:
             c = self._c
             if c.alive():
                 c.proc.kill()

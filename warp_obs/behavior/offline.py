@@ -8,6 +8,7 @@ is ``layout.EpisodePaths``.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import os
@@ -23,7 +24,7 @@ import torch
 from . import claims
 from .layout import VIDEO_KEYS, EpisodePaths
 from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
-from .h5writer import EpisodeWriter
+from .h5writer import EpisodeWriter, signals_held
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP
@@ -76,7 +77,7 @@ def _check_args(downsample_ratio, batch_size, pcd_num_points):
         check_num_points(pcd_num_points, "pcd_num_points")
 
 
-def _read_poses(parquet: str, n_cams: int) -> np.ndarray:
+def _read_poses(parquet: str, n_cams: int, camera_names: Optional[List[str]] = None) -> np.ndarray:
     try:
         frame = pd.read_parquet(parquet, columns=["observation.cam_rel_poses"])
         poses = np.stack(frame["observation.cam_rel_poses"].to_numpy()).astype(np.float32)
@@ -84,6 +85,14 @@ def _read_poses(parquet: str, n_cams: int) -> np.ndarray:
         raise ValueError(f"{parquet}: cannot read observation.cam_rel_poses ({exc})") from exc
     if poses.ndim != 2 or poses.shape[1] < 7 * n_cams:
         raise ValueError(f"{parquet}: observation.cam_rel_poses must be (T, {7 * n_cams}), got {poses.shape}")
+    # checked here, where the file and the episode's frame number are known (a batch's check
+    # names neither), before any output is started
+    bad = ~np.isfinite(poses[:, :7 * n_cams].reshape(len(poses), n_cams, 7)).all(axis=2)
+    if bad.any():
+        t, k = (int(v) for v in np.argwhere(bad)[0])
+        cam = f"camera {camera_names[k]!r}, " if camera_names else ""
+        raise ValueError(f"{parquet}: observation.cam_rel_poses is not finite in frame {t} "
+                         f"({cam}columns {7 * k}:{7 * k + 7})")
     return poses
 
 
@@ -185,6 +194,7 @@ def rgbd_vid_to_pcd(
     on_batch: Optional[Callable[[int], None]] = None,
     decoder: str = "cpu",
     timing: bool = False,
+    claim: Optional[claims.Claim] = None,
 ) -> dict:
     """Convert one episode's RGB-D videos into fused point clouds, as the seed does, faster.
 
@@ -210,7 +220,11 @@ def rgbd_vid_to_pcd(
     of the two on the GPU nodes measured (docs/design/gpu-decoding.md), so CPU decoding is the
     default. ``timing=True`` splits the time by step;
     on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
-    by default.
+    by default. ``claim`` (``claims.try_claim(output)``, held by the caller as
+    ``convert_episode`` does) is checked after every batch and before the rename: when another
+    worker has taken it over, the episode stops with ``claims.ClaimLost``, its temporary file
+    removed and the other worker's output left as it is. Without one, the temporary files of
+    gone writers of this output (an interrupted earlier run's) are removed first.
 
     Returns
     -------
@@ -222,14 +236,18 @@ def rgbd_vid_to_pcd(
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
     _check_args(downsample_ratio, batch_size, pcd_num_points)
+    if claim is not None and not isinstance(claim, claims.Claim):
+        raise TypeError(f"claim: expected a claims.Claim (claims.try_claim) or None, got {type(claim).__name__}")
     paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
+    if claim is not None and claim.path != claims.claim_path(paths.out):
+        raise ValueError(f"claim: {claim.path} is not the claim of this episode's output {paths.out}")
     for path in [paths.parquet, *paths.videos.values()]:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"missing input: {path}")
     if os.path.exists(paths.out) and not overwrite:
         raise FileExistsError(f"{paths.out} exists (pass overwrite=True to replace it)")
     logger.info("Generating point cloud data from RGBD for %s in %s", demo_id, data_folder)
-    poses = torch.from_numpy(_read_poses(paths.parquet, len(robot_camera_names)))
+    poses = torch.from_numpy(_read_poses(paths.parquet, len(robot_camera_names), list(robot_camera_names.values())))
     T = poses.shape[0]
     n_out = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
     clock = _StepClock(dev) if timing else None
@@ -239,7 +257,8 @@ def rgbd_vid_to_pcd(
                                             decoder)
         _lap(clock, "open")
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
-        tmp_path = claims.temp_path(paths.out)
+        if claim is None:  # a claim's holder swept them when it claimed
+            claims.remove_orphans(paths.out)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -258,6 +277,10 @@ def rgbd_vid_to_pcd(
             _lap(clock, "download")
             return host
 
+        # the name is held before the writer process can create the file: a later sweep in
+        # this process leaves it alone, and the exit handler removes it if the cleanup below
+        # never ran
+        tmp_path = claims.hold_temp(paths.out)
         try:
             with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
                                (max(1, min(chunk_frames, T)), n_out, 6)) as writer:
@@ -268,15 +291,25 @@ def rgbd_vid_to_pcd(
                     _lap(clock, "hdf5_write")
                     if bar is not None:
                         bar.update(n)
+                    if claim is not None:
+                        claim.check()
                     if on_batch is not None:
                         on_batch(n)
                 _lap(clock, None)
             _lap(clock, "hdf5_write")  # the writer's last batch and close
+            if claim is not None:  # never rename over the output of a worker that took the episode over
+                claim.check()
             _publish(tmp_path, paths.out)
         except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(tmp_path)
+            # the writer is done with the file by now (it closed it, or was stopped: EpisodeWriter
+            # aborts on any exception, its set-up's included), so the file cannot reappear after
+            # its removal; a second Ctrl-C or SIGTERM waits until it is removed
+            with signals_held():
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(tmp_path)
+                claims.drop_temp(tmp_path)
             raise
+        claims.drop_temp(tmp_path)
     seconds = time.perf_counter() - t_start
     logger.info("Point cloud data saved!")
     return dict(path=paths.out, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),
@@ -357,7 +390,12 @@ def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Op
     """One episode as a worker of a shared job does it: skip it when its output is complete,
     claim it (or leave it to the live worker that holds it), convert it, release the claim.
     Errors of the episode are returned as status "failed"; interrupts propagate, after the temp
-    file and claim are removed. ``kwargs`` go to ``rgbd_vid_to_pcd``."""
+    file and claim are removed. The claim is refreshed by a thread while the episode converts;
+    an episode whose claim another worker took over (this process was frozen, or cut off from
+    the file system, for ``claim_timeout_s``) stops and is returned as "claimed", left to that
+    worker, never "failed". ``claim_timeout_s`` below ``claims.MIN_TIMEOUT_S`` raises
+    ValueError. ``kwargs`` go to ``rgbd_vid_to_pcd``."""
+    claim_timeout_s = claims.check_timeout(claim_timeout_s)
     paths = EpisodePaths.of(data_folder, task_id, episode, robot_camera_names, out_dir)
     try:
         done = None if overwrite else completed(data_folder, task_id, episode, out_dir=out_dir,
@@ -371,21 +409,33 @@ def convert_episode(data_folder: str, task_id: int, episode: int, *, out_dir: Op
                                  holder=claims.describe(claims.read_claim(claims.claim_path(paths.out))))
     except (OSError, ValueError) as exc:
         return EpisodeResult(episode, "failed", path=paths.out, error=f"{type(exc).__name__}: {exc}")
-    last = [time.monotonic()]
 
-    def batch_done(n):  # keeps the claim fresh while the episode converts
-        if time.monotonic() - last[0] > min(60.0, claim_timeout_s / 4):
-            claim.refresh()
-            last[0] = time.monotonic()
+    def left_to_other():
+        return EpisodeResult(episode, "claimed", path=paths.out,
+                             holder=claims.describe(claims.read_claim(claim.path)))
 
     try:
-        res = rgbd_vid_to_pcd(data_folder, task_id, episode, episode, robot_camera_names, downsample_ratio,
-                              pcd_num_points=pcd_num_points, out_dir=out_dir, on_batch=batch_done, **kwargs)
+        with claim.kept_fresh():
+            res = rgbd_vid_to_pcd(data_folder, task_id, episode, episode, robot_camera_names, downsample_ratio,
+                                  pcd_num_points=pcd_num_points, out_dir=out_dir, claim=claim, **kwargs)
         return EpisodeResult(episode, "done", frames=res["frames"], seconds=res["seconds"], path=res["path"])
+    except claims.ClaimLost:
+        return left_to_other()
     except Exception as exc:  # this episode failed; the job goes on with the others
+        if not claim.owned():  # a consequence of the takeover (its holder's sweep, say): not a failure
+            return left_to_other()
         return EpisodeResult(episode, "failed", path=paths.out, error=f"{type(exc).__name__}: {exc}")
     finally:
         claim.release()
+
+
+@atexit.register
+def _remove_held_temps() -> None:
+    # the temporary files whose removal an interrupt cut short (a third signal during cleanup):
+    # nothing converts any more at exit (non-daemon threads are joined first)
+    for path in claims.held_temps():
+        with contextlib.suppress(OSError):
+            os.remove(path)
 
 
 def _sync(dev: torch.device):
