@@ -53,8 +53,9 @@ _quiet = False
 
 
 def set_quiet(quiet: bool = True) -> None:
-    """Silence Warp's start-up output, its native "CUDA driver not found" warning included
-    (it garbles progress bars on CPU machines). Takes effect at Warp's initialisation."""
+    """Silence Warp's start-up output, every line its native library prints while it
+    initialises included. Takes effect at Warp's initialisation. (Its "could not find or load
+    the NVIDIA CUDA driver" line is never shown: see ``_init``.)"""
     global _quiet
     _quiet = bool(quiet)
     wp.config.quiet = _quiet
@@ -83,24 +84,49 @@ def _kernel_cache_fallback():
                   f"(set WARP_CACHE_PATH to choose)", file=sys.stderr)
 
 
+# What Warp's native library prints at initialisation on every machine without an NVIDIA driver.
+# There CPU execution is the expected case, so the line is not shown (it lands in the middle
+# of progress bars); a CUDA device asked for later gets an error that quotes it (``wp_device``).
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+_no_cuda_note = ""  # that line, when Warp printed it
+_cuda_available = False
+
+
 def _init():
-    global _initialised
+    global _initialised, _cuda_available
     if not _initialised:
         _kernel_cache_fallback()
-        if _quiet:
-            # the driver warning is printed by Warp's native library, straight to fd 2
+        lines = _init_capturing_fd2()
+        shown = [line for line in lines if _NO_DRIVER not in line]
+        if shown and not _quiet:
+            sys.stderr.write("".join(shown))
             sys.stderr.flush()
-            saved = os.dup(2)
-            try:
-                with open(os.devnull, "w") as null:
-                    os.dup2(null.fileno(), 2)
-                    wp.init()
-            finally:
-                os.dup2(saved, 2)
-                os.close(saved)
-        else:
-            wp.init()
+        _cuda_available = wp.is_cuda_available()
         _initialised = True
+
+
+def _init_capturing_fd2() -> list:
+    """``wp.init()`` with file descriptor 2 captured (Warp's native library prints straight to
+    it, past ``sys.stderr``); returns the lines it printed there."""
+    global _no_cuda_note
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2 to capture (a daemon): nothing of Warp's can be shown anyway
+        wp.init()
+        return []
+    with tempfile.TemporaryFile() as captured:
+        try:
+            os.dup2(captured.fileno(), 2)
+            wp.init()
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        lines = captured.read().decode(errors="replace").splitlines(keepends=True)
+    _no_cuda_note = next((line.strip() for line in lines if _NO_DRIVER in line), "")
+    return lines
 
 
 def wp_device(device: torch.device) -> str:
@@ -113,6 +139,11 @@ def wp_device(device: torch.device) -> str:
                                "(warp/bin/warp-clang.so is missing): move the inputs to CUDA or pass device='cuda'")
         return "cpu"
     if device.type == "cuda":
+        if not _cuda_available:
+            # torch reaches a GPU that Warp cannot (a Warp build without CUDA, no driver it can load)
+            raise RuntimeError(f"warp-obs got tensors on {device}, but Warp cannot run on CUDA here"
+                               f"{f' ({_no_cuda_note})' if _no_cuda_note else ''}: use CPU tensors or fix "
+                               f"the NVIDIA driver install")
         index = device.index if device.index is not None else torch.cuda.current_device()
         return f"cuda:{index}"
     raise ValueError(f"device {device} is not supported: warp-obs runs on CPU and CUDA tensors")

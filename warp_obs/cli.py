@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
 import re
 import signal
@@ -14,10 +15,50 @@ EPISODE_FILE = re.compile(r"^episode_(\d{8})\.parquet$")
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, with an error as one line (no usage block) and exit status 2."""
+    """argparse, with an error as one line (no usage block), a suggestion for a mistyped option
+    or choice, and exit status 2."""
+
+    def parse_args(self, args=None, namespace=None):
+        self._argv = list(sys.argv[1:] if args is None else args)  # for suggestions: the command given
+        return super().parse_args(args, namespace)
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {message}{self._suggestion(message)}\n")
+
+    def _suggestion(self, message: str) -> str:
+        """"; did you mean X?" for the closest valid option or choice, or ""."""
+        if "did you mean" in message or "maybe you meant" in message:  # argparse's own (3.14's suggest_on_error)
+            return ""
+        choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)$", message)
+        if choice:
+            valid = [c.strip().strip("'\"") for c in choice.group(2).split(",")]
+            close = difflib.get_close_matches(choice.group(1), valid, n=1)
+            return f"; did you mean '{close[0]}'?" if close else ""
+        prefix = "unrecognized arguments: "
+        if not message.startswith(prefix):
+            return ""
+        # compared without their dashes, which every option shares
+        options = {o[2:]: o for o in self._options_in_use()}
+        hints = []
+        for token in message[len(prefix):].split():
+            word = token.split("=", 1)[0][2:] if token.startswith("--") else ""
+            close = difflib.get_close_matches(word, options, n=1) if word else []
+            if close:
+                hints.append((token, options[close[0]]))
+        if len(hints) == 1:
+            return f"; did you mean {hints[0][1]}?"
+        return "".join(f"; {token}: did you mean {option}?" for token, option in hints)
+
+    def _options_in_use(self) -> list:
+        """The long options of this parser and of the subcommand named in its arguments (an
+        option of another subcommand is no suggestion)."""
+        options = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                chosen = next((action.choices[t] for t in getattr(self, "_argv", ()) if t in action.choices), None)
+                if chosen is not None:
+                    options += [o for a in chosen._actions for o in a.option_strings if o.startswith("--")]
+        return options
 
 
 def _fail(msg: str) -> int:
@@ -81,6 +122,19 @@ def _shard(spec: str):
     return i, n
 
 
+def _claim_timeout(text: str) -> float:
+    from .behavior.claims import MIN_TIMEOUT_S
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= MIN_TIMEOUT_S:  # NaN too; shorter lets workers take live workers' claims
+        raise argparse.ArgumentTypeError(f"expected seconds >= {MIN_TIMEOUT_S:g} (twice the shortest claim "
+                                         f"refresh interval with a second to spare each), got {text!r}")
+    return value
+
+
 def _output_folder_problem(folder: str) -> str:
     """Why ``--out`` cannot be written to ("" when it can), creating it if need be."""
     if os.path.exists(folder) and not os.path.isdir(folder):
@@ -104,7 +158,7 @@ def _bench(args) -> int:
 def _demo(args) -> int:
     import h5py
 
-    from .constants import DEFAULT_PCD_RANGE
+    from .constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES
     from .behavior.offline import dataset_name, rgbd_vid_to_pcd
     from .demo.preview import render_preview
     from .demo.synthetic import write_episode
@@ -117,17 +171,40 @@ def _demo(args) -> int:
     problem = _output_folder_problem(args.out)
     if problem:
         return _fail(problem)
+    # an episode frame is the three cameras' images at one time step: the bars and the lines
+    # below all count those, and each rate is that count over the wall time its line names
     t0 = time.perf_counter()
     ep = write_episode(out, frames=args.frames, progress=not args.quiet)
     t1 = time.perf_counter()
-    print(f"wrote a synthetic episode of {args.frames} frames under {ep.root} in {t1 - t0:.1f} s")
-    res = rgbd_vid_to_pcd(out, ep.task_id, ep.episode_id, ep.episode_id, device=dev,
-                          use_fps=args.farthest_point_sampling, progress=not args.quiet, timing=True)
+    cams = len(ROBOT_CAMERA_NAMES["R1Pro"])
+    print(f"wrote a synthetic episode of {ep.frames} episode frames ({cams} camera images each, ray-cast and "
+          f"encoded) under {ep.root} in {t1 - t0:.1f} s, {ep.frames / (t1 - t0):.1f} episode frames/s")
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        # smoothing=0: the bar's rate is its count over the time since it started, as the summary's
+        bar = tqdm(total=ep.frames, unit=" episode frames", desc=f"converting episode {ep.episode_id:08d}",
+                   smoothing=0, leave=False, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    try:
+        res = rgbd_vid_to_pcd(out, ep.task_id, ep.episode_id, ep.episode_id, device=dev,
+                              use_fps=args.farthest_point_sampling, progress=False, timing=True,
+                              on_batch=None if bar is None else bar.update)
+        if bar is not None:
+            bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
     t = res["timing"]
-    print(f"converted to {res['path']}: {res['frames']} frames in {res['seconds']:.2f} s, "
-          f"{res['frames_per_s']:.1f} frames/s on {res['device']} "
-          f"(waiting for decode {t['decode_wait']:.2f} s, kernels {t['kernels']:.2f} s, "
-          f"hdf5 {t['hdf5_write']:.2f} s)")
+    rest = max(0.0, wall - sum(t.values()))
+    print(f"converted {res['frames']} episode frames in {wall:.2f} s wall, {res['frames'] / wall:.1f} episode "
+          f"frames/s on {res['device']}: {res['path']}")
+    print(f"  the wall time includes opening the {2 * cams} videos {t['open']:.2f} s, waiting for decoded frames "
+          f"{t['decode_wait']:.2f} s, kernels {t['kernels']:.2f} s, host-device copies "
+          f"{t['transfer'] + t['download']:.2f} s, HDF5 writing {t['hdf5_write']:.2f} s, the rest (reading the "
+          f"poses, starting the HDF5 writer process, publishing the file) {rest:.2f} s")
     frame = res["frames"] // 2
     with h5py.File(res["path"], "r") as f:
         cloud = f[dataset_name(ep.episode_id)][frame]
@@ -148,18 +225,47 @@ def _task_episodes(data_dir: str):
     return episodes, stray
 
 
+def _dataset_folder(data: str) -> str:
+    """The folder holding 2025-challenge-demos/ that ``--data`` names: itself, or its parent
+    when it is the 2025-challenge-demos folder; SystemExit with one line otherwise."""
+    from .behavior.layout import DATASET_DIR
+
+    if not os.path.isdir(data):
+        raise SystemExit(_fail(f"--data {data}: no such folder"))
+    if os.path.isdir(os.path.join(data, DATASET_DIR)):
+        return data
+    here = os.path.abspath(data)
+    if os.path.basename(here) == DATASET_DIR:
+        return os.path.dirname(here)
+    if os.path.isdir(os.path.join(data, "data")) and os.path.isdir(os.path.join(data, "videos")):
+        raise SystemExit(_fail(f"--data {data}: no {DATASET_DIR}/ folder in it, and it looks like the {DATASET_DIR} "
+                               f"folder itself (data/, videos/) under another name: name it (or a link to it) "
+                               f"{DATASET_DIR} and pass the folder holding it"))
+    raise SystemExit(_fail(f"--data {data}: no {DATASET_DIR}/ folder in it (expected "
+                           f"<data>/{DATASET_DIR}/data/task-TTTT/episode_EEEEEEEE.parquet)"))
+
+
+def _tasks_here(data: str) -> str:
+    """Which tasks the dataset holds, for an error about one it lacks."""
+    from .behavior.layout import DATASET_DIR
+
+    folder = os.path.join(data, DATASET_DIR, "data")
+    names = os.listdir(folder) if os.path.isdir(folder) else []
+    ids = sorted(int(n[5:]) for n in names if re.fullmatch(r"task-\d+", n) and os.path.isdir(os.path.join(folder, n)))
+    return f"tasks here: {', '.join(map(str, ids))}" if ids else f"no task-TTTT folders in {folder}"
+
+
 def _pcd(args) -> int:
-    from .behavior.layout import DATASET_DIR, task_data_folder
+    from .behavior.layout import task_data_folder
 
     dev = _device(args.device)
+    args.data = _dataset_folder(args.data)
     data_dir = task_data_folder(args.data, args.task)
-    if not os.path.isdir(os.path.join(args.data, DATASET_DIR)):
-        return _fail(f"--data {args.data}: no {DATASET_DIR}/ folder in it")
+    if not os.path.isdir(data_dir):
+        return _fail(f"--task {args.task}: no folder {data_dir} ({_tasks_here(args.data)})")
     if args.episodes:
         episodes = sorted(set(args.episodes))
     else:
-        if not os.path.isdir(data_dir):
-            return _fail(f"--task {args.task}: no folder {data_dir}")
         episodes, stray = _task_episodes(data_dir)
         for name in stray:
             print(f"warp-obs: warning: skipping {os.path.join(data_dir, name)} (not episode_<8 digits>.parquet)",
@@ -290,7 +396,9 @@ def _pcd_ray(args, episodes, job) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    # parsing imports nothing heavy (torch, Warp, pandas): a command imports what it needs
     from . import __version__
+    from .bench import BENCHMARKS, DEFAULT
 
     parser = _Parser(prog="warp-obs", description="BEHAVIOR-1K observation utilities on NVIDIA Warp")
     parser.add_argument("--version", action="version", version=f"warp-obs {__version__}")
@@ -298,16 +406,26 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     d = sub.add_parser("demo", help="write a synthetic episode, convert it to point clouds, draw a preview")
     d.add_argument("--out", default="warp-obs-demo", help="output folder (default ./warp-obs-demo)")
-    d.add_argument("--frames", type=_positive, default=90)
+    d.add_argument("--frames", type=_positive, default=90,
+                   help="episode frames to write and convert (an episode frame: the three cameras' images at "
+                        "one time step; default 90, at least 2)")
     d.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
     d.add_argument("--farthest-point-sampling", "--fps", dest="farthest_point_sampling", action="store_true",
                    help="farthest point sampling instead of random sampling (--fps is an alias)")
     d.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     d.set_defaults(func=_demo)
 
-    p = sub.add_parser("pcd", help="convert a dataset's episodes to fused point clouds (HDF5)")
-    p.add_argument("--data", required=True, help="folder holding 2025-challenge-demos/")
-    p.add_argument("--task", type=_non_negative, required=True)
+    p = sub.add_parser("pcd", help="convert a dataset's episodes to fused point clouds (HDF5)",
+                       description="Convert a task's episodes of a BEHAVIOR-1K dataset (the 2025-challenge-demos "
+                                   "layout: the R1Pro cameras' rgb and depth videos, their poses in the parquet) "
+                                   "to fused point clouds, one HDF5 file an episode "
+                                   "(<out>/task-TTTT/episode_EEEEEEEE.hdf5), as OmniGibson's rgbd_vid_to_pcd does. "
+                                   "Complete outputs are skipped, several episodes convert at once, and workers on "
+                                   "other nodes may share the output folder.")
+    p.add_argument("--data", required=True,
+                   help="the folder holding 2025-challenge-demos/ (or that folder itself)")
+    p.add_argument("--task", type=_non_negative, required=True,
+                   help="task id: the TTTT of <data>/2025-challenge-demos/data/task-TTTT/ (e.g. 0)")
     p.add_argument("--episodes", nargs="*", type=_non_negative, default=None,
                    help="episode ids (default: every episode_<8 digits>.parquet of the task)")
     p.add_argument("--out", default=None, help="output folder (default: <data>/pcd_vid); the dataset may be read-only")
@@ -316,9 +434,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
     p.add_argument("--shard", type=_shard, default=(0, 1), help="i/n: take every n-th episode starting at i")
     p.add_argument("--overwrite", action="store_true", help="redo episodes whose output is complete")
-    p.add_argument("--batch-size", type=_positive, default=500)
-    p.add_argument("--claim-timeout", type=float, default=900.0,
-                   help="seconds after which another worker's unrefreshed claim is taken over (default 900)")
+    p.add_argument("--batch-size", type=_positive, default=500,
+                   help="episode frames converted at once (default 500); each 500 holds about 0.5 GiB more "
+                        "memory a worker")
+    p.add_argument("--claim-timeout", type=_claim_timeout, default=900.0,
+                   help="seconds after which another worker's unrefreshed claim is taken over (default 900, "
+                        "at least 4)")
     p.add_argument("--decoder", choices=("auto", "cpu", "nvdec", "mixed"), default="auto",
                    help="nvdec: decode on the GPU's video engines when the device is CUDA (CPU otherwise, "
                         "with a notice; slower than CPU decoding on a 16-core H100 node); mixed: both at "
@@ -337,11 +458,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 
-    b = sub.add_parser("bench", help="time warp-obs against the seed's torch path on synthetic R1Pro data")
+    b = sub.add_parser("bench", help="time warp-obs against the seed's torch path on synthetic R1Pro data",
+                       description="Time warp-obs against the seed's torch code paths on synthetic R1Pro data. "
+                                   f"Benchmarks: {', '.join(BENCHMARKS)}.")
     b.add_argument("--device", default=None, help="cpu or cuda[:N] (default: cuda when present)")
     b.add_argument("--frames", type=_positive, default=None,
                    help="batch size (default: per benchmark, by device)")
-    b.add_argument("--only", nargs="*", default=None, help="benchmark names to run (default: all)")
+    others = [n for n in BENCHMARKS if n not in DEFAULT]
+    b.add_argument("--only", nargs="*", default=None, choices=BENCHMARKS, metavar="NAME",
+                   help=f"benchmarks to run, of {', '.join(BENCHMARKS)} (default: {' '.join(DEFAULT)}; "
+                        f"{', '.join(others[:-1])} and {others[-1]} only when named: they write and convert "
+                        f"synthetic episodes or time subprocesses, minutes on a small CPU)")
     b.set_defaults(func=_bench)
     try:
         args = parser.parse_args(argv)
@@ -354,6 +481,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return args.func(args)
     except SystemExit as exc:
+        if isinstance(exc.code, str):  # a message, not yet printed
+            return _fail(exc.code)
         return exc.code if isinstance(exc.code, int) else 2
 
 

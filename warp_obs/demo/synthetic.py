@@ -175,14 +175,18 @@ def write_episode(data_folder: str, frames: int = 90, task_id: int = TASK_INDEX,
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=frames * len(cams), unit="frame", desc="synthetic episode (render, encode)", leave=False)
+        # counts episode frames (the cameras' images at one time step), as the job's bar does
+        bar = _CameraImages(tqdm(total=frames, unit=" episode frames", desc="writing a synthetic episode",
+                                 smoothing=0, leave=False, dynamic_ncols=True), len(cams))
     unique = {}
     try:
         for cam in cams:
             unique[cam] = _write_camera_videos(ep, cam, poses[cam], device, preset, chunk, bar, detail)
+        if bar is not None:
+            bar.bar.refresh()
     finally:
         if bar is not None:
-            bar.close()
+            bar.bar.close()
     ep.paths["parquet"] = _write_parquet(paths.parquet, poses, episode_id, task_id, frames)
     ep.paths["episode_meta"] = _write_meta(paths, unique, frames, task_id, episode_id)
     return ep
@@ -210,6 +214,18 @@ def copy_episode(data_folder: str, episode_id: int, new_ids: Sequence[int], task
     return [int(ep) for ep in new_ids]
 
 
+class _CameraImages:
+    """A progress bar over episode frames fed camera images: the cameras are written one after
+    another, so ``cameras`` images make one episode frame's worth of the work."""
+
+    def __init__(self, bar, cameras: int):
+        self.bar, self.cameras, self.images = bar, cameras, 0
+
+    def update(self, images: int) -> None:
+        self.images += images
+        self.bar.update(self.images // self.cameras - self.bar.n)
+
+
 def _writer(ep: Episode, key: str, cam: str, pix_fmt: str, options: dict, preset: Optional[str]):
     path = video_path(ep.root, ep.task_id, key, cam, ep.episode_id)
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -222,8 +238,27 @@ def _writer(ep: Episode, key: str, cam: str, pix_fmt: str, options: dict, preset
 def _close(writer) -> None:
     container, stream = writer
     for packet in stream.encode():
+        _valid_dts(packet)
         container.mux(packet)
     container.close()
+
+
+# x265 reorders at most 16 B-frames: at any frame rate above 1/s a decode time a minute before
+# the display time is no reordering
+_MAX_REORDER_S = 60.0
+
+
+def _valid_dts(packet) -> None:
+    """Give a packet with an impossible decode timestamp (after its display time, or further
+    before it than any reordering) its display time. libx265 leaves the decode timestamps of a
+    stream too short for its B-frame delay estimate (two frames) uninitialised, at random; MP4's
+    muxer then refuses the packet ("Not yet implemented in FFmpeg") or writes a garbage edit
+    list. Such a stream is not reordered, so decode order is display order."""
+    pts, dts = packet.pts, packet.dts
+    if pts is None or dts is None or packet.time_base is None:
+        return
+    if dts > pts or (pts - dts) * packet.time_base > _MAX_REORDER_S:
+        packet.dts = pts
 
 
 def _write_camera_videos(ep: Episode, cam: str, poses: np.ndarray, device: str, preset: Optional[str], chunk: int,
