@@ -19,6 +19,7 @@ import time
 from dataclasses import asdict
 from typing import Callable, Optional, Sequence, Union
 
+from . import claims
 from .offline import EpisodeResult, JobSummary, convert_episode
 from .workers import auto_episodes_per_gpu, check_episodes_per_gpu, worker_kwargs
 
@@ -88,6 +89,7 @@ def rgbd_vid_to_pcd_ray(data_folder: str, task_id: int, episodes: Sequence[int],
         ``claim_timeout_s``, ``use_fps``, ``batch_size``, ``pcd_num_points``, ``seed``, ``device``...
     """
     task_resources({}, episodes_per_gpu, cpus_per_task)  # bad arguments fail before Ray starts
+    claims.check_timeout(kwargs.get("claim_timeout_s", claims.DEFAULT_TIMEOUT_S))
     ray = _ray()
     if not ray.is_initialized():
         init = dict(address=address, include_dashboard=False, log_to_driver=False,

@@ -22,6 +22,7 @@ import time
 from dataclasses import asdict
 from typing import Callable, Dict, List, Optional, Sequence, Union
 
+from . import claims
 from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
 # auto: an episode every 2 CPUs a GPU, at most 8 at once: on the 16-CPU GPU nodes measured, 8
@@ -228,6 +229,7 @@ class EpisodeWorkers:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
         worker_decoder(kwargs.get("decoder", "cpu"), 0, workers)  # checked before any worker starts
+        claims.check_timeout(kwargs.get("claim_timeout_s", claims.DEFAULT_TIMEOUT_S))
         if gpus is not None and kwargs.get("device") is not None:
             raise ValueError("gpus, device: give one (gpus pins each worker to one of them; device puts them all "
                              "on one)")
