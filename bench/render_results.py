@@ -46,11 +46,8 @@ HEADLINE = [
     ("random sampling, 500 x 61,200 -> 4,096", "random sampling", {"clouds": 500, "points": 61200}),
     ("FPS, 500 fused frames x 61,200 -> 4,096", "fps", {"clouds": 500, "cloud": "fused R1Pro frames"}),
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
-    ("FPS, 1 fused frame -> 4,096", "fps small batch", {"clouds": 1}),
-    ("FPS, 8 fused frames -> 4,096", "fps small batch", {"clouds": 8}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3}),
     ("`warp-obs pcd`, 96 textured episodes, 12 at once", "cli workers", {"episodes": 96, "workers": 12}),
-    ("`warp-obs pcd`, 48 flat episodes, 8 at once", "cli workers", {"episodes": 48, "workers": 8}),
 ]
 
 HIGHER_IS_BETTER = ("frames/s",)
@@ -187,18 +184,24 @@ def _gpu(rec: dict) -> bool:
 
 
 def render_table(records: list) -> str:
-    """README.md's table: the headline benchmarks' newest records on every GPU."""
+    """README.md's table: each headline benchmark's (and decoder's) newest record on a GPU, one
+    row each; docs/results.md has every card's."""
     rows = newest(records)
     out = ["| benchmark | card | reference | warp-obs | ratio | command |", "|---|---|---|---|---|---|"]
     for label, benchmark, params in HEADLINE:
-        for rec in sorted((r for r in rows if _matches(r, benchmark, params) and _gpu(r)), key=_order):
+        latest = {}
+        for rec in (r for r in rows if _matches(r, benchmark, params) and _gpu(r)):
+            decoder = rec["parameters"].get("decoder")
+            if decoder not in latest or rec["date"] > latest[decoder]["date"]:
+                latest[decoder] = rec
+        for rec in sorted(latest.values(), key=_order):
             decoder = rec["parameters"].get("decoder")
             name = f"{label}, decoder {decoder}" if decoder else label
             out.append("| " + " | ".join([
                 name, _cell(rec["card"]), _cell(_reference(rec)), _cell(figure(rec["warp_obs"], rec["unit"])),
                 ratio_text(rec.get("ratio")), _code(rec.get("command"))]) + " |")
-    out += ["", "The newest record of each on GPUs (bench/results.jsonl); every benchmark and card, with",
-            "dates, commits and the other figures of each run, in [docs/results.md](docs/results.md)."]
+    out += ["", "The newest GPU record of each (bench/results.jsonl); every benchmark, card and date: "
+            "[docs/results.md](docs/results.md)."]
     return "\n".join(out) + "\n"
 
 

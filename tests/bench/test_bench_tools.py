@@ -264,7 +264,9 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
     assert "1,026.8 frames/s" in docs and "3,930 MiB (the seed's torch path) | 1,036 MiB | 3.8x" in docs
     assert "--episodes 96 \\| tee x`" in docs
     table = render.render_table(render.load(results))
-    assert "fuse + crop, 500 frames | NVIDIA H200 | 10.669 ms" in table and "CPU (2 cores)" not in table
+    # one row a headline: its newest GPU record (the H100's of 2026-12-22, not the H200's of the 21st)
+    assert "fuse + crop, 500 frames | NVIDIA H100 80GB HBM3 | 13.3 ms" in table and "CPU (2 cores)" not in table
+    assert table.count("fuse + crop, 500 frames") == 1 and "10.669 ms" not in table
     assert "96 textured episodes, 12 at once, decoder mixed | NVIDIA H100 80GB HBM3 | - | 1,026.8 frames/s | -" in table
     assert "gpu memory" not in table  # not a headline benchmark
 
