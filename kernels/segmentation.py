@@ -3,9 +3,7 @@ palette colours back to ids. The lookups come in two forms: a dense table indexe
 load a pixel, for small non-negative ids) and a sorted list of the ids, binary-searched (any
 int64 ids, memory proportional to the number of ids)."""
 
-from typing import Any
-
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import warp as wp
 
@@ -37,6 +35,27 @@ def lookup_ids_kernel(
     out[i] = r
 
 
+@wp.func
+def run_end(ids: wp.array3d(dtype=Any), f: int, y: int, u: int, u1: int) -> int:
+    """The end (exclusive, at most ``u1``) of the run of equal ids that starts at ``ids[f, y, u]``."""
+    x = ids[f, y, u]
+    e = u + 1
+    while e < u1:
+        if ids[f, y, e] != x:
+            break
+        e += 1
+    return e
+
+
+@wp.func
+def grow_box(boxes: wp.array3d(dtype=wp.int32), f: int, k: int, start: int, end: int, y: int):
+    """Widen box ``k`` of frame ``f`` to hold the pixels ``start .. end - 1`` of row ``y``."""
+    wp.atomic_min(boxes, f, k, 0, start)
+    wp.atomic_min(boxes, f, k, 1, y)
+    wp.atomic_max(boxes, f, k, 2, end - 1)
+    wp.atomic_max(boxes, f, k, 3, y)
+
+
 @wp.kernel
 def bbox_kernel(
     # inputs
@@ -57,16 +76,11 @@ def bbox_kernel(
     while u < u1:
         x = wp.int64(ids[f, y, u])
         start = u
-        u += 1
-        while u < u1 and wp.int64(ids[f, y, u]) == x:
-            u += 1
+        u = run_end(ids, f, y, u, u1)
         if x >= wp.int64(0) and x < wp.int64(n):
             k = slot[int(x)]
             if k >= 0:
-                wp.atomic_min(boxes, f, k, 0, start)
-                wp.atomic_min(boxes, f, k, 1, y)
-                wp.atomic_max(boxes, f, k, 2, u - 1)
-                wp.atomic_max(boxes, f, k, 3, y)
+                grow_box(boxes, f, k, start, u, y)
 
 
 @wp.func
@@ -124,16 +138,10 @@ def bbox_sorted_kernel(
     while u < u1:
         x = wp.int64(ids[f, y, u])
         start = u
-        u += 1
-        while u < u1 and wp.int64(ids[f, y, u]) == x:
-            u += 1
+        u = run_end(ids, f, y, u, u1)
         i = sorted_index(keys, x)
         if i >= 0:
-            k = slot[i]
-            wp.atomic_min(boxes, f, k, 0, start)
-            wp.atomic_min(boxes, f, k, 1, y)
-            wp.atomic_max(boxes, f, k, 2, u - 1)
-            wp.atomic_max(boxes, f, k, 3, y)
+            grow_box(boxes, f, slot[i], start, u, y)
 
 
 @wp.kernel

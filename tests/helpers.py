@@ -40,3 +40,10 @@ def strided_copy(t: torch.Tensor) -> torch.Tensor:
     view.copy_(t)
     assert not view.is_contiguous()
     return view
+
+
+def episode_out(data, ep, out_dir=None):
+    """Where the offline job writes episode ``ep`` of task 0 under ``data`` (or ``out_dir``)."""
+    from warp_obs.behavior.offline import EpisodePaths
+
+    return EpisodePaths.of(data, 0, ep, out_dir=out_dir).out

@@ -24,24 +24,15 @@ from warp_obs.behavior import claims
 from warp_obs.cli import main
 from warp_obs.behavior.offline import EpisodePaths, dataset_name, episode_done
 
+from helpers import episode_out as _out
+
 PY = sys.executable
-
-
-@pytest.fixture
-def data(task, tmp_path):
-    dst = tmp_path / "data"
-    shutil.copytree(task, dst)
-    return str(dst)
 
 
 def _cli(args, **kw):
     """The CLI in a subprocess, as a user or a batch system runs it."""
     code = kw.pop("prelude", "") + f"import sys; from warp_obs.cli import main; sys.exit(main({args!r}))"
     return subprocess.Popen([PY, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-def _out(data, ep, out_dir=None):
-    return EpisodePaths.of(data, 0, ep, out_dir=out_dir).out
 
 
 def _leftovers(folder):

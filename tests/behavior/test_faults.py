@@ -7,7 +7,6 @@ import json
 import os
 import queue
 import random
-import shutil
 import signal
 import socket
 import subprocess
@@ -24,18 +23,9 @@ from warp_obs.behavior import claims
 from warp_obs.behavior.offline import EpisodePaths, convert_episode, episode_done
 from warp_obs.cli import main
 
+from helpers import episode_out as _out
+
 PY = sys.executable
-
-
-@pytest.fixture
-def data(task, tmp_path):
-    dst = tmp_path / "data"
-    shutil.copytree(task, dst)
-    return str(dst)
-
-
-def _out(data, ep, out_dir=None):
-    return EpisodePaths.of(data, 0, ep, out_dir=out_dir).out
 
 
 def _temps(folder):

@@ -15,9 +15,11 @@ import h5py
 import numpy as np
 import pytest
 
-from warp_obs.behavior.offline import EpisodePaths, convert_episode, dataset_name, episode_done
+from warp_obs.behavior.offline import convert_episode, dataset_name, episode_done
 from warp_obs.behavior.workers import EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once, gpu_slots, visible_gpus
 from warp_obs.cli import main
+
+from helpers import episode_out as _out
 
 EPISODES = (10, 20, 30)
 FRAMES = {10: 3, 20: 8, 30: 8}
@@ -25,13 +27,6 @@ FRAMES = {10: 3, 20: 8, 30: 8}
 
 LONG = tuple(range(100, 108))  # long enough that both workers are converting at some point
 LONG_FRAMES = 64
-
-
-@pytest.fixture
-def data(task, tmp_path):
-    dst = tmp_path / "data"
-    shutil.copytree(task, dst)
-    return str(dst)
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +45,6 @@ def long_data(long_task, tmp_path):
     dst = tmp_path / "long"
     shutil.copytree(long_task, dst)
     return str(dst)
-
-
-def _out(data, ep, out_dir=None):
-    return EpisodePaths.of(data, 0, ep, out_dir=out_dir).out
 
 
 def _cloud(path, ep):
