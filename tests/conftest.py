@@ -7,6 +7,7 @@ import warp_obs
 
 
 def _devices():
+    warp_obs._torch._init()  # Warp started as the library starts it (no driver warning on CPU machines)
     # a CUDA-only Warp install (no warp-clang) has no CPU backend to test
     devices = ["cpu"] if wp.is_cpu_available() else []
     if torch.cuda.is_available():
