@@ -24,9 +24,10 @@ def quat_xyzw_to_mat(qx: wp.float64, qy: wp.float64, qz: wp.float64, qw: wp.floa
     n2 = qx * qx + qy * qy + qz * qz + qw * qw
     one = wp.float64(1.0)
     two = wp.float64(2.0)
-    # A zero quaternion has no rotation to normalise to; identity keeps every point finite.
-    if n2 < wp.float64(1.0e-30):
-        return wp.identity(n=3, dtype=wp.float64)
+    # q / |q| as the seed: a zero quaternion (0 / 0) or a non-finite one gives NaN, never a
+    # plausible rotation. Any nonzero float32 quaternion has n2 > 0 in float64. The callers
+    # check poses on the host first (warp_obs/_pose_check.py); this holds where they cannot
+    # (a CUDA graph being captured).
     s = one / wp.sqrt(n2)
     x = qx * s
     y = qy * s

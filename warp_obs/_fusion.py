@@ -159,7 +159,8 @@ def fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, rand
     """Sample indices into the fused cloud first, then back-project only those pixels: the
     (frames, total, 6) cloud is never built. FPS reads only the cropped xyz (frames, total, 3).
     Returns the (frames, n, 6) cloud (allocated in ``scratch``, as the random rule's scratch
-    is) with the transforms and K stack the launches read."""
+    is) with the transforms and K stack the launches read, and the (frames, n) int64 fused
+    indices sampled."""
     from .downsample import sample_indices
 
     rot, pos, Ks = transforms(cameras, poses, device)
@@ -185,4 +186,4 @@ def fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps, rand
             else:
                 kpc.launch_gather_depth(idx_wp, ctx.depth, ctx.src, ctx.rot, ctx.pos, lo, hi, offset, ctx.unit,
                                         out_wp, ctx.wdev, ctx.stream)
-    return out, rot, pos, Ks
+    return out, rot, pos, Ks, idx

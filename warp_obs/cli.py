@@ -1,4 +1,4 @@
-"""The ``warp-obs`` console command: demo, pcd, bench."""
+"""The ``warp-obs`` console command: demo, pcd, bench, view."""
 
 from __future__ import annotations
 
@@ -300,7 +300,7 @@ def _pcd(args) -> int:
                           workers_for("mixed") if args.decoder == "auto" and local_cuda else 1)
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
-               decoder=decoder)
+               decoder=decoder, on_corrupt=args.on_corrupt)
     if args.ray is not None:
         return _pcd_ray(args, episodes, job)
     workers = workers_for(decoder)
@@ -395,6 +395,25 @@ def _pcd_ray(args, episodes, job) -> int:
     return 1 if summary.failed else 0
 
 
+def _view(args) -> int:
+    from .view import INSTALL_HINT, ArgumentError, write_view
+
+    try:
+        r = write_view(args.file, frame=args.frame, out=args.out, episode=args.episode)
+    except ImportError as exc:
+        return _fail(str(exc) if str(exc) == INSTALL_HINT else f"{INSTALL_HINT} ({exc})")
+    except ArgumentError as exc:  # named as the option of the same name
+        return _fail(f"--{exc}")
+    except (OSError, ValueError) as exc:
+        return _fail(str(exc))
+    left = " and ".join(f"{n} {what}" for n, what in ((r["zero"], "zero rows (outside the crop box)"),
+                                                        (r["non_finite"], "non-finite rows")) if n)
+    left = f", {left} not drawn" if left else ""
+    print(f"wrote {r['out']}: frame {r['frame']} of {r['frames']}, {r['drawn']} of {r['points']} points drawn"
+          f"{left}; {r['box']}")
+    return 0
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # parsing imports nothing heavy (torch, Warp, pandas): a command imports what it needs
     from . import __version__
@@ -447,6 +466,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "default auto: mixed on CUDA (cpu with --ray), cpu on a CPU device")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
+    p.add_argument("--on-corrupt", choices=("raise", "warn"), default="raise",
+                   help="a corrupt video (decoding errors, frames the decoder flags corrupt or drops): raise "
+                        "(default) fails the episode naming the file and frame; warn converts it with the "
+                        "decoder's error concealment and prints a warning naming them")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
@@ -470,6 +493,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         f"{', '.join(others[:-1])} and {others[-1]} only when named: they write and convert "
                         f"synthetic episodes or time subprocesses, minutes on a small CPU)")
     b.set_defaults(func=_bench)
+    v = sub.add_parser("view", help="write an interactive 3D view of one frame's cloud (a self-contained HTML file)",
+                       description="Write one frame of an episode's fused cloud (an HDF5 file of warp-obs pcd) as "
+                                   "an interactive 3D page that opens offline in a browser: the points in their "
+                                   "colours, the crop box drawn. Needs warp-obs[view] (plotly).")
+    v.add_argument("file", help="an episode's HDF5 file (<out>/task-TTTT/episode_EEEEEEEE.hdf5)")
+    v.add_argument("--frame", type=_non_negative, default=0, help="frame to draw (default 0)")
+    v.add_argument("--out", default=None,
+                   help="HTML file to write (default: <file name>.frame<N>.html in the current folder)")
+    v.add_argument("--episode", type=_non_negative, default=None,
+                   help="the episode of a file holding several (data/demo_<episode>; default: the file's only one)")
+    v.set_defaults(func=_view)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a bad argument (one line already printed)

@@ -10,6 +10,7 @@ from typing import Callable, Optional, Tuple
 import torch
 import warp as wp
 
+from . import _autograd
 from . import _plans
 from . import _torch as tb
 from .kernels import pointcloud as kpc
@@ -33,10 +34,24 @@ def _seed(seed: Optional[int]) -> int:
     return int(seed) % (2**32)
 
 
+# The most points a sample may have: Warp's arrays hold 32-bit byte strides (which wrap
+# around silently past 2**31 - 1), so the (B, num_points, 6) float32 clouds the kernels write
+# are addressable up to this many rows each.
+_MAX_NUM_POINTS = (2**31 - 1) // (6 * 4)
+
+
 def check_num_points(num_points: int, name: str = "num_points") -> int:
-    if isinstance(num_points, bool) or int(num_points) != num_points or num_points < 1:
+    try:
+        count = int(num_points)
+        valid = not isinstance(num_points, (bool, str)) and count == num_points and count >= 1
+    except (TypeError, ValueError, OverflowError):  # None, inf, NaN, an object
+        valid = False
+    if not valid:
         raise ValueError(f"{name}: expected a positive integer, got {num_points!r}")
-    return int(num_points)
+    if count > _MAX_NUM_POINTS:
+        raise ValueError(f"{name}: expected at most {_MAX_NUM_POINTS} points (the largest (num_points, 6) float32 "
+                         f"cloud a Warp kernel can address: 32-bit byte strides), got {count}")
+    return count
 
 
 def _starts(B: int, N: int, random_start: bool, seed: int, device) -> torch.Tensor:
@@ -225,8 +240,14 @@ def downsample_pcd(
     idx : torch.Tensor, (B*T, num_points) int64
         With N <= num_points: all N points in order, then uniform draws with replacement (as
         the seed).
+
+    Where color_pcd requires grad, points are differentiable in it (the gradient of a row goes
+    to the row it was gathered from); idx is a constant.
     """
-    key = _downsample_key(color_pcd, num_points, use_fps) if _plans.active() else None
+    grad = torch.is_grad_enabled() and isinstance(color_pcd, torch.Tensor) and color_pcd.requires_grad
+    if grad:
+        _autograd.refuse_capture("downsample_pcd", lambda: {"color_pcd": color_pcd})
+    key = _downsample_key(color_pcd, num_points, use_fps) if _plans.active() and not grad else None
     if key is not None:
         plan = _plans.find(key)
         if plan is not None:
@@ -241,6 +262,12 @@ def downsample_pcd(
     if N == 0 and B:
         raise ValueError("color_pcd: cannot sample from clouds of 0 points")
     scratch = _plans.Scratch(device)
+    if grad:
+        rows = flat.detach()
+        idx = sample_indices(B, N, num_points, use_fps, lambda: rows[..., 3:6].float(), random_start, seed, device,
+                             scratch)
+        points = _autograd.gather_rows(flat, idx, lambda: _gather(rows, idx, scratch))
+        return points.reshape(*lead, num_points, C), idx
     with replay.recording() if key is not None else contextlib.nullcontext() as rec:
         if (not use_fps and num_points < N and num_points <= ksamp.MAX_SAMPLE and _one_launch_sample(device)
                 and _plain_rows(flat)):

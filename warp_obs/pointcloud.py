@@ -16,11 +16,12 @@ from typing import Dict, Optional, Tuple
 import torch
 import warp as wp
 
+from . import _autograd
 from . import _fusion as fusion
 from . import _plans
 from . import _pointcloud_plans
 from . import _torch as tb
-from ._pose_check import pose_check
+from ._pose_check import check_rel_pose, pose_check
 from .constants import ROBOT_CAMERA_NAMES
 from .kernels import replay
 
@@ -54,29 +55,39 @@ def depth_to_pcd(depth: torch.Tensor, rel_pose: torch.Tensor, K: torch.Tensor) -
         Linear depth in metres (converted to float32 if another float type). Strided views
         are read in place.
     rel_pose : torch.Tensor, shape (B, [T], 7)
-        Camera pose relative to the base: [x, y, z, qx, qy, qz, qw].
+        Camera pose relative to the base: [x, y, z, qx, qy, qz, qw]; a non-finite pose or a
+        zero quaternion raises ValueError naming the frame (the seed gives NaN points).
     K : torch.Tensor or np.ndarray, shape (3, 3)
         Intrinsics of this resolution.
 
     Returns
     -------
     torch.Tensor, shape (B, [T], H, W, 3), float32, on depth's device.
-    Non-finite depth gives non-finite points, as in the seed.
+    Non-finite depth gives non-finite points, as in the seed. Differentiable in depth,
+    rel_pose and K (a tensor) where one of them requires grad, as the seed's torch code.
     """
-    key = _pointcloud_plans.depth_key(depth, rel_pose, K)
+    grad = _autograd.requires_grad((depth, rel_pose, K))
+    if grad:
+        _autograd.refuse_capture("depth_to_pcd", lambda: {"depth": depth, "rel_pose": rel_pose, "K": K})
+    key = None if grad else _pointcloud_plans.depth_key(depth, rel_pose, K)
     plan = _plans.find(key) if key is not None else None
     if plan is not None:
+        check_rel_pose(rel_pose)  # a non-finite pose or zero quaternion raises, naming the frame
         return _pointcloud_plans.replay_depth(plan, depth, rel_pose)
+    given = depth  # the gradient is the given dtype's, not the float32 copy's
     depth = _depth_frames("depth", depth)
     tb.check_tensor("rel_pose", rel_pose, min_ndim=1, last_dim=7)
     frames = fusion.kernel_depth(depth)
     device = depth.device
     poses = _poses_2d("rel_pose", rel_pose, frames.shape[0], device)
-    K = tb.check_intrinsics("K", K, device)
+    Kt = tb.check_intrinsics("K", K, device)
+    check_rel_pose(rel_pose)  # after the arguments' own checks: their errors come first
+    if grad:
+        return _autograd.depth_to_pcd(given, rel_pose, K, frames, poses, Kt)
     with replay.recording() if key is not None else contextlib.nullcontext() as rec:
-        rot, pos, points = fusion.depth_points(frames, poses, K, device)
+        rot, pos, points = fusion.depth_points(frames, poses, Kt, device)
     if key is not None:
-        _pointcloud_plans.plan_depth(key, rec, frames, poses, rot, pos, points, K, (*depth.shape, 3))
+        _pointcloud_plans.plan_depth(key, rec, frames, poses, rot, pos, points, Kt, (*depth.shape, 3))
     return points.reshape(*depth.shape, 3)
 
 
@@ -178,6 +189,11 @@ def process_fused_point_cloud(
     seed's crop does: NaN fails every bound); negative depth is back-projected like any other
     and then cropped. The output never holds NaN from depth.
 
+    Differentiable where an input requires grad, as the seed's torch code: in each camera's
+    depth, float rgb, ready float cloud and (tensor) intrinsics, and in ``cam_rel_poses``; a
+    point zeroed by the crop passes no gradient, and a sample passes its gradient to the rows it
+    took (the sampled indices are constants).
+
     Parameters
     ----------
     obs : dict of torch.Tensor
@@ -199,6 +215,10 @@ def process_fused_point_cloud(
         print("Processing fused point cloud from observations...")
     sample = None if pcd_num_points is None else (pcd_num_points, bool(use_fps))
     keyed = _pointcloud_plans.fused_key(obs, camera_intrinsics, pcd_range, sample)
+    grad = torch.is_grad_enabled() and _autograd.requires_grad(_fused_values(obs, camera_intrinsics, keyed))
+    if grad:
+        _autograd.refuse_capture("process_fused_point_cloud", lambda: _fused_named(obs, camera_intrinsics))
+        keyed = None  # the differentiable path is neither replayed nor recorded
     if keyed is not None:
         plan = _plans.find(keyed[0])
         if plan is not None:
@@ -221,10 +241,14 @@ def process_fused_point_cloud(
         n = check_num_points(pcd_num_points, "pcd_num_points")
         if verbose:
             _say_sampling(n, use_fps)
+        if grad:
+            out = _autograd.fused(obs, camera_intrinsics, cameras, poses, lo, hi, frames, total, device,
+                                  (n, use_fps, random_start, seed), check)
+            return out.reshape(*lead, n, 6)
         scratch = _plans.Scratch(device)
         with replay.recording() if keyed is not None else contextlib.nullcontext() as rec:
-            out, rot, pos, Ks = fusion.fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps,
-                                                    random_start, seed, scratch)
+            out, rot, pos, Ks, _ = fusion.fused_sample(cameras, poses, lo, hi, frames, total, device, n, use_fps,
+                                                       random_start, seed, scratch)
         if keyed is not None:
             _pointcloud_plans.plan_fused(keyed[0], rec, cameras, poses, rot, pos, Ks, out, device, lead, misordered,
                                          scratch)
@@ -232,6 +256,9 @@ def process_fused_point_cloud(
             check()
         return out.reshape(*lead, n, 6)
 
+    if grad:
+        fused = _autograd.fused(obs, camera_intrinsics, cameras, poses, lo, hi, frames, total, device, None, check)
+        return fused.reshape(*lead, total, 6)
     if keyed is None:
         fused, _, _, _ = fusion.fuse(cameras, poses, lo, hi, frames, total, device)
     else:
@@ -241,6 +268,28 @@ def process_fused_point_cloud(
     if check is not None:
         check()
     return fused.reshape(*lead, total, 6)
+
+
+def _fused_values(obs, camera_intrinsics, keyed):
+    """The values a fused call reads, for its requires-grad test: ``keyed``'s tensors where the
+    call was keyed, else those of ``_fused_named``."""
+    if keyed is not None:
+        return (*keyed[1], keyed[2], *camera_intrinsics.values())
+    return _fused_named(obs, camera_intrinsics).values()
+
+
+def _fused_named(obs, camera_intrinsics) -> dict:
+    """{name: value} of what a fused call reads, looked up as ``_gather_cameras`` does (which
+    reports what is missing)."""
+    if not isinstance(obs, dict) or not isinstance(camera_intrinsics, dict):
+        return {}
+    named = {"obs['cam_rel_poses']": obs.get("cam_rel_poses")}
+    for cam, K in camera_intrinsics.items():
+        pkey = f"{cam}::pointcloud"
+        for key in (pkey,) if pkey in obs else (f"{cam}::depth_linear", f"{cam}::rgb"):
+            named[f"obs['{key}']"] = obs.get(key)
+        named[f"camera_intrinsics['{cam}']"] = K
+    return named
 
 
 def _say_sampling(n: int, use_fps: bool) -> None:

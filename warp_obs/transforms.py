@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -11,8 +13,11 @@ def quat2mat(quaternion: torch.Tensor) -> torch.Tensor:
     Parameters
     ----------
     quaternion : torch.Tensor, shape (..., 4), floating
-        Quaternions in (x, y, z, w) order; normalised here first. A zero quaternion maps to
-        the identity (the seed's torch path would give NaN).
+        Quaternions in (x, y, z, w) order; normalised here first. A non-finite quaternion, or
+        one with no norm to normalise by (zero, or too large or small for its dtype), raises
+        ValueError naming its index (the seed's torch path gives NaN or a wrong rotation). On
+        CUDA the check reads one value, which waits for the quaternions' producers; nothing is
+        read while a CUDA graph is captured.
 
     Returns
     -------
@@ -23,8 +28,12 @@ def quat2mat(quaternion: torch.Tensor) -> torch.Tensor:
     if not quaternion.is_floating_point():
         quaternion = quaternion.float()
     n = torch.linalg.vector_norm(quaternion, dim=-1, keepdim=True)
-    identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=quaternion.dtype, device=quaternion.device)
-    q = torch.where(n > 1e-15, quaternion / n.clamp_min(1e-30), identity)
+    if quaternion.numel() and (quaternion.device.type != "cuda" or not torch.cuda.is_current_stream_capturing()):
+        ok = torch.isfinite(n) & (n > 0)
+        if not bool(ok.all()):
+            _raise_bad_quaternion(quaternion.detach(), ok[..., 0])
+    # as the seed: q / |q| (a quaternion not checked gives NaN or a non-rotation, never the identity)
+    q = quaternion / n
     x, y, z, w = q.unbind(-1)
     rows = [
         1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
@@ -32,6 +41,16 @@ def quat2mat(quaternion: torch.Tensor) -> torch.Tensor:
         2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(*quaternion.shape[:-1], 3, 3)
+
+
+def _raise_bad_quaternion(quaternion: torch.Tensor, ok: torch.Tensor) -> None:
+    index = tuple(int(v) for v in (~ok).nonzero()[0])
+    values = quaternion[index].cpu().tolist()
+    at = "" if not index else f" at index {index[0] if len(index) == 1 else index}"
+    if not all(map(math.isfinite, values)):
+        raise ValueError(f"quaternion: non-finite quaternion{at}: {values}")
+    raise ValueError(f"quaternion: the quaternion{at} has no norm to normalise by in "
+                     f"{str(quaternion.dtype).replace('torch.', '')} (zero, or out of range): {values}")
 
 
 def euler2mat(euler: torch.Tensor) -> torch.Tensor:

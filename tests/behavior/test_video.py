@@ -281,3 +281,81 @@ def test_render_detail_textures_surfaces_only():
         from warp_obs.demo.synthetic import write_episode
 
         write_episode("/nonexistent", frames=2, detail=1.5)
+
+
+def test_loader_size_and_range_errors_name_the_arguments(episode):
+    root, ep = episode
+    kw = dict(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO)
+    for size in ((0, 0), (16, -2), (16,), (16, 2.5), "16x16", (True, 4)):
+        with pytest.raises(ValueError, match=r"output_size: expected \(height, width\), two positive integers"):
+            wo.RGBVideoLoader(**kw, output_size=size)
+    with pytest.raises(ValueError, match=r"end_idx: .*start_idx=6, end_idx=3"):
+        wo.DepthVideoLoader(**kw, start_idx=6, end_idx=3)
+    with pytest.raises(ValueError, match=r"end_idx: .*start_idx=4, end_idx=4"):  # end_idx is exclusive: empty
+        wo.DepthVideoLoader(**kw, start_idx=4, end_idx=4)
+    with pytest.raises(ValueError, match=r"start_idx: expected a frame index >= 0, got -1"):
+        wo.DepthVideoLoader(**kw, start_idx=-1)
+    with wo.DepthVideoLoader(**kw, start_idx=4, end_idx=5, output_size=(8, 8)) as one:
+        assert one.frames.shape == (1, 8, 8)
+
+
+def test_write_video_refuses_frames_of_another_size(tmp_path):
+    path = str(tmp_path / "size.mp4")
+    # (x265 itself corrupts its heap at widths below 64)
+    w = wo.create_video_writer(path, (64, 96), codec_name="libx265", stream_options={"x265-params": "log-level=none"})
+    with pytest.raises(ValueError, match=r"obs: expected frames of the writer's size \(height, width\) = \(64, 96\), "
+                                         r"got frames of shape \(32, 96, 3\)"):
+        wo.write_video(np.zeros((3, 32, 96, 3), np.uint8), w)
+    with pytest.raises(ValueError, match=r"\(64, 96\), got frames of shape \(96, 64\)"):
+        wo.write_video(np.ones((2, 96, 64), np.float32), w, mode="depth")
+    wo.write_video(list(np.zeros((3, 64, 96, 3), np.uint8)), w)  # a list of frames, as before
+    from warp_obs.behavior.video import close_video_writer
+
+    close_video_writer(w)
+    with av.open(path) as c:
+        assert [f.to_ndarray(format="rgb24").shape for f in c.decode(video=0)] == [(64, 96, 3)] * 3
+
+
+@pytest.mark.parametrize("codec,pix_fmt,resolution,step", [
+    ("libx264", "yuv420p", (33, 48), (2, 2)), ("libx264", "yuv420p", (32, 47), (2, 2)),
+    ("h264", "yuv422p", (32, 47), (1, 2)), ("libx265", "yuv420p10le", (31, 31), (2, 2)),
+])
+def test_odd_sizes_an_encoder_refuses_name_resolution(tmp_path, codec, pix_fmt, resolution, step):
+    path = tmp_path / "odd.mp4"
+    with pytest.raises(ValueError, match=rf"resolution: libx26[45] with {pix_fmt} needs a height divisible by "
+                                         rf"{step[0]} and a width divisible by {step[1]}, got \(height, width\) = "
+                                         rf"\({resolution[0]}, {resolution[1]}\)"):
+        wo.create_video_writer(str(path), resolution, codec_name=codec, pix_fmt=pix_fmt)
+    assert not path.exists(), "nothing created"
+    for bad, match in ((dict(codec_name="nope264"), "codec_name: no encoder 'nope264'"),
+                       (dict(pix_fmt="yuv999p"), "pix_fmt: unknown pixel format 'yuv999p'"),
+                       (dict(resolution=(0, 16)), r"resolution: expected \(height, width\), two positive"),
+                       (dict(resolution=(16.5, 16)), r"resolution: expected \(height, width\), two positive")):
+        args = dict(dict(resolution=(32, 32)), **bad)
+        with pytest.raises(ValueError, match=match):
+            wo.create_video_writer(str(path), args.pop("resolution"), **args)
+        assert not path.exists()
+    # what these encoders take: odd sizes without chroma subsampling, and other encoders' odd sizes
+    for codec_name, fmt in (("libx264", "yuv444p"), ("mpeg4", "yuv420p")):
+        w = wo.create_video_writer(str(tmp_path / f"{codec_name}.mp4"), (33, 47), codec_name=codec_name, pix_fmt=fmt)
+        wo.write_video(np.zeros((2, 33, 47, 3), np.uint8), w)
+        from warp_obs.behavior.video import close_video_writer
+
+        close_video_writer(w)
+
+
+def test_two_frame_x265_videos_close_and_decode(tmp_path, rng):
+    # libx265 leaves a two-frame stream's decode time stamps uninitialised about one time in
+    # three: MP4's muxer refused them ("Not yet implemented in FFmpeg") before the writer gave an
+    # impossible one its display time
+    from warp_obs.behavior.video import close_video_writer
+
+    for i in range(16):
+        path = str(tmp_path / f"two{i}.mp4")
+        w = wo.create_video_writer(path, (64, 64), codec_name="libx265",
+                                   stream_options={"x265-params": "log-level=none", "preset": "ultrafast"})
+        frames = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+        wo.write_video(frames, w)
+        close_video_writer(w)
+        with av.open(path) as c:
+            assert len(list(c.decode(video=0))) == 2, i

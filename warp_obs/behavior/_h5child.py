@@ -42,9 +42,13 @@ def main(fd: int) -> None:
                 os._exit(2)
             op = msg[0]
             if op == "open":
-                _, path, dataset, shape, chunks = msg
+                _, path, dataset, shape, chunks, attrs = msg
                 f = h5py.File(path, "w")
                 dset = f.create_dataset(dataset, shape=shape, dtype="float32", chunks=chunks, compression="lzf")
+                # in the file before any frame: the parent renames only a closed file, so a
+                # published file always describes itself
+                for name, value in attrs.items():
+                    dset.attrs[name] = value
                 conn.send(("ready",))
             elif op == "write":
                 _, start, rows = msg

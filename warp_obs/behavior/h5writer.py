@@ -24,7 +24,7 @@ import subprocess
 import sys
 import threading
 from multiprocessing.connection import Connection
-from typing import Optional, Tuple
+from typing import Any, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -100,20 +100,52 @@ def _child() -> _Child:
         return _shared
 
 
+def _checked_attrs(attrs: Optional[Mapping[str, Any]]) -> dict:
+    """``attrs`` as plain values the child can pickle and HDF5 can store (str, int, float,
+    bool, a list of str, a numeric array); TypeError naming the attribute otherwise, raised
+    here before any file exists rather than by the child."""
+    if attrs is None:
+        return {}
+    if not isinstance(attrs, Mapping):
+        raise TypeError(f"attrs: expected a mapping of attribute names to values, got {type(attrs).__name__}")
+    out = {}
+    for name, value in attrs.items():
+        if not isinstance(name, str) or not name:
+            raise TypeError(f"attrs: attribute names must be non-empty strings, got {name!r}")
+        if isinstance(value, (str, bool, int, float, np.integer, np.floating)):
+            out[name] = value
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, str) for v in value):
+            out[name] = list(value)
+        else:
+            try:
+                arr = np.asarray(value)
+            except ValueError:  # ragged
+                arr = np.empty(0, dtype=object)
+            if arr.dtype.kind not in "biuf" or arr.size == 0:
+                raise TypeError(f"attrs[{name!r}]: expected a str, a number, a list of str or a non-empty "
+                                f"numeric array, got {type(value).__name__} {value!r:.60}")
+            out[name] = arr
+    return out
+
+
 class EpisodeWriter:
     """Writes (T, N, 6) float32 frames to ``dataset`` of a new HDF5 file at ``path``, lzf in
-    ``chunks``. ``write(start, frames)`` sends a batch (returns once the child has it: one batch
-    is written while the next is computed); ``close()`` waits for every write, closes and fsyncs
-    the file. Errors of the child are raised as ``OSError`` naming the file. On an exception the
-    context manager aborts; the caller removes the file.
+    ``chunks``, with ``attrs`` (name -> str, number, sequence of str or numeric array) as the
+    dataset's attributes, written with the dataset before any frame: a file renamed into place
+    after ``close()`` always holds them. ``write(start, frames)`` sends a batch (returns once the
+    child has it: one batch is written while the next is computed); ``close()`` waits for every
+    write, closes and fsyncs the file. Errors of the child are raised as ``OSError`` naming the
+    file. On an exception the context manager aborts; the caller removes the file.
     """
 
-    def __init__(self, path: str, dataset: str, shape: Tuple[int, int, int], chunks: Tuple[int, int, int]):
+    def __init__(self, path: str, dataset: str, shape: Tuple[int, int, int], chunks: Tuple[int, int, int],
+                 attrs: Optional[Mapping[str, Any]] = None):
         self.path = path
         self.shape = tuple(int(s) for s in shape)
+        attrs = _checked_attrs(attrs)
         self._c = _child()
         try:
-            self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks)), expect="ready")
+            self._call(("open", path, dataset, self.shape, tuple(int(c) for c in chunks), attrs), expect="ready")
         except BaseException:
             # an interrupt (or error) while the child creates the file: the child is stopped
             # before the caller removes the file, so the file cannot appear after its removal

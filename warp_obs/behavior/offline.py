@@ -14,7 +14,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple, Union
+from typing import Callable, Dict, List, Literal, Optional, Tuple, Union
 
 import h5py
 import numpy as np
@@ -27,7 +27,7 @@ from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution
 from .h5writer import EpisodeWriter, signals_held
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
-from .video import OBS_LOADER_MAP
+from .video import OBS_LOADER_MAP, ON_CORRUPT
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +40,47 @@ def points_per_frame(robot_camera_names: Dict[str, str], downsample_ratio: int, 
     if pcd_num_points is not None:
         return int(pcd_num_points)
     return sum(int(np.prod(downsampled_size(cam, downsample_ratio))) for cam in robot_camera_names)
+
+
+def output_attrs(paths: EpisodePaths, task_id: int, demo_id: int, episode_id: int, robot_camera_names: Dict[str, str],
+                 downsample_ratio: int, pcd_range, pcd_num_points: Optional[int], use_fps: bool, seed: Optional[int],
+                 batch_size: int, frames: int) -> dict:
+    """The attributes of an episode's dataset (README: "HDF5 attributes"): how the file was
+    made. ``seed`` is absent when none was given (each run draws its own); the batch that starts
+    at frame ``i`` samples with ``seed + i``, so ``batch_size`` is recorded with it. Paths are
+    relative to the dataset root (``<data>/2025-challenge-demos``); the intrinsics are those the
+    clouds were computed with (scaled to the downsampled images)."""
+    from .. import __version__
+    from .._torch import check_range
+
+    cams = list(robot_camera_names)
+
+    def rel(path: str) -> str:
+        return os.path.relpath(path, paths.root)
+
+    attrs = dict(
+        warp_obs_version=__version__,
+        columns=["r", "g", "b", "x", "y", "z"],
+        pcd_range=np.array(check_range("pcd_range", pcd_range), dtype=np.float64),
+        num_points=points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points),
+        sampling="none" if pcd_num_points is None else "fps" if use_fps else "random",
+        downsample_ratio=int(downsample_ratio),
+        batch_size=int(batch_size),
+        frames=int(frames),
+        task_id=int(task_id),
+        demo_id=int(demo_id),
+        episode_id=int(episode_id),
+        parquet=rel(paths.parquet),
+        camera_ids=cams,
+        camera_names=[robot_camera_names[c] for c in cams],
+        camera_intrinsics=np.stack([scaled_intrinsics(c, downsample_ratio) for c in cams]),
+        camera_image_sizes=np.array([downsampled_size(c, downsample_ratio) for c in cams], dtype=np.int64),
+        rgb_videos=[rel(paths.videos[(c, "rgb")]) for c in cams],
+        depth_videos=[rel(paths.videos[(c, "depth_linear")]) for c in cams],
+    )
+    if seed is not None:
+        attrs["seed"] = int(seed)
+    return attrs
 
 
 def parquet_rows(path: str) -> int:
@@ -97,7 +138,7 @@ def _read_poses(parquet: str, n_cams: int, camera_names: Optional[List[str]] = N
 
 
 def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera_names, downsample_ratio,
-                  batch_size, frames: int, dev: torch.device, decoder: str = "cpu"):
+                  batch_size, frames: int, dev: torch.device, decoder: str = "cpu", on_corrupt: str = "raise"):
     """Every camera's rgb and depth loader (closed by ``stack`` on every path), checked against
     the parquet's frame count and the camera's resolution; and the scaled intrinsics."""
     loaders, intrinsics = {}, {}
@@ -108,7 +149,7 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
             path = paths.videos[(cam_id, key)]
             loader = stack.enter_context(OBS_LOADER_MAP[key](
                 data_path=paths.root, task_id=0, demo_id="", camera_id=cam_id, path=path, output_size=size,
-                batch_size=batch_size, stride=batch_size, device=dev, decoder=decoder))
+                batch_size=batch_size, stride=batch_size, device=dev, decoder=decoder, on_corrupt=on_corrupt))
             if (loader.stream.height, loader.stream.width) != tuple(res):
                 raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
                                  f"got {loader.stream.height}x{loader.stream.width}")
@@ -195,6 +236,7 @@ def rgbd_vid_to_pcd(
     decoder: str = "cpu",
     timing: bool = False,
     claim: Optional[claims.Claim] = None,
+    on_corrupt: Literal["raise", "warn"] = "raise",
 ) -> dict:
     """Convert one episode's RGB-D videos into fused point clouds, as the seed does, faster.
 
@@ -203,7 +245,8 @@ def rgbd_vid_to_pcd(
     ``{out_dir}/task-{task_id:04d}/episode_{demo_id:08d}.hdf5`` (``out_dir`` defaults to
     ``{data_folder}/pcd_vid``, as the seed; set it when the dataset is read-only) with dataset
     ``data/demo_{episode_id}/robot_r1::fused_pcd`` of shape (T, pcd_num_points or N, 6) float32,
-    lzf-compressed in chunks of ``chunk_frames`` frames.
+    lzf-compressed in chunks of ``chunk_frames`` frames, with attributes that say how it was made
+    (``output_attrs``: crop box, points, sampling and seed, inputs, cameras, version).
 
     Differences from the seed: the six video streams decode in background threads while the
     kernels run on ``device`` (default CUDA when present, else CPU), and a writer process
@@ -225,6 +268,10 @@ def rgbd_vid_to_pcd(
     worker has taken it over, the episode stops with ``claims.ClaimLost``, its temporary file
     removed and the other worker's output left as it is. Without one, the temporary files of
     gone writers of this output (an interrupted earlier run's) are removed first.
+    ``on_corrupt``: a corrupt video stream (a decoding error, frames the decoder flags corrupt or
+    drops) fails the episode naming the file and the frame (``"raise"``, the default), or is
+    converted with the decoder's error concealment under a ``CorruptVideoWarning`` naming them
+    (``"warn"``); see ``VideoLoader``.
 
     Returns
     -------
@@ -236,6 +283,8 @@ def rgbd_vid_to_pcd(
     t_start = time.perf_counter()
     dev = torch.device(device) if device is not None else _default_device()
     _check_args(downsample_ratio, batch_size, pcd_num_points)
+    if not isinstance(on_corrupt, str) or on_corrupt not in ON_CORRUPT:
+        raise ValueError(f"on_corrupt: expected one of {', '.join(map(repr, ON_CORRUPT))}, got {on_corrupt!r}")
     if claim is not None and not isinstance(claim, claims.Claim):
         raise TypeError(f"claim: expected a claims.Claim (claims.try_claim) or None, got {type(claim).__name__}")
     paths = EpisodePaths.of(data_folder, task_id, demo_id, robot_camera_names, out_dir)
@@ -250,11 +299,13 @@ def rgbd_vid_to_pcd(
     poses = torch.from_numpy(_read_poses(paths.parquet, len(robot_camera_names), list(robot_camera_names.values())))
     T = poses.shape[0]
     n_out = points_per_frame(robot_camera_names, downsample_ratio, pcd_num_points)
+    attrs = output_attrs(paths, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio, pcd_range,
+                         pcd_num_points, use_fps, seed, batch_size, T)
     clock = _StepClock(dev) if timing else None
 
     with contextlib.ExitStack() as stack:
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
-                                            decoder)
+                                            decoder, on_corrupt)
         _lap(clock, "open")
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
         if claim is None:  # a claim's holder swept them when it claimed
@@ -283,7 +334,7 @@ def rgbd_vid_to_pcd(
         tmp_path = claims.hold_temp(paths.out)
         try:
             with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
-                               (max(1, min(chunk_frames, T)), n_out, 6)) as writer:
+                               (max(1, min(chunk_frames, T)), n_out, 6), attrs=attrs) as writer:
                 for i in range(0, T, batch_size):
                     n = min(batch_size, T - i)
                     _lap(clock, None)

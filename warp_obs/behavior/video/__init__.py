@@ -2,8 +2,10 @@
 semantics that decode in a background thread and finish each batch in a Warp kernel on the
 target device.
 
-- ``writer``: ``create_video_writer``, ``write_video`` (BEHAVIOR's encodings).
-- ``loader``: ``VideoLoader``, the background decoding thread and the seed's batch iteration.
+- ``writer``: ``create_video_writer``, ``write_video``, ``close_video_writer`` (BEHAVIOR's
+  encodings).
+- ``loader``: ``VideoLoader``, the background decoding thread and the seed's batch iteration;
+  corrupt streams (``on_corrupt``, ``CorruptVideoWarning``).
 - ``loaders``: ``RGBVideoLoader``, ``DepthVideoLoader``, ``SegVideoLoader``, ``OBS_LOADER_MAP``.
 - ``nvdec``: GPU decoding (PyAV's CUDA hwaccel in torch's context, the frames' planes in GPU
   memory, the fallback notice); see docs/design/gpu-decoding.md.
@@ -12,7 +14,7 @@ target device.
 - ``resize``: nearest-exact resizing as the seed's ``F.interpolate`` does it.
 """
 
-from .loader import DECODERS, VideoLoader
+from .loader import DECODERS, ON_CORRUPT, CorruptVideoWarning, VideoLoader
 from .loaders import OBS_LOADER_MAP, DepthVideoLoader, RGBVideoLoader, SegVideoLoader
 from .nvdec import FRAMES_IN_FLIGHT, hw_frame_planes, open_nvdec
 from .nvdec import _NOTICES as _NOTICES
@@ -20,16 +22,19 @@ from .nvdec import _hw_accels as _hw_accels
 from .nvdec import _open_on_device as _open_on_device
 from .resize import nearest_exact_index
 from .tables import gray16_table, luma_bits, yuv_rgb_tables
-from .writer import create_video_writer, write_video
+from .writer import close_video_writer, create_video_writer, write_video
 
 __all__ = [
+    "CorruptVideoWarning",
     "DECODERS",
     "FRAMES_IN_FLIGHT",
     "OBS_LOADER_MAP",
+    "ON_CORRUPT",
     "DepthVideoLoader",
     "RGBVideoLoader",
     "SegVideoLoader",
     "VideoLoader",
+    "close_video_writer",
     "create_video_writer",
     "gray16_table",
     "hw_frame_planes",

@@ -1,6 +1,15 @@
 """``VideoLoader``: the seed's loaders' batch iteration over a video decoded in a background
 thread, on the CPU (FFmpeg's frame threads) or on NVDEC (``nvdec.py``), each batch finished by
-a subclass (``loaders.py``) on the target device."""
+a subclass (``loaders.py``) on the target device.
+
+A corrupt stream is never decoded into plausible frames unnoticed: libavcodec's error detection
+is on (``DETECT_OPTIONS``: it reports what it would otherwise conceal), frames it flags corrupt
+and frames it drops (a gap in the time stamps, a stream that ends short of its frame count) are
+caught, and ``on_corrupt`` decides: "raise" (the default) fails naming the file and the frame;
+"warn" warns (``CorruptVideoWarning``) and decodes on with libavcodec's error concealment, the
+next decoded frame standing in for a lost one. Damage that decodes as valid syntax (HEVC's
+entropy-coded data carries no checksum) cannot be told from real data by any decoder.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +17,8 @@ import collections
 import os
 import queue
 import threading
-from typing import Generator, List, Optional, Sequence, Tuple, Union
+import warnings
+from typing import Generator, Iterator, List, Literal, Optional, Sequence, Tuple, Union
 
 import av
 import numpy as np
@@ -20,10 +30,53 @@ from .resize import _as_slice, nearest_exact_index
 
 _END = object()
 DECODERS = ("cpu", "nvdec")
+ON_CORRUPT = ("raise", "warn")
+# libavcodec reports the errors it detects instead of concealing them ("explode"), checks the
+# checksums a stream carries ("crccheck": FFV1's slice CRCs, HEVC's picture hash SEI) and hands
+# out the frames it flags corrupt (a lost reference) instead of dropping them silently
+DETECT_OPTIONS = {"err_detect": "crccheck+bitstream+buffer+explode", "flags": "+output_corrupt"}
+# on_corrupt="warn" after a reported error: libavcodec's own concealment (the detecting decoder
+# stops at its first error)
+CONCEAL_OPTIONS = {"flags": "+output_corrupt"}
+
+
+class CorruptVideoWarning(UserWarning):
+    """A corrupt video decoded with the decoder's error concealment (``on_corrupt="warn"``)."""
+
+
+class _Handoff(queue.Queue):
+    """The decoding thread's queue to the caller. A put waits for room only while the thread is
+    not told to stop: a loader closed, reset or collected never leaves its thread blocked on a
+    full queue (the wait wakes as soon as a batch is taken; its timeout only bounds how late the
+    stop is seen)."""
+
+    def __init__(self, maxsize: int, stop: threading.Event):
+        super().__init__(maxsize=maxsize)
+        self.stop = stop
+
+    def put(self, item, block=True, timeout=None):
+        while not self.stop.is_set():
+            try:
+                return super().put(item, timeout=0.05)
+            except queue.Full:
+                pass
+
+
+class _Notice:
+    """A warning from the decoding thread, raised in the caller's thread in stream order."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: str):
+        self.text = text
+
+
+def _frames_text(first: int, last: int) -> str:
+    return f"frame {first}" if first == last else f"frames {first}..{last}"
 
 
 def _check_options(loader: str, args: tuple, kwargs: dict, *, batch_size, stride, downsample_factor,
-                   decoder) -> None:
+                   decoder, on_corrupt, output_size, start_idx, end_idx) -> None:
     if batch_size is not None and batch_size < 1:
         raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size}")
     if stride < 1:
@@ -37,6 +90,26 @@ def _check_options(loader: str, args: tuple, kwargs: dict, *, batch_size, stride
         raise TypeError(f"{loader}: unexpected keyword arguments {sorted(kwargs)}")
     if decoder not in DECODERS:
         raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, got {decoder!r}")
+    if not isinstance(on_corrupt, str) or on_corrupt not in ON_CORRUPT:
+        raise ValueError(f"on_corrupt: expected one of {', '.join(map(repr, ON_CORRUPT))}, got {on_corrupt!r}")
+    if output_size is not None:
+        try:
+            valid = len(output_size) == 2 and all(int(v) == v and v >= 1 and not isinstance(v, bool)
+                                                  for v in output_size)
+        except (TypeError, ValueError, OverflowError):
+            valid = False
+        if not valid:
+            raise ValueError(f"output_size: expected (height, width), two positive integers, got {output_size!r}")
+    for name, value in (("start_idx", start_idx), ("end_idx", end_idx)):
+        try:
+            valid = value is None or (not isinstance(value, (bool, str)) and int(value) == value and value >= 0)
+        except (TypeError, ValueError, OverflowError):
+            valid = False
+        if not valid:
+            raise ValueError(f"{name}: expected a frame index >= 0, got {value!r}")
+    if end_idx is not None and end_idx <= start_idx:
+        raise ValueError(f"end_idx: expected a frame after start_idx (end_idx is exclusive), got "
+                         f"start_idx={start_idx}, end_idx={end_idx}")
 
 
 class VideoLoader:
@@ -53,7 +126,12 @@ class VideoLoader:
       order, raising ValueError when the nearest frame is farther than ``tolerance_s``;
     - ``device``: where batches are finished (dequantized, decoded to ids) and returned;
     - ``decoder="nvdec"``: decode on the GPU's video engines (see ``rgbd_vid_to_pcd``);
-    - unknown options raise TypeError (the seed ignores them, so a misspelt one went unnoticed).
+    - ``on_corrupt``: what a corrupt stream does (see the module's notes): ``"raise"`` (default)
+      ValueError naming the file and the frame; ``"warn"`` a ``CorruptVideoWarning`` each time,
+      decoding on with the decoder's error concealment;
+    - unknown options raise TypeError (the seed ignores them, so a misspelt one went unnoticed);
+      so do an ``output_size`` that is not two positive integers and an ``end_idx`` not after
+      ``start_idx``.
     """
 
     def __init__(self, *args, path: str, batch_size: Optional[int] = None, stride: int = 1,
@@ -62,22 +140,26 @@ class VideoLoader:
                  downsample_factor: int = 1, query_timestamps: Optional[Sequence[float]] = None,
                  tolerance_s: float = 1e-4, device: Union[str, torch.device, None] = None,
                  prefetch: Optional[int] = None, decoder: str = "cpu",
-                 **kwargs):
+                 on_corrupt: Literal["raise", "warn"] = "raise", **kwargs):
         _check_options(type(self).__name__, args, kwargs, batch_size=batch_size, stride=stride,
-                       downsample_factor=downsample_factor, decoder=decoder)
+                       downsample_factor=downsample_factor, decoder=decoder, on_corrupt=on_corrupt,
+                       output_size=output_size, start_idx=start_idx, end_idx=end_idx)
         # as the seed: BEHAVIOR names its files with "+" where camera names hold ":"
         self.path = os.fspath(path).replace(":", "+")
         if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video not found: {self.path}")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._on_corrupt = on_corrupt
+        self._decoder = decoder
+        self._concealing = False  # decoding with CONCEAL_OPTIONS (on_corrupt="warn", after an error)
+        self._seek_pts = 0  # where the decoding thread's container was sought to
         self._open(decoder)
         self.batch_size = batch_size
         self.stride = stride
-        self.output_size = tuple(output_size) if output_size is not None else None
+        self.output_size = tuple(int(v) for v in output_size) if output_size is not None else None
         self._start_frame = int(start_idx)
         self._end_frame = int(end_idx) if end_idx is not None else int(self.stream.frames)
         self._start_idx_is_keyframe = start_idx_is_keyframe
-        self._time_base = self.stream.time_base
         self._fps = fps
         self._downsample_factor = int(downsample_factor)
         self._query = None if query_timestamps is None else [float(t) for t in query_timestamps]
@@ -101,11 +183,11 @@ class VideoLoader:
 
     def _open(self, decoder: str) -> None:
         """Open the container: on NVDEC when asked for and possible (else a notice), else on the
-        CPU with FFmpeg's frame threads."""
+        CPU with FFmpeg's frame threads; libavcodec's error detection on (``DETECT_OPTIONS``)."""
         self.hw = False
         try:
-            opened = open_nvdec(self.path, self.device, self._HW_FORMATS,
-                                type(self).__name__) if decoder != "cpu" else None
+            opened = open_nvdec(self.path, self.device, self._HW_FORMATS, type(self).__name__,
+                                codec_options=DETECT_OPTIONS) if decoder != "cpu" else None
             self.hw = opened is not None
             if self.hw:
                 self.container, self._hw_stream = opened
@@ -114,8 +196,14 @@ class VideoLoader:
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError) as exc:
             raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
-        if not self.hw:  # the hardware decoder runs on its own
+        if not self.hw:  # the hardware decoder runs on its own; its options were set before its probe
             self.stream.thread_type = "AUTO"
+            self.stream.codec_context.options = dict(DETECT_OPTIONS)
+        self._time_base = self.stream.time_base
+        rate = self.stream.average_rate or self.stream.guessed_rate
+        # a frame's length in time-base units where the container gives none
+        self._frame_pts = round(1 / (rate * self._time_base)) if rate else None
+        self._rate = float(rate) if rate else None
 
     def _plan_resize(self) -> None:
         """The rows and columns nearest-exact resizing keeps (torch's own choice, see
@@ -197,13 +285,149 @@ class VideoLoader:
 
     # -- decoding thread ----------------------------------------------------------------
     def _frame_index(self, frame) -> Optional[int]:
-        if frame.pts is None:
+        return self._pts_index(frame.pts)
+
+    def _pts_index(self, pts) -> Optional[int]:
+        # the seed's frame number of a time stamp: at the loader's fps
+        if pts is None:
             return None
-        return round(float(frame.pts * self._time_base) * self._fps)
+        return round(float(pts * self._time_base) * self._fps)
+
+    def _stream_index(self, pts) -> Optional[int]:
+        """The frame number a time stamp has in the stream (its own frame rate): what a message
+        names."""
+        if pts is None:
+            return None
+        start = self.stream.start_time or 0
+        return round(float((pts - start) * self._time_base) * (self._rate or self._fps))
 
     def _seek(self, frame_idx: int):
         pts = int(frame_idx / self._fps / self._time_base)
+        self._seek_pts = pts
         self.container.seek(pts, stream=self.stream, backward=True, any_frame=False)
+
+    def _at(self, pts, last_pts=None) -> str:
+        """Where in the stream: " at frame i", or " in frames i..j" up to ``last_pts``."""
+        first, last = self._stream_index(pts), self._stream_index(last_pts)
+        if first is None:
+            return ""
+        return f" at frame {first}" if last is None or last <= first else f" in frames {first}..{last}"
+
+    def _corrupt(self, q: "queue.Queue", at: str, what: str, then: str) -> None:
+        """A corrupt stream (``at``: where, ``_at``): ValueError naming the file and the frame
+        (on_corrupt="raise"), else a warning queued ahead of the frames that follow."""
+        if self._on_corrupt == "raise":
+            raise ValueError(f"{self.path}: corrupt video{at}: {what} (on_corrupt='warn' converts it with the "
+                             f"decoder's error concealment)")
+        q.put(_Notice(f"{self.path}: corrupt video{at}: {what}; {then}"))
+
+    def _conceal_from(self, pts) -> Iterator:
+        """Packets of a decoder with libavcodec's error concealment (``CONCEAL_OPTIONS``), from
+        the keyframe at or before ``pts``: on_corrupt="warn" after the detecting decoder
+        reported an error (it gives no frame after one). The caller drops what it has given."""
+        self._hw_drain()  # the old decoder's frames are released before it is closed
+        old = self.container
+        if self.hw:
+            opened = open_nvdec(self.path, self.device, self._HW_FORMATS, type(self).__name__,
+                                codec_options=CONCEAL_OPTIONS)
+            if opened is None:
+                raise ValueError(f"{self.path}: corrupt video: NVDEC cannot reopen it to conceal the damage")
+            self.container = opened[0]
+        else:
+            self.container = av.open(self.path)
+        old.close()
+        self.stream = self.container.streams.video[0]
+        if not self.hw:
+            self.stream.thread_type = "AUTO"
+            self.stream.codec_context.options = dict(CONCEAL_OPTIONS)
+        self._concealing = True
+        self.container.seek(int(pts), stream=self.stream, backward=True, any_frame=False)
+        return iter(self.container.demux(self.stream))
+
+    def _decoded(self, q: "queue.Queue", from_start: bool) -> Iterator[Tuple[Optional[av.VideoFrame], Optional[int]]]:
+        """(frame, pts) in display order from where the container was sought, ``pts`` the time
+        stamp of the frame it is or stands for. Every sign of a corrupt stream goes to
+        ``_corrupt``: a decoding error, a frame or packet flagged corrupt, a gap in the time
+        stamps (frames the decoder dropped) and, decoding ``from_start``, a first frame later
+        than the stream's start or fewer frames than the container holds. With
+        on_corrupt="warn" decoding goes on: after an error with libavcodec's concealment
+        (``_conceal_from``), a lost frame stood in for by the next one, or at the end (frame
+        None) by the last one the caller has."""
+        packets = iter(self.container.demux(self.stream))
+        expect = self.stream.start_time if from_start else None  # the next frame's time stamp
+        skip_below = None  # frames before this were given before a reopening
+        given = discarded = 0
+        flagged = False  # in a run of frames flagged corrupt (one warning a run)
+        step = self._frame_pts
+        # the latest time stamp sent to the decoder: an error it reports (frame threads report
+        # it a few packets late) lies in a frame between the next one due and this one
+        sent = None
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as exc:  # the container itself: nothing to read past
+                self._unreadable(expect, exc)
+            if packet.is_discard:
+                discarded += 1
+            if packet.is_corrupt:
+                self._corrupt(q, self._at(packet.pts), "the container flags this frame's packet corrupt",
+                              "decoded as it is")
+            if packet.pts is not None:
+                sent = packet.pts if sent is None else max(sent, packet.pts)
+            try:
+                decoded = packet.decode()
+            except av.error.FFmpegError as exc:
+                at = self._at(expect, sent) if expect is not None else self._at(sent)
+                if self._concealing:
+                    self._corrupt(q, at, f"the decoder failed ({exc})", "decoding goes on")
+                    continue
+                self._corrupt(q, at, f"the decoder failed ({exc})",
+                              "decoding goes on with the decoder's error concealment")
+                packets = self._conceal_from(expect if expect is not None else self._seek_pts)
+                skip_below = expect
+                continue
+            for frame in decoded:
+                pts = frame.pts
+                if pts is None:
+                    yield frame, None
+                    continue
+                if skip_below is not None and pts < skip_below:
+                    continue
+                dur = frame.duration or step
+                if expect is not None and dur and pts - expect > dur // 2:
+                    lost = list(range(expect, pts - dur // 2, dur))
+                    first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
+                    self._corrupt(q, self._at(lost[0]), f"{_frames_text(first, last)} lost (the decoder gave none)",
+                                  f"frame {self._stream_index(pts)} stands in for "
+                                  f"{'it' if len(lost) == 1 else 'them'}")
+                    for t in lost:
+                        given += 1
+                        yield frame, t
+                if frame.is_corrupt:
+                    if not flagged:
+                        self._corrupt(q, self._at(pts), "the decoder flags this frame corrupt (it references a "
+                                      "lost or damaged frame)", "kept as the decoder concealed it, as are the flagged "
+                                      "frames right after it")
+                    flagged = True
+                else:
+                    flagged = False
+                given += 1
+                yield frame, pts
+                expect = pts + dur if dur else None
+        frames = self.stream.frames - discarded
+        if from_start and frames > given and given:
+            lost = frames - given
+            first = self._stream_index(expect) if expect is not None else given
+            self._corrupt(q, self._at(expect), f"the stream ends after {given} of its {frames} frames "
+                          f"({_frames_text(first, first + lost - 1)} lost)", "the last frame stands in")
+            for i in range(lost):
+                yield None, (expect + i * step if expect is not None and step else None)
+
+    def _unreadable(self, pts, exc) -> None:
+        # the container cannot be read past this point: nothing to decode on, in either mode
+        raise ValueError(f"{self.path}: corrupt video{self._at(pts)}: the file cannot be read on ({exc})") from exc
 
     def _produce(self, q: "queue.Queue", stop: threading.Event):
         try:
@@ -212,10 +436,10 @@ class VideoLoader:
             if self._query is not None:
                 self._produce_queries(q, stop)
                 return
-            frames = self.container.decode(self.stream)
+            frames = self._decoded(q, from_start=self._seek_pts == 0)
             if self._start_frame > 0 and not self._start_idx_is_keyframe:
-                for frame in frames:
-                    idx = self._frame_index(frame)
+                for _frame, pts in frames:
+                    idx = self._pts_index(pts)
                     if idx is None:
                         continue
                     if idx == self._start_frame - 1:
@@ -226,11 +450,16 @@ class VideoLoader:
                 else:
                     raise ValueError(f"Start frame {self._start_frame} is beyond the video length of {self.path}")
             n = 0
-            for frame in frames:
+            last = None  # the last frame queued: it stands in for frames lost at the end
+            for frame, _ in frames:
                 if stop.is_set():
                     return
                 if n % self._downsample_factor == self._downsample_factor - 1:
-                    q.put(self._decode(frame))
+                    if frame is not None:
+                        last = self._decode(frame)
+                    if last is None:
+                        raise ValueError(f"{self.path}: corrupt video: no decoded frame to stand in for the lost ones")
+                    q.put(last)
                 n += 1
             self._hw_drain()
             q.put(_END)
@@ -254,12 +483,12 @@ class VideoLoader:
         k, prev = 0, None
         if order:
             self._seek(max(0, int(np.floor(times[order[0]] * self._fps)) - 1))
-            for frame in self.container.decode(self.stream):
+            for frame, pts in self._decoded(q, from_start=False):
                 if stop.is_set():
                     return
-                if frame.pts is None:
+                if frame is None or pts is None:
                     continue
-                t = float(frame.pts * self._time_base)
+                t = float(pts * self._time_base)
                 while k < len(order) and times[order[k]] <= t:
                     target = times[order[k]]
                     if prev is not None and abs(prev[0] - target) < abs(t - target):
@@ -279,19 +508,28 @@ class VideoLoader:
             q.put(r)
         q.put(_END)
 
-    def _stop_thread(self):
+    def _stop_thread(self, wait: bool = True):
+        """Tell the decoding thread to stop and drop what it queued; ``wait``: until it has
+        ended (``close``, ``reset``), not from ``__del__``, which the garbage collector may run
+        in any thread at any point, where waiting for another thread can deadlock."""
         if self._thread is not None:
             self._stop.set()
-            while self._thread.is_alive():
+            while True:
                 try:
                     self._queue.get_nowait()
                 except queue.Empty:
+                    if not wait or not self._thread.is_alive():
+                        break
                     self._thread.join(timeout=0.01)
             self._thread = None
 
     def reset(self) -> None:
         """Seek back to ``start_idx`` (or the first query) and restart the decoding thread."""
         self._stop_thread()
+        if self._concealing:  # a new pass detects errors again
+            self.container.close()
+            self._open(self._decoder)
+            self._concealing = False
         self._stop = threading.Event()
         self._current_frame = self._start_frame
         self._frames = []
@@ -299,12 +537,15 @@ class VideoLoader:
         if self._query is None:
             start = self._start_frame if self._start_idx_is_keyframe else max(0, self._start_frame - 5)
             self._seek(start)
-        self._queue = queue.Queue(maxsize=self._prefetch)
+        self._queue = _Handoff(self._prefetch, self._stop)
         self._thread = threading.Thread(target=self._produce, args=(self._queue, self._stop), daemon=True)
         self._thread.start()
 
     def _next_raw(self):
         item = self._queue.get()
+        while isinstance(item, _Notice):
+            warnings.warn(item.text, CorruptVideoWarning, stacklevel=3)
+            item = self._queue.get()
         if item is _END:
             raise StopIteration
         if isinstance(item, BaseException):
@@ -363,6 +604,6 @@ class VideoLoader:
 
     def __del__(self):
         try:
-            self._stop_thread()
+            self._stop_thread(wait=False)
         except Exception:
             pass

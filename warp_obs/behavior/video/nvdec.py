@@ -126,14 +126,17 @@ def _notice_once(line: str, key: Optional[str] = None) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
-def open_nvdec(path: str, device: torch.device, formats: Tuple[str, ...],
-               loader: str) -> Optional[Tuple[av.container.InputContainer, torch.cuda.Stream]]:
+def open_nvdec(path: str, device: torch.device, formats: Tuple[str, ...], loader: str,
+               codec_options: Optional[dict] = None) -> Optional[Tuple[av.container.InputContainer,
+                                                                       torch.cuda.Stream]]:
     """``path`` opened on NVDEC (frames stay in GPU memory) and a stream for the plane kernels,
     or None after a one-line notice when that cannot be: CPU device, no plane kernel for this
     loader (``formats``, the surface formats it converts on the GPU, empty), no CUDA hwaccel in
     this FFmpeg, a stream the hardware decoder refuses, or a surface format the kernels don't
     read. The first frame is decoded to check; the checked container is the one returned (the
     loader's seek back to its start flushes the decoder), so each stream's decoder is made once.
+    ``codec_options`` (libavcodec's, e.g. the loader's error detection) are set before that
+    first decode, which opens the decoder with them.
     """
     reason = None
     if device.type != "cuda":
@@ -151,6 +154,8 @@ def open_nvdec(path: str, device: torch.device, formats: Tuple[str, ...],
             container = None
             try:
                 container = _open_on_device(path, accel, device)
+                if codec_options:
+                    container.streams.video[0].codec_context.options = dict(codec_options)
                 frames = container.decode(video=0)
                 first = next(frames)
                 frames.close()
