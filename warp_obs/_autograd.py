@@ -36,7 +36,7 @@ import warp as wp
 from . import _fusion as fusion
 from . import _plans
 from . import _torch as tb
-from .kernels import pointcloud as kpc
+from .kernels import pointcloud_vjp as kvjp
 from .transforms import quat2mat
 
 
@@ -117,10 +117,10 @@ class _DepthToPcd(torch.autograd.Function):
         g = grad.reshape(F, H, W, 3).to(torch.float32).contiguous()
         grad_depth = torch.empty((F, H, W), dtype=torch.float64, device=device)
         wdev, stream = _wp(device)
-        partial = torch.zeros((F, kpc.vjp_threads(wdev, H * W), kpc.VJP_CHANNELS), dtype=torch.float64,
+        partial = torch.zeros((F, kvjp.vjp_threads(wdev, H * W), kvjp.VJP_CHANNELS), dtype=torch.float64,
                               device=device)
         if grad_depth.numel():
-            kpc.launch_depth_to_pcd_vjp(tb.as_warp(g), tb.as_warp(value), tb.as_warp(M.contiguous(), dtype=wp.mat33d),
+            kvjp.launch_depth_to_pcd_vjp(tb.as_warp(g), tb.as_warp(value), tb.as_warp(M.contiguous(), dtype=wp.mat33d),
                                         tb.as_warp(grad_depth), tb.as_warp(partial), wdev, stream)
         gM, gt = _sums(partial)
         return None, gM, gt, _grad_as(grad_depth, depth)
@@ -199,10 +199,10 @@ class _Fused(torch.autograd.Function):
                     gp = new(c.pcd.shape, **f64)
                     if gp.numel():
                         if sampled:
-                            kpc.launch_gather_points_vjp(g, idx, offset, tb.as_warp(c.pcd), call.lo, call.hi,
+                            kvjp.launch_gather_points_vjp(g, idx, offset, tb.as_warp(c.pcd), call.lo, call.hi,
                                                          tb.as_warp(gp), wdev, stream)
                         else:
-                            kpc.launch_fuse_points_vjp(g, offset, tb.as_warp(c.pcd), call.lo, call.hi,
+                            kvjp.launch_fuse_points_vjp(g, offset, tb.as_warp(c.pcd), call.lo, call.hi,
                                                        tb.as_warp(gp), wdev, stream)
                     grads.append(_grad_as(gp, inputs[k]))
                 else:
@@ -214,17 +214,17 @@ class _Fused(torch.autograd.Function):
                 _, H, W = c.depth.shape
                 value = depth.reshape(F, H, W).to(torch.float64)
                 gd, grgb = new((F, H, W), **f64), new((F, H, W, 3), **f64)
-                threads = call.idx.shape[1] if sampled else kpc.vjp_threads(wdev, H * W)
-                partial = torch.zeros((F, threads, kpc.VJP_CHANNELS), **f64)
+                threads = call.idx.shape[1] if sampled else kvjp.vjp_threads(wdev, H * W)
+                partial = torch.zeros((F, threads, kvjp.VJP_CHANNELS), **f64)
                 if gd.numel():
                     args = (offset, tb.as_warp(c.depth), tb.as_warp(call.rot[c.index], dtype=wp.mat33),
                             tb.as_warp(call.pos[c.index], dtype=wp.vec3), call.lo, call.hi, tb.as_warp(value),
                             tb.as_warp(M[d].contiguous(), dtype=wp.mat33d))
                     outs = (tb.as_warp(gd), tb.as_warp(grgb), tb.as_warp(partial), wdev, stream)
                     if sampled:
-                        kpc.launch_gather_depth_vjp(g, idx, *args, *outs)
+                        kvjp.launch_gather_depth_vjp(g, idx, *args, *outs)
                     else:
-                        kpc.launch_fuse_depth_vjp(g, *args, *outs)
+                        kvjp.launch_fuse_depth_vjp(g, *args, *outs)
                 gM, gt = _sums(partial)
                 gMs.append(gM)
                 gts.append(gt)
@@ -285,7 +285,7 @@ class _GatherRows(torch.autograd.Function):
         out = torch.zeros(ctx.shape, dtype=torch.float64, device=grad.device)
         if idx.numel() and ctx.shape[-1]:
             wdev, stream = _wp(grad.device)
-            kpc.launch_scatter_rows(tb.as_warp(idx), tb.as_warp(grad.to(torch.float64).contiguous()), tb.as_warp(out),
+            kvjp.launch_scatter_rows(tb.as_warp(idx), tb.as_warp(grad.to(torch.float64).contiguous()), tb.as_warp(out),
                                     wdev, stream)
         return None, out.to(ctx.dtype), None
 

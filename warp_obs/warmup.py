@@ -14,7 +14,7 @@ from . import _torch as tb
 # every module of warp_obs.kernels that holds a kernel the library launches, one group a line
 # (tests/kernels/test_cuda_compile.py checks the list against the package)
 KERNEL_MODULES = (
-    "geometry", "pointcloud", "depth", "color", "segmentation",
+    "geometry", "pointcloud", "pointcloud_vjp", "depth", "color", "segmentation",
     "fps.common", "fps.lane", "fps.block", "fps.grid", "fps.rounds",
     "sampling", "samplesort",
 )

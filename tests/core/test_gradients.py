@@ -373,7 +373,7 @@ def test_grad_fn_only_where_an_input_requires_grad_and_same_values(device, rng, 
 def test_pixels_split_over_threads_give_the_same_gradients(device, rng, monkeypatch, threads):
     # on CUDA a frame's pixels are split over threads, each summing its own partial; the same
     # split is forced here on any device (the CPU takes a frame in one thread)
-    from warp_obs.kernels import pointcloud as kpc
+    from warp_obs.kernels import pointcloud_vjp as kvjp
 
     obs, intr, box = _fused_obs(rng, device, sizes=((5, 7), (4, 6)))
     named = _named(obs, intr)
@@ -386,7 +386,7 @@ def test_pixels_split_over_threads_give_the_same_gradients(device, rng, monkeypa
 
     base = grads()
     split = []
-    monkeypatch.setattr(kpc, "vjp_threads", lambda dev, pixels: split.append(min(threads, pixels)) or split[-1])
+    monkeypatch.setattr(kvjp, "vjp_threads", lambda dev, pixels: split.append(min(threads, pixels)) or split[-1])
     got = grads()
     assert split and set(split) == {threads}
     for g, w in zip(got, base):
