@@ -37,7 +37,7 @@ from . import _fusion as fusion
 from . import _plans
 from . import _torch as tb
 from .kernels import pointcloud_vjp as kvjp
-from .transforms import quat2mat
+from .transforms import rotation_of
 
 
 def requires_grad(values: Sequence) -> bool:
@@ -79,7 +79,9 @@ def camera_matrix(quat: torch.Tensor, K, device: torch.device) -> torch.Tensor:
     K = K if isinstance(K, torch.Tensor) else torch.as_tensor(K)
     Kinv = torch.linalg.inv(K.to(torch.float64)).to(device)  # inverted where K lives, as the seed
     flip = torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64, device=device)
-    return (quat2mat(quat.to(torch.float64)) * flip) @ Kinv  # R diag(flip): R's columns scaled
+    # the poses were checked by the call (naming the camera and frame): quat2mat's own check would
+    # read the same values back a second time
+    return (rotation_of(quat.to(torch.float64)) * flip) @ Kinv  # R diag(flip): R's columns scaled
 
 
 def _sums(partial: torch.Tensor):

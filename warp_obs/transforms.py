@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import torch
 
@@ -32,6 +33,14 @@ def quat2mat(quaternion: torch.Tensor) -> torch.Tensor:
         ok = torch.isfinite(n) & (n > 0)
         if not bool(ok.all()):
             _raise_bad_quaternion(quaternion.detach(), ok[..., 0])
+    return rotation_of(quaternion, n)
+
+
+def rotation_of(quaternion: torch.Tensor, norm: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``quat2mat`` without its check, for callers that checked the quaternions themselves (the
+    point-cloud functions' pose checks, which name the camera and frame); ``norm``: their
+    (..., 1) norms where already computed."""
+    n = torch.linalg.vector_norm(quaternion, dim=-1, keepdim=True) if norm is None else norm
     # as the seed: q / |q| (a quaternion not checked gives NaN or a non-rotation, never the identity)
     q = quaternion / n
     x, y, z, w = q.unbind(-1)
