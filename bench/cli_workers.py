@@ -29,7 +29,7 @@ import time
 import torch
 
 from . import reference as ref
-from .common import add_episode_args, add_record_arg, best_device, card, episode_style, record, record_path
+from .common import EngineLoad, add_episode_args, add_record_arg, best_device, card, episode_style, record, record_path
 
 FIRST = 100
 SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d.]+) frames/s")
@@ -86,7 +86,7 @@ def main(argv=None) -> list:
     frames = parquet_rows(EpisodePaths.of(folder, 0, FIRST).parquet)
     auto = episodes_at_once("auto", dev)
     print(f"device {dev} ({name}), {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames; "
-          f"auto = {auto} at once", flush=True)
+          f"auto = {auto} at once (CPU decoding)", flush=True)
     t_ref = None
     if not a.no_reference:
         t0 = time.perf_counter()
@@ -95,22 +95,30 @@ def main(argv=None) -> list:
         print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
     lines, base = [], None
     for decoder, k in ((d, k) for d in a.decoder for k in a.at_once):
-        r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder)
+        from .decoders import cpu_ticks
+
+        b0 = cpu_ticks()
+        with EngineLoad() as load:
+            r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder)
+        b1 = cpu_ticks()
+        cores = (b1[0] - b0[0]) / max(1, b1[1] - b0[1]) * (os.cpu_count() or 1)
         if "error" in r:
             line = f"warp-obs pcd --episodes-per-gpu {k}: FAILED ({r['error'][0]})"
         else:
             base = base or r["rate"]
             vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
-            label = f"{k} (= {auto})" if k == "auto" else k
+            auto_k = episodes_at_once("auto", dev, decoder=decoder)
+            label = f"{k} (= {auto_k})" if k == "auto" else k
             line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "
-                    f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed} | {dev} ({name})")
+                    f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed}; {cores:.1f} CPUs busy"
+                    f"{'; ' + load.text() if dev.type == 'cuda' else ''} | {dev} ({name})")
             if a.record is not None:
-                params = dict(episodes=a.episodes, frames=frames, workers=auto if k == "auto" else int(k),
+                params = dict(episodes=a.episodes, frames=frames, workers=auto_k if k == "auto" else int(k),
                               decoder=decoder, detail=a.detail, preset=a.preset)
                 record("cli workers", params, frames / t_ref if t_ref else None, r["rate"], unit="frames/s",
                        path=record_path(a.record), reference_name="the seed's path, one episode" if t_ref else None,
-                       device=dev)
+                       device=dev, extra=dict(cpus_busy=cores, **(load.summary() or {})))
         print(line, flush=True)
         lines.append(line)
     return lines

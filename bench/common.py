@@ -276,3 +276,57 @@ def add_episode_args(p) -> None:
 def episode_style(a) -> dict:
     """write_episode's keywords from ``add_episode_args``' arguments."""
     return dict(detail=a.detail, preset=None if a.preset == "default" else a.preset)
+
+
+class EngineLoad:
+    """``nvidia-smi dmon`` sampling the GPU's utilisation (SMs, memory, encoders, decoders; %
+    busy, once a second) while the block runs; ``summary()`` gives each one's mean and peak
+    (None where nvidia-smi is missing or gave nothing)."""
+
+    COLUMNS = ("sm", "mem", "enc", "dec")
+
+    def __enter__(self) -> "EngineLoad":
+        self.rows = []
+        try:
+            self._p = subprocess.Popen(["nvidia-smi", "dmon", "-s", "u", "-d", "1", "-i", "0"],
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        except OSError:
+            self._p = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._p is None:
+            return None
+        self._p.terminate()
+        out = self._p.communicate(timeout=30)[0]
+        head = None
+        for line in out.splitlines():
+            words = line.replace("#", " ").split()
+            if line.startswith("#") and "sm" in words and head is None:
+                head = words
+            elif not line.startswith("#") and head and len(words) == len(head):
+                row = {}
+                for name in self.COLUMNS:
+                    with contextlib.suppress(ValueError):
+                        row[name] = float(words[head.index(name)])
+                self.rows.append(row)
+        return None
+
+    def summary(self) -> Optional[dict]:
+        if not self.rows:
+            return None
+        out = {}
+        for name in self.COLUMNS:
+            vals = [r[name] for r in self.rows if name in r]
+            if vals:
+                out[f"{name}_mean"] = sum(vals) / len(vals)
+                out[f"{name}_max"] = max(vals)
+        return out
+
+    def text(self) -> str:
+        s = self.summary()
+        if not s:
+            return "engine load: no nvidia-smi dmon samples"
+        return (f"dmon ({len(self.rows)} s): decoders {s.get('dec_mean', 0):.0f}% busy (peak "
+                f"{s.get('dec_max', 0):.0f}), SMs {s.get('sm_mean', 0):.0f}% (peak {s.get('sm_max', 0):.0f}), "
+                f"memory {s.get('mem_mean', 0):.0f}%")

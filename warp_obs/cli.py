@@ -293,11 +293,16 @@ def _pcd(args) -> int:
         per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
         return max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
 
-    # auto: mixed on CUDA for a job of local workers long enough to be worth it; Ray's tasks
-    # decode on the CPU unless asked
+    # auto: GPU decoding on CUDA for a job of local workers long enough to be worth it, where
+    # PyNvVideoCodec is installed; Ray's tasks decode on the CPU unless asked. A GPU decoder
+    # asked for where there is none: CPU decoding's workers, after one line saying why
     local_cuda = on_cuda and args.ray is None
-    decoder = job_decoder(args.decoder, local_cuda, len(episodes),
+    gpu_decoding = _gpu_decoding_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
+    decoder = job_decoder(args.decoder, local_cuda and gpu_decoding is None, len(episodes),
                           workers_for("mixed") if args.decoder == "auto" and local_cuda else 1)
+    if decoder in ("nvdec", "mixed") and gpu_decoding is not None and args.ray is None:
+        print(f"warp-obs: --decoder {decoder}: decoding on the CPU ({gpu_decoding})", file=sys.stderr)
+        decoder = "cpu"
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
                decoder=decoder, on_corrupt=args.on_corrupt)
@@ -305,6 +310,15 @@ def _pcd(args) -> int:
         return _pcd_ray(args, episodes, job)
     workers = workers_for(decoder)
     return _pcd_workers(args, episodes, job, workers, gpus)
+
+
+def _gpu_decoding_refusal(device) -> str:
+    """Why the job cannot decode on NVDEC on ``device`` (None: it can)."""
+    import torch
+
+    from .behavior.video.nvdec import unavailable
+
+    return unavailable(torch.device(device))
 
 
 def _cuda_count() -> int:
@@ -460,10 +474,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="seconds after which another worker's unrefreshed claim is taken over (default 900, "
                         "at least 4)")
     p.add_argument("--decoder", choices=("auto", "cpu", "nvdec", "mixed"), default="auto",
-                   help="nvdec: decode on the GPU's video engines when the device is CUDA (CPU otherwise, "
-                        "with a notice; slower than CPU decoding on a 16-core H100 node); mixed: both at "
-                        "once, every other worker (Ray: every other episode) on NVDEC, a lone one on the CPU; "
-                        "default auto: mixed on CUDA (cpu with --ray), cpu on a CPU device")
+                   help="nvdec: decode on the GPU's video engines (needs warp-obs[nvdec], PyNvVideoCodec): "
+                        "a GPU's episodes in one process, K at once; mixed: that, and CPU-decoding workers "
+                        "beside it for the CPUs it leaves (Ray: every other episode on NVDEC); either one "
+                        "decodes on the CPU, with a notice, where the device is not CUDA or PyNvVideoCodec "
+                        "is missing; default auto: mixed on CUDA with PyNvVideoCodec (cpu with --ray), cpu "
+                        "elsewhere")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--on-corrupt", choices=("raise", "warn"), default="raise",
@@ -475,9 +491,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")
     p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
                    help="convert K episodes at once on each GPU (without --device: on every GPU of the node; "
-                        "with --ray: 1/K GPU a task), each in a process of its own; default auto: one every 2 "
-                        "CPUs per GPU, 1 to 8 (with --decoder mixed 1.5 times that, at most 12), within the "
-                        "GPU's memory")
+                        "with --ray: 1/K GPU a task); CPU decoding: each in a process of its own, default "
+                        "auto one every 2 CPUs per GPU, 1 to 8; --decoder nvdec: K in the GPU's NVDEC "
+                        "process, auto 8; mixed: K in all, CPU workers for the CPUs the NVDEC process "
+                        "leaves; within the GPU's memory")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

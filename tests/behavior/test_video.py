@@ -193,58 +193,74 @@ def test_unknown_loader_options_are_refused(episode):
     wo.DepthVideoLoader(data_path=ep.root, task_id=0, camera_id="head", demo_id=DEMO, bits=14, shift=3.5).close()
 
 
-class _FakePlane:
-    def __init__(self, buf):
-        self.buf = buf  # keeps the memory alive
-        self.buffer_ptr = buf.ctypes.data
-        self.line_size = buf.strides[0]
+class _FakeView:
+    """A decoded plane as PyNvVideoCodec hands it over: its CUDA array interface (here over
+    host memory: the addresses are only read, never dereferenced, by ``frame_planes``)."""
+
+    def __init__(self, buf, shape=None, strides=True):
+        shape = shape or buf.shape
+        self.__cuda_array_interface__ = dict(shape=shape, typestr=f"|u{buf.itemsize}", version=3,
+                                             data=(buf.ctypes.data, False),
+                                             strides=buf.strides if strides else None)
 
 
-class _FakeHwFrame:
-    """What NVDEC hands over: a frame whose planes are device memory of known pitch (here host
-    memory, read through the same pointer path)."""
+class _FakeFrame:
+    def __init__(self, *views):
+        self.views = list(views)
 
-    def __init__(self, fmt, planes, height, width):
-        self.sw_format = type("F", (), {"name": fmt})()
-        self.planes = [_FakePlane(p) for p in planes]
-        self.height, self.width = height, width
+    def cuda(self):
+        return self.views
 
 
-@pytest.mark.parametrize("fmt", ["nv12", "p010le"])
-def test_hw_frame_planes_reads_pitched_planes_through_their_pointers(fmt):
-    from warp_obs.behavior.video import hw_frame_planes
+def test_frame_planes_reads_addresses_and_pitch_off_the_array_interface(rng):
+    from warp_obs.behavior.video.nvdec import frame_planes
 
-    rng = np.random.default_rng(5)
     H, W, pitch = 7, 10, 32  # odd height: the chroma plane has ceil(H / 2) rows
-    item = 2 if fmt == "p010le" else 1
-    y = rng.integers(0, 256, (H, pitch), dtype=np.uint8)
-    uv = rng.integers(0, 256, ((H + 1) // 2, pitch), dtype=np.uint8)
-    got_y, got_uv = hw_frame_planes(_FakeHwFrame(fmt, [y, uv], H, W), torch.device("cpu"))
-    want_y = y[:, : W * item].copy()
-    want_uv = uv[:, : W * item].copy()
-    if item == 2:
-        want_y, want_uv = want_y.view(np.int16), want_uv.view(np.int16)
-    assert got_y.shape == (H, W) and got_uv.shape == ((H + 1) // 2, W)
-    assert np.array_equal(got_y.numpy(), want_y) and np.array_equal(got_uv.numpy(), want_uv)
-    assert got_y.data_ptr() == y.ctypes.data, "a view of the surface, not a copy"
-    with pytest.raises(ValueError, match="pitch"):
-        narrow = [np.ascontiguousarray(p[:, :8]) for p in (y, uv)]  # rows of 8 bytes: below a row
-        hw_frame_planes(_FakeHwFrame(fmt, narrow, H, W), torch.device("cpu"))
+    ys = [np.zeros((H, pitch), np.uint8) for _ in range(3)]
+    uvs = [np.zeros(((H + 1) // 2, pitch), np.uint8) for _ in range(3)]
+    frames = [_FakeFrame(_FakeView(y), _FakeView(uv)) for y, uv in zip(ys, uvs)]
+    (y, uv), got = frame_planes(frames, 2, H, W, "v.mp4")
+    assert y == [a.ctypes.data for a in ys] and uv == [a.ctypes.data for a in uvs] and got == pitch
+    # a tight plane without strides (C order): its rows are its shape's
+    tight = np.zeros((H, W, 1), np.uint16)
+    assert frame_planes([_FakeFrame(_FakeView(tight, strides=False))], 1, H, 2 * W, "v.mp4")[1] == 2 * W
+    # one view of a whole NV12 surface: the chroma rows follow the luma rows
+    whole = np.zeros((H + (H + 1) // 2, pitch), np.uint8)
+    (y, uv), _ = frame_planes([_FakeFrame(_FakeView(whole))], 2, H, W, "v.mp4")
+    assert y == [whole.ctypes.data] and uv == [whole.ctypes.data + H * pitch]
+    with pytest.raises(ValueError, match="holds no chroma below its 7 luma rows"):
+        frame_planes([_FakeFrame(_FakeView(np.zeros((H, pitch), np.uint8)))], 2, H, W, "v.mp4")
+    with pytest.raises(ValueError, match="v.mp4: NVDEC plane pitch 8 bytes"):
+        frame_planes([_FakeFrame(_FakeView(np.zeros((H, 8), np.uint8)))], 1, H, W, "v.mp4")
+    with pytest.raises(ValueError, match="v.mp4: NVDEC frame of 6 rows, the stream has 7"):
+        frame_planes([_FakeFrame(_FakeView(np.zeros((6, pitch), np.uint8)))], 1, H, W, "v.mp4")
+    with pytest.raises(ValueError, match="NVDEC plane pitch 64 bytes \\(expected 32 or more\\)"):
+        frame_planes(frames[:1] + [_FakeFrame(_FakeView(np.zeros((H, 64), np.uint8)))], 1, H, W, "v.mp4")
 
 
-def test_nvdec_settings_try_torchs_context_first():
-    # measured on an H100 with PyAV 19.1: primary_ctx fails (ENOTSUP) once torch has made the
-    # primary context; current_ctx with that context bound on the thread goes first, with
-    # primary_ctx named off (PyAV turns it on for hardware-owned frames; both: EINVAL)
-    pytest.importorskip("av.codec.hwaccel")
-    from warp_obs.behavior.video.nvdec import _hw_accels
+def test_nvdec_is_refused_for_what_it_cannot_decode(episode, tmp_path, rng, monkeypatch):
+    # on a CUDA device with the binding present, a loader still decodes on the CPU what the
+    # NVDEC path does not convert: a SegVideoLoader, timestamp queries, other pixel formats
+    from warp_obs.behavior.video import loader as vloader
 
-    makers = _hw_accels(torch.device("cuda", 1))
-    assert [label for label, _ in makers] == ["current_ctx", "primary_ctx"]
-    for label, make in makers:
-        other = "primary_ctx" if label == "current_ctx" else "current_ctx"
-        assert make.keywords["options"] == {label: "1", other: "0"} and make.keywords["is_hw_owned"]
-        assert make.keywords["device"] == "1" and not make.keywords["allow_software_fallback"]
+    root, ep = episode
+    monkeypatch.setattr(vloader.nvdec, "unavailable", lambda device: None)
+
+    def refusal(cls, path, **more):
+        obj = cls.__new__(cls)
+        obj.device, obj._query = torch.device("cpu"), more.get("query_timestamps")
+        with av.open(path) as c:
+            obj.stream = c.streams.video[0]
+            return obj._nvdec_refusal()
+
+    assert refusal(wo.RGBVideoLoader, ep.paths["rgb.head"]) is None
+    assert refusal(wo.DepthVideoLoader, ep.paths["depth.head"]) is None
+    assert "query_timestamps" in refusal(wo.RGBVideoLoader, ep.paths["rgb.head"], query_timestamps=[0.0])
+    assert "has no GPU conversion" in refusal(wo.SegVideoLoader, ep.paths["rgb.head"])
+    assert "hevc yuv420p10le video, not hevc/h264 yuv420p" in refusal(wo.RGBVideoLoader, ep.paths["depth.head"])
+    other = str(tmp_path / "rgb444.mp4")
+    _rgb_video(other, rng, "libx264", "yuv444p", 16, 16)
+    assert "h264 yuv444p video" in refusal(wo.RGBVideoLoader, other)
 
 
 def test_render_detail_textures_surfaces_only():

@@ -180,10 +180,15 @@ def test_auto_takes_an_episode_every_two_cpus_a_gpu():
     assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=64 * gib) == 8
     assert episodes_at_once("auto", "cuda", cpus=64, gpus=4, gpu_bytes=80 * gib, ram_bytes=30 * gib) == 4
     assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=gib) == 1
-    # mixed decoding (half the workers on NVDEC): half as many again on CUDA, at most 12, within the
-    # same memory caps; a CPU device decodes on the CPU whatever is asked, so its rule is the CPU's
-    assert [auto_episodes_per_gpu(c, "mixed") for c in (2, 4, 6, 16, 64)] == [1, 3, 4, 12, 12]
-    assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib, ram_bytes=big, decoder="mixed") == 12
+    # GPU decoding: NVDEC_AT_ONCE in the GPU's NVDEC process, and for mixed CPU workers for the
+    # CPUs it leaves, within the same memory caps; a CPU device decodes on the CPU whatever is
+    # asked, so its rule is the CPU's
+    from warp_obs.behavior.workers import NVDEC_AT_ONCE, NVDEC_CPUS, mixed_cpu_workers
+
+    assert [mixed_cpu_workers(c) for c in (2, NVDEC_CPUS, NVDEC_CPUS + 4, 64)] == [0, 0, 2, 8]
+    cuda = dict(cpus=NVDEC_CPUS + 8, gpus=1, gpu_bytes=80 * gib, ram_bytes=big)
+    assert episodes_at_once("auto", "cuda", decoder="nvdec", **cuda) == NVDEC_AT_ONCE
+    assert episodes_at_once("auto", "cuda", decoder="mixed", **cuda) == NVDEC_AT_ONCE + 4
     assert episodes_at_once("auto", "cuda", cpus=16, gpus=1, gpu_bytes=8 * gib, ram_bytes=big, decoder="mixed") == 5
     assert episodes_at_once("auto", "cpu", cpus=16, ram_bytes=big, decoder="mixed") == 8
     assert episodes_at_once(3, "cuda", cpus=16, gpus=1, gpu_bytes=80 * gib, decoder="mixed") == 3
@@ -217,6 +222,59 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
     assert os.environ["CUDA_VISIBLE_DEVICES"] == "GPU-aaaa,GPU-bbbb"  # the parent's own is back
     with pytest.raises(ValueError, match="gpus, device: give one"):
         EpisodeWorkers(long_data, 0, 2, gpus=["0"], device="cuda:0")
+
+
+def test_process_plan_puts_a_gpus_nvdec_episodes_in_one_process():
+    from warp_obs.behavior.workers import NVDEC_CPUS, process_plan
+
+    assert process_plan("cpu", 3, gpus=2) == [("cpu", 1, 0), ("cpu", 1, 1), ("cpu", 1, 2)]
+    assert process_plan("nvdec", 8, gpus=1) == [("nvdec", 8, 0)]
+    assert process_plan("nvdec", 5, gpus=2) == [("nvdec", 3, 0), ("nvdec", 2, 1)]
+    # mixed: CPU workers for what the NVDEC process leaves of a GPU's CPUs, one episode kept on NVDEC
+    assert process_plan("mixed", 10, gpus=1, cpus=NVDEC_CPUS + 4) == [("nvdec", 8, 0), ("cpu", 1, 0), ("cpu", 1, 0)]
+    assert process_plan("mixed", 2, gpus=1, cpus=64) == [("nvdec", 1, 0), ("cpu", 1, 0)]
+    assert process_plan("mixed", 4, gpus=2, cpus=2 * (NVDEC_CPUS + 2)) == [("nvdec", 1, 0), ("cpu", 1, 0),
+                                                                           ("nvdec", 1, 1), ("cpu", 1, 1)]
+    assert process_plan("mixed", 1, gpus=1) == [("cpu", 1, 0)]  # a lone episode: CPU decoding
+
+
+def test_an_nvdec_worker_converts_its_episodes_in_threads(long_data, capfd):
+    # decoder nvdec: one process converting the episodes at once in threads (here on the CPU
+    # device, so each thread decodes on the CPU after the one notice: the threading is what is
+    # checked), each thread's episodes through an HDF5 writer of its own
+    pool = EpisodeWorkers(long_data, 0, 3, device="cpu", decoder="nvdec", batch_size=16)
+    s = pool.run(LONG)
+    assert (s.done, s.failed) == (len(LONG), 0)
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
+    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 1
+    assert _leftovers(long_data) == []
+
+
+def test_sigterm_stops_an_nvdec_workers_threads_and_leaves_nothing(long_data):
+    # SIGTERM reaches a worker's main thread only: its episode threads stop at their next batch
+    # and clean up as an interrupted episode does (temp files and claims removed)
+    code = ("import signal, sys\n"
+            "from warp_obs.behavior.workers import EpisodeWorkers, Interrupted, raise_interrupted\n"
+            "signal.signal(signal.SIGTERM, raise_interrupted)\n"
+            f"pool = EpisodeWorkers({long_data!r}, 0, 2, device='cpu', decoder='nvdec', batch_size=1)\n"
+            "try:\n"
+            f"    pool.run({LONG!r})\n"
+            "except Interrupted as exc:\n"
+            "    print('held', sorted(pool.in_flight.values()), file=sys.stderr)\n"
+            "    sys.exit(128 + exc.signum)\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    pids = _wait_for_temps(p, os.path.dirname(_out(long_data, LONG[0])), 2)
+    assert len(set(pids.values())) == 1, pids  # both episodes in one worker process
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143 and "Traceback" not in err, err[-1500:]
+    held = [int(v) for v in re.search(r"held \[(.*)\]", err).group(1).split(", ")]
+    assert len(held) == 2 and not any(os.path.exists(_out(long_data, ep)) for ep in held)
+    assert _leftovers(long_data) == []
+    for pid in set(pids.values()):
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):

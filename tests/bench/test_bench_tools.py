@@ -152,16 +152,17 @@ def test_e2e_workers_counts_every_workers_frames(tmp_path, tool):
             assert d.shape == (3, 4096, 6) and np.abs(d[...]).sum() > 0
 
 
-def test_nvdec_ceiling_counts_every_streams_frames(tmp_path, tool):
-    # bench/tools/nvdec_ceiling.py on the CPU: two processes decode the episode's six videos
-    # each, and the node's line counts every frame of both (2 x 6 streams x 3 frames)
+def test_decoders_benchmark_counts_every_streams_frames(tmp_path):
+    # bench/decoders.py on the CPU: two processes drain two copies of the episode through the
+    # job's loaders, every frame of the six videos counted
+    from warp_obs.bench import decoders
     from warp_obs.demo.synthetic import write_episode
 
-    nvdec_ceiling = tool("nvdec_ceiling")
-    write_episode(str(tmp_path), frames=3, episode_id=nvdec_ceiling.EPISODE)
-    lines = nvdec_ceiling.main(["--episode", str(tmp_path), "--procs", "2", "--decoders", "cpu"])
-    assert len(lines) == 1 and lines[0].startswith("cpu, 2 at once: ")
-    assert "; 36 frames in " in lines[0] and "CPU ms an episode frame" in lines[0]
+    write_episode(str(tmp_path), frames=3, episode_id=10)
+    lines = decoders.main(["--data", str(tmp_path), "--episodes", "2", "--stacks", "cpu", "--at-once", "2",
+                           "--device", "cpu"])
+    assert len(lines) == 1 and lines[0].startswith("decoders cpu, 2 episodes at once: ")
+    assert "; 36 frames in " in lines[0] and "CPUs busy" in lines[0]
 
 
 def test_cli_workers_runs_each_decoder(tmp_path):

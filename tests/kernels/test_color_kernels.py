@@ -1,13 +1,13 @@
-"""The plane kernels the GPU decode path uses (NV12 -> RGB, P010 -> depth), run here on the raw
-planes PyAV decodes on the CPU, against the seed's loaders; and the swscale tables against
-swscale itself on random frames."""
+"""The surface kernels the GPU decode path uses (NV12 -> RGB, P016 -> depth, a launch's worth of
+frames at their own addresses), run here on the raw planes PyAV decodes on the CPU, laid out
+as NVDEC hands them over, against the seed's loaders; and the swscale tables against swscale
+itself on random frames."""
 
 import av
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-import warp as wp
 
 import warp_obs as wo
 from warp_obs import _torch as tb
@@ -77,8 +77,16 @@ def _seed_rgb(path, size):
     return torch.cat(out)
 
 
+def _launches(n, step=5):
+    """Frame ranges of surface-batch launches: ``step`` frames at a time, the last one short."""
+    return [(k, min(n, k + step)) for k in range(0, n, step)]
+
+
 @pytest.mark.parametrize("cam,size", [("head", (180, 180)), ("left_wrist", (53, 53))])
-def test_nv12_kernel_equals_the_seeds_rgb_loader(episode, device, cam, size):
+def test_nv12_frames_kernel_equals_the_seeds_rgb_loader(episode, device, cam, size):
+    # NV12 surfaces as NVDEC hands them over (luma, then U and V interleaved, rows padded to a
+    # pitch), each frame's planes at addresses of their own, in reverse order in memory so the
+    # kernel cannot be reading one strided block
     root, ep = episode
     path = ep.paths[f"rgb.{cam}"]
     luts = [tb.as_warp(torch.from_numpy(t).to(device)) for t in yuv_rgb_tables()]
@@ -86,25 +94,28 @@ def test_nv12_kernel_equals_the_seeds_rgb_loader(episode, device, cam, size):
     with av.open(path) as c:
         frames = list(c.decode(video=0))
     H, W = frames[0].height, frames[0].width
-    rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
-    cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
-    out = torch.full((len(frames), 3, *size), 7, dtype=torch.uint8, device=device)
+    pitch = W + 32
+    n = len(frames)
+    surfaces = np.zeros((n, H + (H + 1) // 2, pitch), np.uint8)
     for k, fr in enumerate(frames):
         Y, U, V = _planes(fr)
-        # NV12, as NVDEC returns: the luma plane, then U and V interleaved, rows padded
-        pitch = W + 32
-        y_plane = np.zeros((H, pitch), np.uint8)
-        y_plane[:, :W] = Y[:, :W]
-        uv = np.zeros((H // 2, pitch), np.uint8)
-        uv[:, 0:W:2], uv[:, 1:W:2] = U[:, :W // 2], V[:, :W // 2]
-        kcolor.launch_nv12_pick_rgb(tb.as_warp(torch.from_numpy(y_plane).to(device)),
-                                    tb.as_warp(torch.from_numpy(uv).to(device)), tb.as_warp(rows), tb.as_warp(cols),
-                                    luts, k, tb.as_warp(out), tb.wp_device(device), tb.wp_stream(device))
-    assert torch.equal(out.cpu(), want)
+        s = surfaces[n - 1 - k]
+        s[:H, :W] = Y[:, :W]
+        s[H:, 0:W:2], s[H:, 1:W:2] = U[:, :W // 2], V[:, :W // 2]
+    mem = torch.from_numpy(surfaces).to(device)
+    rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
+    cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
+    out = torch.full((n, 3, *size), 7, dtype=torch.uint8, device=device)
+    for a, b in _launches(n):
+        y = [mem[n - 1 - k].data_ptr() for k in range(a, b)]
+        uv = [mem[n - 1 - k, H:].data_ptr() for k in range(a, b)]
+        kcolor.launch_nv12_frames_pick_rgb(y, uv, pitch, H, tb.as_warp(rows), tb.as_warp(cols), luts, a,
+                                           tb.as_warp(out), tb.wp_device(device), tb.wp_stream(device))
+    assert n % 5 and torch.equal(out.cpu(), want)
 
 
 @pytest.mark.parametrize("cam,size", [("head", (180, 180)), ("right_wrist", (43, 43))])
-def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
+def test_p016_frames_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
     root, ep = episode
     path = ep.paths[f"depth.{cam}"]
     table = torch.from_numpy(wo.dequantize_depth(gray16_table("yuv420p10le")).astype(np.float32)).to(device)
@@ -114,17 +125,29 @@ def test_p010_kernel_equals_the_seeds_depth_loader(episode, device, cam, size):
                 for fr in frames]
         want = torch.cat([F.interpolate(d[None, None], size=size, mode="nearest-exact")[0] for d in seed])
     H, W = frames[0].height, frames[0].width
+    n, pitch = len(frames), W + 16  # samples a row
+    # P016 of a 10-bit stream (NVDEC's output): the code in a sample's top bits
+    lumas = np.zeros((n, H, pitch), np.uint16)
+    for k, fr in enumerate(frames):
+        lumas[k, :, :W] = _planes(fr)[0][:, :W].astype(np.uint16) << 6
+    mem = torch.from_numpy(lumas.view(np.int16)).to(device)
     rows = torch.from_numpy(nearest_exact_index(H, size[0]).astype(np.int32)).to(device)
     cols = torch.from_numpy(nearest_exact_index(W, size[1]).astype(np.int32)).to(device)
-    out = torch.full((len(frames), *size), float("nan"), device=device)
-    for k, fr in enumerate(frames):
-        y10 = _planes(fr)[0]
-        p010 = (y10.astype(np.uint16) << 6)  # NVDEC's P010: the 10-bit code in the top bits
-        y_plane = tb.as_warp(torch.from_numpy(p010.view(np.int16)).to(device), dtype=wp.uint16)
-        kcolor.launch_p010_pick_depth(y_plane,
-                                      tb.as_warp(rows), tb.as_warp(cols), 6, tb.as_warp(table), k, tb.as_warp(out),
-                                      tb.wp_device(device), tb.wp_stream(device))
+    out = torch.full((n, *size), float("nan"), device=device)
+    for a, b in _launches(n):
+        kcolor.launch_p016_frames_pick_depth([mem[k].data_ptr() for k in range(a, b)], pitch, H, tb.as_warp(rows),
+                                             tb.as_warp(cols), 6, tb.as_warp(table), a, tb.as_warp(out),
+                                             tb.wp_device(device), tb.wp_stream(device))
     torch.testing.assert_close(out.cpu(), want, rtol=0, atol=0)
+
+
+def test_frames_kernels_refuse_an_empty_or_oversized_launch(device):
+    rows = tb.as_warp(torch.zeros(1, dtype=torch.int32, device=device))
+    table = tb.as_warp(torch.zeros(4, device=device))
+    out = tb.as_warp(torch.zeros((40, 1, 1), device=device))
+    for ptrs in ([], [0] * (kcolor.FRAMES_A_LAUNCH + 1)):
+        with pytest.raises(ValueError, match=f"1 to {kcolor.FRAMES_A_LAUNCH} frames"):
+            kcolor.launch_p016_frames_pick_depth(ptrs, 1, 1, rows, rows, 6, table, 0, out, tb.wp_device(device))
 
 
 def test_nvdec_request_falls_back_with_one_notice(episode, capsys):

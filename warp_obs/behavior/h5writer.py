@@ -4,8 +4,8 @@ Why a process: after a failed write (disk full, quota, EFBIG) HDF5 2.0 leaves id
 interpreter when they are freed, whatever order they are closed in; the job must instead fail
 that episode and go on with the next. The child reports the error and exits without freeing
 anything; the parent raises a plain ``OSError`` naming the file. The child also compresses
-(lzf) and writes one batch while the parent decodes and computes the next. One child serves a
-process's episodes in turn and is started again after an error.
+(lzf) and writes one batch while the parent decodes and computes the next. One child a thread
+serves that thread's episodes in turn and is started again after an error.
 
 The child is reaped on every path: after an error, when aborted, and at the interpreter's exit
 (``shutdown``, registered with atexit). A child whose parent is gone (its socket ends) removes
@@ -30,7 +30,10 @@ import numpy as np
 
 _CHILD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_h5child.py")
 _lock = threading.Lock()
-_shared: Optional["_Child"] = None
+# a child a thread: each thread converting episodes (a worker's NVDEC episodes are threads of
+# one process) writes through its own, so their batches are compressed side by side and their
+# messages never interleave
+_children: dict = {}
 
 
 class _Child:
@@ -78,26 +81,27 @@ def signals_held():
 
 
 def shutdown() -> None:
-    """Stop this process's writer child, if any, and reap it (atexit does this at exit)."""
-    global _shared
+    """Stop this process's writer children, if any, and reap them (atexit does this at exit)."""
     with _lock:
-        c, _shared = _shared, None
-    if c is None:
-        return
-    with contextlib.suppress(OSError):
-        c.conn.close()  # the child reads the end of its input and exits
-    c.reap()
+        children = list(_children.values())
+        _children.clear()
+    for c in children:
+        with contextlib.suppress(OSError):
+            c.conn.close()  # the child reads the end of its input and exits
+    for c in children:
+        c.reap()
 
 
 atexit.register(shutdown)
 
 
 def _child() -> _Child:
-    global _shared
+    key = threading.get_ident()
     with _lock:
-        if _shared is None or not _shared.alive():
-            _shared = _Child()
-        return _shared
+        c = _children.get(key)
+        if c is None or not c.alive():
+            c = _children[key] = _Child()
+        return c
 
 
 def _checked_attrs(attrs: Optional[Mapping[str, Any]]) -> dict:
@@ -191,15 +195,14 @@ class EpisodeWriter:
     def abort(self) -> None:
         """Stop writing: the child is killed (a message cut short by an interrupt would leave
         the protocol out of step) and the next episode starts a fresh one."""
-        global _shared
         with signals_held(), _lock:
             c = self._c
             if c.alive():
                 c.proc.kill()
                 c.proc.wait()
             c.conn.close()
-            if _shared is c:
-                _shared = None
+            for key in [key for key, other in _children.items() if other is c]:
+                del _children[key]
 
     def __enter__(self) -> "EpisodeWriter":
         return self

@@ -12,6 +12,7 @@ import atexit
 import contextlib
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Literal, Optional, Tuple, Union
@@ -159,7 +160,43 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
     return loaders, intrinsics
 
 
+class Stopped(BaseException):
+    """The episode's thread was told to stop (``stop_on``): raised at its next batch or NVDEC
+    step, so it cleans up as after an interrupt (temp file removed, claim released)."""
+
+
+_THREAD = threading.local()
+# Warp's CPU backend gives tile kernels one shared arena: episodes converted in threads of one
+# process on a CPU device take turns for their batches' kernels
+_CPU_KERNELS = threading.Lock()
+
+
+@contextlib.contextmanager
+def stop_on(event: threading.Event):
+    """Episodes converted in this thread stop with ``Stopped`` once ``event`` is set: a worker
+    converting several episodes in threads stops them this way (signals reach only the main
+    thread)."""
+    _THREAD.stop = event
+    try:
+        yield
+    finally:
+        _THREAD.stop = None
+
+
+def _check_stop() -> None:
+    event = getattr(_THREAD, "stop", None)
+    if event is not None and event.is_set():
+        raise Stopped("stopped")
+
+
 def _next_batch(loaders, start: int, n: int, frames: int) -> dict:
+    # NVDEC loaders convert a launch's worth of frames a step: a step of each in turn, so all
+    # their decoders decode at once (a CPU loader's thread decodes ahead on its own)
+    steppers = [it for it in loaders.values() if getattr(it, "hw", False)]
+    while steppers:
+        _check_stop()
+        steppers = [it for it in steppers if not it._hw_step()]
+    _check_stop()
     obs = {}
     for (cam_name, key), it in loaders.items():
         try:
@@ -317,6 +354,10 @@ def rgbd_vid_to_pcd(
             bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False))
 
         def convert(i: int, n: int) -> np.ndarray:
+            with _CPU_KERNELS if dev.type == "cpu" else contextlib.nullcontext():
+                return _convert(i, n)
+
+        def _convert(i: int, n: int) -> np.ndarray:
             obs = _next_batch(loaders, i, n, T)
             _lap(clock, "decode_wait")
             obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
@@ -346,6 +387,7 @@ def rgbd_vid_to_pcd(
                         claim.check()
                     if on_batch is not None:
                         on_batch(n)
+                    _check_stop()
                 _lap(clock, None)
             _lap(clock, "hdf5_write")  # the writer's last batch and close
             if claim is not None:  # never rename over the output of a worker that took the episode over

@@ -20,7 +20,7 @@ import signal
 import threading
 import time
 from dataclasses import asdict
-from typing import Callable, Dict, List, Optional, Sequence, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from . import claims
 from .offline import EpisodeResult, JobSummary, completed, convert_episode
@@ -29,11 +29,13 @@ from .offline import EpisodeResult, JobSummary, completed, convert_episode
 # at once beat 5 and matched 6, and no more than 8 was measured (docs/design/offline-job.md)
 CPUS_AN_EPISODE = 2
 MAX_AT_ONCE = 8
-# decoder "mixed": half the workers decode on NVDEC, which costs the node's CPUs a fraction of
-# what CPU decoding does, so the node takes 1.5 times as many workers, at most 12 (the most
-# measured, and the fastest: docs/design/offline-job.md)
-MIXED_AT_ONCE = 1.5
-MAX_MIXED_AT_ONCE = 12
+# decoders "nvdec" and "mixed": a GPU's NVDEC episodes run in one process (one CUDA context:
+# contexts time-slice the GPU, which held many processes' decoders to a fraction of the
+# engines' rate), this many at once, each episode's six decoders in native threads
+# (docs/design/gpu-decoding.md)
+NVDEC_AT_ONCE = 8
+# CPUs a GPU's NVDEC process keeps busy at NVDEC_AT_ONCE episodes (docs/design/gpu-decoding.md)
+NVDEC_CPUS = 8
 
 
 def node_cpus() -> int:
@@ -44,12 +46,17 @@ def node_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def auto_episodes_per_gpu(cpus_per_device: float, decoder: str = "cpu") -> int:
-    """Episodes to convert at once on one device that has ``cpus_per_device`` CPUs to itself:
-    one every ``CPUS_AN_EPISODE`` CPUs, at least 1, at most ``MAX_AT_ONCE``; for ``"mixed"``
-    decoding ``MIXED_AT_ONCE`` times that, at most ``MAX_MIXED_AT_ONCE``."""
-    k = int(max(1, min(MAX_AT_ONCE, cpus_per_device // CPUS_AN_EPISODE)))
-    return min(MAX_MIXED_AT_ONCE, int(k * MIXED_AT_ONCE)) if decoder == "mixed" else k
+def auto_episodes_per_gpu(cpus_per_device: float) -> int:
+    """CPU-decoding episodes to convert at once on one device that has ``cpus_per_device`` CPUs
+    to itself: one every ``CPUS_AN_EPISODE`` CPUs, at least 1, at most ``MAX_AT_ONCE``."""
+    return int(max(1, min(MAX_AT_ONCE, cpus_per_device // CPUS_AN_EPISODE)))
+
+
+def mixed_cpu_workers(cpus_per_device: float) -> int:
+    """CPU-decoding workers beside a GPU's NVDEC process in a ``"mixed"`` job: one every
+    ``CPUS_AN_EPISODE`` CPUs of those the NVDEC process leaves (``NVDEC_CPUS``: its threads'
+    Python and its episodes' HDF5 writers), at most ``MAX_AT_ONCE``."""
+    return int(max(0, min(MAX_AT_ONCE, (cpus_per_device - NVDEC_CPUS) // CPUS_AN_EPISODE)))
 
 
 def check_episodes_per_gpu(value) -> Union[int, str]:
@@ -85,12 +92,13 @@ def available_ram() -> Optional[int]:
 def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, batch_size: int = 500,
                      gpus: Optional[int] = None, gpu_bytes: Optional[int] = None,
                      ram_bytes: Optional[int] = None, decoder: str = "cpu") -> int:
-    """The number of local workers for ``episodes_per_gpu`` (an int, or ``"auto"``: from the CPUs
-    per CUDA device of this node, or all of its CPUs for a CPU device; no more than 80% of the
-    available RAM holds at ``WORKER_HOST_BYTES`` a worker, and on CUDA than 80% of the device's
-    memory holds at ``worker_gpu_bytes(batch_size)``; ``decoder="mixed"`` on CUDA takes more, see
-    ``auto_episodes_per_gpu``). ``cpus``, ``gpus``, ``gpu_bytes`` (the device's memory) and
-    ``ram_bytes`` (the RAM available) default to this machine's."""
+    """Episodes converted at once on each device for ``episodes_per_gpu`` (an int, or
+    ``"auto"``: CPU decoding's rule from the CPUs per CUDA device of this node, or all of its
+    CPUs for a CPU device; ``"nvdec"`` on CUDA ``NVDEC_AT_ONCE``, ``"mixed"`` those and
+    ``mixed_cpu_workers``), no more than 80% of the available RAM holds at
+    ``WORKER_HOST_BYTES`` an episode, and on CUDA than 80% of the device's memory holds at
+    ``worker_gpu_bytes(batch_size)``. ``cpus``, ``gpus``, ``gpu_bytes`` (the device's memory)
+    and ``ram_bytes`` (the RAM available) default to this machine's."""
     check_episodes_per_gpu(episodes_per_gpu)
     if episodes_per_gpu != "auto":
         return episodes_per_gpu
@@ -100,7 +108,10 @@ def episodes_at_once(episodes_per_gpu, device=None, cpus: Optional[int] = None, 
     on_cuda = (torch.device(device).type == "cuda") if device is not None else torch.cuda.is_available()
     if gpus is None:
         gpus = torch.cuda.device_count() if on_cuda else 1
-    k = auto_episodes_per_gpu(cpus / max(1, gpus), decoder if on_cuda else "cpu")
+    per = cpus / max(1, gpus)
+    gpu_decoding = on_cuda and decoder in ("nvdec", "mixed")
+    k = auto_episodes_per_gpu(per) if not gpu_decoding else (
+        NVDEC_AT_ONCE + (mixed_cpu_workers(per) if decoder == "mixed" else 0))
     ram_bytes = available_ram() if ram_bytes is None else ram_bytes
     if ram_bytes is not None:  # a share of it: the node's GPUs each take k
         k = min(k, max(1, int(0.8 * ram_bytes / max(1, gpus) // WORKER_HOST_BYTES)))
@@ -184,8 +195,57 @@ def worker_decoder(decoder: str, index: int, workers: int) -> str:
     return "nvdec" if workers > 1 and index % 2 == 0 else "cpu"
 
 
+def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] = None) -> List[Tuple[str, int, int]]:
+    """The worker processes of a local job converting ``at_once`` episodes at once over ``gpus``
+    devices (shared out evenly), each as (decoder, episodes it converts at once, device slot):
+
+    - ``"cpu"``: a process an episode;
+    - ``"nvdec"``: one process a GPU converting its share of the episodes in threads, so all
+      their decoders serve one CUDA context;
+    - ``"mixed"``: that process, and beside it CPU-decoding processes for the CPUs it leaves
+      (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
+      the CPU, the faster decoder for one episode at a time.
+    """
+    if decoder == "cpu" or (decoder == "mixed" and at_once == 1):
+        return [("cpu", 1, i) for i in range(at_once)]
+    g = max(1, gpus)
+    per_cpus = (node_cpus() if cpus is None else cpus) / g
+    plan = []
+    for slot in range(g):
+        k = at_once // g + (1 if slot < at_once % g else 0)
+        if not k:
+            continue
+        c = min(mixed_cpu_workers(per_cpus), k - 1) if decoder == "mixed" else 0
+        plan.append(("nvdec", k - c, slot))
+        plan += [("cpu", 1, slot)] * c
+    return plan
+
+
+def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
+                      parent: int, stop: threading.Event) -> None:
+    """A worker's episodes, one after another, until the queue's end, a stop or the parent's end;
+    ``slot`` names this thread's place among the worker's episodes at once."""
+    from .offline import Stopped, stop_on
+
+    seen = os.environ.get("CUDA_VISIBLE_DEVICES")
+    with stop_on(stop):
+        while os.getppid() == parent and not stop.is_set():
+            try:
+                episode = todo.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if episode is None:
+                break
+            events.put(("start", index, (slot, episode, seen)))
+            try:
+                result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
+            except Stopped:
+                break
+            events.put(("result", index, (slot, asdict(result))))
+
+
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
-            parent: int) -> None:
+            parent: int, at_once: int = 1) -> None:
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
@@ -198,13 +258,33 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
         torch.set_num_threads(threads)
         _torch.set_quiet(True)  # one Warp banner a worker would garble the parent's bar
-        while os.getppid() == parent:  # a parent gone (SIGKILL) takes no more results: stop
-            episode = todo.get()
-            if episode is None:
-                break
-            events.put(("start", index, (episode, os.environ.get("CUDA_VISIBLE_DEVICES"))))
-            result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
-            events.put(("result", index, asdict(result)))
+        stop = threading.Event()
+        # SIGTERM reaches this (the main) thread: each episode thread stops at its next batch or
+        # NVDEC step and cleans up as an interrupted episode does
+        pool = [threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
+                                 args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop))
+                for k in range(at_once)]
+        try:
+            if at_once == 1:
+                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop)
+            else:
+                from ..warmup import warmup
+
+                # Warp loads a module on its first launch, which two threads must not do at once
+                dev = kwargs.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
+                warmup(str(torch.device(dev)))
+                for t in pool:
+                    t.start()
+                for t in pool:
+                    while t.is_alive():
+                        t.join(timeout=0.2)
+        except Interrupted:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the threads' cleanup is not cut short
+            stop.set()
+            for t in pool:
+                if t.is_alive() or t.ident is not None:
+                    t.join()
+            raise
     except Interrupted as exc:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # stop once
         code = 128 + exc.signum
@@ -219,8 +299,10 @@ class EpisodeWorkers:
     (``CUDA_VISIBLE_DEVICES`` names, round robin: each worker sees only its GPU, as cuda:0, and
     ``kwargs`` must then leave ``device`` unset).
 
-    ``in_flight`` holds the episodes being converted (worker index -> episode): after an
-    interrupt it names those whose temporary files and claims the workers removed. ``summary``
+    ``in_flight`` holds the episodes being converted ((worker index, its thread) -> episode):
+    after an interrupt it names those whose temporary files and claims the workers removed.
+    Workers are laid out by ``process_plan``: with ``decoder="nvdec"`` or ``"mixed"`` a GPU's
+    NVDEC episodes are threads of one process. ``summary``
     is the running job's summary.
     """
 
@@ -236,7 +318,7 @@ class EpisodeWorkers:
         self.data_folder, self.task_id = os.fspath(data_folder), int(task_id)
         self.workers, self.kwargs = workers, kwargs
         self.gpus = list(gpus) if gpus else []
-        self.in_flight: Dict[int, int] = {}
+        self.in_flight: Dict[Tuple[int, int], int] = {}
         self.placed: Dict[int, Optional[str]] = {}  # episode -> its worker's CUDA_VISIBLE_DEVICES
         self.summary = JobSummary()  # run's results so far (on_result sees them counted)
 
@@ -271,35 +353,40 @@ class EpisodeWorkers:
         if self.workers == 1 or len(episodes) <= 1:  # one at a time, or one left: in this process
             one = worker_kwargs(self.kwargs, 0, 1)
             for ep in episodes:
-                self.in_flight[0] = ep
+                self.in_flight[(0, 0)] = ep
                 r = convert_episode(self.data_folder, self.task_id, ep, progress=False, **one)
-                del self.in_flight[0]
+                del self.in_flight[(0, 0)]
                 report(r)
             summary.seconds = time.perf_counter() - t0
             return summary
-        k = min(self.workers, len(episodes))
+        plan = process_plan(self.kwargs.get("decoder", "cpu"), min(self.workers, len(episodes)),
+                            max(1, len(self.gpus)))
+        k = len(plan)
         ctx = mp.get_context("spawn")
-        slots = gpu_slots(k, self.gpus)
+        slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
         todo, events = ctx.Queue(), ctx.Queue()
         for ep in episodes:
             todo.put(ep)
-        for _ in range(k):
-            todo.put(None)
+        for _, at_once, _ in plan:
+            for _ in range(at_once):  # one end mark an episode thread
+                todo.put(None)
         threads = max(1, node_cpus() // k)
         procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                             args=(i, self.data_folder, self.task_id, todo, events, worker_kwargs(self.kwargs, i, k),
-                                   threads, os.getpid()))
-                 for i in range(k)]
+                             args=(i, self.data_folder, self.task_id, todo, events,
+                                   dict(self.kwargs, decoder=decoder) if "decoder" in self.kwargs else self.kwargs,
+                                   threads, os.getpid(), at_once))
+                 for i, (decoder, at_once, _) in enumerate(plan)]
         ended: set = set()
 
         def handle(kind: str, i: int, payload) -> None:
             if kind == "start":
-                episode, seen = payload
-                self.in_flight[i] = episode
+                slot, episode, seen = payload
+                self.in_flight[(i, slot)] = episode
                 self.placed[episode] = seen
             elif kind == "result":
-                self.in_flight.pop(i, None)
-                report(EpisodeResult(**payload))
+                slot, result = payload
+                self.in_flight.pop((i, slot), None)
+                report(EpisodeResult(**result))
             else:
                 ended.add(i)
 
@@ -337,8 +424,8 @@ class EpisodeWorkers:
                     if i in ended:
                         continue
                     ended.add(i)
-                    ep = self.in_flight.pop(i, None)
-                    if ep is not None:
+                    for key in [key for key in self.in_flight if key[0] == i]:
+                        ep = self.in_flight.pop(key)
                         report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code "
                                                                   f"{procs[i].exitcode}); rerun to convert it"))
             for ep in sorted(left):  # every worker ended before these were taken

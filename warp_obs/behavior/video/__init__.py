@@ -7,8 +7,9 @@ target device.
 - ``loader``: ``VideoLoader``, the background decoding thread and the seed's batch iteration;
   corrupt streams (``on_corrupt``, ``CorruptVideoWarning``).
 - ``loaders``: ``RGBVideoLoader``, ``DepthVideoLoader``, ``SegVideoLoader``, ``OBS_LOADER_MAP``.
-- ``nvdec``: GPU decoding (PyAV's CUDA hwaccel in torch's context, the frames' planes in GPU
-  memory, the fallback notice); see docs/design/gpu-decoding.md.
+- ``nvdec``: GPU decoding (PyNvVideoCodec's threaded decoders in torch's context, frames in GPU
+  memory converted a launch of frames at a time, the fallback notice); see
+  docs/design/gpu-decoding.md.
 - ``tables``: the tables that reproduce FFmpeg's conversions (swscale's yuv420p -> rgb24,
   luma -> gray16le) in Warp kernels.
 - ``resize``: nearest-exact resizing as the seed's ``F.interpolate`` does it.
@@ -16,10 +17,7 @@ target device.
 
 from .loader import DECODERS, ON_CORRUPT, CorruptVideoWarning, VideoLoader
 from .loaders import OBS_LOADER_MAP, DepthVideoLoader, RGBVideoLoader, SegVideoLoader
-from .nvdec import FRAMES_IN_FLIGHT, hw_frame_planes, open_nvdec
 from .nvdec import _NOTICES as _NOTICES
-from .nvdec import _hw_accels as _hw_accels
-from .nvdec import _open_on_device as _open_on_device
 from .resize import nearest_exact_index
 from .tables import gray16_table, luma_bits, yuv_rgb_tables
 from .writer import close_video_writer, create_video_writer, write_video
@@ -27,7 +25,6 @@ from .writer import close_video_writer, create_video_writer, write_video
 __all__ = [
     "CorruptVideoWarning",
     "DECODERS",
-    "FRAMES_IN_FLIGHT",
     "OBS_LOADER_MAP",
     "ON_CORRUPT",
     "DepthVideoLoader",
@@ -37,10 +34,8 @@ __all__ = [
     "close_video_writer",
     "create_video_writer",
     "gray16_table",
-    "hw_frame_planes",
     "luma_bits",
     "nearest_exact_index",
-    "open_nvdec",
     "write_video",
     "yuv_rgb_tables",
 ]

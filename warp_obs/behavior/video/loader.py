@@ -1,6 +1,6 @@
-"""``VideoLoader``: the seed's loaders' batch iteration over a video decoded in a background
-thread, on the CPU (FFmpeg's frame threads) or on NVDEC (``nvdec.py``), each batch finished by
-a subclass (``loaders.py``) on the target device.
+"""``VideoLoader``: the seed's loaders' batch iteration over a video decoded on the CPU in a
+background thread (FFmpeg's frame threads), or on NVDEC (``nvdec.py``), each batch finished by a
+subclass (``loaders.py``) on the target device.
 
 A corrupt stream is never decoded into plausible frames unnoticed: libavcodec's error detection
 is on (``DETECT_OPTIONS``: it reports what it would otherwise conceal), frames it flags corrupt
@@ -13,7 +13,6 @@ entropy-coded data carries no checksum) cannot be told from real data by any dec
 
 from __future__ import annotations
 
-import collections
 import os
 import queue
 import threading
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 
 from ... import _torch as tb
-from .nvdec import FRAMES_IN_FLIGHT, _bind_primary_context, _cuda_index, hw_frame_planes, open_nvdec
+from . import nvdec
 from .resize import _as_slice, nearest_exact_index
 
 _END = object()
@@ -112,7 +111,7 @@ def _check_options(loader: str, args: tuple, kwargs: dict, *, batch_size, stride
                          f"start_idx={start_idx}, end_idx={end_idx}")
 
 
-class VideoLoader:
+class VideoLoader(nvdec.NvdecIteration):
     """Sequentially load a video in (possibly overlapping) batches.
 
     Same arguments and iteration as the seed: ``batch_size`` frames a batch (all frames when
@@ -153,6 +152,7 @@ class VideoLoader:
         self._decoder = decoder
         self._concealing = False  # decoding with CONCEAL_OPTIONS (on_corrupt="warn", after an error)
         self._seek_pts = 0  # where the decoding thread's container was sought to
+        self._query = None if query_timestamps is None else [float(t) for t in query_timestamps]
         self._open(decoder)
         self.batch_size = batch_size
         self.stride = stride
@@ -162,7 +162,6 @@ class VideoLoader:
         self._start_idx_is_keyframe = start_idx_is_keyframe
         self._fps = fps
         self._downsample_factor = int(downsample_factor)
-        self._query = None if query_timestamps is None else [float(t) for t in query_timestamps]
         self._tolerance = float(tolerance_s)
         # decode up to two batches ahead, so a caller that drains several loaders in turn keeps
         # every decoding thread busy (0 = unbounded when the whole video is one batch)
@@ -171,7 +170,6 @@ class VideoLoader:
         self._queue = None
         self._stop = threading.Event()
         self._frames: List[np.ndarray] = []
-        self._inflight: collections.deque = collections.deque()  # NVDEC frames held, in the decoding thread
         self._done = False
         try:
             self._plan_resize()
@@ -182,23 +180,21 @@ class VideoLoader:
             raise
 
     def _open(self, decoder: str) -> None:
-        """Open the container: on NVDEC when asked for and possible (else a notice), else on the
-        CPU with FFmpeg's frame threads; libavcodec's error detection on (``DETECT_OPTIONS``)."""
-        self.hw = False
+        """Open the container (its metadata; and the frames, decoding on the CPU with FFmpeg's
+        frame threads and libavcodec's error detection, ``DETECT_OPTIONS``). ``decoder="nvdec"``
+        decodes on NVDEC where it can (``_nvdec_refusal``), else on the CPU after a notice."""
         try:
-            opened = open_nvdec(self.path, self.device, self._HW_FORMATS, type(self).__name__,
-                                codec_options=DETECT_OPTIONS) if decoder != "cpu" else None
-            self.hw = opened is not None
-            if self.hw:
-                self.container, self._hw_stream = opened
-            else:
-                self.container = av.open(self.path)
+            self.container = av.open(self.path)
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError) as exc:
             raise ValueError(f"{self.path}: not a readable video ({exc})") from exc
-        if not self.hw:  # the hardware decoder runs on its own; its options were set before its probe
-            self.stream.thread_type = "AUTO"
-            self.stream.codec_context.options = dict(DETECT_OPTIONS)
+        reason = self._nvdec_refusal() if decoder == "nvdec" else None
+        self.hw = decoder == "nvdec" and reason is None
+        self._hw_opened = False  # a decoder of this video has opened on NVDEC
+        if reason is not None:
+            nvdec.notice_cpu(self.path, reason)
+        self.stream.thread_type = "AUTO"
+        self.stream.codec_context.options = dict(DETECT_OPTIONS)
         self._time_base = self.stream.time_base
         rate = self.stream.average_rate or self.stream.guessed_rate
         # a frame's length in time-base units where the container gives none
@@ -216,33 +212,22 @@ class VideoLoader:
         self._take_uv = (_as_slice(self._rows // 2), _as_slice(self._cols // 2))
 
     # -- GPU decoding ---------------------------------------------------------------------
-    _HW_FORMATS: Tuple[str, ...] = ()  # the NVDEC surface formats a subclass converts on the GPU
+    # the pixel formats a subclass converts from NVDEC's frames (NV12 from yuv420p, P016 from
+    # yuv420p10le); none: it decodes on the CPU
+    _HW_FORMATS: Tuple[str, ...] = ()
 
-    def _hw_planes(self, frame):
-        """The frame's luma and chroma planes as torch views of GPU memory, once the decoder's
-        copy into the surface is ordered before ``self._hw_stream``'s next work: FFmpeg copies
-        on the context's legacy default stream (its CUDA device context has no stream of its
-        own), so the loader's stream waits on that stream, on the GPU, rather than the thread
-        on a device-wide synchronise, which would also wait for the other decoding threads' and
-        the job's kernels."""
-        self._hw_stream.wait_stream(torch.cuda.default_stream(self.device))
-        return hw_frame_planes(frame, self.device, remember=True)
-
-    def _hw_done(self, frame, out: torch.Tensor):
-        """(``out``, the event of its plane kernel queued on ``self._hw_stream``): the frame is
-        held until that event has completed, at most ``FRAMES_IN_FLIGHT`` a thread."""
-        done = torch.cuda.Event()
-        done.record(self._hw_stream)
-        self._inflight.append((frame, done))
-        while len(self._inflight) > FRAMES_IN_FLIGHT:
-            self._inflight.popleft()[1].synchronize()
-        return out, done
-
-    def _hw_drain(self) -> None:
-        """Release every frame still in flight (the thread's end, or a stop)."""
-        if self._inflight:
-            self._hw_stream.synchronize()
-            self._inflight.clear()
+    def _nvdec_refusal(self) -> Optional[str]:
+        """Why this video decodes on the CPU though NVDEC was asked for (None: it need not)."""
+        reason = nvdec.unavailable(self.device)
+        if reason is None and not self._HW_FORMATS:
+            reason = f"{type(self).__name__} has no GPU conversion"
+        elif reason is None and self._query is not None:
+            reason = "query_timestamps reads frames by time, which the NVDEC path does not"
+        elif reason is None and (self.stream.codec_context.name not in nvdec.CODECS
+                                 or self.stream.codec_context.pix_fmt not in self._HW_FORMATS):
+            reason = (f"{self.stream.codec_context.name} {self.stream.codec_context.pix_fmt} video, not "
+                      f"{'/'.join(nvdec.CODECS)} {'/'.join(self._HW_FORMATS)}")
+        return reason
 
     def _hw_indices(self):
         if not hasattr(self, "_hw_rows"):
@@ -265,20 +250,6 @@ class VideoLoader:
     def _pick(self, image: np.ndarray) -> np.ndarray:
         """The nearest-exact pixels of an (H, W, ...) image at ``output_size``."""
         return image[self._take[0]][:, self._take[1]]
-
-    def _cat_hw(self, raw: List[Tuple[torch.Tensor, torch.cuda.Event]]) -> torch.Tensor:
-        """The decoding thread's frames (GPU memory from its stream's pool) as one batch, made on
-        the caller's stream: their memory is not handed back to the decoding thread until that
-        stream is done reading it (a caller iterating under a stream of its own)."""
-        stream = torch.cuda.current_stream(self.device)
-        frames = []
-        for t, done in raw:  # the frame's kernel may still run
-            stream.wait_event(done)
-            frames.append(t)
-        out = torch.cat(frames)
-        for t in frames:
-            t.record_stream(stream)
-        return out
 
     def _process_single_frame(self, frame: av.VideoFrame) -> torch.Tensor:
         return self._finish([self._decode(frame)])
@@ -325,21 +296,12 @@ class VideoLoader:
         """Packets of a decoder with libavcodec's error concealment (``CONCEAL_OPTIONS``), from
         the keyframe at or before ``pts``: on_corrupt="warn" after the detecting decoder
         reported an error (it gives no frame after one). The caller drops what it has given."""
-        self._hw_drain()  # the old decoder's frames are released before it is closed
         old = self.container
-        if self.hw:
-            opened = open_nvdec(self.path, self.device, self._HW_FORMATS, type(self).__name__,
-                                codec_options=CONCEAL_OPTIONS)
-            if opened is None:
-                raise ValueError(f"{self.path}: corrupt video: NVDEC cannot reopen it to conceal the damage")
-            self.container = opened[0]
-        else:
-            self.container = av.open(self.path)
+        self.container = av.open(self.path)
         old.close()
         self.stream = self.container.streams.video[0]
-        if not self.hw:
-            self.stream.thread_type = "AUTO"
-            self.stream.codec_context.options = dict(CONCEAL_OPTIONS)
+        self.stream.thread_type = "AUTO"
+        self.stream.codec_context.options = dict(CONCEAL_OPTIONS)
         self._concealing = True
         self.container.seek(int(pts), stream=self.stream, backward=True, any_frame=False)
         return iter(self.container.demux(self.stream))
@@ -431,8 +393,6 @@ class VideoLoader:
 
     def _produce(self, q: "queue.Queue", stop: threading.Event):
         try:
-            if self.hw:  # FFmpeg and the plane kernels run in torch's context on this thread too
-                _bind_primary_context(_cuda_index(self.device))
             if self._query is not None:
                 self._produce_queries(q, stop)
                 return
@@ -461,12 +421,9 @@ class VideoLoader:
                         raise ValueError(f"{self.path}: corrupt video: no decoded frame to stand in for the lost ones")
                     q.put(last)
                 n += 1
-            self._hw_drain()
             q.put(_END)
         except BaseException as exc:  # handed to the consumer, which raises it
             q.put(exc)
-        finally:
-            self._hw_drain()
 
     def _produce_queries(self, q, stop):
         times = self._query
@@ -524,8 +481,24 @@ class VideoLoader:
             self._thread = None
 
     def reset(self) -> None:
-        """Seek back to ``start_idx`` (or the first query) and restart the decoding thread."""
+        """Seek back to ``start_idx`` (or the first query) and restart the decoding thread (on
+        NVDEC: the decoder)."""
         self._stop_thread()
+        self._current_frame = self._start_frame
+        self._done = False
+        if self.hw:
+            if self._nv is not None and self._hw_decoded == 0:
+                return  # the decoder made by the loader's first reset, nothing taken from it yet
+            try:
+                self._hw_reset()
+                return
+            except ValueError as exc:
+                if self._hw_opened:  # it decoded this video before: not a matter of the hardware
+                    raise
+                nvdec.notice_cpu(self.path, str(exc))
+                self.hw = False
+            finally:
+                self._hw_opened = self._hw_opened or self.hw
         if self._concealing:  # a new pass detects errors again
             self.container.close()
             self._open(self._decoder)
@@ -560,6 +533,8 @@ class VideoLoader:
         return self
 
     def __next__(self) -> torch.Tensor:
+        if self.hw:
+            return self._hw_next()
         if self._done:
             raise StopIteration
         try:
@@ -591,8 +566,9 @@ class VideoLoader:
         return next(iter(self))
 
     def close(self) -> None:
-        """Stop the decoding thread and close the file (idempotent)."""
+        """Stop the decoding thread (NVDEC: the decoder) and close the file (idempotent)."""
         self._stop_thread()
+        self._hw_close()
         self.container.close()
 
     def __enter__(self) -> "VideoLoader":
@@ -605,5 +581,6 @@ class VideoLoader:
     def __del__(self):
         try:
             self._stop_thread(wait=False)
+            self._hw_close()
         except Exception:
             pass

@@ -15,6 +15,7 @@ from ...kernels import color as kcolor
 from ...kernels import depth as kdepth
 from ...segmentation import generate_yuv_palette, palette_to_ids
 from ..layout import video_path
+from . import nvdec
 from .loader import VideoLoader
 from .tables import gray16_table, luma_bits, yuv_rgb_tables
 
@@ -33,11 +34,12 @@ class RGBVideoLoader(VideoLoader):
       out of a yuv420p frame (a fraction of swscale's whole-frame work, and the thread's work is
       serial), and a Warp kernel converts the batch on the GPU through tables read off
       swscale's own conversion (``yuv_rgb_tables``): the same bytes.
-    - NVDEC (``decoder="nvdec"``): frames stay in GPU memory and the kernel reads the kept
-      pixels straight from the NV12 planes, through the same tables.
+    - NVDEC (``decoder="nvdec"``, yuv420p streams): frames stay in GPU memory and one kernel
+      a launch's worth of frames reads the kept pixels straight from their NV12 planes,
+      through the same tables.
     """
 
-    _HW_FORMATS = ("nv12",)
+    _HW_FORMATS = ("yuv420p",)
 
     def __init__(self, data_path: str, task_id: int, camera_id: str, demo_id: str, *args, **kwargs):
         path = kwargs.pop("path", None) or _episode_video(data_path, task_id, camera_id, demo_id, "rgb")
@@ -59,26 +61,27 @@ class RGBVideoLoader(VideoLoader):
                                                                                        int(cc.color_range))]
 
     def _decode(self, frame):
-        if not self.hw:
-            if self._yuv_key is not None and frame.format.name == "yuv420p" \
-                    and (int(frame.colorspace), int(frame.color_range)) == self._yuv_key:
-                out = np.empty((3, len(self._rows), len(self._cols)), np.uint8)
-                for k, plane in enumerate(frame.planes):
-                    rows, cols = self._take if k == 0 else self._take_uv
-                    out[k] = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[rows][:, cols]
-                return out, False
-            return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1)), True
-        y, uv = self._hw_planes(frame)
-        out = torch.empty((1, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
+        if self._yuv_key is not None and frame.format.name == "yuv420p" \
+                and (int(frame.colorspace), int(frame.color_range)) == self._yuv_key:
+            out = np.empty((3, len(self._rows), len(self._cols)), np.uint8)
+            for k, plane in enumerate(frame.planes):
+                rows, cols = self._take if k == 0 else self._take_uv
+                out[k] = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[rows][:, cols]
+            return out, False
+        return np.ascontiguousarray(self._pick(frame.to_ndarray(format="rgb24")).transpose(2, 0, 1)), True
+
+    def _hw_alloc(self, n: int) -> torch.Tensor:
+        return torch.empty((n, 3, len(self._rows), len(self._cols)), dtype=torch.uint8, device=self.device)
+
+    def _hw_convert(self, frames, first: int, out: torch.Tensor) -> None:
+        H, W = self.stream.height, self.stream.width
+        (y, uv), pitch = nvdec.frame_planes(frames, 2, H, W, self.path)
         rows, cols = self._hw_indices()
-        kcolor.launch_nv12_pick_rgb(tb.as_warp(y), tb.as_warp(uv), rows, cols, [tb.as_warp(t) for t in self._luts],
-                                    0, tb.as_warp(out), tb.wp_device(self.device),
-                                    tb.warp_stream(self._hw_stream))
-        return self._hw_done(frame, out)
+        kcolor.launch_nv12_frames_pick_rgb(y, uv, pitch, H, rows, cols, [tb.as_warp(t) for t in self._luts], first,
+                                           tb.as_warp(out), tb.wp_device(self.device),
+                                           tb.warp_stream(self._nv.stream))
 
     def _finish(self, raw):
-        if self.hw:
-            return self._cat_hw(raw)
         flags = [is_rgb for _, is_rgb in raw]
         frames = torch.from_numpy(np.stack([a for a, _ in raw])).to(self.device)
         if all(flags):
@@ -113,8 +116,7 @@ class DepthVideoLoader(VideoLoader):
         super().__init__(*args, path=path, **kwargs)
 
     def _check_stream(self):
-        # on NVDEC the codec reports its hardware format: the codes are the 10-bit stream's
-        fmt = "yuv420p10le" if self.hw else self.stream.codec_context.pix_fmt
+        fmt = self.stream.codec_context.pix_fmt
         try:
             self._luma_dtype = np.uint16 if luma_bits(fmt) > 8 else np.uint8
             gray = gray16_table(fmt)
@@ -124,25 +126,27 @@ class DepthVideoLoader(VideoLoader):
         table = dequantize_depth(gray, self.min_depth, self.max_depth, self.shift, self.bits)
         self._table = torch.from_numpy(table.astype(np.float32)).to(self.device)
 
-    _HW_FORMATS = ("p010le",)
+    # NVDEC's P016 holds a 10-bit code in a sample's top bits
+    _HW_FORMATS = ("yuv420p10le",)
+
+    def _hw_alloc(self, n: int) -> torch.Tensor:
+        return torch.empty((n, len(self._rows), len(self._cols)), dtype=torch.float32, device=self.device)
+
+    def _hw_convert(self, frames, first: int, out: torch.Tensor) -> None:
+        H, W = self.stream.height, self.stream.width
+        (y,), pitch = nvdec.frame_planes(frames, 1, H, 2 * W, self.path)
+        rows, cols = self._hw_indices()
+        kcolor.launch_p016_frames_pick_depth(y, pitch // 2, H, rows, cols, 6, tb.as_warp(self._table), first,
+                                             tb.as_warp(out), tb.wp_device(self.device),
+                                             tb.warp_stream(self._nv.stream))
 
     def _decode(self, frame):
-        if self.hw:
-            (y, _) = self._hw_planes(frame)
-            out = torch.empty((1, len(self._rows), len(self._cols)), dtype=torch.float32, device=self.device)
-            rows, cols = self._hw_indices()
-            kcolor.launch_p010_pick_depth(tb.as_warp(y.view(torch.int16), dtype=wp.uint16), rows, cols, 6,
-                                          tb.as_warp(self._table), 0, tb.as_warp(out), tb.wp_device(self.device),
-                                          tb.warp_stream(self._hw_stream))
-            return self._hw_done(frame, out)
         plane = frame.planes[0]
         item = np.dtype(self._luma_dtype).itemsize
         y = np.frombuffer(plane, dtype=self._luma_dtype).reshape(frame.height, plane.line_size // item)
         return np.ascontiguousarray(self._pick(y), dtype=np.uint16)
 
     def _finish(self, raw):
-        if self.hw:
-            return self._cat_hw(raw)
         codes = torch.from_numpy(np.stack(raw).view(np.int16)).to(self.device)
         out = torch.empty(codes.shape, dtype=torch.float32, device=self.device)
         if out.numel():

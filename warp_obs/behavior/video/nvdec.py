@@ -1,121 +1,31 @@
-"""GPU decoding through PyAV's CUDA hwaccel (NVDEC): a container opened in torch's CUDA context
-with frames kept in GPU memory, the frames' planes as torch views of that memory, and the
-one-line notice a loader prints when it falls back to the CPU. Why it works this way, and what
-was measured: docs/design/gpu-decoding.md.
+"""GPU decoding through PyNvVideoCodec (NVIDIA's binding of NVDEC, the ``[nvdec]`` extra): a
+video's decoder runs in a native thread of its own in torch's CUDA context and hands over
+batches of frames kept in GPU memory (NV12 for 8-bit streams, P016 for 10-bit ones), which
+the loaders convert a batch at a launch (``kernels/color.py``). Why this binding and this
+layout, and what was measured: docs/design/gpu-decoding.md.
 """
 
 from __future__ import annotations
 
-import functools
+import ctypes
+import math
 import os
 import sys
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
-import av
 import torch
-import warp as wp
 
-from ... import _torch as tb
+from ...kernels.color import FRAMES_A_LAUNCH
 
-# NVDEC frames a decoding thread holds while their plane kernels run. A frame (its decoder
-# surface) goes back to FFmpeg once its kernel's event has completed, and the batch's stream
-# waits on those events, so the thread never blocks on a kernel it has just queued; each frame
-# held keeps one surface out of the decoder's pool, so only a few (docs/design/gpu-decoding.md).
-FRAMES_IN_FLIGHT = 3
+# frames a decoder's native thread decodes ahead of the loader: two launches' worth, so one
+# batch is decoded while the loader converts the one before
+BUFFER_FRAMES = 2 * FRAMES_A_LAUNCH
+
+# the codecs the NVDEC path takes (their 4:2:0 streams: NV12 from 8-bit ones, P016 from 10-bit)
+CODECS = ("hevc", "h264")
 
 _NOTICES: set = set()
-_DLPACK_FAILED = [False]  # set once both DLPack exports have failed in this process
-
-
-def _cuda_index(device: torch.device) -> int:
-    return device.index if device.index is not None else torch.cuda.current_device()
-
-
-def _hw_accels(device: torch.device):
-    """(label, HWAccel maker) to try in turn for NVDEC on ``device``. FFmpeg must decode in the
-    CUDA context torch and Warp use (the device's primary context), or their kernels cannot
-    read its surfaces. ``current_ctx`` goes first, with the primary context made current by the
-    driver API (``_open_on_device``), then ``primary_ctx``. Each names the other off: PyAV
-    (19.1) adds ``primary_ctx=1`` to a hardware-owned CUDA HWAccel's options, and FFmpeg
-    refuses both at once with EINVAL ("Requested both primary and current CUDA context").
-    FFmpeg's ``primary_ctx`` fails with ENOTSUP once torch has made that context (its flags are
-    not FFmpeg's CU_CTX_SCHED_BLOCKING_SYNC). A fresh HWAccel for every open: one is bound to
-    the codec it was created for."""
-    from av.codec.hwaccel import HWAccel
-
-    where = str(_cuda_index(device))
-    return [(label, functools.partial(HWAccel, device_type="cuda", device=where, allow_software_fallback=False,
-                                      options=options, is_hw_owned=True))
-            for label, options in (("current_ctx", {"current_ctx": "1", "primary_ctx": "0"}),
-                                   ("primary_ctx", {"primary_ctx": "1", "current_ctx": "0"}))]
-
-
-def _bind_primary_context(index: int) -> None:
-    """Make device ``index``'s primary CUDA context (torch's) current on this thread, through
-    the driver API: what FFmpeg's ``current_ctx`` reads with cuCtxGetCurrent."""
-    import ctypes
-
-    cuda = ctypes.CDLL("libcuda.so.1")
-    dev, ctx = ctypes.c_int(), ctypes.c_void_p()
-    for name, call in (("cuDeviceGet", lambda: cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index))),
-                       ("cuDevicePrimaryCtxRetain", lambda: cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), dev)),
-                       ("cuCtxSetCurrent", lambda: cuda.cuCtxSetCurrent(ctx))):
-        err = call()
-        if err != 0:
-            raise RuntimeError(f"{name} returned CUDA error {err}")
-    # the retain is not released: torch holds the same context for the process's lifetime
-
-
-def _open_on_device(path: str, make_accel, device: torch.device):
-    """av.open on NVDEC with ``device``'s primary context current on this thread."""
-    with torch.cuda.device(device):
-        torch.cuda.synchronize(device)  # torch has made the primary context
-        _bind_primary_context(torch.cuda.current_device())
-        return av.open(path, hwaccel=make_accel())
-
-
-def hw_frame_planes(frame, device: torch.device, remember: bool = False) -> List[torch.Tensor]:
-    """[Y, UV] of an NVDEC frame (kept in GPU memory) as torch views, no copy: Y (H, W) uint8
-    (NV12) or int16 holding P010's ``code << 6`` (P010), UV (ceil(H/2), W) uint8 interleaved
-    pairs (NV12; P010: (ceil(H/2), W) int16). Through DLPack where PyAV's export works (torch's
-    protocol, else PyAV's capsule with no stream: PyAV refuses a stream and leaves the ordering
-    after the decoder's copy to the caller, which ``VideoLoader._hw_planes`` does), else through
-    the planes' device pointers and pitches (PyAV 19.1's export fails on CUDA frames).
-    ``remember``: skip the exports once they have failed in this process (two exceptions a
-    frame otherwise)."""
-    from torch.utils import dlpack
-
-    H, W = frame.height, frame.width
-    exports = () if remember and _DLPACK_FAILED[0] else (torch.from_dlpack,
-                                                         lambda p: dlpack.from_dlpack(p.__dlpack__(stream=None)))
-    for export in exports:
-        try:
-            planes = []
-            for p in frame.planes[:2]:
-                t = export(p)
-                t = t.flatten(-2) if t.dim() == 3 else t  # NV12's UV as (h/2, w/2, 2) -> (h/2, w)
-                planes.append(t.view(torch.int16) if t.dtype == torch.uint16 else t)
-            # PyAV's export gives chroma floor(H / 2) rows: an odd H reads the pointers below
-            if (len(planes) == 2 and planes[0].shape == (H, W) and planes[1].shape == ((H + 1) // 2, W)
-                    and all(t.device.type == "cuda" and t.device.index == _cuda_index(device) for t in planes)):
-                return planes
-        except Exception:  # noqa: S110 (the next way reads the same memory)
-            pass
-    from av.video.plane import VideoPlane
-
-    _DLPACK_FAILED[0] = True
-    item = 2 if getattr(frame.sw_format, "name", "") == "p010le" else 1
-    wdev = tb.wp_device(device)
-    planes = []
-    for i, rows in ((0, H), (1, (H + 1) // 2)):
-        plane = frame.planes[i] if i < len(frame.planes) else VideoPlane(frame, i)
-        pitch = plane.line_size
-        if pitch < W * item:
-            raise ValueError(f"NVDEC plane {i}: pitch {pitch} bytes is below a row of {W * item}")
-        raw = wp.to_torch(wp.array(ptr=plane.buffer_ptr, dtype=wp.uint8, shape=(rows, pitch), device=wdev))
-        row = raw[:, : W * item]  # a chroma row holds W / 2 (U, V) pairs: W samples, as a luma row
-        planes.append(row.view(torch.int16) if item == 2 else row)
-    return planes
+_CONTEXTS: dict = {}  # CUDA ordinal -> its primary context (torch's), retained once a process
 
 
 def _notice_once(line: str, key: Optional[str] = None) -> None:
@@ -126,53 +36,306 @@ def _notice_once(line: str, key: Optional[str] = None) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
-def open_nvdec(path: str, device: torch.device, formats: Tuple[str, ...], loader: str,
-               codec_options: Optional[dict] = None) -> Optional[Tuple[av.container.InputContainer,
-                                                                       torch.cuda.Stream]]:
-    """``path`` opened on NVDEC (frames stay in GPU memory) and a stream for the plane kernels,
-    or None after a one-line notice when that cannot be: CPU device, no plane kernel for this
-    loader (``formats``, the surface formats it converts on the GPU, empty), no CUDA hwaccel in
-    this FFmpeg, a stream the hardware decoder refuses, or a surface format the kernels don't
-    read. The first frame is decoded to check; the checked container is the one returned (the
-    loader's seek back to its start flushes the decoder), so each stream's decoder is made once.
-    ``codec_options`` (libavcodec's, e.g. the loader's error detection) are set before that
-    first decode, which opens the decoder with them.
-    """
-    reason = None
+def cuda_index(device: torch.device) -> int:
+    return device.index if device.index is not None else torch.cuda.current_device()
+
+
+def _binding():
+    import PyNvVideoCodec as nvc  # the [nvdec] extra
+
+    return nvc
+
+
+def unavailable(device: torch.device) -> Optional[str]:
+    """Why videos cannot be decoded on NVDEC for batches on ``device`` (None: they can)."""
     if device.type != "cuda":
-        reason = f"device {device} is not CUDA"
-    elif not formats:
-        reason = f"{loader} has no GPU plane kernel"
-    else:
-        tried = []
-        try:
-            makers = _hw_accels(device)
-        except ImportError as exc:  # a PyAV without hwaccel
-            makers = []
-            tried.append(f"ImportError: {exc}")
-        for label, accel in makers:
-            container = None
+        return f"device {device} is not CUDA"
+    try:
+        _binding()
+    except Exception as exc:  # ImportError, or a binding that cannot load its libraries here
+        return (f"PyNvVideoCodec is not importable ({type(exc).__name__}: {exc}); "
+                f"pip install 'warp-obs[nvdec]'")
+    return None
+
+
+def primary_context(index: int) -> int:
+    """Device ``index``'s primary CUDA context, the one torch and Warp use, so the decoder's
+    frames are memory their kernels can read. Retained once a process through the driver API
+    (torch holds the same context for the process's lifetime)."""
+    ctx = _CONTEXTS.get(index)
+    if ctx is None:
+        cuda = ctypes.CDLL("libcuda.so.1")
+        dev, handle = ctypes.c_int(), ctypes.c_void_p()
+        for name, call in (("cuDeviceGet", lambda: cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index))),
+                           ("cuDevicePrimaryCtxRetain",
+                            lambda: cuda.cuDevicePrimaryCtxRetain(ctypes.byref(handle), dev))):
+            err = call()
+            if err != 0:
+                raise RuntimeError(f"{name} returned CUDA error {err}")
+        ctx = _CONTEXTS[index] = int(handle.value)
+    return ctx
+
+
+def _plane(view) -> Tuple[int, int, int]:
+    """(address, rows, bytes a row) of a decoded plane, read off its CUDA array interface."""
+    cai = view.__cuda_array_interface__
+    shape = tuple(cai["shape"])
+    item = int(cai["typestr"][2:])
+    strides = cai.get("strides")
+    pitch = int(strides[0]) if strides else item * math.prod(shape[1:])
+    return int(cai["data"][0]), int(shape[0]), pitch
+
+
+class NvdecVideo:
+    """One video on NVDEC from ``start_frame``: its decoder's native thread decodes up to
+    ``BUFFER_FRAMES`` ahead into GPU memory, in ``device``'s primary context, with its copies on
+    ``stream`` (a stream of this video's own), where the loader's conversions of its frames run
+    too, so they follow the copies without a wait in any thread.
+
+    ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
+    it); the frames of the call before are released first, once their conversion (``hold``) has
+    completed on the GPU.
+    """
+
+    def __init__(self, path: str, device: torch.device, start_frame: int = 0):
+        nvc = _binding()
+        index = cuda_index(device)
+        self.path = path
+        self.device = torch.device("cuda", index)
+        self.stream = torch.cuda.Stream(self.device)
+        self._held = None
+        self._decoder = None
+        with torch.cuda.device(self.device):
+            torch.cuda.current_stream().synchronize()  # torch has made the primary context
             try:
-                container = _open_on_device(path, accel, device)
-                if codec_options:
-                    container.streams.video[0].codec_context.options = dict(codec_options)
-                frames = container.decode(video=0)
-                first = next(frames)
-                frames.close()
-                fmt = getattr(first.sw_format, "name", None)
-                if first.format.name != "cuda" or fmt not in formats:
-                    raise ValueError(f"frames come as {first.format.name}/{fmt}, "
-                                     f"not cuda/{'|'.join(formats)}")
-                hw_frame_planes(first, device)  # the planes can be read on the GPU
-                del first  # its surface back to the decoder's pool
-                return container, torch.cuda.Stream(device)
-            except Exception as exc:  # any failure: the next setting, then the CPU
-                if container is not None:
-                    container.close()
-                tried.append(f"{label}: {type(exc).__name__}: {exc}")
-        reason = "; ".join(dict.fromkeys(tried))
-    # once a process a reason: an episode's six loaders (and every later episode's) that fail
-    # for the same reason give one line, not one each
+                self._decoder = nvc.ThreadedDecoder(path, BUFFER_FRAMES, gpu_id=index,
+                                                    cuda_context=primary_context(index),
+                                                    cuda_stream=self.stream.cuda_stream, use_device_memory=True,
+                                                    decoder_cache_size=1,
+                                                    output_color_type=nvc.OutputColorType.NATIVE,
+                                                    start_frame=int(start_frame))
+            except Exception as exc:  # the binding's errors are bare Exceptions
+                raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
+
+    def take(self, n: int) -> list:
+        self.release()
+        try:
+            return list(self._decoder.get_batch_frames(int(n)))
+        except Exception as exc:
+            raise ValueError(f"{self.path}: NVDEC failed to decode ({exc})") from exc
+
+    def hold(self, frames: list) -> None:
+        """Keep ``frames`` until the work queued on ``stream`` so far (their conversion) is done."""
+        done = torch.cuda.Event()
+        done.record(self.stream)
+        self._held = (frames, done)
+
+    def release(self) -> None:
+        if self._held is not None:
+            self._held[1].synchronize()
+            self._held = None
+
+    def close(self) -> None:
+        if self._decoder is not None:
+            self.release()
+            self._decoder.end()
+            self._decoder = None
+
+
+def frame_planes(frames: Sequence, planes: int, height: int, row_bytes: int, path: str) -> Tuple[List[List[int]], int]:
+    """The addresses of the first ``planes`` planes of each frame ([luma...], [chroma...]) and
+    the bytes a row, checked: every frame's luma ``height`` rows, its rows at least
+    ``row_bytes`` and the same pitch throughout (one launch converts them all). A frame handed
+    over as one view of its whole surface (luma rows, then the interleaved chroma rows) has its
+    chroma ``height`` rows after its luma."""
+    addrs: List[List[int]] = [[] for _ in range(planes)]
+    pitch = None
+    for f in frames:
+        views = f.cuda()
+        for k in range(planes):
+            if k < len(views):
+                ptr, rows, p = _plane(views[k])
+            else:  # one view of the whole surface
+                ptr, rows, p = _plane(views[0])
+                if rows < height + (height + 1) // 2:
+                    raise ValueError(f"{path}: NVDEC frame of {rows} rows holds no chroma below its {height} "
+                                     f"luma rows")
+                ptr, rows = ptr + height * p, rows - height
+            if k == 0 and rows < height:
+                raise ValueError(f"{path}: NVDEC frame of {rows} rows, the stream has {height}")
+            if p < row_bytes or (pitch is not None and p != pitch):
+                raise ValueError(f"{path}: NVDEC plane pitch {p} bytes (expected {pitch or row_bytes} or more)")
+            pitch = p
+            addrs[k].append(ptr)
+    return addrs, int(pitch or row_bytes)
+
+
+def frame_pts(frame) -> Optional[int]:
+    ts = getattr(frame, "timestamp", None)
+    return None if ts is None else int(ts)
+
+
+
+class NvdecIteration:
+    """``VideoLoader``'s batch iteration (the seed's: ``batch_size``, ``stride``, ``end_idx``,
+    ``downsample_factor``) over a video decoded on NVDEC (``self.hw``), in the caller's thread:
+    no Python thread a video, since the decoder's own thread decodes. ``_hw_step`` converts the
+    next launch's worth of frames into the pending batch, so a caller holding several videos
+    (``rgbd_vid_to_pcd``'s six) takes a step of each in turn while every decoder decodes.
+
+    A subclass gives ``_hw_alloc(n)`` (a batch's tensor) and ``_hw_convert(frames, first,
+    out)`` (one launch on ``self._nv.stream``). The caller's stream waits for a batch's
+    conversions on the GPU before the batch is returned.
+
+    Corrupt streams (``on_corrupt``): frames the decoder drops (a gap in the time stamps, a
+    stream that ends short of its frame count) are caught; ``"warn"`` has the next frame (the
+    last one, at the end) stand in. NVDEC conceals damage inside a frame and does not report it.
+    """
+
+    _nv: Optional[NvdecVideo] = None
+
+    def _hw_close(self) -> None:
+        if self._nv is not None:
+            self._nv.close()
+            self._nv = None
+
+    def _hw_reset(self) -> None:
+        self._hw_close()
+        self._nv = NvdecVideo(self.path, self.device, self._start_frame)
+        # the loader's tables and indices were uploaded on the caller's stream
+        self._nv.stream.wait_stream(torch.cuda.current_stream(self.device))
+        self._hw_decoded = 0  # frames of the stream decoded (or stood in for) since the start
+        self._hw_expect = None  # the next frame's time stamp, once the decoder's are known to be the stream's
+        self._hw_stamps = None  # whether they are: the first two frames' stamps one frame apart
+        self._hw_finished = False  # end_idx reached or the stream ended
+        self._hw_last = None  # the last converted frame: it stands in for frames lost at the end
+        self._hw_buf = self._hw_alloc(self._hw_capacity())
+        self._hw_n = 0
+
+    def _hw_capacity(self) -> int:
+        return (self.batch_size or max(1, self._end_frame - self._start_frame)) + FRAMES_A_LAUNCH
+
+    def _hw_complete(self) -> bool:
+        return self._hw_finished or bool(self.batch_size and self._hw_n >= self.batch_size)
+
+    def _hw_step(self) -> bool:
+        """Convert the next frames into the pending batch; True once the batch is complete."""
+        if self._hw_complete():
+            return True
+        f = self._downsample_factor
+        need = self._end_frame - self._current_frame
+        if self.batch_size:
+            need = min(need, self.batch_size - self._hw_n)
+        phase = self._hw_decoded % f
+        frames = self._nv.take(min(FRAMES_A_LAUNCH, (f - 1 - phase) + (need - 1) * f + 1))
+        if not frames:
+            self._hw_stream_end()
+            return self._hw_complete()
+        slots = self._hw_slots(frames)
+        keep = [fr for k, fr in enumerate(slots) if (self._hw_decoded + k) % f == f - 1]
+        # stand-ins may give more than the batch needs: the rest goes to the next batch
+        keep = keep[:min(self._end_frame - self._current_frame, self._hw_buf.shape[0] - self._hw_n)]
+        self._hw_decoded += len(slots)
+        if keep:
+            self._hw_convert(keep, self._hw_n, self._hw_buf)
+            self._nv.hold(frames)
+            self._hw_n += len(keep)
+            self._hw_last = self._hw_buf[self._hw_n - 1:self._hw_n]
+            self._current_frame += len(keep)
+        if self._current_frame >= self._end_frame:
+            self._hw_finished = True
+        return self._hw_complete()
+
+    def _hw_slots(self, frames: list) -> list:
+        """``frames`` with a stand-in (the next frame) for each frame lost before it."""
+        step = self._frame_pts
+        slots = []
+        for fr in frames:
+            pts = frame_pts(fr)
+            if self._hw_stamps is None:  # the first frame: its stamp, checked against the second's
+                self._hw_stamps = pts
+            elif not isinstance(self._hw_stamps, bool):
+                # stamps in the stream's time base, a frame apart: gaps in them are lost frames
+                self._hw_stamps = bool(step and pts is not None and pts - self._hw_stamps == step)
+            if self._hw_stamps is not True:
+                self._hw_expect = pts + step if pts is not None and step else None
+                slots.append(fr)
+                continue
+            if pts is not None and self._hw_expect is not None and step and pts - self._hw_expect > step // 2:
+                lost = list(range(self._hw_expect, pts - step // 2, step))
+                first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
+                self._hw_corrupt(self._at(lost[0]), f"{_frames(first, last)} lost (the decoder gave none)",
+                                 f"frame {self._stream_index(pts)} stands in for {'it' if len(lost) == 1 else 'them'}")
+                slots.extend([fr] * len(lost))
+            slots.append(fr)
+            self._hw_expect = pts + step if pts is not None and step else None
+        return slots
+
+    def _hw_stream_end(self) -> None:
+        """The decoder has no more frames: short of the stream's frame count (decoding from the
+        start) it lost frames at the end."""
+        self._hw_finished = True
+        frames = int(self.stream.frames or 0)
+        if self._start_frame == 0 and frames > self._hw_decoded and self._hw_decoded:
+            lost = frames - self._hw_decoded
+            self._hw_corrupt(self._at(self._hw_expect), f"the stream ends after {self._hw_decoded} of its {frames} "
+                             f"frames ({_frames(self._hw_decoded, frames - 1)} lost)", "the last frame stands in")
+            f = self._downsample_factor
+            kept = sum(1 for k in range(lost) if (self._hw_decoded + k) % f == f - 1)
+            kept = min(kept, self._end_frame - self._current_frame)
+            if self.batch_size:
+                kept = min(kept, self.batch_size - self._hw_n)  # the seed's loop stops at the batch too
+            if kept and self._hw_last is not None:
+                last = self._hw_last
+                with torch.cuda.stream(self._nv.stream):
+                    self._hw_buf[self._hw_n:self._hw_n + kept].copy_(last.expand(kept, *last.shape[1:]))
+                self._hw_n += kept
+                self._current_frame += kept
+
+    def _hw_corrupt(self, at: str, what: str, then: str) -> None:
+        if self._on_corrupt == "raise":
+            raise ValueError(f"{self.path}: corrupt video{at}: {what} (on_corrupt='warn' converts it with the "
+                             f"decoder's error concealment)")
+        import warnings
+
+        from .loader import CorruptVideoWarning
+
+        warnings.warn(f"{self.path}: corrupt video{at}: {what}; {then}", CorruptVideoWarning, stacklevel=4)
+
+    def _hw_next(self) -> torch.Tensor:
+        if self._done:
+            raise StopIteration
+        try:
+            while not self._hw_step():
+                pass
+        except Exception:
+            self._done = True
+            raise
+        n = self._hw_n
+        if n == 0:
+            self._done = True
+            raise StopIteration
+        size = min(n, self.batch_size) if self.batch_size else n
+        batch = self._hw_buf[:size]
+        if self._hw_finished:
+            self._done = True
+        else:  # the next batch starts `stride` frames on: what it shares with this one, copied
+            rest = max(0, n - self.stride)
+            buf = self._hw_alloc(self._hw_capacity())
+            if rest:
+                with torch.cuda.stream(self._nv.stream):
+                    buf[:rest].copy_(self._hw_buf[self.stride:n])
+            self._hw_buf, self._hw_n = buf, rest
+        torch.cuda.current_stream(self.device).wait_stream(self._nv.stream)
+        return batch
+
+
+def _frames(first: int, last: int) -> str:
+    return f"frame {first}" if first == last else f"frames {first}..{last}"
+
+
+def notice_cpu(path: str, reason: str) -> None:
+    """The one line a loader prints when it decodes on the CPU though NVDEC was asked for: once
+    a process a reason (an episode's six loaders, and every later episode's, give one line)."""
     _notice_once(f"warp-obs: decoding {os.path.basename(os.path.dirname(path)) or path} on the CPU "
                  f"({reason}); other videos that NVDEC cannot open for this reason too", key=reason)
-    return None

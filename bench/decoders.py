@@ -1,0 +1,182 @@
+"""The decoders alone, as the offline job runs them: many episodes at once, each episode's six
+videos opened by the job's own loaders (``rgbd_vid_to_pcd``'s sizes and batch), drained as the
+job drains them, the frames converted to the loaders' batches on the GPU and then dropped (no
+point clouds, no HDF5). Beside each stack's rate, what the node's engines and CPUs did.
+
+- ``nvdec``: one process (one CUDA context), ``--at-once`` episodes in threads, each episode's
+  six NVDEC decoders stepped in turn (PyNvVideoCodec's threaded decoders, the job's path);
+- ``cpu``: ``--at-once`` processes, one episode each, CPU decoding (FFmpeg's frame threads),
+  as the job's CPU workers.
+
+    python -m warp_obs.bench.decoders --data DIR [--source-episode 10] [--stacks nvdec cpu]
+        [--at-once 8] [--episodes 16] [--record [PATH]]
+
+DIR holds the task's episodes (``bench/cli_workers.py --data DIR`` writes them); the episode
+``--source-episode`` is copied under ``--episodes`` ids first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+
+import torch
+
+from .common import EngineLoad, add_record_arg, card, record, record_path
+
+FIRST = 100
+
+
+def cpu_ticks() -> tuple:
+    """(busy, total) jiffies of all the node's CPUs (/proc/stat)."""
+    with open("/proc/stat") as f:
+        vals = [int(v) for v in f.readline().split()[1:]]
+    idle = vals[3] + vals[4]
+    return sum(vals) - idle, sum(vals)
+
+
+def drain_episode(folder: str, episode: int, device: torch.device, decoder: str) -> int:
+    """Every frame of ``episode``'s six videos through the job's loaders, as ``rgbd_vid_to_pcd``
+    takes them; the video frames converted."""
+    import contextlib
+
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.behavior.offline import _next_batch, _open_loaders, parquet_rows
+    from warp_obs.constants import ROBOT_CAMERA_NAMES
+
+    cams = ROBOT_CAMERA_NAMES["R1Pro"]
+    paths = EpisodePaths.of(folder, 0, episode, cams)
+    frames = parquet_rows(paths.parquet)
+    batch = 500
+    with contextlib.ExitStack() as stack:
+        loaders, _ = _open_loaders(stack, paths, cams, 4, batch, frames, device, decoder)
+        for i in range(0, frames, batch):
+            _next_batch(loaders, i, min(batch, frames - i), frames)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return frames * len(loaders)
+
+
+def nvdec_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict:
+    """``at_once`` threads of this process draining ``episodes``: (video frames, seconds)."""
+    from warp_obs import warmup
+
+    warmup(str(device))
+    drain_episode(folder, episodes[0], device, "nvdec")  # the decoders' first opening, untimed
+    todo = queue.Queue()
+    for ep in episodes:
+        todo.put(ep)
+    done, errors = [0], []
+
+    def run():
+        while True:
+            try:
+                ep = todo.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                n = drain_episode(folder, ep, device, "nvdec")
+            except Exception as exc:  # reported below
+                errors.append(exc)
+                return
+            done[0] += n
+
+    threads = [threading.Thread(target=run) for _ in range(at_once)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seconds = time.perf_counter() - t0
+    if errors:
+        raise errors[0]
+    return dict(frames=done[0], seconds=seconds)
+
+
+def _cpu_worker(folder, todo, ready, go, results, device) -> None:
+    from warp_obs import warmup
+
+    dev = torch.device(device)
+    warmup(str(dev))
+    torch.set_num_threads(1)
+    ready.put(1)
+    go.wait()
+    n = 0
+    while True:
+        try:
+            ep = todo.get_nowait()
+        except queue.Empty:
+            break
+        n += drain_episode(folder, ep, dev, "cpu")
+    results.put(n)
+
+
+def cpu_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict:
+    """``at_once`` processes draining ``episodes`` with CPU decoding."""
+    ctx = mp.get_context("spawn")
+    todo, ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Queue(), ctx.Event()
+    for ep in episodes:
+        todo.put(ep)
+    procs = [ctx.Process(target=_cpu_worker, args=(folder, todo, ready, go, results, str(device)))
+             for _ in range(at_once)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        ready.get(timeout=600)
+    t0 = time.perf_counter()
+    go.set()
+    n = sum(results.get(timeout=3600) for _ in procs)
+    seconds = time.perf_counter() - t0
+    for p in procs:
+        p.join(timeout=60)
+    return dict(frames=n, seconds=seconds)
+
+
+def main(argv=None) -> list:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--data", required=True, help="the task's folder (the dataset root's parent)")
+    p.add_argument("--source-episode", type=int, default=10, help="the episode copied under --episodes ids")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--stacks", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
+    p.add_argument("--at-once", nargs="+", type=int, default=[8], help="episodes at once (one run each)")
+    p.add_argument("--device", default="cuda")
+    add_record_arg(p)
+    a = p.parse_args(argv)
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.behavior.offline import parquet_rows
+    from warp_obs.demo.synthetic import copy_episode
+
+    dev = torch.device(a.device)
+    ids = list(range(FIRST, FIRST + a.episodes))
+    copy_episode(a.data, a.source_episode, ids)
+    frames = parquet_rows(EpisodePaths.of(a.data, 0, FIRST).parquet)
+    name = card(dev)
+    print(f"{name}, {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames (six videos each)", flush=True)
+    lines = []
+    for stack in a.stacks:
+        for k in a.at_once:
+            run = nvdec_stack if stack == "nvdec" else cpu_stack
+            b0 = cpu_ticks()
+            with EngineLoad() as load:
+                r = run(a.data, ids, k, dev)
+            b1 = cpu_ticks()
+            cores = (b1[0] - b0[0]) / max(1, b1[1] - b0[1]) * os.cpu_count()
+            rate = r["frames"] / r["seconds"]
+            line = (f"decoders {stack}, {k} episodes at once: {rate:,.0f} video frames/s "
+                    f"({rate / 6:,.0f} episode frames/s; {r['frames']} frames in {r['seconds']:.1f} s), "
+                    f"{cores:.1f} CPUs busy; {load.text()} | {name}")
+            print(line, flush=True)
+            lines.append(line)
+            if a.record is not None:
+                extra = dict(episode_frames_per_s=rate / 6, cpus_busy=cores, **(load.summary() or {}))
+                record("decoders", dict(stack=stack, at_once=k, episodes=a.episodes, frames=frames), None, rate,
+                       unit="frames/s", path=record_path(a.record), extra=extra, device=dev)
+    return lines
+
+
+if __name__ == "__main__":
+    main()
