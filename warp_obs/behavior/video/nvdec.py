@@ -11,6 +11,7 @@ import ctypes
 import math
 import os
 import sys
+import threading
 from typing import List, Optional, Sequence, Tuple
 
 import torch
@@ -82,8 +83,26 @@ def _plane(view) -> Tuple[int, int, int]:
     shape = tuple(cai["shape"])
     item = int(cai["typestr"][2:])
     strides = cai.get("strides")
-    pitch = int(strides[0]) if strides else item * math.prod(shape[1:])
+    row = item * math.prod(shape[1:])
+    # PyNvVideoCodec 2.2 gives a P016 plane's strides in samples, not bytes: a row's stride
+    # below its bytes is one in samples
+    pitch = int(strides[0]) if strides else row
+    if pitch < row:
+        pitch *= item
     return int(cai["data"][0]), int(shape[0]), pitch
+
+
+# a thread's idle decoders, by (device, width, height, pixel format): making one costs the
+# driver about as long as decoding a few hundred frames, and the driver makes them one at a
+# time, so an episode's videos take over the decoders of the episode before in the same thread
+_IDLE = threading.local()
+
+
+def _idle(key) -> list:
+    pool = getattr(_IDLE, "pool", None)
+    if pool is None:
+        pool = _IDLE.pool = {}
+    return pool.setdefault(key, [])
 
 
 class NvdecVideo:
@@ -94,28 +113,37 @@ class NvdecVideo:
 
     ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
     it); the frames of the call before are released first, once their conversion (``hold``) has
-    completed on the GPU.
+    completed on the GPU. ``kind`` (the stream's width, height and pixel format) lets a video
+    take over an idle decoder of the same kind in this thread, one whose video was decoded to its
+    end (``close(ended=True)``).
     """
 
-    def __init__(self, path: str, device: torch.device, start_frame: int = 0):
+    def __init__(self, path: str, device: torch.device, start_frame: int = 0, kind: Optional[tuple] = None):
         nvc = _binding()
         index = cuda_index(device)
         self.path = path
         self.device = torch.device("cuda", index)
-        self.stream = torch.cuda.Stream(self.device)
+        self._key = None if kind is None else (index, *kind)
         self._held = None
         self._decoder = None
-        with torch.cuda.device(self.device):
-            torch.cuda.current_stream().synchronize()  # torch has made the primary context
-            try:
+        idle = _idle(self._key) if self._key is not None else []
+        try:
+            if idle:
+                self._decoder, self.stream = idle.pop()
+                self._decoder.reconfigure_decoder(path, int(start_frame))
+                return
+            self.stream = torch.cuda.Stream(self.device)
+            with torch.cuda.device(self.device):
+                torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 self._decoder = nvc.ThreadedDecoder(path, BUFFER_FRAMES, gpu_id=index,
                                                     cuda_context=primary_context(index),
                                                     cuda_stream=self.stream.cuda_stream, use_device_memory=True,
                                                     decoder_cache_size=1,
                                                     output_color_type=nvc.OutputColorType.NATIVE,
                                                     start_frame=int(start_frame))
-            except Exception as exc:  # the binding's errors are bare Exceptions
-                raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
+        except Exception as exc:  # the binding's errors are bare Exceptions
+            self._decoder = None
+            raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
 
     def take(self, n: int) -> list:
         self.release()
@@ -135,10 +163,15 @@ class NvdecVideo:
             self._held[1].synchronize()
             self._held = None
 
-    def close(self) -> None:
+    def close(self, ended: bool = False) -> None:
+        """Stop decoding; ``ended``: the video was decoded to its end, so its decoder waits idle
+        for the next video of its kind in this thread."""
         if self._decoder is not None:
             self.release()
-            self._decoder.end()
+            if ended and self._key is not None:
+                _idle(self._key).append((self._decoder, self.stream))
+            else:
+                self._decoder.end()
             self._decoder = None
 
 
@@ -196,12 +229,17 @@ class NvdecIteration:
 
     def _hw_close(self) -> None:
         if self._nv is not None:
-            self._nv.close()
+            # decoded from the start to the end of the stream: its decoder may serve the next video
+            ended = (self._start_frame == 0 and self._hw_decoded == int(self.stream.frames or -1)
+                     and self._hw_decoded == self._hw_taken)
+            self._nv.close(ended=ended)
             self._nv = None
 
     def _hw_reset(self) -> None:
         self._hw_close()
-        self._nv = NvdecVideo(self.path, self.device, self._start_frame)
+        cc = self.stream.codec_context
+        self._nv = NvdecVideo(self.path, self.device, self._start_frame, kind=(cc.width, cc.height, cc.pix_fmt))
+        self._hw_taken = 0  # frames the decoder gave
         # the loader's tables and indices were uploaded on the caller's stream
         self._nv.stream.wait_stream(torch.cuda.current_stream(self.device))
         self._hw_decoded = 0  # frames of the stream decoded (or stood in for) since the start
@@ -228,6 +266,7 @@ class NvdecIteration:
             need = min(need, self.batch_size - self._hw_n)
         phase = self._hw_decoded % f
         frames = self._nv.take(min(FRAMES_A_LAUNCH, (f - 1 - phase) + (need - 1) * f + 1))
+        self._hw_taken += len(frames)
         if not frames:
             self._hw_stream_end()
             return self._hw_complete()
