@@ -47,8 +47,9 @@ HEADLINE = [
     ("random sampling, 500 x 61,200 -> 4,096", "random sampling", {"clouds": 500, "points": 61200}),
     ("FPS, 500 fused frames x 61,200 -> 4,096", "fps", {"clouds": 500, "cloud": "fused R1Pro frames"}),
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
-    ("one textured episode to HDF5", "e2e", {"detail": 0.3}),
-    ("`warp-obs pcd`, 96 textured episodes, 12 at once", "cli workers", {"episodes": 96, "workers": 12}),
+    ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
+    ("`warp-obs pcd`, 16 textured episodes, 8 at once", "cli workers", {"episodes": 16, "workers": 8}),
+    ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
 ]
 
 HIGHER_IS_BETTER = ("frames/s",)

@@ -293,16 +293,13 @@ def _pcd(args) -> int:
         per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
         return max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
 
-    # auto: GPU decoding on CUDA for a job of local workers long enough to be worth it, where
-    # PyNvVideoCodec is installed; Ray's tasks decode on the CPU unless asked. A GPU decoder
-    # asked for where there is none: CPU decoding's workers, after one line saying why
-    local_cuda = on_cuda and args.ray is None
-    gpu_decoding = _gpu_decoding_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
-    decoder = job_decoder(args.decoder, local_cuda and gpu_decoding is None, len(episodes),
-                          workers_for("mixed") if args.decoder == "auto" and local_cuda else 1)
-    if decoder in ("nvdec", "mixed") and gpu_decoding is not None and args.ray is None:
-        print(f"warp-obs: --decoder {decoder}: decoding on the CPU ({gpu_decoding})", file=sys.stderr)
-        decoder = "cpu"
+    # a GPU decoder asked for where there is none: CPU decoding's workers, after one line saying why
+    decoder = job_decoder(args.decoder)
+    if decoder in ("nvdec", "mixed") and args.ray is None:
+        refusal = _gpu_decoding_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
+        if refusal is not None:
+            print(f"warp-obs: --decoder {decoder}: decoding on the CPU ({refusal})", file=sys.stderr)
+            decoder = "cpu"
     job = dict(out_dir=out_dir, overwrite=args.overwrite, claim_timeout_s=args.claim_timeout, device=dev,
                use_fps=args.farthest_point_sampling, batch_size=args.batch_size, seed=args.seed,
                decoder=decoder, on_corrupt=args.on_corrupt)
@@ -478,8 +475,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "a GPU's episodes in one process, K at once; mixed: that, and CPU-decoding workers "
                         "beside it for the CPUs it leaves (Ray: every other episode on NVDEC); either one "
                         "decodes on the CPU, with a notice, where the device is not CUDA or PyNvVideoCodec "
-                        "is missing; default auto: mixed on CUDA with PyNvVideoCodec (cpu with --ray), cpu "
-                        "elsewhere")
+                        "is missing; default auto: cpu, the faster job end to end on the GPU nodes measured")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--on-corrupt", choices=("raise", "warn"), default="raise",

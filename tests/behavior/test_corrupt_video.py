@@ -3,7 +3,6 @@ synthetic episode's rgb video with a few hundred bytes overwritten inside one fr
 time) fail the loaders and the offline job naming the file and the frame, or, with
 on_corrupt="warn", convert with a CorruptVideoWarning naming them."""
 
-import contextlib
 import os
 import re
 import shutil
@@ -208,16 +207,18 @@ def test_cli_on_corrupt(corrupt, tmp_path, capsys):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="NVDEC needs CUDA")
 @pytest.mark.parametrize("on_corrupt", ["raise", "warn"])
 def test_nvdec_does_not_hang_on_a_corrupt_stream(corrupt, on_corrupt):
-    # decoded in a thread with a deadline: a corrupt stream must end the iteration, not block it
+    # decoded in a thread with a deadline: a corrupt stream must end the iteration, not block it.
+    # NVDEC conceals damage inside a frame (PyNvVideoCodec 2.2 logs the decode error and passes
+    # nothing on: docs/design/gpu-decoding.md), so every frame comes, as the hardware concealed it
     _, _, path, _, _ = corrupt
     result = {}
 
     def run():
         try:
-            with pytest.warns(CorruptVideoWarning) if on_corrupt == "warn" else contextlib.nullcontext():
-                with _rgb(path, device="cuda", decoder="nvdec", on_corrupt=on_corrupt, batch_size=4,
-                          stride=4) as loader:
-                    result["frames"] = torch.cat(list(loader))
+            with _rgb(path, device="cuda", decoder="nvdec", on_corrupt=on_corrupt, batch_size=4,
+                      stride=4) as loader:
+                assert loader.hw, "the NVDEC path did not open"
+                result["frames"] = torch.cat(list(loader))
         except BaseException as exc:  # noqa: B036 (handed to the test's thread)
             result["error"] = exc
 
@@ -225,8 +226,48 @@ def test_nvdec_does_not_hang_on_a_corrupt_stream(corrupt, on_corrupt):
     t.start()
     t.join(timeout=120)
     assert not t.is_alive(), "NVDEC decoding of a corrupt stream hangs"
-    if on_corrupt == "raise":
-        assert isinstance(result.get("error"), ValueError) and path in str(result["error"]), result
-    else:
-        assert "error" not in result, result
-        assert result["frames"].shape == (12, 3, 720, 720)
+    assert "error" not in result, result
+    assert result["frames"].shape == (12, 3, 720, 720)
+
+
+class _Stamped:
+    def __init__(self, pts):
+        self.timestamp = pts
+
+
+def _stepper(on_corrupt, frames=10):
+    """The NVDEC iteration's corrupt-stream checks, on their own: frames 512 time-base units
+    apart (30 fps at 1/15360, as BEHAVIOR's videos)."""
+    from types import SimpleNamespace
+
+    from warp_obs.behavior.video.nvdec import NvdecIteration
+
+    it = NvdecIteration()
+    it.path, it._on_corrupt, it._frame_pts, it._start_frame = "v.mp4", on_corrupt, 512, 0
+    it._hw_stamps = it._hw_expect = None
+    it._hw_decoded, it._hw_last = 0, None
+    it.stream = SimpleNamespace(frames=frames)
+    it._stream_index = lambda pts: None if pts is None else pts // 512
+    it._at = lambda pts, last=None: "" if pts is None else f" at frame {pts // 512}"
+    return it
+
+
+def test_nvdec_iteration_names_frames_the_decoder_lost():
+    it = _stepper("raise")
+    with pytest.raises(ValueError, match=r"v\.mp4: corrupt video at frame 3: frames 3\.\.4 lost \(the decoder gave"):
+        it._hw_slots([_Stamped(t * 512) for t in (0, 1, 2, 5, 6)])
+    # warn: the next frame stands in for each lost one, and the warning names them
+    it = _stepper("warn")
+    frames = [_Stamped(t * 512) for t in (0, 1, 2, 5, 6)]
+    with pytest.warns(CorruptVideoWarning, match=r"frames 3\.\.4 lost .*frame 5 stands in for them"):
+        slots = it._hw_slots(frames)
+    assert [f.timestamp // 512 for f in slots] == [0, 1, 2, 5, 5, 5, 6]
+    # stamps that are not the stream's (not one frame apart from the start): no gap is read off them
+    it = _stepper("raise")
+    assert len(it._hw_slots([_Stamped(t) for t in (0, 1, 2, 90)])) == 4
+    # a stream that ends short of its frame count, decoded from the start
+    it = _stepper("raise")
+    it._hw_decoded, it._hw_expect = 7, 7 * 512
+    with pytest.raises(ValueError, match=r"v\.mp4: corrupt video at frame 7: the stream ends after 7 of its 10 frames "
+                                         r"\(frames 7\.\.9 lost\)"):
+        it._hw_stream_end()

@@ -280,13 +280,10 @@ def test_sigterm_stops_an_nvdec_workers_threads_and_leaves_nothing(long_data):
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
     from warp_obs.behavior.workers import job_decoder, worker_decoder, worker_kwargs
 
-    # the CLI's default, auto: both kinds on CUDA for a job of two episodes a worker or more, the
-    # CPU elsewhere (a CPU device, a short job, one worker); a named decoder is kept
-    assert (job_decoder("auto", True, 24, 12), job_decoder("auto", False, 24, 12)) == ("mixed", "cpu")
-    assert (job_decoder("auto", True, 23, 12), job_decoder("auto", True, 5, 1)) == ("cpu", "cpu")
-    assert [job_decoder(d, True) for d in ("cpu", "nvdec", "mixed")] == ["cpu", "nvdec", "mixed"]
+    # the CLI's default, auto: CPU decoding (the faster job measured); a named decoder is kept
+    assert [job_decoder(d) for d in ("auto", "cpu", "nvdec", "mixed")] == ["cpu", "cpu", "nvdec", "mixed"]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
-        job_decoder("gpu", True)
+        job_decoder("gpu")
     assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]
     assert worker_decoder("mixed", 0, 1) == "cpu"  # a lone worker: CPU decoding, the faster for one episode
     # each worker's (Ray: each episode's task's) options: its own decoder, the rest as given

@@ -156,12 +156,6 @@ def raise_interrupted(signum, frame):
 JOB_DECODERS = ("cpu", "nvdec", "mixed")
 
 
-# "auto" mixes where the job has at least this many episodes a mixed worker: an NVDEC worker
-# converts an episode more slowly than a CPU one (its first opening alone takes seconds), so a
-# job of a round or two ends waiting on it (docs/design/offline-job.md)
-MIXED_EPISODES_A_WORKER = 2
-
-
 def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
     """A job's ``convert_episode`` options as worker ``index`` of ``workers`` takes them: its own
     decoder where the job names one (``worker_decoder``)."""
@@ -170,14 +164,13 @@ def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
     return dict(kwargs, decoder=worker_decoder(kwargs["decoder"], index, workers))
 
 
-def job_decoder(decoder: str, on_cuda: bool, episodes: int = 0, workers: int = 1) -> str:
-    """The CLI's ``--decoder``, ``"auto"`` made concrete: both kinds of decoder at once
-    (``"mixed"``) where the job runs on CUDA in ``workers`` workers (mixed's count) with at
-    least ``MIXED_EPISODES_A_WORKER`` of its ``episodes`` a worker, the fastest way measured for
-    a GPU node (the same clouds as CPU decoding); else the CPU."""
+def job_decoder(decoder: str) -> str:
+    """The CLI's ``--decoder``, ``"auto"`` made concrete: CPU decoding, the faster job end to
+    end on every GPU node measured (the NVDEC job converts a GPU's episodes in one process, whose
+    decoders alone outrun CPU decoding, but whose job is not yet faster:
+    docs/design/gpu-decoding.md); a named decoder is checked and kept."""
     if decoder == "auto":
-        mixed = on_cuda and workers > 1 and episodes >= MIXED_EPISODES_A_WORKER * workers
-        return "mixed" if mixed else "cpu"
+        return "cpu"
     worker_decoder(decoder, 0, 1)  # the choice checked
     return decoder
 
