@@ -481,7 +481,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--on-corrupt", choices=("raise", "warn"), default="raise",
                    help="a corrupt video (decoding errors, frames the decoder flags corrupt or drops): raise "
                         "(default) fails the episode naming the file and frame; warn converts it with the "
-                        "decoder's error concealment and prints a warning naming them")
+                        "decoder's error concealment and prints a warning naming them (NVDEC catches dropped "
+                        "frames only: it conceals damage inside a frame)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run one Ray task an episode: join the cluster at ADDRESS (e.g. auto, ray://head:10001), "
                         "or start a local Ray instance when no ADDRESS is given (needs warp-obs[ray])")

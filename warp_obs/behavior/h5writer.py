@@ -98,10 +98,17 @@ atexit.register(shutdown)
 def _child() -> _Child:
     key = threading.get_ident()
     with _lock:
+        # the children of threads that have ended go: a pool of short-lived threads leaves none idle
+        alive = {t.ident for t in threading.enumerate()}
+        gone = [_children.pop(k) for k in [k for k in _children if k not in alive]]
         c = _children.get(key)
         if c is None or not c.alive():
             c = _children[key] = _Child()
-        return c
+    for old in gone:
+        with contextlib.suppress(OSError):
+            old.conn.close()  # the child reads the end of its input and exits
+        old.reap()
+    return c
 
 
 def _checked_attrs(attrs: Optional[Mapping[str, Any]]) -> dict:

@@ -294,11 +294,11 @@ def rgbd_vid_to_pcd(
     is checked first (missing files, frame counts that differ from the parquet's rows, wrong
     depth sizes or pixel formats), each error naming its file. ``on_batch(frames)`` is called
     after each written batch (progress, claim refresh). ``decoder="nvdec"`` decodes the rgb and
-    depth videos on the GPU's video engines when ``device`` is CUDA and the hardware opens the
-    stream (frames stay in GPU memory; Warp kernels convert them exactly as the CPU path does),
-    and on the CPU otherwise, with a one-line notice; for one episode at a time it is the slower
-    of the two on the GPU nodes measured (docs/design/gpu-decoding.md), so CPU decoding is the
-    default. ``timing=True`` splits the time by step;
+    depth videos on the GPU's video engines (PyNvVideoCodec, the ``[nvdec]`` extra) when
+    ``device`` is CUDA and the hardware opens the stream (frames stay in GPU memory; Warp kernels
+    convert them exactly as the CPU path does), and on the CPU otherwise, with a one-line notice;
+    on the GPU nodes measured the slower of the two (docs/design/gpu-decoding.md), so CPU
+    decoding is the default. ``timing=True`` splits the time by step;
     on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
     by default. ``claim`` (``claims.try_claim(output)``, held by the caller as
     ``convert_episode`` does) is checked after every batch and before the rename: when another
@@ -308,7 +308,8 @@ def rgbd_vid_to_pcd(
     ``on_corrupt``: a corrupt video stream (a decoding error, frames the decoder flags corrupt or
     drops) fails the episode naming the file and the frame (``"raise"``, the default), or is
     converted with the decoder's error concealment under a ``CorruptVideoWarning`` naming them
-    (``"warn"``); see ``VideoLoader``.
+    (``"warn"``); see ``VideoLoader``. With ``decoder="nvdec"`` only dropped frames and short
+    streams are caught: NVDEC conceals damage inside a frame and reports nothing.
 
     Returns
     -------

@@ -153,6 +153,13 @@ def raise_interrupted(signum, frame):
     raise Interrupted(signum)
 
 
+def _worker_interrupted(signum, frame):
+    # a worker stops once: a second SIGTERM (the batch system's and the parent's, ms apart) must
+    # not cut its episodes' cleanup short
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Interrupted(signum)
+
+
 JOB_DECODERS = ("cpu", "nvdec", "mixed")
 
 
@@ -242,7 +249,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
-    signal.signal(signal.SIGTERM, raise_interrupted)
+    signal.signal(signal.SIGTERM, _worker_interrupted)
     code = 0
     try:
         import torch

@@ -2,13 +2,14 @@
 background thread (FFmpeg's frame threads), or on NVDEC (``nvdec.py``), each batch finished by a
 subclass (``loaders.py``) on the target device.
 
-A corrupt stream is never decoded into plausible frames unnoticed: libavcodec's error detection
+Decoding on the CPU, a corrupt stream is never decoded into plausible frames unnoticed: libavcodec's error detection
 is on (``DETECT_OPTIONS``: it reports what it would otherwise conceal), frames it flags corrupt
 and frames it drops (a gap in the time stamps, a stream that ends short of its frame count) are
 caught, and ``on_corrupt`` decides: "raise" (the default) fails naming the file and the frame;
 "warn" warns (``CorruptVideoWarning``) and decodes on with libavcodec's error concealment, the
 next decoded frame standing in for a lost one. Damage that decodes as valid syntax (HEVC's
-entropy-coded data carries no checksum) cannot be told from real data by any decoder.
+entropy-coded data carries no checksum) cannot be told from real data by any decoder. NVDEC
+catches lost frames and short streams only: it conceals damage inside a frame and reports nothing.
 """
 
 from __future__ import annotations
@@ -223,6 +224,8 @@ class VideoLoader(nvdec.NvdecIteration):
             reason = f"{type(self).__name__} has no GPU conversion"
         elif reason is None and self._query is not None:
             reason = "query_timestamps reads frames by time, which the NVDEC path does not"
+        elif reason is None and not self.stream.frames:
+            reason = "the container gives no frame count, which the NVDEC path ends by"
         elif reason is None and (self.stream.codec_context.name not in nvdec.CODECS
                                  or self.stream.codec_context.pix_fmt not in self._HW_FORMATS):
             reason = (f"{self.stream.codec_context.name} {self.stream.codec_context.pix_fmt} video, not "
@@ -487,15 +490,18 @@ class VideoLoader(nvdec.NvdecIteration):
         self._current_frame = self._start_frame
         self._done = False
         if self.hw:
-            if self._nv is not None and self._hw_decoded == 0:
+            if self._nv is not None and self._hw_taken == 0:
                 return  # the decoder made by the loader's first reset, nothing taken from it yet
+            if self._start_frame >= self.stream.frames:
+                raise ValueError(f"Start frame {self._start_frame} is beyond the video length of {self.path}")
             try:
                 self._hw_reset()
                 return
             except ValueError as exc:
                 if self._hw_opened:  # it decoded this video before: not a matter of the hardware
                     raise
-                nvdec.notice_cpu(self.path, str(exc))
+                # one line a reason, not one a video: the binding's words, without the path
+                nvdec.notice_cpu(self.path, f"NVDEC cannot decode it: {exc.__cause__ or exc}")
                 self.hw = False
             finally:
                 self._hw_opened = self._hw_opened or self.hw
@@ -581,6 +587,8 @@ class VideoLoader(nvdec.NvdecIteration):
     def __del__(self):
         try:
             self._stop_thread(wait=False)
-            self._hw_close()
+            # the collector may run this in any thread: the decoder is ended, not kept for that
+            # thread's next video
+            self._hw_close(pool=False)
         except Exception:
             pass

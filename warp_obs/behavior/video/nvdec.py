@@ -84,11 +84,11 @@ def _plane(view) -> Tuple[int, int, int]:
     item = int(cai["typestr"][2:])
     strides = cai.get("strides")
     row = item * math.prod(shape[1:])
-    # PyNvVideoCodec 2.2 gives a P016 plane's strides in samples, not bytes: a row's stride
-    # below its bytes is one in samples
-    pitch = int(strides[0]) if strides else row
-    if pitch < row:
-        pitch *= item
+    if not strides:
+        return int(cai["data"][0]), int(shape[0]), row
+    # PyNvVideoCodec 2.2 gives a P016 plane's strides in samples, not bytes: its innermost
+    # stride is then 1 for samples of 2 bytes
+    pitch = int(strides[0]) * (item if int(strides[-1]) < item else 1)
     return int(cai["data"][0]), int(shape[0]), pitch
 
 
@@ -96,6 +96,7 @@ def _plane(view) -> Tuple[int, int, int]:
 # driver about as long as decoding a few hundred frames, and the driver makes them one at a
 # time, so an episode's videos take over the decoders of the episode before in the same thread
 _IDLE = threading.local()
+IDLE_A_KIND = 6  # an episode's videos: idle decoders a thread keeps of one kind, at most
 
 
 def _idle(key) -> list:
@@ -130,7 +131,11 @@ class NvdecVideo:
         try:
             if idle:
                 self._decoder, self.stream = idle.pop()
-                self._decoder.reconfigure_decoder(path, int(start_frame))
+                try:
+                    self._decoder.reconfigure_decoder(path, int(start_frame))
+                except Exception:
+                    self._decoder.end()
+                    raise
                 return
             self.stream = torch.cuda.Stream(self.device)
             with torch.cuda.device(self.device):
@@ -168,8 +173,10 @@ class NvdecVideo:
         for the next video of its kind in this thread."""
         if self._decoder is not None:
             self.release()
-            if ended and self._key is not None:
-                _idle(self._key).append((self._decoder, self.stream))
+            self.stream.synchronize()  # every copy queued on it (a batch's overlap, stand-ins) is done
+            idle = _idle(self._key) if ended and self._key is not None else None
+            if idle is not None and len(idle) < IDLE_A_KIND:
+                idle.append((self._decoder, self.stream))
             else:
                 self._decoder.end()
             self._decoder = None
@@ -213,51 +220,84 @@ class NvdecIteration:
     """``VideoLoader``'s batch iteration (the seed's: ``batch_size``, ``stride``, ``end_idx``,
     ``downsample_factor``) over a video decoded on NVDEC (``self.hw``), in the caller's thread:
     no Python thread a video, since the decoder's own thread decodes. ``_hw_step`` converts the
-    next launch's worth of frames into the pending batch, so a caller holding several videos
-    (``rgbd_vid_to_pcd``'s six) takes a step of each in turn while every decoder decodes.
+    frames of the decoder's next batch into the pending frames, so a caller holding several
+    videos (``rgbd_vid_to_pcd``'s six) takes a step of each in turn while every decoder decodes.
 
-    A subclass gives ``_hw_alloc(n)`` (a batch's tensor) and ``_hw_convert(frames, first,
-    out)`` (one launch on ``self._nv.stream``). The caller's stream waits for a batch's
-    conversions on the GPU before the batch is returned.
+    The pending frames are those the seed's loop holds (a batch being filled, what overlapping
+    batches share) and, since a decoder's frames are recycled by its next batch, every frame of
+    the last batch taken, converted at once: a batch is handed out once ``batch_size`` are
+    pending, or when no more will come (``end_idx`` reached, the stream ended).
 
-    Corrupt streams (``on_corrupt``): frames the decoder drops (a gap in the time stamps, a
-    stream that ends short of its frame count) are caught; ``"warn"`` has the next frame (the
-    last one, at the end) stand in. NVDEC conceals damage inside a frame and does not report it.
+    A subclass gives ``_hw_alloc(n)`` (a tensor of n frames) and ``_hw_convert(frames, first,
+    out)`` (one launch of at most ``FRAMES_A_LAUNCH`` frames on the decoder's stream). The
+    decoder's stream waits for the caller's before it writes memory the caller's stream
+    allocated; the caller's waits for the decoder's before a batch is handed out.
+
+    Corrupt streams (``on_corrupt``): frames the decoder drops (a gap in the time stamps, from
+    the stream's start on; a stream that ends short of its frame count) are caught; ``"warn"``
+    has the next frame (the last one, at the end) stand in. NVDEC conceals damage inside a frame
+    and reports nothing a binding passes on: only CPU decoding's detection finds that.
     """
 
     _nv: Optional[NvdecVideo] = None
 
-    def _hw_close(self) -> None:
+    # -- the decoder's stream against the caller's (overridden where there is no GPU) ----------
+    def _hw_on_decoder(self):
+        return torch.cuda.stream(self._nv.stream)
+
+    def _hw_decoder_waits(self) -> None:
+        self._nv.stream.wait_stream(torch.cuda.current_stream(self.device))
+
+    def _hw_caller_waits(self) -> None:
+        torch.cuda.current_stream(self.device).wait_stream(self._nv.stream)
+
+    def _hw_buffer(self, n: int) -> torch.Tensor:
+        """n frames' memory from the caller's stream, written by the decoder's after the caller's
+        work queued so far (the memory may be a block the caller has just freed)."""
+        buf = self._hw_alloc(n)
+        self._hw_decoder_waits()
+        return buf
+
+    # -- decoding ----------------------------------------------------------------------------
+    def _hw_close(self, pool: bool = True) -> None:
         if self._nv is not None:
             # decoded from the start to the end of the stream: its decoder may serve the next video
-            ended = (self._start_frame == 0 and self._hw_decoded == int(self.stream.frames or -1)
-                     and self._hw_decoded == self._hw_taken)
+            ended = pool and self._start_frame == 0 and self._hw_taken == int(self.stream.frames or -1)
             self._nv.close(ended=ended)
             self._nv = None
 
+    def _hw_open(self) -> NvdecVideo:
+        cc = self.stream.codec_context
+        return NvdecVideo(self.path, self.device, self._start_frame, kind=(cc.name, cc.width, cc.height, cc.pix_fmt))
+
     def _hw_reset(self) -> None:
         self._hw_close()
-        cc = self.stream.codec_context
-        self._nv = NvdecVideo(self.path, self.device, self._start_frame, kind=(cc.width, cc.height, cc.pix_fmt))
+        self._nv = self._hw_open()
+        self._hw_decoder_waits()  # the loader's tables and indices were uploaded on the caller's stream
         self._hw_taken = 0  # frames the decoder gave
-        # the loader's tables and indices were uploaded on the caller's stream
-        self._nv.stream.wait_stream(torch.cuda.current_stream(self.device))
-        self._hw_decoded = 0  # frames of the stream decoded (or stood in for) since the start
-        self._hw_expect = None  # the next frame's time stamp, once the decoder's are known to be the stream's
-        self._hw_stamps = None  # whether they are: the first two frames' stamps one frame apart
-        self._hw_finished = False  # end_idx reached or the stream ended
+        self._hw_decoded = 0  # frames of the stream decoded or stood in for, from the start
+        # the next frame's time stamp: from the stream's start, where decoding starts there
+        self._hw_expect = (self.stream.start_time or 0) if self._start_frame == 0 else None
+        self._hw_finished = False  # no more frames will come: end_idx reached or the stream ended
         self._hw_last = None  # the last converted frame: it stands in for frames lost at the end
-        self._hw_buf = self._hw_alloc(self._hw_capacity())
-        self._hw_n = 0
-
-    def _hw_capacity(self) -> int:
-        return (self.batch_size or max(1, self._end_frame - self._start_frame)) + FRAMES_A_LAUNCH
+        self._hw_buf = self._hw_buffer(self.batch_size or max(1, self._end_frame - self._start_frame))
+        self._hw_n = 0  # pending frames
 
     def _hw_complete(self) -> bool:
         return self._hw_finished or bool(self.batch_size and self._hw_n >= self.batch_size)
 
+    def _hw_room(self, k: int) -> None:
+        """Room for ``k`` more pending frames (stand-ins may bring more than a batch)."""
+        n = self._hw_n
+        if n + k > self._hw_buf.shape[0]:
+            buf = self._hw_buffer(max(n + k, 2 * self._hw_buf.shape[0]))
+            if n:
+                with self._hw_on_decoder():
+                    buf[:n].copy_(self._hw_buf[:n])
+            self._hw_buf = buf
+
     def _hw_step(self) -> bool:
-        """Convert the next frames into the pending batch; True once the batch is complete."""
+        """Convert the decoder's next batch into the pending frames; True once a batch is ready."""
         if self._hw_complete():
             return True
         f = self._downsample_factor
@@ -272,11 +312,12 @@ class NvdecIteration:
             return self._hw_complete()
         slots = self._hw_slots(frames)
         keep = [fr for k, fr in enumerate(slots) if (self._hw_decoded + k) % f == f - 1]
-        # stand-ins may give more than the batch needs: the rest goes to the next batch
-        keep = keep[:min(self._end_frame - self._current_frame, self._hw_buf.shape[0] - self._hw_n)]
+        keep = keep[:self._end_frame - self._current_frame]  # past end_idx: never in a batch
         self._hw_decoded += len(slots)
         if keep:
-            self._hw_convert(keep, self._hw_n, self._hw_buf)
+            self._hw_room(len(keep))
+            for a in range(0, len(keep), FRAMES_A_LAUNCH):
+                self._hw_convert(keep[a:a + FRAMES_A_LAUNCH], self._hw_n + a, self._hw_buf)
             self._nv.hold(frames)
             self._hw_n += len(keep)
             self._hw_last = self._hw_buf[self._hw_n - 1:self._hw_n]
@@ -286,20 +327,12 @@ class NvdecIteration:
         return self._hw_complete()
 
     def _hw_slots(self, frames: list) -> list:
-        """``frames`` with a stand-in (the next frame) for each frame lost before it."""
+        """``frames`` with a stand-in (the next frame) for each frame lost before it. The
+        decoder's time stamps are the stream's (PyNvVideoCodec 2.2, measured)."""
         step = self._frame_pts
         slots = []
         for fr in frames:
             pts = frame_pts(fr)
-            if self._hw_stamps is None:  # the first frame: its stamp, checked against the second's
-                self._hw_stamps = pts
-            elif not isinstance(self._hw_stamps, bool):
-                # stamps in the stream's time base, a frame apart: gaps in them are lost frames
-                self._hw_stamps = bool(step and pts is not None and pts - self._hw_stamps == step)
-            if self._hw_stamps is not True:
-                self._hw_expect = pts + step if pts is not None and step else None
-                slots.append(fr)
-                continue
             if pts is not None and self._hw_expect is not None and step and pts - self._hw_expect > step // 2:
                 lost = list(range(self._hw_expect, pts - step // 2, step))
                 first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
@@ -312,7 +345,7 @@ class NvdecIteration:
 
     def _hw_stream_end(self) -> None:
         """The decoder has no more frames: short of the stream's frame count (decoding from the
-        start) it lost frames at the end."""
+        start) it lost frames at the end, for which the last frame stands in."""
         self._hw_finished = True
         frames = int(self.stream.frames or 0)
         if self._start_frame == 0 and frames > self._hw_decoded and self._hw_decoded:
@@ -322,11 +355,13 @@ class NvdecIteration:
             f = self._downsample_factor
             kept = sum(1 for k in range(lost) if (self._hw_decoded + k) % f == f - 1)
             kept = min(kept, self._end_frame - self._current_frame)
-            if self.batch_size:
-                kept = min(kept, self.batch_size - self._hw_n)  # the seed's loop stops at the batch too
-            if kept and self._hw_last is not None:
+            self._hw_decoded = frames
+            if kept and self._hw_last is None:  # as CPU decoding: only a kept frame stands in
+                raise ValueError(f"{self.path}: corrupt video: no decoded frame to stand in for the lost ones")
+            if kept:
+                self._hw_room(kept)
                 last = self._hw_last
-                with torch.cuda.stream(self._nv.stream):
+                with self._hw_on_decoder():
                     self._hw_buf[self._hw_n:self._hw_n + kept].copy_(last.expand(kept, *last.shape[1:]))
                 self._hw_n += kept
                 self._current_frame += kept
@@ -356,16 +391,18 @@ class NvdecIteration:
             raise StopIteration
         size = min(n, self.batch_size) if self.batch_size else n
         batch = self._hw_buf[:size]
-        if self._hw_finished:
+        if self._hw_finished and n <= size:
             self._done = True
-        else:  # the next batch starts `stride` frames on: what it shares with this one, copied
-            rest = max(0, n - self.stride)
-            buf = self._hw_alloc(self._hw_capacity())
+        else:  # the seed keeps a batch's frames from `stride` on (none past its end), then the
+            # frames that follow it: those converted past the batch
+            skip = min(self.stride, size)
+            rest = n - skip
+            buf = self._hw_buffer(max(rest, self.batch_size or 1))
             if rest:
-                with torch.cuda.stream(self._nv.stream):
-                    buf[:rest].copy_(self._hw_buf[self.stride:n])
+                with self._hw_on_decoder():
+                    buf[:rest].copy_(self._hw_buf[skip:n])
             self._hw_buf, self._hw_n = buf, rest
-        torch.cuda.current_stream(self.device).wait_stream(self._nv.stream)
+        self._hw_caller_waits()
         return batch
 
 
