@@ -160,6 +160,17 @@ def test_data_may_name_the_demos_folder_itself(tiny, tmp_path, capsys):
     assert (out / "task-0000" / "episode_00000010.hdf5").is_file()
 
 
+@pytest.mark.parametrize("decoder", ["nvdec", "mixed"])
+def test_a_gpu_decoder_without_one_says_why_and_decodes_on_the_cpu(tiny, tmp_path, capsys, decoder):
+    out = tmp_path / "out"
+    assert main(["pcd", "--data", tiny, "--task", "0", "--device", "cpu", "--quiet", "--out", str(out),
+                 "--decoder", decoder]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.strip().splitlines() == [f"warp-obs: --decoder {decoder}: decoding on the CPU (the device "
+                                                 f"is not CUDA)"]
+    assert "summary: 1 done" in captured.out and (out / "task-0000" / "episode_00000010.hdf5").is_file()
+
+
 def test_data_that_is_no_dataset_says_what_was_expected(tiny, tmp_path, capsys):
     assert main(["pcd", "--data", str(tmp_path / "nowhere"), "--task", "0"]) == 2
     assert "no such folder" in _one_line(capsys)
