@@ -214,7 +214,7 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "GPU-aaaa,GPU-bbbb")
     assert visible_gpus() == ["GPU-aaaa", "GPU-bbbb"]
     assert gpu_slots(5, ["0", "1"]) == ["0", "1", "0", "1", "0"] and gpu_slots(2, []) == [None, None]
-    pool = EpisodeWorkers(long_data, 0, 2, gpus=["GPU-aaaa", "GPU-bbbb"], batch_size=16)
+    pool = EpisodeWorkers(long_data, 0, 3, gpus=["GPU-aaaa", "GPU-bbbb"], batch_size=16)
     s = pool.run(LONG)
     assert (s.done, s.failed) == (len(LONG), 0)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
@@ -227,7 +227,7 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
 def test_process_plan_puts_a_gpus_nvdec_episodes_in_one_process():
     from warp_obs.behavior.workers import NVDEC_CPUS, process_plan
 
-    assert process_plan("cpu", 3, gpus=2) == [("cpu", 1, 0), ("cpu", 1, 1), ("cpu", 1, 2)]
+    assert process_plan("cpu", 3, gpus=2) == [("cpu", 1, 0), ("cpu", 1, 1), ("cpu", 1, 0)]  # round robin
     assert process_plan("nvdec", 8, gpus=1) == [("nvdec", 8, 0)]
     assert process_plan("nvdec", 5, gpus=2) == [("nvdec", 3, 0), ("nvdec", 2, 1)]
     # mixed: CPU workers for what the NVDEC process leaves of a GPU's CPUs, one episode kept on NVDEC
@@ -238,43 +238,59 @@ def test_process_plan_puts_a_gpus_nvdec_episodes_in_one_process():
     assert process_plan("mixed", 1, gpus=1) == [("cpu", 1, 0)]  # a lone episode: CPU decoding
 
 
-def test_an_nvdec_worker_converts_its_episodes_in_threads(long_data, capfd):
-    # decoder nvdec: one process converting the episodes at once in threads (here on the CPU
-    # device, so each thread decodes on the CPU after the one notice: the threading is what is
-    # checked), each thread's episodes through an HDF5 writer of its own
-    pool = EpisodeWorkers(long_data, 0, 3, device="cpu", decoder="nvdec", batch_size=16)
-    s = pool.run(LONG)
-    assert (s.done, s.failed) == (len(LONG), 0)
-    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
-    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 1
+def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
+    # an NVDEC worker's episodes are threads of one process (here in this process, on the CPU
+    # device: the threading and its stop are what is checked); set, the stop event ends each
+    # thread's episode at its next batch, cleaned up as an interrupted one (no temp file, no claim)
+    import queue
+    import threading
+
+    from warp_obs.behavior.workers import _convert_episodes
+
+    todo, events, stop = queue.Queue(), queue.Queue(), threading.Event()
+    for ep in LONG[:4]:
+        todo.put(ep)
+    kwargs = dict(device="cpu", decoder="nvdec", batch_size=1)
+    threads = [threading.Thread(target=_convert_episodes, daemon=True,
+                                args=(0, k, long_data, 0, todo, events, kwargs, os.getppid(), stop)) for k in range(2)]
+    for t in threads:
+        t.start()
+    folder = os.path.dirname(_out(long_data, LONG[0]))
+    deadline = time.time() + 240
+    while time.time() < deadline and len([f for f in os.listdir(folder) if ".tmp-" in f] if os.path.isdir(folder)
+                                          else []) < 2:
+        time.sleep(0.05)
+    stop.set()
+    for t in threads:
+        t.join(timeout=120)
+        assert not t.is_alive(), "an episode thread did not stop"
+    starts = [m for m in list(events.queue) if m[0] == "start"]
+    assert len(starts) >= 2 and {m[2][0] for m in starts} == {0, 1}  # both threads took episodes
+    assert _leftovers(long_data) == []
+    # and without a stop, two threads convert every episode
+    while not todo.empty():
+        todo.get()
+    for ep in [*LONG[:4], None, None]:
+        todo.put(ep)
+    stop.clear()
+    threads = [threading.Thread(target=_convert_episodes,
+                                args=(0, k, long_data, 0, todo, events, dict(kwargs, batch_size=16), os.getppid(),
+                                      stop)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=240)
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:4])
     assert _leftovers(long_data) == []
 
 
-def test_sigterm_stops_an_nvdec_workers_threads_and_leaves_nothing(long_data):
-    # SIGTERM reaches a worker's main thread only: its episode threads stop at their next batch
-    # and clean up as an interrupted episode does (temp files and claims removed)
-    code = ("import signal, sys\n"
-            "from warp_obs.behavior.workers import EpisodeWorkers, Interrupted, raise_interrupted\n"
-            "signal.signal(signal.SIGTERM, raise_interrupted)\n"
-            f"pool = EpisodeWorkers({long_data!r}, 0, 2, device='cpu', decoder='nvdec', batch_size=1)\n"
-            "try:\n"
-            f"    pool.run({LONG!r})\n"
-            "except Interrupted as exc:\n"
-            "    print('held', sorted(pool.in_flight.values()), file=sys.stderr)\n"
-            "    sys.exit(128 + exc.signum)\n")
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
-    pids = _wait_for_temps(p, os.path.dirname(_out(long_data, LONG[0])), 2)
-    assert len(set(pids.values())) == 1, pids  # both episodes in one worker process
-    p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=120)
-    assert p.returncode == 143 and "Traceback" not in err, err[-1500:]
-    held = [int(v) for v in re.search(r"held \[(.*)\]", err).group(1).split(", ")]
-    assert len(held) == 2 and not any(os.path.exists(_out(long_data, ep)) for ep in held)
-    assert _leftovers(long_data) == []
-    for pid in set(pids.values()):
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+def test_a_job_that_cannot_decode_on_nvdec_gives_each_episode_a_process(long_data, capfd):
+    # decoder nvdec on the CPU device: CPU decoding's layout (a process an episode), each worker
+    # saying once why it decodes on the CPU
+    pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16)
+    s = pool.run(LONG[:3])
+    assert (s.done, s.failed) == (3, 0)
+    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 2
 
 
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
@@ -294,9 +310,9 @@ def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
     assert [worker_decoder(d, 0, 8) for d in ("cpu", "nvdec")] == ["cpu", "nvdec"]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         EpisodeWorkers(long_data, 0, 2, decoder="gpu")
-    # on the CPU device the NVDEC worker falls back to CPU decoding with its one-line notice: one
-    # process of the two says it (once, for all its videos), and every episode is converted
+    # on the CPU device both workers decode on the CPU, each after its one-line notice, and every
+    # episode is converted
     s = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="mixed", batch_size=16).run(LONG)
     assert (s.done, s.failed) == (len(LONG), 0)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
-    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 1
+    assert capfd.readouterr().err.count("on the CPU (device cpu is not CUDA)") == 2

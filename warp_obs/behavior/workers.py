@@ -206,9 +206,9 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
       (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
       the CPU, the faster decoder for one episode at a time.
     """
-    if decoder == "cpu" or (decoder == "mixed" and at_once == 1):
-        return [("cpu", 1, i) for i in range(at_once)]
     g = max(1, gpus)
+    if decoder == "cpu" or (decoder == "mixed" and at_once == 1):
+        return [("cpu", 1, i % g) for i in range(at_once)]  # round robin over the devices
     per_cpus = (node_cpus() if cpus is None else cpus) / g
     plan = []
     for slot in range(g):
@@ -359,8 +359,14 @@ class EpisodeWorkers:
                 report(r)
             summary.seconds = time.perf_counter() - t0
             return summary
-        plan = process_plan(self.kwargs.get("decoder", "cpu"), min(self.workers, len(episodes)),
-                            max(1, len(self.gpus)))
+        decoder = self.kwargs.get("decoder", "cpu")
+        at_once = min(self.workers, len(episodes))
+        if decoder in ("nvdec", "mixed") and self._no_gpu_decoding():
+            # every NVDEC worker would decode on the CPU: a process an episode, as CPU decoding's
+            # layout, each worker's loaders saying once why they decode on the CPU
+            plan = [("nvdec", 1, slot) for _, _, slot in process_plan("cpu", at_once, max(1, len(self.gpus)))]
+        else:
+            plan = process_plan(decoder, at_once, max(1, len(self.gpus)))
         k = len(plan)
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
@@ -442,6 +448,18 @@ class EpisodeWorkers:
                 q.close()
         summary.seconds = time.perf_counter() - t0
         return summary
+
+    def _no_gpu_decoding(self) -> bool:
+        """Whether this job's workers cannot decode on NVDEC (a CPU device, no CUDA, no
+        PyNvVideoCodec): they then decode on the CPU, each loader after its one-line notice."""
+        import torch
+
+        from .video.nvdec import unavailable
+
+        device = self.kwargs.get("device")
+        dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available()
+                                                                             else "cpu")
+        return unavailable(dev) is not None
 
     @staticmethod
     def _drain(events, handle) -> None:
