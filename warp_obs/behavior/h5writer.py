@@ -97,7 +97,7 @@ atexit.register(shutdown)
 
 def _child() -> _Child:
     key = threading.get_ident()
-    with _lock:
+    with signals_held(), _lock:  # a signal between the lock's acquire and its block would keep it
         # the children of threads that have ended go: a pool of short-lived threads leaves none idle
         alive = {t.ident for t in threading.enumerate()}
         gone = [_children.pop(k) for k in [k for k in _children if k not in alive]]

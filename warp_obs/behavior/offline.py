@@ -167,7 +167,7 @@ class Stopped(BaseException):
 
 _THREAD = threading.local()
 # Warp's CPU backend gives tile kernels one shared arena: episodes converted in threads of one
-# process on a CPU device take turns for their batches' kernels
+# process on a CPU device (a worker's episode threads) take turns for their batches' kernels
 _CPU_KERNELS = threading.Lock()
 
 
@@ -355,7 +355,10 @@ def rgbd_vid_to_pcd(
             bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False))
 
         def convert(i: int, n: int) -> np.ndarray:
-            with _CPU_KERNELS if dev.type == "cpu" else contextlib.nullcontext():
+            # only threads other than the main one take turns: signals reach the main thread, and
+            # one landing between a lock's acquire and its block would leave it held for good
+            turns = dev.type == "cpu" and threading.current_thread() is not threading.main_thread()
+            with _CPU_KERNELS if turns else contextlib.nullcontext():
                 return _convert(i, n)
 
         def _convert(i: int, n: int) -> np.ndarray:
