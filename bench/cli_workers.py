@@ -57,7 +57,8 @@ def main(argv=None) -> list:
     p.add_argument("--episodes", type=int, default=16, help="episodes of the task (copies of one)")
     p.add_argument("--at-once", nargs="+", default=["1", "auto", "8"], help="--episodes-per-gpu values")
     p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
-                   help="each --at-once value under each decoder (mixed: every other worker on NVDEC)")
+                   help="each --at-once value under each decoder (nvdec: a GPU's episodes in one process; "
+                        "mixed: and CPU workers beside it)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
     p.add_argument("--source-episode", type=int, default=None,
