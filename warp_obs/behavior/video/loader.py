@@ -26,6 +26,7 @@ import torch
 
 from ... import _torch as tb
 from . import nvdec
+from .nvdec import _frames_text
 from .resize import _as_slice, nearest_exact_index
 
 _END = object()
@@ -69,10 +70,6 @@ class _Notice:
 
     def __init__(self, text: str):
         self.text = text
-
-
-def _frames_text(first: int, last: int) -> str:
-    return f"frame {first}" if first == last else f"frames {first}..{last}"
 
 
 def _check_options(loader: str, args: tuple, kwargs: dict, *, batch_size, stride, downsample_factor,
@@ -290,10 +287,7 @@ class VideoLoader(nvdec.NvdecIteration):
     def _corrupt(self, q: "queue.Queue", at: str, what: str, then: str) -> None:
         """A corrupt stream (``at``: where, ``_at``): ValueError naming the file and the frame
         (on_corrupt="raise"), else a warning queued ahead of the frames that follow."""
-        if self._on_corrupt == "raise":
-            raise ValueError(f"{self.path}: corrupt video{at}: {what} (on_corrupt='warn' converts it with the "
-                             f"decoder's error concealment)")
-        q.put(_Notice(f"{self.path}: corrupt video{at}: {what}; {then}"))
+        q.put(_Notice(self._corrupt_notice(at, what, then)))
 
     def _conceal_from(self, pts) -> Iterator:
         """Packets of a decoder with libavcodec's error concealment (``CONCEAL_OPTIONS``), from
@@ -363,10 +357,7 @@ class VideoLoader(nvdec.NvdecIteration):
                 dur = frame.duration or step
                 if expect is not None and dur and pts - expect > dur // 2:
                     lost = list(range(expect, pts - dur // 2, dur))
-                    first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
-                    self._corrupt(q, self._at(lost[0]), f"{_frames_text(first, last)} lost (the decoder gave none)",
-                                  f"frame {self._stream_index(pts)} stands in for "
-                                  f"{'it' if len(lost) == 1 else 'them'}")
+                    self._corrupt(q, *self._lost_texts(lost, pts))
                     for t in lost:
                         given += 1
                         yield frame, t

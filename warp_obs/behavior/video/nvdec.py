@@ -335,9 +335,7 @@ class NvdecIteration:
             pts = frame_pts(fr)
             if pts is not None and self._hw_expect is not None and step and pts - self._hw_expect > step // 2:
                 lost = list(range(self._hw_expect, pts - step // 2, step))
-                first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
-                self._hw_corrupt(self._at(lost[0]), f"{_frames(first, last)} lost (the decoder gave none)",
-                                 f"frame {self._stream_index(pts)} stands in for {'it' if len(lost) == 1 else 'them'}")
+                self._hw_corrupt(*self._lost_texts(lost, pts))
                 slots.extend([fr] * len(lost))
             slots.append(fr)
             self._hw_expect = pts + step if pts is not None and step else None
@@ -351,7 +349,7 @@ class NvdecIteration:
         if self._start_frame == 0 and frames > self._hw_decoded and self._hw_decoded:
             lost = frames - self._hw_decoded
             self._hw_corrupt(self._at(self._hw_expect), f"the stream ends after {self._hw_decoded} of its {frames} "
-                             f"frames ({_frames(self._hw_decoded, frames - 1)} lost)", "the last frame stands in")
+                             f"frames ({_frames_text(self._hw_decoded, frames - 1)} lost)", "the last frame stands in")
             f = self._downsample_factor
             kept = sum(1 for k in range(lost) if (self._hw_decoded + k) % f == f - 1)
             kept = min(kept, self._end_frame - self._current_frame)
@@ -366,15 +364,28 @@ class NvdecIteration:
                 self._hw_n += kept
                 self._current_frame += kept
 
-    def _hw_corrupt(self, at: str, what: str, then: str) -> None:
+    # -- corrupt streams: the words both decoders use ------------------------------------------
+    def _corrupt_notice(self, at: str, what: str, then: str) -> str:
+        """A corrupt stream (``at``: where, ``_at``): ValueError naming the file and the frame
+        (on_corrupt="raise"), else the warning's text."""
         if self._on_corrupt == "raise":
             raise ValueError(f"{self.path}: corrupt video{at}: {what} (on_corrupt='warn' converts it with the "
                              f"decoder's error concealment)")
+        return f"{self.path}: corrupt video{at}: {what}; {then}"
+
+    def _lost_texts(self, lost: Sequence[int], pts: int) -> Tuple[str, str, str]:
+        """(where, what, then) of the frames stamped ``lost`` that the decoder gave none of,
+        the frame stamped ``pts`` standing in for them."""
+        first, last = self._stream_index(lost[0]), self._stream_index(lost[-1])
+        return (self._at(lost[0]), f"{_frames_text(first, last)} lost (the decoder gave none)",
+                f"frame {self._stream_index(pts)} stands in for {'it' if len(lost) == 1 else 'them'}")
+
+    def _hw_corrupt(self, at: str, what: str, then: str) -> None:
         import warnings
 
         from .loader import CorruptVideoWarning
 
-        warnings.warn(f"{self.path}: corrupt video{at}: {what}; {then}", CorruptVideoWarning, stacklevel=4)
+        warnings.warn(self._corrupt_notice(at, what, then), CorruptVideoWarning, stacklevel=4)
 
     def _hw_next(self) -> torch.Tensor:
         if self._done:
@@ -406,7 +417,7 @@ class NvdecIteration:
         return batch
 
 
-def _frames(first: int, last: int) -> str:
+def _frames_text(first: int, last: int) -> str:
     return f"frame {first}" if first == last else f"frames {first}..{last}"
 
 
