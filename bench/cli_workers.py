@@ -96,13 +96,9 @@ def main(argv=None) -> list:
         print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
     lines, base = [], None
     for decoder, k in ((d, k) for d in a.decoder for k in a.at_once):
-        from .decoders import cpu_ticks
-
-        b0 = cpu_ticks()
         with EngineLoad() as load:
             r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder)
-        b1 = cpu_ticks()
-        cores = (b1[0] - b0[0]) / max(1, b1[1] - b0[1]) * (os.cpu_count() or 1)
+        cores = load.cpus_busy
         if "error" in r:
             line = f"warp-obs pcd --episodes-per-gpu {k}: FAILED ({r['error'][0]})"
         else:

@@ -278,15 +278,24 @@ def episode_style(a) -> dict:
     return dict(detail=a.detail, preset=None if a.preset == "default" else a.preset)
 
 
+def _cpu_ticks() -> tuple:
+    """(busy, total) jiffies of all the node's CPUs (/proc/stat)."""
+    with open("/proc/stat") as f:
+        vals = [int(v) for v in f.readline().split()[1:]]
+    return sum(vals) - vals[3] - vals[4], sum(vals)
+
+
 class EngineLoad:
-    """``nvidia-smi dmon`` sampling the GPU's utilisation (SMs, memory, encoders, decoders; %
-    busy, once a second) while the block runs; ``summary()`` gives each one's mean and peak
-    (None where nvidia-smi is missing or gave nothing)."""
+    """What the node's engines and CPUs did while the block ran: ``nvidia-smi dmon`` sampling the
+    GPU's utilisation (SMs, memory, encoders, decoders; % busy, once a second), ``summary()``
+    each one's mean and peak (None where nvidia-smi is missing or gave nothing), and
+    ``cpus_busy``, the node's CPUs busy on average (/proc/stat)."""
 
     COLUMNS = ("sm", "mem", "enc", "dec")
 
     def __enter__(self) -> "EngineLoad":
         self.rows = []
+        self._ticks = _cpu_ticks()
         try:
             self._p = subprocess.Popen(["nvidia-smi", "dmon", "-s", "u", "-d", "1", "-i", "0"],
                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -295,6 +304,8 @@ class EngineLoad:
         return self
 
     def __exit__(self, *exc):
+        busy, total = (b - a for a, b in zip(self._ticks, _cpu_ticks()))
+        self.cpus_busy = busy / max(1, total) * (os.cpu_count() or 1)
         if self._p is None:
             return None
         self._p.terminate()

@@ -31,14 +31,6 @@ from .common import EngineLoad, add_record_arg, card, record, record_path
 FIRST = 100
 
 
-def cpu_ticks() -> tuple:
-    """(busy, total) jiffies of all the node's CPUs (/proc/stat)."""
-    with open("/proc/stat") as f:
-        vals = [int(v) for v in f.readline().split()[1:]]
-    idle = vals[3] + vals[4]
-    return sum(vals) - idle, sum(vals)
-
-
 def drain_episode(folder: str, episode: int, device: torch.device, decoder: str) -> int:
     """Every frame of ``episode``'s six videos through the job's loaders, as ``rgbd_vid_to_pcd``
     takes them; the video frames converted."""
@@ -160,11 +152,9 @@ def main(argv=None) -> list:
     for stack in a.stacks:
         for k in a.at_once:
             run = nvdec_stack if stack == "nvdec" else cpu_stack
-            b0 = cpu_ticks()
             with EngineLoad() as load:
                 r = run(a.data, ids, k, dev)
-            b1 = cpu_ticks()
-            cores = (b1[0] - b0[0]) / max(1, b1[1] - b0[1]) * os.cpu_count()
+            cores = load.cpus_busy
             rate = r["frames"] / r["seconds"]
             line = (f"decoders {stack}, {k} episodes at once: {rate:,.0f} video frames/s "
                     f"({rate / 6:,.0f} episode frames/s; {r['frames']} frames in {r['seconds']:.1f} s), "
