@@ -282,7 +282,7 @@ def _pcd(args) -> int:
     if problem:
         return _fail(problem)
 
-    from .behavior.workers import episodes_at_once, job_decoder, visible_gpus
+    from .behavior.workers import episodes_at_once, job_decoder, nvdec_refusal, visible_gpus
 
     # no --device on a node of several GPUs: the workers spread over all of them
     cuda = _cuda_count()
@@ -296,7 +296,7 @@ def _pcd(args) -> int:
     # a GPU decoder asked for where there is none: CPU decoding's workers, after one line saying why
     decoder = job_decoder(args.decoder)
     if decoder in ("nvdec", "mixed") and args.ray is None:
-        refusal = _gpu_decoding_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
+        refusal = nvdec_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
         if refusal is not None:
             print(f"warp-obs: --decoder {decoder}: decoding on the CPU ({refusal})", file=sys.stderr)
             decoder = "cpu"
@@ -307,15 +307,6 @@ def _pcd(args) -> int:
         return _pcd_ray(args, episodes, job)
     workers = workers_for(decoder)
     return _pcd_workers(args, episodes, job, workers, gpus)
-
-
-def _gpu_decoding_refusal(device) -> str:
-    """Why the job cannot decode on NVDEC on ``device`` (None: it can)."""
-    import torch
-
-    from .behavior.video.nvdec import unavailable
-
-    return unavailable(torch.device(device))
 
 
 def _cuda_count() -> int:

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from warp_obs.behavior.offline import convert_episode, dataset_name, episode_done
-from warp_obs.behavior.workers import EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once, gpu_slots, visible_gpus
+from warp_obs.behavior.workers import (EpisodeWorkers, auto_episodes_per_gpu, episodes_at_once, process_plan,
+                                       visible_gpus)
 from warp_obs.cli import main
 
 from helpers import episode_out as _out
@@ -213,7 +214,7 @@ def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatc
     # so each converts on the CPU: the pinning is what is checked, by what the workers saw)
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "GPU-aaaa,GPU-bbbb")
     assert visible_gpus() == ["GPU-aaaa", "GPU-bbbb"]
-    assert gpu_slots(5, ["0", "1"]) == ["0", "1", "0", "1", "0"] and gpu_slots(2, []) == [None, None]
+    assert [slot for _, _, slot in process_plan("cpu", 5, gpus=2)] == [0, 1, 0, 1, 0]
     pool = EpisodeWorkers(long_data, 0, 3, gpus=["GPU-aaaa", "GPU-bbbb"], batch_size=16)
     s = pool.run(LONG)
     assert (s.done, s.failed) == (len(LONG), 0)

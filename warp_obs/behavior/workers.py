@@ -134,10 +134,15 @@ def visible_gpus() -> List[str]:
     return [str(i) for i in range(torch.cuda.device_count())]
 
 
-def gpu_slots(workers: int, gpus: Sequence[str]) -> List[Optional[str]]:
-    """The GPU each of ``workers`` workers is pinned to: round robin over ``gpus`` (None, not
-    pinned, where there are none)."""
-    return [gpus[i % len(gpus)] if gpus else None for i in range(workers)]
+def nvdec_refusal(device=None) -> Optional[str]:
+    """Why a job on ``device`` (default: CUDA where there is one, else the CPU) cannot decode on
+    NVDEC (a CPU device, PyNvVideoCodec missing); None: it can."""
+    import torch
+
+    from .video.nvdec import unavailable
+
+    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return unavailable(dev)
 
 
 class Interrupted(BaseException):
@@ -361,7 +366,7 @@ class EpisodeWorkers:
             return summary
         decoder = self.kwargs.get("decoder", "cpu")
         at_once = min(self.workers, len(episodes))
-        if decoder in ("nvdec", "mixed") and self._no_gpu_decoding():
+        if decoder in ("nvdec", "mixed") and nvdec_refusal(self.kwargs.get("device")) is not None:
             # every NVDEC worker would decode on the CPU: a process an episode, as CPU decoding's
             # layout, each worker's loaders saying once why they decode on the CPU
             plan = [("nvdec", 1, slot) for _, _, slot in process_plan("cpu", at_once, max(1, len(self.gpus)))]
@@ -448,18 +453,6 @@ class EpisodeWorkers:
                 q.close()
         summary.seconds = time.perf_counter() - t0
         return summary
-
-    def _no_gpu_decoding(self) -> bool:
-        """Whether this job's workers cannot decode on NVDEC (a CPU device, no CUDA, no
-        PyNvVideoCodec): they then decode on the CPU, each loader after its one-line notice."""
-        import torch
-
-        from .video.nvdec import unavailable
-
-        device = self.kwargs.get("device")
-        dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available()
-                                                                             else "cpu")
-        return unavailable(dev) is not None
 
     @staticmethod
     def _drain(events, handle) -> None:
