@@ -44,12 +44,13 @@ def drain_episode(folder: str, episode: int, device: torch.device, decoder: str)
     paths = EpisodePaths.of(folder, 0, episode, cams)
     frames = parquet_rows(paths.parquet)
     batch = 500
+    from warp_obs import _torch as tb
+
     with contextlib.ExitStack() as stack:
+        stack.enter_context(tb.stream_of_its_own(device))  # as rgbd_vid_to_pcd: synchronised at the end
         loaders, _ = _open_loaders(stack, paths, cams, 4, batch, frames, device, decoder)
         for i in range(0, frames, batch):
             _next_batch(loaders, i, min(batch, frames - i), frames)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
     return frames * len(loaders)
 
 

@@ -19,10 +19,13 @@ See docs/design/torch-boundary.md.
 from __future__ import annotations
 
 import collections
+import contextlib
+import ctypes
 import math
 import os
 import sys
 import tempfile
+import threading
 from typing import Iterable, Optional, Sequence, Union
 
 import numpy as np
@@ -206,13 +209,102 @@ def wp_stream(device: torch.device) -> Optional[wp.Stream]:
 # a view is collected, unregisters it (its event destroyed, its radix-sort scratch freed, for
 # every view of that stream). A view per call would free and reallocate FPS's sort scratch on
 # every call, and one collected view would unregister the stream under the others.
-_STREAMS = Kept(16)
+_STREAMS = Kept(64)
 
 
 def warp_stream(stream: "torch.cuda.Stream") -> wp.Stream:
     """The Warp view of a torch CUDA stream (the same object for the same stream); it holds
     the torch stream, so the handle stays that stream's."""
-    return _STREAMS.get((stream.device_index, stream.cuda_stream), lambda: wp.stream_from_torch(stream))
+    key = (stream.device_index, stream.cuda_stream)
+    view = _OWN_VIEWS.get(key)
+    if view is not None:
+        return view
+    return _STREAMS.get(key, lambda: wp.stream_from_torch(stream))
+
+
+# CUDA ordinal -> its primary context (torch's and Warp's), retained once a process
+_CONTEXTS: dict = {}
+# CUDA ordinal -> streams of their own handed back for reuse (never destroyed: a process makes
+# only as many as it runs at once)
+_FREE_STREAMS: dict = {}
+# (ordinal, handle) -> the one Warp view of a stream of take_stream, kept as long as the stream:
+# a second view, once collected, would unregister the stream under the first
+_OWN_VIEWS: dict = {}
+_STREAMS_LOCK = threading.Lock()
+
+
+def _driver():
+    return ctypes.CDLL("libcuda.so.1")
+
+
+def _check(name: str, err: int) -> None:
+    if err != 0:
+        raise RuntimeError(f"{name} returned CUDA error {err}")
+
+
+def primary_context(index: int) -> int:
+    """Device ``index``'s primary CUDA context, the one torch and Warp use (so memory made or
+    mapped in it is memory their kernels can read), retained through the driver API once a
+    process (torch holds the same context for the process's lifetime)."""
+    with _STREAMS_LOCK:
+        ctx = _CONTEXTS.get(index)
+        if ctx is None:
+            cuda, dev, handle = _driver(), ctypes.c_int(), ctypes.c_void_p()
+            _check("cuDeviceGet", cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index)))
+            _check("cuDevicePrimaryCtxRetain", cuda.cuDevicePrimaryCtxRetain(ctypes.byref(handle), dev))
+            ctx = _CONTEXTS[index] = int(handle.value)
+    return ctx
+
+
+def take_stream(device: torch.device) -> "torch.cuda.ExternalStream":
+    """A non-blocking CUDA stream on ``device`` that no other holder uses until ``give_stream``.
+
+    torch's own streams come from a small pool shared round robin by every caller, and its
+    default stream is the legacy one that every blocking stream synchronises with: work of
+    independent holders (episodes in threads, NVDEC decoders) on either would wait on each
+    other's."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    with _STREAMS_LOCK:
+        free = _FREE_STREAMS.setdefault(index, [])
+        if free:
+            return free.pop()
+    _init()
+    ctx = primary_context(index)
+    cuda, handle, popped = _driver(), ctypes.c_void_p(), ctypes.c_void_p()
+    _check("cuCtxPushCurrent", cuda.cuCtxPushCurrent_v2(ctypes.c_void_p(ctx)))
+    try:
+        _check("cuStreamCreate", cuda.cuStreamCreate(ctypes.byref(handle), ctypes.c_uint(1)))  # CU_STREAM_NON_BLOCKING
+    finally:
+        cuda.cuCtxPopCurrent_v2(ctypes.byref(popped))
+    stream = torch.cuda.ExternalStream(int(handle.value), device=torch.device("cuda", index))
+    _OWN_VIEWS[(index, stream.cuda_stream)] = wp.stream_from_torch(stream)
+    return stream
+
+
+def give_stream(stream: "torch.cuda.ExternalStream") -> None:
+    """Hand back a stream of ``take_stream`` once the holder's work is queued on it (a later
+    holder's work follows it)."""
+    with _STREAMS_LOCK:
+        _FREE_STREAMS.setdefault(stream.device_index, []).append(stream)
+
+
+@contextlib.contextmanager
+def stream_of_its_own(device: torch.device):
+    """Run the block on a stream of ``take_stream`` (CUDA; nothing on CPU), synchronised at the
+    end: a job converting episodes in threads of one process keeps each episode's work off the
+    others'."""
+    if device.type != "cuda":
+        yield None
+        return
+    stream = take_stream(device)
+    try:
+        with torch.cuda.stream(stream):
+            yield stream
+    finally:
+        try:
+            stream.synchronize()
+        finally:
+            give_stream(stream)
 
 
 # Warp views by what they describe (address, shape, strides, dtypes, device): a view is

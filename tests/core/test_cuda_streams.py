@@ -114,3 +114,33 @@ def test_one_warp_view_per_torch_stream():
             got = wo.farthest_point_sampling(xyz, 300, random_start=False)
         s.synchronize()
         assert torch.equal(got, want)
+
+
+def test_streams_of_their_own_are_unshared_non_blocking_and_reused():
+    import ctypes
+
+    from warp_obs import _torch as tb
+
+    dev = torch.device("cuda")
+    a, b = tb.take_stream(dev), tb.take_stream(dev)
+    assert a.cuda_stream != b.cuda_stream
+    pool = {torch.cuda.Stream(dev).cuda_stream for _ in range(40)}  # torch's round-robin pool
+    assert a.cuda_stream not in pool and b.cuda_stream not in pool
+    flags = ctypes.c_uint()
+    assert ctypes.CDLL("libcuda.so.1").cuStreamGetFlags(ctypes.c_void_p(a.cuda_stream), ctypes.byref(flags)) == 0
+    assert flags.value == 1  # CU_STREAM_NON_BLOCKING: no implicit wait on the legacy default stream
+    view = tb.warp_stream(a)
+    with torch.cuda.stream(a):
+        assert tb.wp_stream(dev) is view  # one Warp view of it, whoever asks
+        obs, intr = _obs()
+        got = wo.process_fused_point_cloud(obs, intr, BOUNDS)
+    a.synchronize()
+    torch.testing.assert_close(got, wo.process_fused_point_cloud(obs, intr, BOUNDS), rtol=0, atol=0)
+    tb.give_stream(b)
+    tb.give_stream(a)
+    assert tb.take_stream(dev) is a  # handed back, then handed out again
+    with tb.stream_of_its_own(dev) as s:
+        assert s is b and torch.cuda.current_stream(dev).cuda_stream == b.cuda_stream
+    assert tb.take_stream(dev) is b
+    tb.give_stream(a)
+    tb.give_stream(b)

@@ -23,6 +23,7 @@ import pandas as pd
 import torch
 
 from . import claims
+from .. import _torch as tb
 from .layout import VIDEO_KEYS, EpisodePaths
 from ..constants import DEFAULT_PCD_RANGE, ROBOT_CAMERA_NAMES, camera_resolution, downsampled_size, scaled_intrinsics
 from .h5writer import EpisodeWriter, signals_held
@@ -342,6 +343,10 @@ def rgbd_vid_to_pcd(
     clock = _StepClock(dev) if timing else None
 
     with contextlib.ExitStack() as stack:
+        # the episode's work on a CUDA stream of its own: episodes converted in threads of one
+        # process (a worker's NVDEC episodes) then never queue behind each other's kernels,
+        # copies and waits for their decoders, as they would on the device's one default stream
+        stack.enter_context(tb.stream_of_its_own(dev))
         loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
                                             decoder, on_corrupt)
         _lap(clock, "open")
@@ -537,4 +542,4 @@ def _remove_held_temps() -> None:
 
 def _sync(dev: torch.device):
     if dev.type == "cuda":
-        torch.cuda.synchronize(dev)
+        torch.cuda.current_stream(dev).synchronize()

@@ -7,7 +7,6 @@ layout, and what was measured: docs/design/gpu-decoding.md.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import sys
@@ -16,6 +15,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import torch
 
+from ... import _torch as tb
 from ...kernels.color import FRAMES_A_LAUNCH
 
 # frames a decoder's native thread decodes ahead of the loader: two launches' worth, so one
@@ -26,7 +26,6 @@ BUFFER_FRAMES = 2 * FRAMES_A_LAUNCH
 CODECS = ("hevc", "h264")
 
 _NOTICES: set = set()
-_CONTEXTS: dict = {}  # CUDA ordinal -> its primary context (torch's), retained once a process
 
 
 def _notice_once(line: str, key: Optional[str] = None) -> None:
@@ -57,24 +56,6 @@ def unavailable(device: torch.device) -> Optional[str]:
         return (f"PyNvVideoCodec is not importable ({type(exc).__name__}: {exc}); "
                 f"pip install 'warp-obs[nvdec]'")
     return None
-
-
-def primary_context(index: int) -> int:
-    """Device ``index``'s primary CUDA context, the one torch and Warp use, so the decoder's
-    frames are memory their kernels can read. Retained once a process through the driver API
-    (torch holds the same context for the process's lifetime)."""
-    ctx = _CONTEXTS.get(index)
-    if ctx is None:
-        cuda = ctypes.CDLL("libcuda.so.1")
-        dev, handle = ctypes.c_int(), ctypes.c_void_p()
-        for name, call in (("cuDeviceGet", lambda: cuda.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(index))),
-                           ("cuDevicePrimaryCtxRetain",
-                            lambda: cuda.cuDevicePrimaryCtxRetain(ctypes.byref(handle), dev))):
-            err = call()
-            if err != 0:
-                raise RuntimeError(f"{name} returned CUDA error {err}")
-        ctx = _CONTEXTS[index] = int(handle.value)
-    return ctx
 
 
 def _plane(view) -> Tuple[int, int, int]:
@@ -109,8 +90,9 @@ def _idle(key) -> list:
 class NvdecVideo:
     """One video on NVDEC from ``start_frame``: its decoder's native thread decodes up to
     ``BUFFER_FRAMES`` ahead into GPU memory, in ``device``'s primary context, with its copies on
-    ``stream`` (a stream of this video's own), where the loader's conversions of its frames run
-    too, so they follow the copies without a wait in any thread.
+    ``stream`` (a stream of this video's own; ``wp_stream`` its Warp view, made once with it),
+    where the loader's conversions of its frames run too, so they follow the copies without a
+    wait in any thread.
 
     ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
     it); the frames of the call before are released first, once their conversion (``hold``) has
@@ -128,25 +110,30 @@ class NvdecVideo:
         self._held = None
         self._decoder = None
         idle = _idle(self._key) if self._key is not None else []
+        taken = None
         try:
             if idle:
-                self._decoder, self.stream = idle.pop()
+                self._decoder, self.stream, self.wp_stream = idle.pop()
                 try:
                     self._decoder.reconfigure_decoder(path, int(start_frame))
                 except Exception:
-                    self._decoder.end()
+                    self._end()
                     raise
                 return
-            self.stream = torch.cuda.Stream(self.device)
             with torch.cuda.device(self.device):
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
+                # a stream no other video or episode shares
+                self.stream = taken = tb.take_stream(self.device)
+                self.wp_stream = tb.warp_stream(self.stream)
                 self._decoder = nvc.ThreadedDecoder(path, BUFFER_FRAMES, gpu_id=index,
-                                                    cuda_context=primary_context(index),
+                                                    cuda_context=tb.primary_context(index),
                                                     cuda_stream=self.stream.cuda_stream, use_device_memory=True,
                                                     decoder_cache_size=1,
                                                     output_color_type=nvc.OutputColorType.NATIVE,
                                                     start_frame=int(start_frame))
         except Exception as exc:  # the binding's errors are bare Exceptions
+            if taken is not None and self._decoder is None:  # made no decoder: the stream goes back
+                tb.give_stream(taken)
             self._decoder = None
             raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
 
@@ -176,10 +163,18 @@ class NvdecVideo:
             self.stream.synchronize()  # every copy queued on it (a batch's overlap, stand-ins) is done
             idle = _idle(self._key) if ended and self._key is not None else None
             if idle is not None and len(idle) < IDLE_A_KIND:
-                idle.append((self._decoder, self.stream))
+                idle.append((self._decoder, self.stream, self.wp_stream))
+                self._decoder = None
             else:
-                self._decoder.end()
-            self._decoder = None
+                self._end()
+
+    def _end(self) -> None:
+        decoder, self._decoder = self._decoder, None
+        try:
+            decoder.end()
+        finally:
+            self.stream.synchronize()
+            tb.give_stream(self.stream)
 
 
 def frame_planes(frames: Sequence, planes: int, height: int, row_bytes: int, path: str) -> Tuple[List[List[int]], int]:
