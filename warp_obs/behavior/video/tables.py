@@ -4,6 +4,7 @@ bit: swscale's yuv420p -> rgb24 (``yuv_rgb_tables``) and libavcodec's luma -> gr
 
 from __future__ import annotations
 
+import threading
 from typing import Dict
 
 import av
@@ -11,6 +12,10 @@ import numpy as np
 
 
 _RGB_TABLES: Dict[tuple, tuple] = {}
+# one thread reads a table off FFmpeg while the others wait for it: the episodes a worker converts
+# in threads open their loaders at once, and each computing the same table (seconds of numpy under
+# the interpreter lock) would hold every one of them up for all of those computations together
+_TABLES_LOCK = threading.Lock()
 
 
 def yuv_rgb_tables(colorspace: int = 2, color_range: int = 0) -> tuple:
@@ -19,35 +24,42 @@ def yuv_rgb_tables(colorspace: int = 2, color_range: int = 0) -> tuple:
     G[class * 256 + Y]). Read off one conversion of a 4096 x 4096 frame that holds every
     (Y, U, V), once per process and colour setting."""
     key = (int(colorspace), int(color_range))
-    if key not in _RGB_TABLES:
-        u = np.arange(256, dtype=np.uint8)
-        uv = np.stack(np.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # every (U, V) pair
-        U = np.repeat(uv[:, 0], 64).reshape(2048, 2048)  # each pair 64 times: 64 x 4 luma values
-        V = np.repeat(uv[:, 1], 64).reshape(2048, 2048)
-        quarter = np.tile(np.arange(64, dtype=np.uint8), 65536).reshape(2048, 2048)
-        Y = np.empty((4096, 4096), np.uint8)
-        for dy in (0, 1):
-            for dx in (0, 1):
-                Y[dy::2, dx::2] = 4 * quarter + 2 * dy + dx
-        frame = av.VideoFrame(4096, 4096, "yuv420p")
-        frame.colorspace, frame.color_range = key
-        for plane, values in zip(frame.planes, (Y, U, V)):
-            buf = np.zeros((plane.height, plane.line_size), np.uint8)
-            buf[:, :values.shape[1]] = values
-            plane.update(buf.tobytes())
-        rgb = frame.to_ndarray(format="rgb24")
-        Uf = np.repeat(np.repeat(U, 2, 0), 2, 1)
-        Vf = np.repeat(np.repeat(V, 2, 0), 2, 1)
-        lut_r = np.zeros(65536, np.uint8)
-        lut_b = np.zeros(65536, np.uint8)
-        lut_r[Y.astype(np.int64) * 256 + Vf] = rgb[..., 0]
-        lut_b[Y.astype(np.int64) * 256 + Uf] = rgb[..., 2]
-        g = np.zeros((65536, 256), np.uint8)  # (U, V) -> G over Y
-        g[Uf.astype(np.int64) * 256 + Vf, Y] = rgb[..., 1]
-        shapes, g_class = np.unique(g, axis=0, return_inverse=True)
-        _RGB_TABLES[key] = (lut_r, lut_b, g_class.reshape(-1).astype(np.int32),
-                            np.ascontiguousarray(shapes).reshape(-1))
+    tables = _RGB_TABLES.get(key)
+    if tables is not None:
+        return tables
+    with _TABLES_LOCK:
+        if key not in _RGB_TABLES:
+            _RGB_TABLES[key] = _read_rgb_tables(key)
     return _RGB_TABLES[key]
+
+
+def _read_rgb_tables(key: tuple) -> tuple:
+    u = np.arange(256, dtype=np.uint8)
+    uv = np.stack(np.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # every (U, V) pair
+    U = np.repeat(uv[:, 0], 64).reshape(2048, 2048)  # each pair 64 times: 64 x 4 luma values
+    V = np.repeat(uv[:, 1], 64).reshape(2048, 2048)
+    quarter = np.tile(np.arange(64, dtype=np.uint8), 65536).reshape(2048, 2048)
+    Y = np.empty((4096, 4096), np.uint8)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            Y[dy::2, dx::2] = 4 * quarter + 2 * dy + dx
+    frame = av.VideoFrame(4096, 4096, "yuv420p")
+    frame.colorspace, frame.color_range = key
+    for plane, values in zip(frame.planes, (Y, U, V)):
+        buf = np.zeros((plane.height, plane.line_size), np.uint8)
+        buf[:, :values.shape[1]] = values
+        plane.update(buf.tobytes())
+    rgb = frame.to_ndarray(format="rgb24")
+    Uf = np.repeat(np.repeat(U, 2, 0), 2, 1)
+    Vf = np.repeat(np.repeat(V, 2, 0), 2, 1)
+    lut_r = np.zeros(65536, np.uint8)
+    lut_b = np.zeros(65536, np.uint8)
+    lut_r[Y.astype(np.int64) * 256 + Vf] = rgb[..., 0]
+    lut_b[Y.astype(np.int64) * 256 + Uf] = rgb[..., 2]
+    g = np.zeros((65536, 256), np.uint8)  # (U, V) -> G over Y
+    g[Uf.astype(np.int64) * 256 + Vf, Y] = rgb[..., 1]
+    shapes, g_class = np.unique(g, axis=0, return_inverse=True)
+    return lut_r, lut_b, g_class.reshape(-1).astype(np.int32), np.ascontiguousarray(shapes).reshape(-1)
 
 
 _DEPTH_TABLES: Dict[str, np.ndarray] = {}
@@ -74,19 +86,27 @@ def gray16_table(pix_fmt: str = "yuv420p10le") -> np.ndarray:
     (2**bits entries: 1,024 for 10-bit, 4,096 for 12-bit, 65,536 for gray16le): the conversion
     depends on the code alone, so one frame holding every code reproduces FFmpeg's conversion
     exactly, limited-range scaling included."""
-    if pix_fmt not in _DEPTH_TABLES:
-        bits = luma_bits(pix_fmt)
-        n = 1 << bits
-        W = 256 if n >= 1 << 14 else 64
-        frame = av.VideoFrame(W, n // W, pix_fmt)
-        dtype = np.uint16 if bits > 8 else np.uint8
-        width = frame.planes[0].line_size // np.dtype(dtype).itemsize
-        y = np.zeros((n // W, width), dtype=dtype)
-        y[:, :W] = np.arange(n, dtype=dtype).reshape(n // W, W)
-        frame.planes[0].update(y.tobytes())
-        for p in frame.planes[1:]:
-            p.update(np.full(p.buffer_size // np.dtype(dtype).itemsize, n // 2, dtype=dtype).tobytes())
-        gray = frame.reformat(format="gray16le")
-        gw = gray.planes[0].line_size // 2
-        _DEPTH_TABLES[pix_fmt] = np.frombuffer(gray.planes[0], np.uint16).reshape(-1, gw)[:, :W].reshape(-1).copy()
+    table = _DEPTH_TABLES.get(pix_fmt)
+    if table is not None:
+        return table
+    with _TABLES_LOCK:
+        if pix_fmt not in _DEPTH_TABLES:
+            _DEPTH_TABLES[pix_fmt] = _read_gray16_table(pix_fmt)
     return _DEPTH_TABLES[pix_fmt]
+
+
+def _read_gray16_table(pix_fmt: str) -> np.ndarray:
+    bits = luma_bits(pix_fmt)
+    n = 1 << bits
+    W = 256 if n >= 1 << 14 else 64
+    frame = av.VideoFrame(W, n // W, pix_fmt)
+    dtype = np.uint16 if bits > 8 else np.uint8
+    width = frame.planes[0].line_size // np.dtype(dtype).itemsize
+    y = np.zeros((n // W, width), dtype=dtype)
+    y[:, :W] = np.arange(n, dtype=dtype).reshape(n // W, W)
+    frame.planes[0].update(y.tobytes())
+    for p in frame.planes[1:]:
+        p.update(np.full(p.buffer_size // np.dtype(dtype).itemsize, n // 2, dtype=dtype).tobytes())
+    gray = frame.reformat(format="gray16le")
+    gw = gray.planes[0].line_size // 2
+    return np.frombuffer(gray.planes[0], np.uint16).reshape(-1, gw)[:, :W].reshape(-1).copy()
