@@ -44,6 +44,32 @@ def test_tables_equal_swscale_on_random_frames(rng, H, W):
     assert len(lut_g) // 256 < 1024  # G over Y takes few shapes: the tables stay in cache
 
 
+def test_unique_rows_finds_each_distinct_row_once(rng, monkeypatch):
+    from warp_obs.behavior.video import tables
+
+    base = rng.integers(0, 256, (37, 256), dtype=np.uint8)
+    base[5] = base[9]  # a duplicate among the distinct rows too
+    rows = base[rng.integers(0, 37, 5000)]
+    shapes, inverse = tables._unique_rows(rows)
+    assert np.array_equal(shapes[inverse], rows)
+    assert len(shapes) == len(np.unique(rows, axis=0)) == len({r.tobytes() for r in shapes})
+    # every row hashed alike: the check sees rows that differ under one hash, and sorts the rows
+    constant = np.zeros(len(rows), np.uint64)
+    real_unique = np.unique
+    calls = []
+
+    def unique(a, *args, **kw):
+        calls.append(kw.get("axis"))
+        if len(calls) == 1:  # the hash's unique: one class for all rows
+            return real_unique(constant, *args, **kw)
+        return real_unique(a, *args, **kw)
+
+    monkeypatch.setattr(tables.np, "unique", unique)
+    shapes, inverse = tables._unique_rows(rows)
+    assert calls == [None, 0]
+    assert np.array_equal(shapes[inverse.reshape(-1)], rows) and len(shapes) == len(real_unique(rows, axis=0))
+
+
 def test_yuv_kernel_converts_picked_planes_and_passes_rgb_frames_through(rng, device):
     lut_r, lut_b, g_class, lut_g = yuv_rgb_tables()
     luts = [tb.as_warp(torch.from_numpy(t).to(device)) for t in (lut_r, lut_b, g_class, lut_g)]

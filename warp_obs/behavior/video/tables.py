@@ -58,8 +58,25 @@ def _read_rgb_tables(key: tuple) -> tuple:
     lut_b[Y.astype(np.int64) * 256 + Uf] = rgb[..., 2]
     g = np.zeros((65536, 256), np.uint8)  # (U, V) -> G over Y
     g[Uf.astype(np.int64) * 256 + Vf, Y] = rgb[..., 1]
-    shapes, g_class = np.unique(g, axis=0, return_inverse=True)
-    return lut_r, lut_b, g_class.reshape(-1).astype(np.int32), np.ascontiguousarray(shapes).reshape(-1)
+    shapes, g_class = _unique_rows(g)
+    return lut_r, lut_b, g_class.astype(np.int32), np.ascontiguousarray(shapes).reshape(-1)
+
+
+def _unique_rows(rows: np.ndarray) -> tuple:
+    """The distinct rows of a uint8 matrix and each row's index among them. A 64-bit hash a row
+    is sorted instead of the rows themselves (``np.unique(axis=0)`` sorts 256-byte records, about
+    twenty times slower), and checked: equal hashes must be equal rows."""
+    words = np.ascontiguousarray(rows).view(np.uint64)
+    h = np.zeros(len(rows), np.uint64)
+    with np.errstate(over="ignore"):
+        for k in range(words.shape[1]):
+            h = (h ^ words[:, k]) * np.uint64(0x100000001B3)
+            h ^= h >> np.uint64(29)
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    shapes = rows[first]
+    if not np.array_equal(shapes[inverse.reshape(-1)], rows):  # a collision: sort the rows themselves
+        shapes, inverse = np.unique(rows, axis=0, return_inverse=True)
+    return shapes, inverse.reshape(-1)
 
 
 _DEPTH_TABLES: Dict[str, np.ndarray] = {}
