@@ -111,8 +111,11 @@ def main(argv=None) -> list:
                     f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed}; {cores:.1f} CPUs busy"
                     f"{'; ' + load.text() if dev.type == 'cuda' else ''} | {dev} ({name})")
             if a.record is not None:
+                # a copied episode's style is its own, not this command's --detail / --preset
+                style = (dict(source_episode=a.source_episode) if a.source_episode is not None
+                         else dict(detail=a.detail, preset=a.preset))
                 params = dict(episodes=a.episodes, frames=frames, workers=auto_k if k == "auto" else int(k),
-                              decoder=decoder, detail=a.detail, preset=a.preset)
+                              decoder=decoder, **style)
                 record("cli workers", params, frames / t_ref if t_ref else None, r["rate"], unit="frames/s",
                        path=record_path(a.record), reference_name="the seed's path, one episode" if t_ref else None,
                        device=dev, extra=dict(cpus_busy=cores, **(load.summary() or {})))

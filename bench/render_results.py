@@ -48,7 +48,7 @@ HEADLINE = [
     ("FPS, 500 fused frames x 61,200 -> 4,096", "fps", {"clouds": 500, "cloud": "fused R1Pro frames"}),
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
-    ("`warp-obs pcd`, 16 textured episodes, 8 at once", "cli workers", {"episodes": 16, "workers": 8}),
+    ("`warp-obs pcd`, 32 textured episodes, 8 at once", "cli workers", {"episodes": 32, "workers": 8}),
     ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
 ]
 

@@ -297,8 +297,17 @@ def test_a_job_that_cannot_decode_on_nvdec_gives_each_episode_a_process(long_dat
 def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
     from warp_obs.behavior.workers import job_decoder, worker_decoder, worker_kwargs
 
-    # the CLI's default, auto: CPU decoding (the faster job measured); a named decoder is kept
+    # the CLI's default, auto: CPU decoding where NVDEC cannot decode or the job fails corrupt
+    # streams (NVDEC conceals damage inside a frame); a named decoder is kept
     assert [job_decoder(d) for d in ("auto", "cpu", "nvdec", "mixed")] == ["cpu", "cpu", "nvdec", "mixed"]
+    assert job_decoder("auto", "warn", "cpu") == "cpu"  # no NVDEC on a CPU device
+    assert job_decoder("nvdec", "warn", "cpu") == "nvdec"  # the CLI says why it decodes on the CPU
+    import warp_obs.behavior.workers as workers
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(workers, "nvdec_refusal", lambda device=None: None)  # a GPU node with PyNvVideoCodec
+        assert job_decoder("auto", "warn", "cuda") == "nvdec"
+        assert job_decoder("auto", "raise", "cuda") == "cpu"
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         job_decoder("gpu")
     assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]

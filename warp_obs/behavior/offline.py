@@ -298,8 +298,9 @@ def rgbd_vid_to_pcd(
     depth videos on the GPU's video engines (PyNvVideoCodec, the ``[nvdec]`` extra) when
     ``device`` is CUDA and the hardware opens the stream (frames stay in GPU memory; Warp kernels
     convert them exactly as the CPU path does), and on the CPU otherwise, with a one-line notice;
-    on the GPU nodes measured the slower of the two (docs/design/gpu-decoding.md), so CPU
-    decoding is the default. ``timing=True`` splits the time by step;
+    for one episode at a time the slower of the two on the GPU nodes measured, and blind to
+    damage inside a frame, so CPU decoding is the default here (many episodes at once in one
+    process, the CLI's NVDEC job, is the faster: docs/design/gpu-decoding.md). ``timing=True`` splits the time by step;
     on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
     by default. ``claim`` (``claims.try_claim(output)``, held by the caller as
     ``convert_episode`` does) is checked after every batch and before the rename: when another

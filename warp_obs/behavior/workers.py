@@ -176,13 +176,15 @@ def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
     return dict(kwargs, decoder=worker_decoder(kwargs["decoder"], index, workers))
 
 
-def job_decoder(decoder: str) -> str:
-    """The CLI's ``--decoder``, ``"auto"`` made concrete: CPU decoding, the faster job end to
-    end on every GPU node measured (the NVDEC job converts a GPU's episodes in one process, whose
-    decoders alone outrun CPU decoding, but whose job is not yet faster:
-    docs/design/gpu-decoding.md); a named decoder is checked and kept."""
+def job_decoder(decoder: str, on_corrupt: str = "raise", device=None) -> str:
+    """The CLI's ``--decoder``, ``"auto"`` made concrete: NVDEC (a GPU's episodes in one process)
+    where ``device`` can decode on it and the job converts corrupt streams (``on_corrupt="warn"``),
+    since that job measured faster end to end than CPU decoding on the GPU nodes measured; CPU
+    decoding otherwise: on a CPU node, without PyNvVideoCodec, and for ``on_corrupt="raise"`` (the
+    default), because NVDEC conceals damage inside a frame and only CPU decoding can fail an
+    episode for it (docs/design/gpu-decoding.md). A named decoder is checked and kept."""
     if decoder == "auto":
-        return "cpu"
+        return "nvdec" if on_corrupt == "warn" and nvdec_refusal(device) is None else "cpu"
     worker_decoder(decoder, 0, 1)  # the choice checked
     return decoder
 
