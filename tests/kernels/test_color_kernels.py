@@ -193,3 +193,28 @@ def test_nvdec_request_falls_back_with_one_notice(episode, capsys):
     assert len(err) == 1 and "observation.images.rgb.head on the CPU (device cpu is not CUDA)" in err[0]
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec"):
         wo.RGBVideoLoader(path=ep.paths["rgb.head"], decoder="gpu", **kw)
+
+
+def test_tables_are_read_once_while_other_threads_wait(monkeypatch):
+    # a worker's episode threads open their rgb loaders at once: one reads the table, the rest wait
+    import threading
+    import time
+
+    from warp_obs.behavior.video import tables
+
+    calls = []
+
+    def read(key):
+        calls.append(key)
+        time.sleep(0.2)
+        return ("tables", key)
+
+    monkeypatch.setattr(tables, "_RGB_TABLES", {})
+    monkeypatch.setattr(tables, "_read_rgb_tables", read)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(tables.yuv_rgb_tables(1, 0))) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [(1, 0)] and got == [("tables", (1, 0))] * 6

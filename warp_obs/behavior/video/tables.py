@@ -23,14 +23,18 @@ def yuv_rgb_tables(colorspace: int = 2, color_range: int = 0) -> tuple:
     colorspace and colour range: (R[Y * 256 + V], B[Y * 256 + U], class[U * 256 + V],
     G[class * 256 + Y]). Read off one conversion of a 4096 x 4096 frame that holds every
     (Y, U, V), once per process and colour setting."""
-    key = (int(colorspace), int(color_range))
-    tables = _RGB_TABLES.get(key)
-    if tables is not None:
-        return tables
-    with _TABLES_LOCK:
-        if key not in _RGB_TABLES:
-            _RGB_TABLES[key] = _read_rgb_tables(key)
-    return _RGB_TABLES[key]
+    return _once(_RGB_TABLES, (int(colorspace), int(color_range)), _read_rgb_tables)
+
+
+def _once(cache: dict, key, read):
+    """``cache[key]``, made by ``read(key)`` in one thread while any other asking waits."""
+    value = cache.get(key)
+    if value is None:
+        with _TABLES_LOCK:
+            value = cache.get(key)
+            if value is None:
+                value = cache[key] = read(key)
+    return value
 
 
 def _read_rgb_tables(key: tuple) -> tuple:
@@ -103,13 +107,7 @@ def gray16_table(pix_fmt: str = "yuv420p10le") -> np.ndarray:
     (2**bits entries: 1,024 for 10-bit, 4,096 for 12-bit, 65,536 for gray16le): the conversion
     depends on the code alone, so one frame holding every code reproduces FFmpeg's conversion
     exactly, limited-range scaling included."""
-    table = _DEPTH_TABLES.get(pix_fmt)
-    if table is not None:
-        return table
-    with _TABLES_LOCK:
-        if pix_fmt not in _DEPTH_TABLES:
-            _DEPTH_TABLES[pix_fmt] = _read_gray16_table(pix_fmt)
-    return _DEPTH_TABLES[pix_fmt]
+    return _once(_DEPTH_TABLES, pix_fmt, _read_gray16_table)
 
 
 def _read_gray16_table(pix_fmt: str) -> np.ndarray:
