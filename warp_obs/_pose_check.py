@@ -71,11 +71,12 @@ def pose_check(poses: torch.Tensor, cameras: Sequence) -> Optional[Callable[[], 
                 _raise_bad_pose(poses, cameras)
 
         return check
+    caller = torch.cuda.current_stream(poses.device)
     ready = torch.cuda.Event()
-    ready.record(torch.cuda.current_stream(poses.device))
+    ready.record(caller)
 
     def check_cuda() -> None:
-        side = _check_stream(poses.device)
+        side = _check_stream(poses.device, caller)
         side.wait_event(ready)
         with torch.cuda.stream(side):
             ok = _depth_poses_ok(poses, cameras)
@@ -97,12 +98,15 @@ def _depth_poses_ok(poses: torch.Tensor, cameras: Sequence) -> torch.Tensor:
     return torch.stack([_poses_ok(poses[:, 7 * c.index:7 * c.index + 7]) for c in cameras]).all()
 
 
-def _check_stream(device: torch.device) -> "torch.cuda.Stream":
-    # high priority: the check's small kernels are dispatched ahead of the call's queued blocks
+def _check_stream(device: torch.device, caller: "torch.cuda.Stream") -> "torch.cuda.Stream":
+    # high priority: the check's small kernels are dispatched ahead of the call's queued blocks;
+    # one a caller's stream: callers on streams of their own (episodes in threads) never wait for
+    # each other's checks, queued behind each other's kernels
     index = device.index if device.index is not None else torch.cuda.current_device()
-    stream = _CHECK_STREAMS.get(index)
+    key = (index, caller.cuda_stream)
+    stream = _CHECK_STREAMS.get(key)
     if stream is None:
-        stream = _CHECK_STREAMS[index] = torch.cuda.Stream(device=index, priority=-1)
+        stream = _CHECK_STREAMS[key] = torch.cuda.Stream(device=index, priority=-1)
     return stream
 
 

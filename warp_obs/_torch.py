@@ -155,8 +155,9 @@ def wp_device(device: torch.device) -> str:
 class Kept:
     """At most ``size`` values by key, the least recently used dropped first."""
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, on_drop=None):
         self.size = size
+        self.on_drop = on_drop  # called with each value dropped
         self.items: "collections.OrderedDict" = collections.OrderedDict()
 
     def get(self, key, make):
@@ -166,7 +167,9 @@ class Kept:
         if value is None:
             value = self.items[key] = make()
             if len(self.items) > self.size:
-                self.items.popitem(last=False)
+                _, dropped = self.items.popitem(last=False)
+                if self.on_drop is not None:
+                    self.on_drop(dropped)
         else:
             self.items.move_to_end(key)
         return value
@@ -177,7 +180,14 @@ class Kept:
 
 # host arrays copied to a device, by value (intrinsics, id tables: the same every call of a
 # policy loop); read-only
-_HOST_COPIES = Kept(64)
+def _device_wide_sync(t: torch.Tensor) -> None:
+    # a dropped copy's block returns to the stream that made it, while other streams (episodes in
+    # threads) may still have reads of it queued: they finish first
+    if t.device.type == "cuda":
+        torch.cuda.synchronize(t.device)
+
+
+_HOST_COPIES = Kept(64, on_drop=_device_wide_sync)
 
 
 def device_copy(array: np.ndarray, device: torch.device, check=None) -> torch.Tensor:
@@ -224,13 +234,16 @@ def warp_stream(stream: "torch.cuda.Stream") -> wp.Stream:
 
 # CUDA ordinal -> its primary context (torch's and Warp's), retained once a process
 _CONTEXTS: dict = {}
-# CUDA ordinal -> streams of their own handed back for reuse (never destroyed: a process makes
-# only as many as it runs at once)
+# (CUDA ordinal, use) -> streams of their own handed back for reuse (never destroyed: a process
+# makes only as many as it runs at once). Kept apart by use: torch's caching allocator keeps the
+# blocks freed on a stream for that stream, so an episode's stream handed to a decoder (which
+# allocates nothing) would strand the episode's cached memory
 _FREE_STREAMS: dict = {}
+_STREAM_USE: dict = {}  # (ordinal, handle) -> the use it was made for
 # (ordinal, handle) -> the one Warp view of a stream of take_stream, kept as long as the stream:
 # a second view, once collected, would unregister the stream under the first
 _OWN_VIEWS: dict = {}
-_STREAMS_LOCK = threading.Lock()
+_STREAMS_LOCK = threading.RLock()  # give_stream may run in a collector's call inside take_stream
 
 
 def _driver():
@@ -256,16 +269,22 @@ def primary_context(index: int) -> int:
     return ctx
 
 
-def take_stream(device: torch.device) -> "torch.cuda.ExternalStream":
-    """A non-blocking CUDA stream on ``device`` that no other holder uses until ``give_stream``.
+STREAM_USES = ("episode", "decoder")
+
+
+def take_stream(device: torch.device, use: str = "episode") -> "torch.cuda.ExternalStream":
+    """A non-blocking CUDA stream on ``device`` that no other holder uses until ``give_stream``;
+    ``use`` (``STREAM_USES``) keeps streams of different uses apart.
 
     torch's own streams come from a small pool shared round robin by every caller, and its
     default stream is the legacy one that every blocking stream synchronises with: work of
     independent holders (episodes in threads, NVDEC decoders) on either would wait on each
     other's."""
+    if use not in STREAM_USES:
+        raise ValueError(f"use: expected one of {', '.join(map(repr, STREAM_USES))}, got {use!r}")
     index = device.index if device.index is not None else torch.cuda.current_device()
     with _STREAMS_LOCK:
-        free = _FREE_STREAMS.setdefault(index, [])
+        free = _FREE_STREAMS.setdefault((index, use), [])
         if free:
             return free.pop()
     _init()
@@ -277,7 +296,9 @@ def take_stream(device: torch.device) -> "torch.cuda.ExternalStream":
     finally:
         cuda.cuCtxPopCurrent_v2(ctypes.byref(popped))
     stream = torch.cuda.ExternalStream(int(handle.value), device=torch.device("cuda", index))
-    _OWN_VIEWS[(index, stream.cuda_stream)] = wp.stream_from_torch(stream)
+    with _STREAMS_LOCK:
+        _OWN_VIEWS[(index, stream.cuda_stream)] = wp.stream_from_torch(stream)
+        _STREAM_USE[(index, stream.cuda_stream)] = use
     return stream
 
 
@@ -285,7 +306,8 @@ def give_stream(stream: "torch.cuda.ExternalStream") -> None:
     """Hand back a stream of ``take_stream`` once the holder's work is queued on it (a later
     holder's work follows it)."""
     with _STREAMS_LOCK:
-        _FREE_STREAMS.setdefault(stream.device_index, []).append(stream)
+        key = (stream.device_index, stream.cuda_stream)
+        _FREE_STREAMS.setdefault((key[0], _STREAM_USE[key]), []).append(stream)
 
 
 @contextlib.contextmanager
@@ -296,7 +318,7 @@ def stream_of_its_own(device: torch.device):
     if device.type != "cuda":
         yield None
         return
-    stream = take_stream(device)
+    stream = take_stream(device, "episode")
     try:
         with torch.cuda.stream(stream):
             yield stream

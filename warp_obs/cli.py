@@ -293,8 +293,13 @@ def _pcd(args) -> int:
         per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
         return max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
 
+    # auto's NVDEC job runs a GPU's episodes at once in one process (a Ray task converts one)
+    nvdec_at_once = 1
+    if args.decoder == "auto" and on_cuda and args.ray is None:
+        nvdec_at_once = -(-workers_for("nvdec") // max(1, len(gpus)))
+    decoder = job_decoder(args.decoder, args.on_corrupt, (dev if dev is not None else "cuda") if on_cuda else "cpu",
+                          nvdec_at_once)
     # a GPU decoder asked for where there is none: CPU decoding's workers, after one line saying why
-    decoder = job_decoder(args.decoder, args.on_corrupt, (dev if dev is not None else "cuda") if on_cuda else "cpu")
     if decoder in ("nvdec", "mixed") and args.ray is None:
         refusal = nvdec_refusal(dev if dev is not None else "cuda") if on_cuda else "the device is not CUDA"
         if refusal is not None:
@@ -466,9 +471,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "a GPU's episodes in one process, K at once; mixed: that, and CPU-decoding workers "
                         "beside it for the CPUs it leaves (Ray: every other episode on NVDEC); either one "
                         "decodes on the CPU, with a notice, where the device is not CUDA or PyNvVideoCodec "
-                        "is missing; default auto: nvdec where it can decode and --on-corrupt is warn (the "
-                        "faster job end to end on the GPU nodes measured), else cpu (only CPU decoding "
-                        "detects damage inside a frame, which --on-corrupt raise fails the episode for)")
+                        "is missing; default auto: nvdec on CUDA with PyNvVideoCodec, for --on-corrupt warn "
+                        "and several episodes at once (the faster job end to end on the GPU nodes measured), "
+                        "else cpu (only CPU decoding detects damage inside a frame, which --on-corrupt raise "
+                        "fails the episode for)")
     p.add_argument("--seed", type=_non_negative, default=None,
                    help="random sampling seed (default: drawn per run); the same seed gives the same clouds")
     p.add_argument("--on-corrupt", choices=("raise", "warn"), default="raise",

@@ -71,6 +71,9 @@ class _Loader(NvdecIteration):
     def _hw_caller_waits(self):
         pass
 
+    def _hw_used_on_decoder(self, t):
+        pass
+
     def _stream_index(self, pts):
         return None if pts is None else pts // STEP
 

@@ -308,6 +308,7 @@ def test_mixed_puts_every_other_worker_on_nvdec(long_data, capfd):
         mp.setattr(workers, "nvdec_refusal", lambda device=None: None)  # a GPU node with PyNvVideoCodec
         assert job_decoder("auto", "warn", "cuda") == "nvdec"
         assert job_decoder("auto", "raise", "cuda") == "cpu"
+        assert job_decoder("auto", "warn", "cuda", at_once=1) == "cpu"  # one episode at a time (a Ray task)
     with pytest.raises(ValueError, match="decoder: expected one of cpu, nvdec, mixed, got 'gpu'"):
         job_decoder("gpu")
     assert [worker_decoder("mixed", i, 8) for i in range(4)] == ["nvdec", "cpu", "nvdec", "cpu"]

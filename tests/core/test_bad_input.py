@@ -183,3 +183,10 @@ def test_num_points_past_the_kernels_reach_raises(num_points):
 def test_num_points_not_a_count_raises(num_points):
     with pytest.raises(ValueError, match=r"num_points: expected a positive integer"):
         wo.downsample_pcd(torch.rand(1, 16, 6), num_points)
+
+
+def test_take_stream_names_the_uses_it_takes():
+    from warp_obs import _torch as tb
+
+    with pytest.raises(ValueError, match=r"use: expected one of 'episode', 'decoder', got 'kernels'"):
+        tb.take_stream(torch.device("cuda"), "kernels")

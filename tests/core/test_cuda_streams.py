@@ -142,5 +142,10 @@ def test_streams_of_their_own_are_unshared_non_blocking_and_reused():
     with tb.stream_of_its_own(dev) as s:
         assert s is b and torch.cuda.current_stream(dev).cuda_stream == b.cuda_stream
     assert tb.take_stream(dev) is b
+    d = tb.take_stream(dev, "decoder")  # decoders' streams apart from episodes' (their cached blocks)
+    assert d.cuda_stream not in (a.cuda_stream, b.cuda_stream)
+    tb.give_stream(d)
     tb.give_stream(a)
     tb.give_stream(b)
+    assert tb.take_stream(dev, "decoder") is d
+    tb.give_stream(d)

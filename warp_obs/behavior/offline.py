@@ -301,7 +301,7 @@ def rgbd_vid_to_pcd(
     for one episode at a time the slower of the two on the GPU nodes measured, and blind to
     damage inside a frame, so CPU decoding is the default here (many episodes at once in one
     process, the CLI's NVDEC job, is the faster: docs/design/gpu-decoding.md). ``timing=True`` splits the time by step;
-    on CUDA that synchronises the device twice a batch, which costs some overlap, so it is off
+    on CUDA that synchronises the episode's stream twice a batch, which costs some overlap, so it is off
     by default. ``claim`` (``claims.try_claim(output)``, held by the caller as
     ``convert_episode`` does) is checked after every batch and before the rename: when another
     worker has taken it over, the episode stops with ``claims.ClaimLost``, its temporary file

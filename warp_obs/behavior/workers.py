@@ -176,15 +176,18 @@ def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
     return dict(kwargs, decoder=worker_decoder(kwargs["decoder"], index, workers))
 
 
-def job_decoder(decoder: str, on_corrupt: str = "raise", device=None) -> str:
+def job_decoder(decoder: str, on_corrupt: str = "raise", device=None, at_once: int = 2) -> str:
     """The CLI's ``--decoder``, ``"auto"`` made concrete: NVDEC (a GPU's episodes in one process)
-    where ``device`` can decode on it and the job converts corrupt streams (``on_corrupt="warn"``),
-    since that job measured faster end to end than CPU decoding on the GPU nodes measured; CPU
-    decoding otherwise: on a CPU node, without PyNvVideoCodec, and for ``on_corrupt="raise"`` (the
-    default), because NVDEC conceals damage inside a frame and only CPU decoding can fail an
-    episode for it (docs/design/gpu-decoding.md). A named decoder is checked and kept."""
+    where ``device`` is CUDA with PyNvVideoCodec, the job converts corrupt streams
+    (``on_corrupt="warn"``) and runs episodes ``at_once`` a GPU (more than one): that job measured
+    faster end to end than CPU decoding on the GPU nodes measured. CPU decoding otherwise: on a CPU
+    node, without PyNvVideoCodec, one episode at a time (a Ray task's, a one-episode job: there
+    CPU decoding measured faster), and for ``on_corrupt="raise"`` (the default), because NVDEC
+    conceals damage inside a frame and only CPU decoding can fail an episode for it
+    (docs/design/gpu-decoding.md). A named decoder is checked and kept."""
     if decoder == "auto":
-        return "nvdec" if on_corrupt == "warn" and nvdec_refusal(device) is None else "cpu"
+        use = on_corrupt == "warn" and at_once > 1 and nvdec_refusal(device) is None
+        return "nvdec" if use else "cpu"
     worker_decoder(decoder, 0, 1)  # the choice checked
     return decoder
 

@@ -116,14 +116,14 @@ class NvdecVideo:
                 self._decoder, self.stream, self.wp_stream = idle.pop()
                 try:
                     self._decoder.reconfigure_decoder(path, int(start_frame))
-                except Exception:
+                except BaseException:
                     self._end()
                     raise
                 return
             with torch.cuda.device(self.device):
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 # a stream no other video or episode shares
-                self.stream = taken = tb.take_stream(self.device)
+                self.stream = taken = tb.take_stream(self.device, "decoder")
                 self.wp_stream = tb.warp_stream(self.stream)
                 self._decoder = nvc.ThreadedDecoder(path, BUFFER_FRAMES, gpu_id=index,
                                                     cuda_context=tb.primary_context(index),
@@ -131,10 +131,12 @@ class NvdecVideo:
                                                     decoder_cache_size=1,
                                                     output_color_type=nvc.OutputColorType.NATIVE,
                                                     start_frame=int(start_frame))
-        except Exception as exc:  # the binding's errors are bare Exceptions
+        except BaseException as exc:  # the binding's errors are bare Exceptions
             if taken is not None and self._decoder is None:  # made no decoder: the stream goes back
                 tb.give_stream(taken)
             self._decoder = None
+            if not isinstance(exc, Exception):  # an interrupt
+                raise
             raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
 
     def take(self, n: int) -> list:
@@ -170,11 +172,9 @@ class NvdecVideo:
 
     def _end(self) -> None:
         decoder, self._decoder = self._decoder, None
-        try:
-            decoder.end()
-        finally:
-            self.stream.synchronize()
-            tb.give_stream(self.stream)
+        decoder.end()  # a decoder that fails to end may still use its stream: not handed back then
+        self.stream.synchronize()
+        tb.give_stream(self.stream)
 
 
 def frame_planes(frames: Sequence, planes: int, height: int, row_bytes: int, path: str) -> Tuple[List[List[int]], int]:
@@ -246,6 +246,9 @@ class NvdecIteration:
     def _hw_caller_waits(self) -> None:
         torch.cuda.current_stream(self.device).wait_stream(self._nv.stream)
 
+    def _hw_used_on_decoder(self, t: torch.Tensor) -> None:
+        t.record_stream(self._nv.stream)
+
     def _hw_buffer(self, n: int) -> torch.Tensor:
         """n frames' memory from the caller's stream, written by the decoder's after the caller's
         work queued so far (the memory may be a block the caller has just freed)."""
@@ -289,6 +292,8 @@ class NvdecIteration:
             if n:
                 with self._hw_on_decoder():
                     buf[:n].copy_(self._hw_buf[:n])
+                # the old buffer's block, freed below, waits for that copy before its next use
+                self._hw_used_on_decoder(self._hw_buf)
             self._hw_buf = buf
 
     def _hw_step(self) -> bool:
