@@ -36,6 +36,7 @@ def drain_episode(folder: str, episode: int, device: torch.device, decoder: str)
     takes them; the video frames converted."""
     import contextlib
 
+    from warp_obs import _torch as tb
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import _next_batch, _open_loaders, parquet_rows
     from warp_obs.constants import ROBOT_CAMERA_NAMES
@@ -44,8 +45,6 @@ def drain_episode(folder: str, episode: int, device: torch.device, decoder: str)
     paths = EpisodePaths.of(folder, 0, episode, cams)
     frames = parquet_rows(paths.parquet)
     batch = 500
-    from warp_obs import _torch as tb
-
     with contextlib.ExitStack() as stack:
         stack.enter_context(tb.stream_of_its_own(device))  # as rgbd_vid_to_pcd: synchronised at the end
         loaders, _ = _open_loaders(stack, paths, cams, 4, batch, frames, device, decoder)

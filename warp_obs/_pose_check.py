@@ -102,7 +102,7 @@ def _check_stream(device: torch.device, caller: "torch.cuda.Stream") -> "torch.c
     # high priority: the check's small kernels are dispatched ahead of the call's queued blocks;
     # one a caller's stream: callers on streams of their own (episodes in threads) never wait for
     # each other's checks, queued behind each other's kernels
-    index = device.index if device.index is not None else torch.cuda.current_device()
+    index = tb.cuda_index(device)
     key = (index, caller.cuda_stream)
     stream = _CHECK_STREAMS.get(key)
     if stream is None:

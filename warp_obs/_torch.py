@@ -132,6 +132,11 @@ def _init_capturing_fd2() -> list:
     return lines
 
 
+def cuda_index(device: torch.device) -> int:
+    """The ordinal of a CUDA device (torch's current one for a bare ``"cuda"``)."""
+    return device.index if device.index is not None else torch.cuda.current_device()
+
+
 def wp_device(device: torch.device) -> str:
     """Warp device string for a torch device (``"cpu"`` or ``"cuda:N"``)."""
     _init()
@@ -147,8 +152,7 @@ def wp_device(device: torch.device) -> str:
             raise RuntimeError(f"warp-obs got tensors on {device}, but Warp cannot run on CUDA here"
                                f"{f' ({_no_cuda_note})' if _no_cuda_note else ''}: use CPU tensors or fix "
                                f"the NVIDIA driver install")
-        index = device.index if device.index is not None else torch.cuda.current_device()
-        return f"cuda:{index}"
+        return f"cuda:{cuda_index(device)}"
     raise ValueError(f"device {device} is not supported: warp-obs runs on CPU and CUDA tensors")
 
 
@@ -178,8 +182,6 @@ class Kept:
         return len(self.items)
 
 
-# host arrays copied to a device, by value (intrinsics, id tables: the same every call of a
-# policy loop); read-only
 def _device_wide_sync(t: torch.Tensor) -> None:
     # a dropped copy's block returns to the stream that made it, while other streams (episodes in
     # threads) may still have reads of it queued: they finish first
@@ -187,6 +189,8 @@ def _device_wide_sync(t: torch.Tensor) -> None:
         torch.cuda.synchronize(t.device)
 
 
+# host arrays copied to a device, by value (intrinsics, id tables: the same every call of a
+# policy loop); read-only
 _HOST_COPIES = Kept(64, on_drop=_device_wide_sync)
 
 
@@ -282,7 +286,7 @@ def take_stream(device: torch.device, use: str = "episode") -> "torch.cuda.Exter
     other's."""
     if use not in STREAM_USES:
         raise ValueError(f"use: expected one of {', '.join(map(repr, STREAM_USES))}, got {use!r}")
-    index = device.index if device.index is not None else torch.cuda.current_device()
+    index = cuda_index(device)
     with _STREAMS_LOCK:
         free = _FREE_STREAMS.setdefault((index, use), [])
         if free:

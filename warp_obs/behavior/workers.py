@@ -383,15 +383,15 @@ class EpisodeWorkers:
         todo, events = ctx.Queue(), ctx.Queue()
         for ep in episodes:
             todo.put(ep)
-        for _, at_once, _ in plan:
-            for _ in range(at_once):  # one end mark an episode thread
+        for _, threads_k, _ in plan:
+            for _ in range(threads_k):  # one end mark an episode thread
                 todo.put(None)
         threads = max(1, node_cpus() // k)
         procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                              args=(i, self.data_folder, self.task_id, todo, events,
-                                   dict(self.kwargs, decoder=decoder) if "decoder" in self.kwargs else self.kwargs,
-                                   threads, os.getpid(), at_once))
-                 for i, (decoder, at_once, _) in enumerate(plan)]
+                                   dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs,
+                                   threads, os.getpid(), threads_k))
+                 for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
 
         def handle(kind: str, i: int, payload) -> None:

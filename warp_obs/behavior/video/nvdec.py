@@ -36,10 +36,6 @@ def _notice_once(line: str, key: Optional[str] = None) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
-def cuda_index(device: torch.device) -> int:
-    return device.index if device.index is not None else torch.cuda.current_device()
-
-
 def _binding():
     import PyNvVideoCodec as nvc  # the [nvdec] extra
 
@@ -103,7 +99,7 @@ class NvdecVideo:
 
     def __init__(self, path: str, device: torch.device, start_frame: int = 0, kind: Optional[tuple] = None):
         nvc = _binding()
-        index = cuda_index(device)
+        index = tb.cuda_index(device)
         self.path = path
         self.device = torch.device("cuda", index)
         self._key = None if kind is None else (index, *kind)
