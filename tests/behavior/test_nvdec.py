@@ -1,5 +1,5 @@
-"""CUDA only: the NVDEC path (PyAV's CUDA hwaccel, frames kept in GPU memory, converted by the
-plane kernels) gives the CPU path's batches bit for bit, for rgb and depth."""
+"""CUDA only: the NVDEC path (PyNvVideoCodec's threaded decoders, frames kept in GPU memory,
+converted by the plane kernels) gives the CPU path's batches bit for bit, for rgb and depth."""
 
 import pytest
 import torch
@@ -52,3 +52,55 @@ def test_nvdec_from_a_later_frame_twice(episode):
     for _ in range(2):
         assert torch.equal(torch.cat(list(hw)), want)
 
+
+
+def test_episodes_opening_at_once_make_their_decoders_in_turn(episode, monkeypatch):
+    # two threads each opening three videos at once: the decoders of one are all made (and each
+    # has decoded its first frame) before the other's first, and every frame still comes, in order
+    import threading
+
+    from warp_obs.behavior.video import nvdec
+
+    root, ep = episode
+    real, made = nvdec._binding(), []
+
+    class Binding:
+        OutputColorType = real.OutputColorType
+
+        @staticmethod
+        def ThreadedDecoder(*a, **k):
+            made.append(threading.current_thread().name)
+            return real.ThreadedDecoder(*a, **k)
+
+    monkeypatch.setattr(nvdec, "_binding", lambda: Binding)
+    paths = [ep.paths[f"{k}.{c}"] for k, c in (("rgb", "head"), ("depth", "head"), ("rgb", "left_wrist"))]
+    got, errors = {}, []
+
+    def episode_opens(name):
+        try:
+            with nvdec.decoders_in_turn():
+                videos = [nvdec.NvdecVideo(p, torch.device("cuda")) for p in paths]
+            stamps = []
+            for v in videos:
+                n = []
+                while True:
+                    frames = v.take(nvdec.FRAMES_A_LAUNCH)
+                    if not frames:
+                        break
+                    n.extend(nvdec.frame_pts(f) for f in frames)
+                v.close()
+                stamps.append(n)
+            got[name] = stamps
+        except Exception as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=episode_opens, args=(n,), name=n) for n in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors, errors
+    assert made in (["a"] * 3 + ["b"] * 3, ["b"] * 3 + ["a"] * 3)
+    for stamps in got.values():
+        assert [len(n) for n in stamps] == [ep.frames] * 3
+        assert all(n == sorted(n) for n in stamps)

@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import h5py
@@ -282,6 +283,78 @@ def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
     for t in threads:
         t.join(timeout=240)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:4])
+    assert _leftovers(long_data) == []
+
+
+def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_data, monkeypatch):
+    # a worker's threads decode as many episodes at once as its slots: an episode holds one from
+    # the opening of its videos to its last batch, and its writer's close runs without it, so
+    # another thread decodes meanwhile; a thread waiting for a slot stops when told to
+    import queue
+    import threading
+
+    import warp_obs.behavior.offline as offline
+    from warp_obs.behavior.workers import _convert_episodes
+
+    decoding, seen = threading.Semaphore(1), []
+
+    class Writer(offline.EpisodeWriter):
+        def __exit__(self, *exc):
+            seen.append(decoding._value)  # the slot is free again while the writer finishes
+            return super().__exit__(*exc)
+
+    monkeypatch.setattr(offline, "EpisodeWriter", Writer)
+    todo, events, stop = queue.Queue(), queue.Queue(), threading.Event()
+    for ep in (LONG[0], None):
+        todo.put(ep)
+    kwargs = dict(device="cpu", decoder="nvdec", batch_size=16)
+    _convert_episodes(0, 0, long_data, 0, todo, events, kwargs, None, stop, decoding)
+    assert seen == [1] and decoding._value == 1
+    assert episode_done(_out(long_data, LONG[0]), LONG[0], LONG_FRAMES, 4096)
+    # no slot free: the thread waits for one, and stops at the stop, its episode untouched
+    todo.put(LONG[1])
+    t = threading.Thread(target=_convert_episodes, daemon=True,
+                         args=(0, 0, long_data, 0, todo, events, kwargs, None, stop, threading.Semaphore(0)))
+    t.start()
+    time.sleep(0.5)
+    assert t.is_alive()
+    stop.set()
+    t.join(timeout=30)
+    assert not t.is_alive() and not os.path.exists(_out(long_data, LONG[1]))
+    assert _leftovers(long_data) == []
+
+
+def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, monkeypatch):
+    # the NVDEC worker of a one-GPU node is threads of the job's own process (no process start,
+    # no second import and CUDA context): every episode converted, none in a spawned worker,
+    # and an interrupt stops its threads with nothing left behind
+    import warp_obs.behavior.workers as workers
+
+    monkeypatch.setattr(workers, "nvdec_refusal", lambda device=None: None)  # a GPU node with PyNvVideoCodec
+    spawn = workers.mp.get_context("spawn")
+
+    class NoProcesses:
+        Queue = spawn.Queue
+
+        def Process(self, *a, **k):
+            raise AssertionError("a worker process was started")
+
+    monkeypatch.setattr(workers.mp, "get_context", lambda method: NoProcesses())
+    pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16)
+    s = pool.run(LONG[:3])
+    assert (s.done, s.failed) == (3, 0)
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:3])
+
+    class Stop(BaseException):
+        pass
+
+    def interrupt(result):
+        raise Stop()
+
+    pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16, overwrite=True)
+    with pytest.raises(Stop):
+        pool.run(LONG[3:], on_result=interrupt)
+    assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert _leftovers(long_data) == []
 
 

@@ -30,6 +30,7 @@ from .h5writer import EpisodeWriter, signals_held
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP, ON_CORRUPT
+from .video.nvdec import decoders_in_turn
 
 logger = logging.getLogger(__name__)
 
@@ -142,22 +143,25 @@ def _read_poses(parquet: str, n_cams: int, camera_names: Optional[List[str]] = N
 def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera_names, downsample_ratio,
                   batch_size, frames: int, dev: torch.device, decoder: str = "cpu", on_corrupt: str = "raise"):
     """Every camera's rgb and depth loader (closed by ``stack`` on every path), checked against
-    the parquet's frame count and the camera's resolution; and the scaled intrinsics."""
+    the parquet's frame count and the camera's resolution; and the scaled intrinsics. NVDEC
+    decoders the episode makes are made in the process's turn (``decoders_in_turn``)."""
     loaders, intrinsics = {}, {}
-    for cam_id, cam_name in robot_camera_names.items():
-        res, size = camera_resolution(cam_id), downsampled_size(cam_id, downsample_ratio)
-        intrinsics[cam_name] = torch.from_numpy(scaled_intrinsics(cam_id, downsample_ratio)).to(dev)
-        for key in VIDEO_KEYS:
-            path = paths.videos[(cam_id, key)]
-            loader = stack.enter_context(OBS_LOADER_MAP[key](
-                data_path=paths.root, task_id=0, demo_id="", camera_id=cam_id, path=path, output_size=size,
-                batch_size=batch_size, stride=batch_size, device=dev, decoder=decoder, on_corrupt=on_corrupt))
-            if (loader.stream.height, loader.stream.width) != tuple(res):
-                raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
-                                 f"got {loader.stream.height}x{loader.stream.width}")
-            if loader.stream.frames != frames:
-                raise ValueError(f"{path}: {loader.stream.frames} video frames, but {paths.parquet} has {frames} rows")
-            loaders[(cam_name, key)] = iter(loader)
+    with decoders_in_turn() if decoder == "nvdec" else contextlib.nullcontext():
+        for cam_id, cam_name in robot_camera_names.items():
+            res, size = camera_resolution(cam_id), downsampled_size(cam_id, downsample_ratio)
+            intrinsics[cam_name] = torch.from_numpy(scaled_intrinsics(cam_id, downsample_ratio)).to(dev)
+            for key in VIDEO_KEYS:
+                path = paths.videos[(cam_id, key)]
+                loader = stack.enter_context(OBS_LOADER_MAP[key](
+                    data_path=paths.root, task_id=0, demo_id="", camera_id=cam_id, path=path, output_size=size,
+                    batch_size=batch_size, stride=batch_size, device=dev, decoder=decoder, on_corrupt=on_corrupt))
+                if (loader.stream.height, loader.stream.width) != tuple(res):
+                    raise ValueError(f"{path}: expected {res[0]}x{res[1]} frames for camera {cam_id}, "
+                                     f"got {loader.stream.height}x{loader.stream.width}")
+                if loader.stream.frames != frames:
+                    raise ValueError(f"{path}: {loader.stream.frames} video frames, but {paths.parquet} has "
+                                     f"{frames} rows")
+                loaders[(cam_name, key)] = iter(loader)
     return loaders, intrinsics
 
 
@@ -173,21 +177,33 @@ _CPU_KERNELS = threading.Lock()
 
 
 @contextlib.contextmanager
-def stop_on(event: threading.Event):
+def stop_on(event: threading.Event, decoding: Optional[threading.Semaphore] = None):
     """Episodes converted in this thread stop with ``Stopped`` once ``event`` is set: a worker
     converting several episodes in threads stops them this way (signals reach only the main
-    thread)."""
-    _THREAD.stop = event
+    thread). ``decoding``: a slot of it is held from the opening of an episode's videos until
+    its last batch is converted, so the worker's threads decode that many episodes at once while
+    the others' last batches are compressed, written and renamed into place."""
+    _THREAD.stop, _THREAD.decoding = event, decoding
     try:
         yield
     finally:
-        _THREAD.stop = None
+        _THREAD.stop = _THREAD.decoding = None
 
 
 def _check_stop() -> None:
     event = getattr(_THREAD, "stop", None)
     if event is not None and event.is_set():
         raise Stopped("stopped")
+
+
+def _take_decoding_slot(stack: contextlib.ExitStack) -> None:
+    """Wait for a decoding slot of this thread's worker (``stop_on``), given back by ``stack``."""
+    slots = getattr(_THREAD, "decoding", None)
+    if slots is None:
+        return
+    while not slots.acquire(timeout=0.2):
+        _check_stop()
+    stack.callback(slots.release)
 
 
 def _next_batch(loaders, start: int, n: int, frames: int) -> dict:
@@ -346,10 +362,13 @@ def rgbd_vid_to_pcd(
     with contextlib.ExitStack() as stack:
         # the episode's work on a CUDA stream of its own: episodes converted in threads of one
         # process (a worker's NVDEC episodes) then never queue behind each other's kernels,
-        # copies and waits for their decoders, as they would on the device's one default stream
+        # copies and waits for their decoders, as on the device's one default stream
         stack.enter_context(tb.stream_of_its_own(dev))
-        loaders, intrinsics = _open_loaders(stack, paths, robot_camera_names, downsample_ratio, batch_size, T, dev,
-                                            decoder, on_corrupt)
+        # the videos (and a worker's decoding slot) are given up after the last batch
+        decoding = stack.enter_context(contextlib.ExitStack())
+        _take_decoding_slot(decoding)
+        loaders, intrinsics = _open_loaders(decoding, paths, robot_camera_names, downsample_ratio, batch_size, T,
+                                            dev, decoder, on_corrupt)
         _lap(clock, "open")
         os.makedirs(os.path.dirname(paths.out), exist_ok=True)
         if claim is None:  # a claim's holder swept them when it claimed
@@ -358,11 +377,12 @@ def rgbd_vid_to_pcd(
         if progress:
             from tqdm import tqdm
 
-            bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}", leave=False))
+            bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}",
+                                           leave=False))
 
         def convert(i: int, n: int) -> np.ndarray:
-            # only threads other than the main one take turns: signals reach the main thread, and
-            # one landing between a lock's acquire and its block would leave it held for good
+            # only threads other than the main one take turns: signals reach the main thread,
+            # and one landing between a lock's acquire and its block would leave it held for good
             turns = dev.type == "cpu" and threading.current_thread() is not threading.main_thread()
             with _CPU_KERNELS if turns else contextlib.nullcontext():
                 return _convert(i, n)
@@ -398,15 +418,16 @@ def rgbd_vid_to_pcd(
                     if on_batch is not None:
                         on_batch(n)
                     _check_stop()
+                decoding.close()  # another episode decodes while the writer finishes this one
                 _lap(clock, None)
             _lap(clock, "hdf5_write")  # the writer's last batch and close
             if claim is not None:  # never rename over the output of a worker that took the episode over
                 claim.check()
             _publish(tmp_path, paths.out)
         except BaseException:
-            # the writer is done with the file by now (it closed it, or was stopped: EpisodeWriter
-            # aborts on any exception, its set-up's included), so the file cannot reappear after
-            # its removal; a second Ctrl-C or SIGTERM waits until it is removed
+            # the writer is done with the file by now (it closed it, or was stopped:
+            # EpisodeWriter aborts on any exception, its set-up's included), so the file cannot
+            # reappear after its removal; a second Ctrl-C or SIGTERM waits until it is removed
             with signals_held():
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(tmp_path)

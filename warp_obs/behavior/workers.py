@@ -38,6 +38,13 @@ NVDEC_AT_ONCE = 8
 NVDEC_CPUS = 8
 
 
+def episode_threads(at_once: int) -> int:
+    """Threads of a worker that decodes ``at_once`` episodes at once in threads: half as many
+    again finish episodes (their last batch compressed, written and renamed into place) while
+    the others decode."""
+    return at_once + at_once // 2 if at_once > 1 else 1
+
+
 def node_cpus() -> int:
     """CPUs this process may run on (its affinity mask: what SLURM or taskset gave it)."""
     try:
@@ -232,14 +239,17 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
 
 def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
-                      parent: int, stop: threading.Event) -> None:
-    """A worker's episodes, one after another, until the queue's end, a stop or the parent's end;
-    ``slot`` names this thread's place among the worker's episodes at once."""
+                      parent: Optional[int], stop: threading.Event,
+                      decoding: Optional[threading.Semaphore] = None) -> None:
+    """A worker's episodes, one after another, until the queue's end, a stop or the end of the
+    ``parent`` process (None: threads of the job's own process); ``slot`` names this thread's
+    place among the worker's episode threads, ``decoding`` the slots they decode in
+    (``stop_on``)."""
     from .offline import Stopped, stop_on
 
     seen = os.environ.get("CUDA_VISIBLE_DEVICES")
-    with stop_on(stop):
-        while os.getppid() == parent and not stop.is_set():
+    with stop_on(stop, decoding):
+        while (parent is None or os.getppid() == parent) and not stop.is_set():
             try:
                 episode = todo.get(timeout=0.2)
             except queue.Empty:
@@ -271,20 +281,13 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
         stop = threading.Event()
         # SIGTERM reaches this (the main) thread: each episode thread stops at its next batch or
         # NVDEC step and cleans up as an interrupted episode does
-        pool = [threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
-                                 args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop))
-                for k in range(at_once)]
+        pool = []
         try:
             if at_once == 1:
                 _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop)
             else:
-                from ..warmup import warmup
-
-                # Warp loads a module on its first launch, which two threads must not do at once
-                dev = kwargs.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
-                warmup(str(torch.device(dev)))
-                for t in pool:
-                    t.start()
+                pool = _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop,
+                                              at_once)
                 for t in pool:
                     while t.is_alive():
                         t.join(timeout=0.2)
@@ -302,6 +305,69 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
     events.close()
     events.join_thread()  # the parent gets every message before it sees this process end
     os._exit(code)
+
+
+def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
+                           parent: Optional[int], stop: threading.Event, at_once: int) -> List[threading.Thread]:
+    """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding."""
+    import torch
+
+    from ..warmup import warmup
+
+    # Warp loads a module on its first launch, which two threads must not do at once
+    dev = kwargs.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
+    warmup(str(torch.device(dev)))
+    decoding = threading.Semaphore(at_once)
+    pool = [threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
+                             args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop, decoding))
+            for k in range(episode_threads(at_once))]
+    for t in pool:
+        t.start()
+    return pool
+
+
+class _InThisProcess:
+    """A worker's episode threads run in the job's own process, for ``run``'s loop as a worker
+    process is: the NVDEC worker of a one-GPU node, which then starts converting without a
+    process start and a second import of torch, Warp and the decoders, in the CUDA context the
+    job already has. A crash of the process ends the job (a worker process's would fail only its
+    episodes); the outputs stay atomic and the claims go stale, so a rerun resumes."""
+
+    def __init__(self, index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, at_once: int):
+        self.args = (index, data_folder, task_id, todo, events, kwargs, None)
+        self.at_once, self.index, self.events = at_once, index, events
+        self.stop = threading.Event()
+        self.pid, self.exitcode = os.getpid(), None
+        self._watch: Optional[threading.Thread] = None
+
+    def start(self) -> None:
+        pool = _start_episode_threads(*self.args, self.stop, self.at_once)
+
+        def watch():
+            for t in pool:
+                t.join()
+            self.events.put(("exit", self.index, 0))
+            self.exitcode = 0
+
+        self._watch = threading.Thread(target=watch, name="warp-obs-episodes", daemon=True)
+        self._watch.start()
+
+    def is_alive(self) -> bool:
+        return self._watch is not None and self._watch.is_alive()
+
+    def terminate(self) -> None:  # each thread stops at its next batch or NVDEC step, cleaning up
+        self.stop.set()
+
+    def join(self, timeout: Optional[float] = None) -> None:
+        from .h5writer import signals_held
+
+        if self._watch is not None:
+            # a second Ctrl-C or SIGTERM waits: the job must not end while its threads clean up
+            with signals_held():
+                self._watch.join(timeout)
+
+    def kill(self) -> None:  # threads cannot be killed: they were told to stop
+        self.stop.set()
 
 
 class EpisodeWorkers:
@@ -384,14 +450,19 @@ class EpisodeWorkers:
         for ep in episodes:
             todo.put(ep)
         for _, threads_k, _ in plan:
-            for _ in range(threads_k):  # one end mark an episode thread
+            for _ in range(episode_threads(threads_k)):  # one end mark an episode thread
                 todo.put(None)
         threads = max(1, node_cpus() // k)
-        procs = [ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                             args=(i, self.data_folder, self.task_id, todo, events,
-                                   dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs,
-                                   threads, os.getpid(), threads_k))
-                 for i, (dec, threads_k, _) in enumerate(plan)]
+
+        def worker(i: int, dec: str, threads_k: int):
+            kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
+            if dec == "nvdec" and threads_k > 1 and not self.gpus:
+                return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
+            return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
+                               args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
+                                     threads_k))
+
+        procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
 
         def handle(kind: str, i: int, payload) -> None:

@@ -578,8 +578,8 @@ class VideoLoader(nvdec.NvdecIteration):
     def __del__(self):
         try:
             self._stop_thread(wait=False)
-            # the collector may run this in any thread: the decoder is ended, not kept for that
-            # thread's next video
+            # a loader dropped unclosed, collected in whatever thread at whatever moment: its
+            # decoder is ended, not kept idle for the next video
             self._hw_close(pool=False)
         except Exception:
             pass

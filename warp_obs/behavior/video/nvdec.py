@@ -7,6 +7,7 @@ layout, and what was measured: docs/design/gpu-decoding.md.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -69,18 +70,53 @@ def _plane(view) -> Tuple[int, int, int]:
     return int(cai["data"][0]), int(shape[0]), pitch
 
 
-# a thread's idle decoders, by (device, width, height, pixel format): making one costs the
-# driver about as long as decoding a few hundred frames, and the driver makes them one at a
-# time, so an episode's videos take over the decoders of the episode before in the same thread
-_IDLE = threading.local()
-IDLE_A_KIND = 6  # an episode's videos: idle decoders a thread keeps of one kind, at most
+# idle decoders of this process, by (device, codec, width, height, pixel format): the driver
+# makes decoders one at a time, each taking as long as many frames' decoding, so a video takes
+# over an idle decoder of its kind (one whose video was decoded to its end), whichever of the
+# process's episode threads last used it
+_IDLE: dict = {}
+_IDLE_LOCK = threading.Lock()
+# idle decoders kept of one kind, at most: more than the episodes a GPU decodes at once use
+IDLE_A_KIND = 64
 
 
-def _idle(key) -> list:
-    pool = getattr(_IDLE, "pool", None)
-    if pool is None:
-        pool = _IDLE.pool = {}
-    return pool.setdefault(key, [])
+# decoders are made an episode at a time: the driver makes them one after another, and an
+# episode's first batch needs all six of its decoders, so episodes opening at once (a worker's
+# first round) would each wait for nearly every decoder of the round; in turn, the first
+# episode decodes while the next one's decoders are made
+_MAKING = threading.Lock()
+_TURN = threading.local()
+
+
+@contextlib.contextmanager
+def decoders_in_turn():
+    """Decoders this thread makes inside the block (an episode's videos opening) are made in
+    this process's turn, held from the first one made until each has decoded its first frame;
+    decoders taken over idle need no turn."""
+    _TURN.made, _TURN.held = [], False
+    try:
+        yield
+        for nv in _TURN.made:
+            nv._first_frame()
+    finally:
+        if _TURN.held:
+            _MAKING.release()
+        _TURN.made, _TURN.held = None, False
+
+
+def _idle_take(key):
+    with _IDLE_LOCK:
+        idle = _IDLE.get(key)
+        return idle.pop() if idle else None
+
+
+def _idle_keep(key, entry) -> bool:
+    with _IDLE_LOCK:
+        idle = _IDLE.setdefault(key, [])
+        if len(idle) >= IDLE_A_KIND:
+            return False
+        idle.append(entry)
+        return True
 
 
 class NvdecVideo:
@@ -92,9 +128,9 @@ class NvdecVideo:
 
     ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
     it); the frames of the call before are released first, once their conversion (``hold``) has
-    completed on the GPU. ``kind`` (the stream's width, height and pixel format) lets a video
-    take over an idle decoder of the same kind in this thread, one whose video was decoded to its
-    end (``close(ended=True)``).
+    completed on the GPU. ``kind`` (the stream's codec, width, height and pixel format) lets a
+    video take over an idle decoder of the same kind in this process, one whose video was decoded
+    to its end (``close(ended=True)``).
     """
 
     def __init__(self, path: str, device: torch.device, start_frame: int = 0, kind: Optional[tuple] = None):
@@ -104,18 +140,23 @@ class NvdecVideo:
         self.device = torch.device("cuda", index)
         self._key = None if kind is None else (index, *kind)
         self._held = None
+        self._first = self._first_error = None  # the first frame, decoded in this decoder's making turn
         self._decoder = None
-        idle = _idle(self._key) if self._key is not None else []
+        idle = _idle_take(self._key) if self._key is not None else None
         taken = None
         try:
-            if idle:
-                self._decoder, self.stream, self.wp_stream = idle.pop()
+            if idle is not None:
+                self._decoder, self.stream, self.wp_stream = idle
                 try:
                     self._decoder.reconfigure_decoder(path, int(start_frame))
                 except BaseException:
                     self._end()
                     raise
                 return
+            turn = getattr(_TURN, "made", None)
+            if turn is not None and not _TURN.held:
+                _MAKING.acquire()
+                _TURN.held = True
             with torch.cuda.device(self.device):
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 # a stream no other video or episode shares
@@ -127,6 +168,8 @@ class NvdecVideo:
                                                     decoder_cache_size=1,
                                                     output_color_type=nvc.OutputColorType.NATIVE,
                                                     start_frame=int(start_frame))
+            if turn is not None:
+                turn.append(self)
         except BaseException as exc:  # the binding's errors are bare Exceptions
             if taken is not None and self._decoder is None:  # made no decoder: the stream goes back
                 tb.give_stream(taken)
@@ -135,9 +178,21 @@ class NvdecVideo:
                 raise
             raise ValueError(f"{path}: NVDEC cannot decode this video ({exc})") from exc
 
+    def _first_frame(self) -> None:
+        """Wait until the decoder is made and has decoded its first frame, kept for ``take``."""
+        try:
+            self._first = list(self._decoder.get_batch_frames(1))
+        except Exception as exc:  # raised where the frames are taken, as any decoding error
+            self._first_error = exc
+
     def take(self, n: int) -> list:
         self.release()
+        first, error, self._first, self._first_error = self._first, self._first_error, None, None
+        if first is not None:
+            return first
         try:
+            if error is not None:
+                raise error
             return list(self._decoder.get_batch_frames(int(n)))
         except Exception as exc:
             raise ValueError(f"{self.path}: NVDEC failed to decode ({exc})") from exc
@@ -155,13 +210,12 @@ class NvdecVideo:
 
     def close(self, ended: bool = False) -> None:
         """Stop decoding; ``ended``: the video was decoded to its end, so its decoder waits idle
-        for the next video of its kind in this thread."""
+        for the next video of its kind in this process."""
         if self._decoder is not None:
             self.release()
             self.stream.synchronize()  # every copy queued on it (a batch's overlap, stand-ins) is done
-            idle = _idle(self._key) if ended and self._key is not None else None
-            if idle is not None and len(idle) < IDLE_A_KIND:
-                idle.append((self._decoder, self.stream, self.wp_stream))
+            if ended and self._key is not None and _idle_keep(self._key, (self._decoder, self.stream,
+                                                                           self.wp_stream)):
                 self._decoder = None
             else:
                 self._end()
