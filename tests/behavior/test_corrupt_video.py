@@ -262,6 +262,13 @@ def test_nvdec_iteration_names_frames_the_decoder_lost():
     with pytest.warns(CorruptVideoWarning, match=r"frames 3\.\.4 lost .*frame 5 stands in for them"):
         slots = it._hw_slots(frames)
     assert [f.timestamp // 512 for f in slots] == [0, 1, 2, 5, 5, 5, 6]
+    # a caller that redoes the video on the CPU (the offline job): the loss raises, whatever on_corrupt
+    from warp_obs.behavior.video.nvdec import FramesLost
+
+    it = _stepper("warn")
+    it.redo_on_loss = True
+    with pytest.raises(FramesLost, match=r"v\.mp4: NVDEC lost frames at frame 3: frames 3\.\.4 lost"):
+        it._hw_slots([_Stamped(t * 512) for t in (0, 1, 2, 5, 6)])
     # stamps that are not the stream's (not one frame apart from the start): no gap is read off them
     it = _stepper("raise")
     assert len(it._hw_slots([_Stamped(t) for t in (0, 1, 2, 90)])) == 4

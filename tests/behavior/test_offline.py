@@ -87,6 +87,40 @@ def test_overwrite_flag(episode, tmp_path):
         wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, overwrite=False)
 
 
+def test_frames_nvdec_loses_have_the_episode_converted_again_on_the_cpu(episode, tmp_path, monkeypatch, capfd):
+    # NVDEC giving fewer frames than a stream holds (a gap, a stream ending short): the episode
+    # is converted again with CPU decoding, one line saying so, its clouds CPU decoding's and no
+    # temporary file of the first try left
+    import warp_obs.behavior.offline as offline
+    from warp_obs.behavior.video.nvdec import FramesLost
+
+    folder, ep = _copy(episode, tmp_path)
+    want = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, seed=0,
+                              out_dir=str(tmp_path / "cpu"))
+    decoders, open_loaders, next_batch = [], offline._open_loaders, offline._next_batch
+
+    def opening(*a):
+        decoders.append(a[7])
+        return open_loaders(*a)
+
+    def losing(loaders, *a):
+        if len(decoders) == 1:
+            raise FramesLost("v.mp4: NVDEC lost frames at frame 3: frames 3..4 lost (the decoder gave none)")
+        return next_batch(loaders, *a)
+
+    monkeypatch.setattr(offline, "_open_loaders", opening)
+    monkeypatch.setattr(offline, "_next_batch", losing)
+    got = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, seed=0,
+                             decoder="nvdec")
+    assert decoders == ["nvdec", "cpu"]
+    assert f"NVDEC lost frames at frame 3: frames 3..4 lost (the decoder gave none); converting episode " \
+           f"{ep.episode_id:08d} again with CPU decoding" in capfd.readouterr().err
+    name = f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"
+    with h5py.File(got["path"]) as f, h5py.File(want["path"]) as g:
+        assert np.array_equal(f[name][:], g[name][:])
+    assert _outputs(folder) == [os.path.basename(got["path"])]
+
+
 def _video(folder, ep, key):
     return ep.paths[key].replace(ep.root, os.path.join(folder, "2025-challenge-demos"))
 

@@ -12,6 +12,7 @@ import atexit
 import contextlib
 import logging
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from .h5writer import EpisodeWriter, signals_held
 from ..downsample import check_num_points
 from ..pointcloud import process_fused_point_cloud
 from .video import OBS_LOADER_MAP, ON_CORRUPT
-from .video.nvdec import decoders_in_turn
+from .video.nvdec import FramesLost, decoders_in_turn
 
 logger = logging.getLogger(__name__)
 
@@ -161,6 +162,8 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
                 if loader.stream.frames != frames:
                     raise ValueError(f"{path}: {loader.stream.frames} video frames, but {paths.parquet} has "
                                      f"{frames} rows")
+                # NVDEC losing frames has the episode converted again on the CPU (rgbd_vid_to_pcd)
+                loader.redo_on_loss = decoder == "nvdec"
                 loaders[(cam_name, key)] = iter(loader)
     return loaders, intrinsics
 
@@ -327,7 +330,10 @@ def rgbd_vid_to_pcd(
     drops) fails the episode naming the file and the frame (``"raise"``, the default), or is
     converted with the decoder's error concealment under a ``CorruptVideoWarning`` naming them
     (``"warn"``); see ``VideoLoader``. With ``decoder="nvdec"`` only dropped frames and short
-    streams are caught: NVDEC conceals damage inside a frame and reports nothing.
+    streams are caught, and either has the episode converted again with CPU decoding (one line
+    on stderr), whose detection and ``on_corrupt`` then apply: an episode's clouds are CPU
+    decoding's whichever decoder made them. NVDEC conceals damage inside a frame and reports
+    nothing.
 
     Returns
     -------
@@ -359,81 +365,89 @@ def rgbd_vid_to_pcd(
                          pcd_num_points, use_fps, seed, batch_size, T)
     clock = _StepClock(dev) if timing else None
 
-    with contextlib.ExitStack() as stack:
-        # the episode's work on a CUDA stream of its own: episodes converted in threads of one
-        # process (a worker's NVDEC episodes) then never queue behind each other's kernels,
-        # copies and waits for their decoders, as on the device's one default stream
-        stack.enter_context(tb.stream_of_its_own(dev))
-        # the videos (and a worker's decoding slot) are given up after the last batch
-        decoding = stack.enter_context(contextlib.ExitStack())
-        _take_decoding_slot(decoding)
-        loaders, intrinsics = _open_loaders(decoding, paths, robot_camera_names, downsample_ratio, batch_size, T,
-                                            dev, decoder, on_corrupt)
-        _lap(clock, "open")
-        os.makedirs(os.path.dirname(paths.out), exist_ok=True)
-        if claim is None:  # a claim's holder swept them when it claimed
-            claims.remove_orphans(paths.out)
-        bar = None
-        if progress:
-            from tqdm import tqdm
+    def convert_with(decoder: str) -> None:
+        with contextlib.ExitStack() as stack:
+            # the episode's work on a CUDA stream of its own: episodes converted in threads of one
+            # process (a worker's NVDEC episodes) then never queue behind each other's kernels,
+            # copies and waits for their decoders, as on the device's one default stream
+            stack.enter_context(tb.stream_of_its_own(dev))
+            # the videos (and a worker's decoding slot) are given up after the last batch
+            decoding = stack.enter_context(contextlib.ExitStack())
+            _take_decoding_slot(decoding)
+            loaders, intrinsics = _open_loaders(decoding, paths, robot_camera_names, downsample_ratio, batch_size, T,
+                                                dev, decoder, on_corrupt)
+            _lap(clock, "open")
+            os.makedirs(os.path.dirname(paths.out), exist_ok=True)
+            if claim is None:  # a claim's holder swept them when it claimed
+                claims.remove_orphans(paths.out)
+            bar = None
+            if progress:
+                from tqdm import tqdm
 
-            bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}",
-                                           leave=False))
+                bar = stack.enter_context(tqdm(total=T, unit="frame", desc=f"episode {int(demo_id):08d}",
+                                               leave=False))
 
-        def convert(i: int, n: int) -> np.ndarray:
-            # only threads other than the main one take turns: signals reach the main thread,
-            # and one landing between a lock's acquire and its block would leave it held for good
-            turns = dev.type == "cpu" and threading.current_thread() is not threading.main_thread()
-            with _CPU_KERNELS if turns else contextlib.nullcontext():
-                return _convert(i, n)
+            def convert(i: int, n: int) -> np.ndarray:
+                # only threads other than the main one take turns: signals reach the main thread,
+                # and one landing between a lock's acquire and its block would leave it held for good
+                turns = dev.type == "cpu" and threading.current_thread() is not threading.main_thread()
+                with _CPU_KERNELS if turns else contextlib.nullcontext():
+                    return _convert(i, n)
 
-        def _convert(i: int, n: int) -> np.ndarray:
-            obs = _next_batch(loaders, i, n, T)
-            _lap(clock, "decode_wait")
-            obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
-            _lap(clock, "transfer")
-            pcd = process_fused_point_cloud(obs, intrinsics, pcd_range, pcd_num_points=pcd_num_points,
-                                            use_fps=use_fps, seed=None if seed is None else seed + i)
-            _lap(clock, "kernels")
-            host = pcd.cpu().numpy()
-            _lap(clock, "download")
-            return host
+            def _convert(i: int, n: int) -> np.ndarray:
+                obs = _next_batch(loaders, i, n, T)
+                _lap(clock, "decode_wait")
+                obs["cam_rel_poses"] = poses[i:i + n].to(dev, non_blocking=True)
+                _lap(clock, "transfer")
+                pcd = process_fused_point_cloud(obs, intrinsics, pcd_range, pcd_num_points=pcd_num_points,
+                                                use_fps=use_fps, seed=None if seed is None else seed + i)
+                _lap(clock, "kernels")
+                host = pcd.cpu().numpy()
+                _lap(clock, "download")
+                return host
 
-        # the name is held before the writer process can create the file: a later sweep in
-        # this process leaves it alone, and the exit handler removes it if the cleanup below
-        # never ran
-        tmp_path = claims.hold_temp(paths.out)
-        try:
-            with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
-                               (max(1, min(chunk_frames, T)), n_out, 6), attrs=attrs) as writer:
-                for i in range(0, T, batch_size):
-                    n = min(batch_size, T - i)
+            # the name is held before the writer process can create the file: a later sweep in
+            # this process leaves it alone, and the exit handler removes it if the cleanup below
+            # never ran
+            tmp_path = claims.hold_temp(paths.out)
+            try:
+                with EpisodeWriter(tmp_path, dataset_name(episode_id), (T, n_out, 6),
+                                   (max(1, min(chunk_frames, T)), n_out, 6), attrs=attrs) as writer:
+                    for i in range(0, T, batch_size):
+                        n = min(batch_size, T - i)
+                        _lap(clock, None)
+                        writer.write(i, convert(i, n))
+                        _lap(clock, "hdf5_write")
+                        if bar is not None:
+                            bar.update(n)
+                        if claim is not None:
+                            claim.check()
+                        if on_batch is not None:
+                            on_batch(n)
+                        _check_stop()
+                    decoding.close()  # another episode decodes while the writer finishes this one
                     _lap(clock, None)
-                    writer.write(i, convert(i, n))
-                    _lap(clock, "hdf5_write")
-                    if bar is not None:
-                        bar.update(n)
-                    if claim is not None:
-                        claim.check()
-                    if on_batch is not None:
-                        on_batch(n)
-                    _check_stop()
-                decoding.close()  # another episode decodes while the writer finishes this one
-                _lap(clock, None)
-            _lap(clock, "hdf5_write")  # the writer's last batch and close
-            if claim is not None:  # never rename over the output of a worker that took the episode over
-                claim.check()
-            _publish(tmp_path, paths.out)
-        except BaseException:
-            # the writer is done with the file by now (it closed it, or was stopped:
-            # EpisodeWriter aborts on any exception, its set-up's included), so the file cannot
-            # reappear after its removal; a second Ctrl-C or SIGTERM waits until it is removed
-            with signals_held():
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(tmp_path)
-                claims.drop_temp(tmp_path)
-            raise
-        claims.drop_temp(tmp_path)
+                _lap(clock, "hdf5_write")  # the writer's last batch and close
+                if claim is not None:  # never rename over the output of a worker that took the episode over
+                    claim.check()
+                _publish(tmp_path, paths.out)
+            except BaseException:
+                # the writer is done with the file by now (it closed it, or was stopped:
+                # EpisodeWriter aborts on any exception, its set-up's included), so the file cannot
+                # reappear after its removal; a second Ctrl-C or SIGTERM waits until it is removed
+                with signals_held():
+                    with contextlib.suppress(FileNotFoundError):
+                        os.remove(tmp_path)
+                    claims.drop_temp(tmp_path)
+                raise
+            claims.drop_temp(tmp_path)
+
+    try:
+        convert_with(decoder)
+    except FramesLost as exc:  # the episode again, decoded on the CPU: its clouds are CPU decoding's
+        print(f"warp-obs: {exc}; converting episode {int(demo_id):08d} again with CPU decoding", file=sys.stderr,
+              flush=True)
+        convert_with("cpu")
     seconds = time.perf_counter() - t_start
     logger.info("Point cloud data saved!")
     return dict(path=paths.out, frames=T, seconds=seconds, frames_per_s=T / seconds if seconds else float("inf"),

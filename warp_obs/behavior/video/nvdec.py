@@ -261,6 +261,11 @@ def frame_pts(frame) -> Optional[int]:
 
 
 
+class FramesLost(ValueError):
+    """NVDEC gave fewer frames than the stream holds (a gap in their time stamps, a stream that
+    ends short), raised for a caller that redoes the video with CPU decoding (``redo_on_loss``)."""
+
+
 class NvdecIteration:
     """``VideoLoader``'s batch iteration (the seed's: ``batch_size``, ``stride``, ``end_idx``,
     ``downsample_factor``) over a video decoded on NVDEC (``self.hw``), in the caller's thread:
@@ -280,11 +285,15 @@ class NvdecIteration:
 
     Corrupt streams (``on_corrupt``): frames the decoder drops (a gap in the time stamps, from
     the stream's start on; a stream that ends short of its frame count) are caught; ``"warn"``
-    has the next frame (the last one, at the end) stand in. NVDEC conceals damage inside a frame
+    has the next frame (the last one, at the end) stand in; with ``redo_on_loss`` set they raise
+    ``FramesLost`` instead, for the caller to decode the video on the CPU. NVDEC conceals damage inside a frame
     and reports nothing a binding passes on: only CPU decoding's detection finds that.
     """
 
     _nv: Optional[NvdecVideo] = None
+    # set by a caller that converts the whole video again with CPU decoding when NVDEC loses
+    # frames (the offline job): the loss then raises FramesLost, whatever ``on_corrupt`` says
+    redo_on_loss = False
 
     # -- the decoder's stream against the caller's (overridden where there is no GPU) ----------
     def _hw_on_decoder(self):
@@ -435,6 +444,8 @@ class NvdecIteration:
 
         from .loader import CorruptVideoWarning
 
+        if self.redo_on_loss:
+            raise FramesLost(f"{self.path}: NVDEC lost frames{at}: {what}")
         warnings.warn(self._corrupt_notice(at, what, then), CorruptVideoWarning, stacklevel=4)
 
     def _hw_next(self) -> torch.Tensor:
