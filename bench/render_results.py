@@ -48,7 +48,9 @@ HEADLINE = [
     ("FPS, 500 fused frames x 61,200 -> 4,096", "fps", {"clouds": 500, "cloud": "fused R1Pro frames"}),
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
-    ("`warp-obs pcd`, 32 textured episodes, 8 at once", "cli workers", {"episodes": 32, "workers": 8}),
+    # CPU decoding and NVDEC of one run: an older row of another decoder would compare hosts
+    *(("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8, "decoder": d})
+      for d in ("cpu", "nvdec")),
     ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
 ]
 

@@ -345,17 +345,26 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
     assert (s.done, s.failed) == (3, 0)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:3])
 
-    class Stop(BaseException):
-        pass
+    # SIGTERM to the job, as the CLI takes it, once episodes are being written
+    folder = os.path.dirname(_out(long_data, LONG[3]))
 
-    def interrupt(result):
-        raise Stop()
+    def terminate():
+        deadline = time.time() + 240
+        while time.time() < deadline and not any(".tmp-" in f for f in os.listdir(folder)):
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGTERM)
 
-    pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16, overwrite=True)
-    with pytest.raises(Stop):
-        pool.run(LONG[3:], on_result=interrupt)
+    old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
+    try:
+        pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16)
+        threading.Thread(target=terminate, daemon=True).start()
+        with pytest.raises(workers.Interrupted):
+            pool.run(LONG[3:])
+    finally:
+        signal.signal(signal.SIGTERM, old)
     assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert _leftovers(long_data) == []
+    assert not any(os.path.exists(_out(long_data, ep)) for ep in pool.in_flight.values())
 
 
 def test_a_job_that_cannot_decode_on_nvdec_gives_each_episode_a_process(long_data, capfd):

@@ -8,7 +8,8 @@ episodes at once, and ``auto`` sizes that from its CPUs, GPUs, GPU memory and RA
 Each worker runs ``convert_episode``, the plain job's step (done-check, claim, atomic write,
 release), so these workers, other nodes' workers, Ray runs and reruns can share one output
 folder. Workers are spawned (never forked: a CUDA context does not survive a fork), each with
-its own CUDA context, video decoders, HDF5 writer process and a 1/K share of torch's CPU threads.
+its own CUDA context, video decoders, HDF5 writer process and a 1/K share of torch's CPU threads;
+a one-GPU node's NVDEC episodes are threads of the job's own process instead (``_InThisProcess``).
 """
 
 from __future__ import annotations
@@ -218,7 +219,8 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
     - ``"cpu"``: a process an episode;
     - ``"nvdec"``: one process a GPU converting its share of the episodes in threads, so all
-      their decoders serve one CUDA context;
+      their decoders serve one CUDA context (``EpisodeWorkers.run`` runs a one-GPU node's in the
+      job's own process);
     - ``"mixed"``: that process, and beside it CPU-decoding processes for the CPUs it leaves
       (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
       the CPU, the faster decoder for one episode at a time.
@@ -378,7 +380,7 @@ class EpisodeWorkers:
     ``in_flight`` holds the episodes being converted ((worker index, its thread) -> episode):
     after an interrupt it names those whose temporary files and claims the workers removed.
     Workers are laid out by ``process_plan``: with ``decoder="nvdec"`` or ``"mixed"`` a GPU's
-    NVDEC episodes are threads of one process. ``summary``
+    NVDEC episodes are threads of one process, this one when ``gpus`` is not given. ``summary``
     is the running job's summary.
     """
 
