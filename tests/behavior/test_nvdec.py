@@ -100,6 +100,7 @@ def test_episodes_opening_at_once_make_their_decoders_in_turn(episode, monkeypat
     for t in threads:
         t.join(timeout=120)
     assert not errors, errors
+    assert set(got) == {"a", "b"}
     assert made in (["a"] * 3 + ["b"] * 3, ["b"] * 3 + ["a"] * 3)
     for stamps in got.values():
         assert [len(n) for n in stamps] == [ep.frames] * 3

@@ -167,3 +167,29 @@ def test_lost_frames_raise_naming_them_and_warn_once_a_gap():
     assert [str(w.message) for w in caught] == ["v.mp4: corrupt video at frame 10: frames 10..59 lost (the decoder "
                                                 "gave none); frame 60 stands in for them"]
     assert np.concatenate(got).tolist() == list(range(10)) + [60] * 51 + list(range(61, 100))
+
+
+def test_drop_idle_ends_the_processs_idle_decoders(monkeypatch):
+    # a job's idle decoders end with it; one that fails to end keeps its stream (it may still use it)
+    from warp_obs.behavior.video import nvdec
+
+    given, ended = [], []
+
+    class Decoder:
+        def __init__(self, fails):
+            self.fails = fails
+
+        def end(self):
+            ended.append(self)
+            if self.fails:
+                raise RuntimeError("cannot end")
+
+    class Stream:
+        def synchronize(self):
+            pass
+
+    monkeypatch.setattr(nvdec.tb, "give_stream", given.append)
+    a, b = (Decoder(False), Stream(), None), (Decoder(True), Stream(), None)
+    monkeypatch.setattr(nvdec, "_IDLE", {("k",): [a], ("j",): [b]})
+    nvdec.drop_idle()
+    assert ended == [a[0], b[0]] and given == [a[1]] and nvdec._IDLE == {}

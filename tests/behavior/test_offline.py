@@ -96,24 +96,26 @@ def test_frames_nvdec_loses_have_the_episode_converted_again_on_the_cpu(episode,
 
     folder, ep = _copy(episode, tmp_path)
     want = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, seed=0,
-                              out_dir=str(tmp_path / "cpu"))
-    decoders, open_loaders, next_batch = [], offline._open_loaders, offline._next_batch
+                              out_dir=str(tmp_path / "cpu"), batch_size=4)
+    decoders, batches, reported = [], [], []
+    open_loaders, next_batch = offline._open_loaders, offline._next_batch
 
     def opening(*a):
         decoders.append(a[7])
         return open_loaders(*a)
 
-    def losing(loaders, *a):
-        if len(decoders) == 1:
-            raise FramesLost("v.mp4: NVDEC lost frames at frame 3: frames 3..4 lost (the decoder gave none)")
+    def losing(loaders, *a):  # the loss found in the second batch, after the first was written
+        batches.append(len(decoders))
+        if batches.count(1) == 2 and len(decoders) == 1:
+            raise FramesLost("v.mp4: NVDEC lost frames at frame 5: frames 5..6 lost (the decoder gave none)")
         return next_batch(loaders, *a)
 
     monkeypatch.setattr(offline, "_open_loaders", opening)
     monkeypatch.setattr(offline, "_next_batch", losing)
     got = wo.rgbd_vid_to_pcd(folder, 0, ep.episode_id, ep.episode_id, device="cpu", progress=False, seed=0,
-                             decoder="nvdec")
-    assert decoders == ["nvdec", "cpu"]
-    assert f"NVDEC lost frames at frame 3: frames 3..4 lost (the decoder gave none); converting episode " \
+                             decoder="nvdec", batch_size=4, on_batch=reported.append)
+    assert decoders == ["nvdec", "cpu"] and sum(reported) == ep.frames  # each frame reported once
+    assert f"NVDEC lost frames at frame 5: frames 5..6 lost (the decoder gave none); converting episode " \
            f"{ep.episode_id:08d} again with CPU decoding" in capfd.readouterr().err
     name = f"data/demo_{ep.episode_id}/robot_r1::fused_pcd"
     with h5py.File(got["path"]) as f, h5py.File(want["path"]) as g:

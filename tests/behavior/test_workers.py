@@ -296,20 +296,32 @@ def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_d
     import warp_obs.behavior.offline as offline
     from warp_obs.behavior.workers import _convert_episodes
 
-    decoding, seen = threading.Semaphore(1), []
+    decoding, seen, batches, opened = threading.Semaphore(1), [], [], []
 
     class Writer(offline.EpisodeWriter):
         def __exit__(self, *exc):
             seen.append(decoding._value)  # the slot is free again while the writer finishes
             return super().__exit__(*exc)
 
+    next_batch, open_loaders = offline._next_batch, offline._open_loaders
+
+    def decode(*a):
+        batches.append(decoding._value)  # the slot is held while the episode decodes
+        return next_batch(*a)
+
+    def opening(*a):
+        opened.append(a[1].parquet)
+        return open_loaders(*a)
+
     monkeypatch.setattr(offline, "EpisodeWriter", Writer)
+    monkeypatch.setattr(offline, "_next_batch", decode)
+    monkeypatch.setattr(offline, "_open_loaders", opening)
     todo, events, stop = queue.Queue(), queue.Queue(), threading.Event()
     for ep in (LONG[0], None):
         todo.put(ep)
     kwargs = dict(device="cpu", decoder="nvdec", batch_size=16)
     _convert_episodes(0, 0, long_data, 0, todo, events, kwargs, None, stop, decoding)
-    assert seen == [1] and decoding._value == 1
+    assert seen == [1] and batches == [0] * (LONG_FRAMES // 16) and decoding._value == 1
     assert episode_done(_out(long_data, LONG[0]), LONG[0], LONG_FRAMES, 4096)
     # no slot free: the thread waits for one, and stops at the stop, its episode untouched
     todo.put(LONG[1])
@@ -321,6 +333,7 @@ def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_d
     stop.set()
     t.join(timeout=30)
     assert not t.is_alive() and not os.path.exists(_out(long_data, LONG[1]))
+    assert len(opened) == 1  # it never opened the episode's videos
     assert _leftovers(long_data) == []
 
 
@@ -348,11 +361,15 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
     # SIGTERM to the job, as the CLI takes it, once episodes are being written
     folder = os.path.dirname(_out(long_data, LONG[3]))
 
+    done = threading.Event()
+
     def terminate():
         deadline = time.time() + 240
-        while time.time() < deadline and not any(".tmp-" in f for f in os.listdir(folder)):
+        while time.time() < deadline and not done.is_set() and not (
+                os.path.isdir(folder) and any(".tmp-" in f for f in os.listdir(folder))):
             time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGTERM)
+        if not done.is_set():
+            os.kill(os.getpid(), signal.SIGTERM)
 
     old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
     try:
@@ -361,6 +378,7 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
         with pytest.raises(workers.Interrupted):
             pool.run(LONG[3:])
     finally:
+        done.set()
         signal.signal(signal.SIGTERM, old)
     assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert _leftovers(long_data) == []

@@ -246,14 +246,16 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
         _rec("2026-12-21", "NVIDIA H200", "fuse+crop", fuse, 0.010669, 0.000392, ratio=27.2),
         _rec("2026-12-21", "CPU (2 cores)", "fuse+crop", {"frames": 20, "points_per_frame": 61200}, 0.049, 0.0078,
              ratio=6.2),
-        _rec("2026-12-22", H100, "cli workers", {"episodes": 32, "workers": 8, "decoder": "mixed"}, None, 1026.8,
+        _rec("2026-12-22", H100, "cli workers", {"episodes": 96, "workers": 8, "decoder": "nvdec"}, None, 1026.8,
              unit="frames/s", name=None, command="python -m warp_obs.bench.cli_workers --episodes 96 | tee x"),
+        _rec("2026-12-22", H100, "cli workers", {"episodes": 96, "workers": 8, "decoder": "mixed"}, None, 779.8,
+             unit="frames/s", name=None),
         _rec("2026-12-22", H100, "gpu memory", {"decoder": "cpu"}, 3930, 1036, unit="MiB", ratio=3.793),
     ]
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in recs) + "\n")
     newest = render.newest(render.load(results))
-    assert len(newest) == 5 and {r["date"][:10] for r in newest if r["card"] == H100} == {"2026-12-22"}
+    assert len(newest) == 6 and {r["date"][:10] for r in newest if r["card"] == H100} == {"2026-12-22"}
     docs = render.render_docs(render.load(results))
     assert docs.count("## fuse+crop") == 1 and "0.9 ms" not in docs  # the older H100 record is replaced
     row = next(line for line in docs.splitlines() if line.startswith("| frames=500") and H100 in line)
@@ -268,7 +270,8 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
     # one row a headline: its newest GPU record (the H100's of 2026-12-22, not the H200's of the 21st)
     assert "fuse + crop, 500 frames | NVIDIA H100 80GB HBM3 | 13.3 ms" in table and "CPU (2 cores)" not in table
     assert table.count("fuse + crop, 500 frames") == 1 and "10.669 ms" not in table
-    assert "32 textured episodes, 8 at once, decoder mixed | NVIDIA H100 80GB HBM3 | - | 1,026.8 frames/s | -" in table
+    assert "96 textured episodes, 8 at once, decoder nvdec | NVIDIA H100 80GB HBM3 | - | 1,026.8 frames/s | -" in table
+    assert "779.8" not in table  # the job's headline rows: CPU decoding and NVDEC only
     assert "gpu memory" not in table  # not a headline benchmark
 
     docs_md, readme = tmp_path / "docs" / "results.md", tmp_path / "README.md"

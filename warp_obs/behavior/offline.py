@@ -170,7 +170,8 @@ def _open_loaders(stack: contextlib.ExitStack, paths: EpisodePaths, robot_camera
 
 class Stopped(BaseException):
     """The episode's thread was told to stop (``stop_on``): raised at its next batch or NVDEC
-    step, so it cleans up as after an interrupt (temp file removed, claim released)."""
+    step, or while it waits for a decoding slot, so it cleans up as after an interrupt (temp
+    file removed, claim released)."""
 
 
 _THREAD = threading.local()
@@ -247,8 +248,8 @@ def _publish(tmp_path: str, out_path: str) -> None:
 class _StepClock:
     """The opt-in time split of ``rgbd_vid_to_pcd``: seconds a step, summed over batches."""
 
-    # open: the six loaders opened and checked (on NVDEC each one's first frame decoded and
-    # read on the GPU before its decoding thread starts)
+    # open: a worker's decoding slot waited for, the six loaders opened and checked (on NVDEC
+    # the episode's new decoders made in the process's turn, each to its first frame)
     STEPS = ("open", "decode_wait", "transfer", "kernels", "download", "hdf5_write")
     # steps that end with device work in flight: timed to its end
     SYNCED = ("transfer", "kernels")
@@ -364,6 +365,7 @@ def rgbd_vid_to_pcd(
     attrs = output_attrs(paths, task_id, demo_id, episode_id, robot_camera_names, downsample_ratio, pcd_range,
                          pcd_num_points, use_fps, seed, batch_size, T)
     clock = _StepClock(dev) if timing else None
+    reported = [0]  # frames passed to on_batch
 
     def convert_with(decoder: str) -> None:
         with contextlib.ExitStack() as stack:
@@ -422,8 +424,9 @@ def rgbd_vid_to_pcd(
                             bar.update(n)
                         if claim is not None:
                             claim.check()
-                        if on_batch is not None:
-                            on_batch(n)
+                        if on_batch is not None and i + n > reported[0]:  # a redo's frames once
+                            on_batch(i + n - reported[0])
+                            reported[0] = i + n
                         _check_stop()
                     decoding.close()  # another episode decodes while the writer finishes this one
                     _lap(clock, None)
@@ -447,6 +450,8 @@ def rgbd_vid_to_pcd(
     except FramesLost as exc:  # the episode again, decoded on the CPU: its clouds are CPU decoding's
         print(f"warp-obs: {exc}; converting episode {int(demo_id):08d} again with CPU decoding", file=sys.stderr,
               flush=True)
+        if clock is not None:  # the split is the CPU pass's (``seconds`` holds both)
+            clock = _StepClock(dev)
         convert_with("cpu")
     seconds = time.perf_counter() - t_start
     logger.info("Point cloud data saved!")

@@ -14,6 +14,7 @@ a one-GPU node's NVDEC episodes are threads of the job's own process instead (``
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import queue
@@ -24,6 +25,7 @@ from dataclasses import asdict
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from . import claims
+from .h5writer import signals_held
 from .offline import EpisodeResult, JobSummary, completed, convert_episode
 
 # auto: an episode every 2 CPUs a GPU, at most 8 at once: on the 16-CPU GPU nodes measured, 8
@@ -219,8 +221,8 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
     - ``"cpu"``: a process an episode;
     - ``"nvdec"``: one process a GPU converting its share of the episodes in threads, so all
-      their decoders serve one CUDA context (``EpisodeWorkers.run`` runs a one-GPU node's in the
-      job's own process);
+      their decoders serve one CUDA context (``EpisodeWorkers.run`` runs a one-GPU node's, of
+      several episodes at once, in the job's own process);
     - ``"mixed"``: that process, and beside it CPU-decoding processes for the CPUs it leaves
       (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
       the CPU, the faster decoder for one episode at a time.
@@ -288,8 +290,8 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
             if at_once == 1:
                 _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop)
             else:
-                pool = _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop,
-                                              at_once)
+                _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop, at_once,
+                                       pool)
                 for t in pool:
                     while t.is_alive():
                         t.join(timeout=0.2)
@@ -310,8 +312,11 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
 
 def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
-                           parent: Optional[int], stop: threading.Event, at_once: int) -> List[threading.Thread]:
-    """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding."""
+                           parent: Optional[int], stop: threading.Event, at_once: int,
+                           pool: List[threading.Thread]) -> None:
+    """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding, each
+    put in ``pool`` before it starts: an interrupt on the way leaves the caller every thread to
+    stop and join."""
     import torch
 
     from ..warmup import warmup
@@ -320,53 +325,59 @@ def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, eve
     dev = kwargs.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
     warmup(str(torch.device(dev)))
     decoding = threading.Semaphore(at_once)
-    pool = [threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
-                             args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop, decoding))
-            for k in range(episode_threads(at_once))]
-    for t in pool:
-        t.start()
-    return pool
+    for k in range(episode_threads(at_once)):
+        pool.append(threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
+                                     args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop,
+                                           decoding)))
+        pool[-1].start()
 
 
 class _InThisProcess:
     """A worker's episode threads run in the job's own process, for ``run``'s loop as a worker
     process is: the NVDEC worker of a one-GPU node, which then starts converting without a
     process start and a second import of torch, Warp and the decoders, in the CUDA context the
-    job already has. A crash of the process ends the job (a worker process's would fail only its
-    episodes); the outputs stay atomic and the claims go stale, so a rerun resumes."""
+    job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
+    cannot die apart from the job). A crash of the process ends the job (a worker process's would
+    fail only its episodes); the outputs stay atomic and the claims of a dead pid are taken over
+    at once, so a rerun resumes."""
+
+    exitcode = None
 
     def __init__(self, index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, at_once: int):
         self.args = (index, data_folder, task_id, todo, events, kwargs, None)
         self.at_once, self.index, self.events = at_once, index, events
         self.stop = threading.Event()
-        self.pid, self.exitcode = os.getpid(), None
+        self.pid = os.getpid()
+        self.pool: List[threading.Thread] = []
         self._watch: Optional[threading.Thread] = None
 
     def start(self) -> None:
-        pool = _start_episode_threads(*self.args, self.stop, self.at_once)
+        _start_episode_threads(*self.args, self.stop, self.at_once, self.pool)
 
         def watch():
-            for t in pool:
+            for t in self.pool:
                 t.join()
-            self.events.put(("exit", self.index, 0))
-            self.exitcode = 0
+            from .video.nvdec import drop_idle
+
+            try:
+                drop_idle()  # the job's decoders go with it: this process may go on (a notebook)
+            finally:
+                self.events.put(("exit", self.index, 0))
 
         self._watch = threading.Thread(target=watch, name="warp-obs-episodes", daemon=True)
         self._watch.start()
 
     def is_alive(self) -> bool:
-        return self._watch is not None and self._watch.is_alive()
+        return any(t.is_alive() for t in [*self.pool, *([self._watch] if self._watch else [])])
 
     def terminate(self) -> None:  # each thread stops at its next batch or NVDEC step, cleaning up
         self.stop.set()
 
     def join(self, timeout: Optional[float] = None) -> None:
-        from .h5writer import signals_held
-
-        if self._watch is not None:
-            # a second Ctrl-C or SIGTERM waits: the job must not end while its threads clean up
-            with signals_held():
-                self._watch.join(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for t in [*self.pool, *([self._watch] if self._watch else [])]:
+            if t.ident is not None:
+                t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
 
     def kill(self) -> None:  # threads cannot be killed: they were told to stop
         self.stop.set()
@@ -403,10 +414,12 @@ class EpisodeWorkers:
     def run(self, episodes: Sequence[int], on_result: Optional[Callable[[EpisodeResult], None]] = None,
             stop_timeout_s: float = 60.0) -> JobSummary:
         """Convert ``episodes`` and return the job's summary; ``on_result`` gets each episode's
-        result as it arrives. A worker that dies (SIGKILL, out of memory) fails the episode it
-        held (its stale claim is taken over by the next run); the others go on. An exception in
-        the caller's thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker with SIGTERM
-        and propagates once they have cleaned up."""
+        result as it arrives. A worker process that dies (SIGKILL, out of memory) fails the
+        episodes it held (their stale claims are taken over by the next run); the others go on; a
+        crash of this process ends the job (``_InThisProcess``). An exception in the caller's
+        thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker (processes with SIGTERM,
+        this process's episode threads with their stop event) and propagates once they have
+        cleaned up."""
         summary = self.summary = JobSummary()
         self.in_flight = {}
         t0 = time.perf_counter()
@@ -491,7 +504,8 @@ class EpisodeWorkers:
                     # FFmpeg's NVDEC context included, then takes the worker's GPU by default
                     if gpu is not None:
                         os.environ["CUDA_VISIBLE_DEVICES"] = gpu
-                    p.start()
+                    if not isinstance(p, _InThisProcess):
+                        p.start()
             finally:
                 if visible is None:
                     os.environ.pop("CUDA_VISIBLE_DEVICES", None)
@@ -499,6 +513,9 @@ class EpisodeWorkers:
                     os.environ["CUDA_VISIBLE_DEVICES"] = visible
                 if main:
                     signal.signal(signal.SIGINT, sigint)
+            for p in procs:  # this process's own threads, once Ctrl-C reaches it again (Warp may compile)
+                if isinstance(p, _InThisProcess):
+                    p.start()
             while len(ended) < k:
                 try:
                     handle(*events.get(timeout=0.5))
@@ -520,8 +537,12 @@ class EpisodeWorkers:
             for ep in sorted(left):  # every worker ended before these were taken
                 report(EpisodeResult(ep, "failed", error="not converted: every worker process had died"))
         except BaseException:
-            self._stop(procs, stop_timeout_s)
-            self._drain(events, handle)
+            # threads of this process are stopped and joined here: a second Ctrl-C or SIGTERM
+            # waits for that, as an episode's own cleanup does
+            here = any(isinstance(p, _InThisProcess) for p in procs)
+            with signals_held() if here else contextlib.nullcontext():
+                self._stop(procs, stop_timeout_s)
+                self._drain(events, handle)
             raise
         finally:
             for p in procs:

@@ -110,6 +110,20 @@ def _idle_take(key):
         return idle.pop() if idle else None
 
 
+def drop_idle() -> None:
+    """End this process's idle decoders (a job's, once it is done: they hold GPU memory)."""
+    with _IDLE_LOCK:
+        entries = [e for idle in _IDLE.values() for e in idle]
+        _IDLE.clear()
+    for decoder, stream, _ in entries:
+        try:
+            decoder.end()
+        except Exception:  # a decoder that fails to end may still use its stream: not handed back
+            continue
+        stream.synchronize()
+        tb.give_stream(stream)
+
+
 def _idle_keep(key, entry) -> bool:
     with _IDLE_LOCK:
         idle = _IDLE.setdefault(key, [])
@@ -127,8 +141,9 @@ class NvdecVideo:
     wait in any thread.
 
     ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
-    it); the frames of the call before are released first, once their conversion (``hold``) has
-    completed on the GPU. ``kind`` (the stream's codec, width, height and pixel format) lets a
+    it; the first frame alone after the decoder's making turn, ``decoders_in_turn``); the frames
+    of the call before are released first, once their conversion (``hold``) has completed on the
+    GPU. ``kind`` (the stream's codec, width, height and pixel format) lets a
     video take over an idle decoder of the same kind in this process, one whose video was decoded
     to its end (``close(ended=True)``).
     """
@@ -155,8 +170,11 @@ class NvdecVideo:
                 return
             turn = getattr(_TURN, "made", None)
             if turn is not None and not _TURN.held:
-                _MAKING.acquire()
-                _TURN.held = True
+                from ..h5writer import signals_held
+
+                with signals_held():  # a signal between the acquire and the mark would keep the turn
+                    _MAKING.acquire()
+                    _TURN.held = True
             with torch.cuda.device(self.device):
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 # a stream no other video or episode shares
@@ -211,6 +229,7 @@ class NvdecVideo:
     def close(self, ended: bool = False) -> None:
         """Stop decoding; ``ended``: the video was decoded to its end, so its decoder waits idle
         for the next video of its kind in this process."""
+        self._first = self._first_error = None
         if self._decoder is not None:
             self.release()
             self.stream.synchronize()  # every copy queued on it (a batch's overlap, stand-ins) is done
@@ -405,7 +424,7 @@ class NvdecIteration:
         start) it lost frames at the end, for which the last frame stands in."""
         self._hw_finished = True
         frames = int(self.stream.frames or 0)
-        if self._start_frame == 0 and frames > self._hw_decoded and self._hw_decoded:
+        if self._start_frame == 0 and frames > self._hw_decoded and (self._hw_decoded or self.redo_on_loss):
             lost = frames - self._hw_decoded
             self._hw_corrupt(self._at(self._hw_expect), f"the stream ends after {self._hw_decoded} of its {frames} "
                              f"frames ({_frames_text(self._hw_decoded, frames - 1)} lost)", "the last frame stands in")
