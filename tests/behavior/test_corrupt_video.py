@@ -269,6 +269,10 @@ def test_nvdec_iteration_names_frames_the_decoder_lost():
     it.redo_on_loss = True
     with pytest.raises(FramesLost, match=r"v\.mp4: NVDEC lost frames at frame 3: frames 3\.\.4 lost"):
         it._hw_slots([_Stamped(t * 512) for t in (0, 1, 2, 5, 6)])
+    it = _stepper("warn")  # a stream NVDEC gives no frame of, redone as well
+    it.redo_on_loss, it._hw_expect = True, 0
+    with pytest.raises(FramesLost, match=r"the stream ends after 0 of its 10 frames"):
+        it._hw_stream_end()
     # stamps that are not the stream's (not one frame apart from the start): no gap is read off them
     it = _stepper("raise")
     assert len(it._hw_slots([_Stamped(t) for t in (0, 1, 2, 90)])) == 4

@@ -566,8 +566,10 @@ class EpisodeWorkers:
     @staticmethod
     def _stop(procs: List, timeout_s: float) -> None:
         for p in procs:
-            if p.is_alive():
-                p.terminate()  # SIGTERM: the worker removes its temp file and claim, then exits
+            # SIGTERM: the worker removes its temp file and claim, then exits; this process's
+            # threads are told whatever they look like (one may be starting)
+            if p.is_alive() or isinstance(p, _InThisProcess):
+                p.terminate()
         deadline = time.monotonic() + timeout_s
         for p in procs:
             if p.pid is not None:

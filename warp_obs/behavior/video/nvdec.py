@@ -120,8 +120,9 @@ def drop_idle() -> None:
             decoder.end()
         except Exception:  # a decoder that fails to end may still use its stream: not handed back
             continue
-        stream.synchronize()
-        tb.give_stream(stream)
+        with contextlib.suppress(Exception):  # the others are ended all the same
+            stream.synchronize()
+            tb.give_stream(stream)
 
 
 def _idle_keep(key, entry) -> bool:
@@ -172,9 +173,11 @@ class NvdecVideo:
             if turn is not None and not _TURN.held:
                 from ..h5writer import signals_held
 
-                with signals_held():  # a signal between the acquire and the mark would keep the turn
-                    _MAKING.acquire()
-                    _TURN.held = True
+                while True:  # a signal between an acquire and the mark would keep the turn
+                    with signals_held():
+                        if _MAKING.acquire(timeout=0.2):
+                            _TURN.held = True
+                            break
             with torch.cuda.device(self.device):
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 # a stream no other video or episode shares
