@@ -105,3 +105,26 @@ def test_episodes_opening_at_once_make_their_decoders_in_turn(episode, monkeypat
     for stamps in got.values():
         assert [len(n) for n in stamps] == [ep.frames] * 3
         assert all(n == sorted(n) for n in stamps)
+
+
+def test_a_one_gpu_nvdec_job_in_its_own_process_equals_cpu_decoding(data, tmp_path):
+    # the CLI's NVDEC layout on a one-GPU node: the episodes as threads of this process, two
+    # decoding at once, each cloud equal to CPU decoding's, the process's idle decoders ended
+    import h5py
+
+    from warp_obs.behavior.offline import dataset_name
+    from warp_obs.behavior.video import nvdec
+    from warp_obs.behavior.workers import EpisodeWorkers
+
+    eps = [10, 20, 30]
+    outs = {}
+    for decoder in ("cpu", "nvdec"):
+        pool = EpisodeWorkers(data, 0, 2, device="cuda", decoder=decoder, seed=0, out_dir=str(tmp_path / decoder))
+        s = pool.run(eps)
+        assert (s.done, s.failed) == (3, 0)
+        outs[decoder] = {}
+        for ep in eps:
+            with h5py.File(tmp_path / decoder / "task-0000" / f"episode_{ep:08d}.hdf5") as f:
+                outs[decoder][ep] = f[dataset_name(ep)][:]
+    assert all((outs["cpu"][ep] == outs["nvdec"][ep]).all() for ep in eps)
+    assert nvdec._IDLE == {}  # the job's decoders ended with it
