@@ -189,7 +189,7 @@ def test_drop_idle_ends_the_processs_idle_decoders(monkeypatch):
             pass
 
     monkeypatch.setattr(nvdec.tb, "give_stream", given.append)
-    a, b = (Decoder(False), Stream(), None), (Decoder(True), Stream(), None)
+    a, b = (Decoder(False), Stream()), (Decoder(True), Stream())
     monkeypatch.setattr(nvdec, "_IDLE", {("k",): [a], ("j",): [b]})
     nvdec.drop_idle()
     assert ended == [a[0], b[0]] and given == [a[1]] and nvdec._IDLE == {}

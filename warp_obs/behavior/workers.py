@@ -367,15 +367,18 @@ class _InThisProcess:
         self._watch = threading.Thread(target=watch, name="warp-obs-episodes", daemon=True)
         self._watch.start()
 
+    def _threads(self) -> List[threading.Thread]:
+        return [*self.pool, *([self._watch] if self._watch else [])]
+
     def is_alive(self) -> bool:
-        return any(t.is_alive() for t in [*self.pool, *([self._watch] if self._watch else [])])
+        return any(t.is_alive() for t in self._threads())
 
     def terminate(self) -> None:  # each thread stops at its next batch or NVDEC step, cleaning up
         self.stop.set()
 
     def join(self, timeout: Optional[float] = None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
-        for t in [*self.pool, *([self._watch] if self._watch else [])]:
+        for t in self._threads():
             if t.ident is not None:
                 t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
 

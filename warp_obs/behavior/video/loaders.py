@@ -79,7 +79,7 @@ class RGBVideoLoader(VideoLoader):
         rows, cols = self._hw_indices()
         kcolor.launch_nv12_frames_pick_rgb(y, uv, pitch, H, rows, cols, [tb.as_warp(t) for t in self._luts], first,
                                            tb.as_warp(out), tb.wp_device(self.device),
-                                           self._nv.wp_stream)
+                                           tb.warp_stream(self._nv.stream))
 
     def _finish(self, raw):
         flags = [is_rgb for _, is_rgb in raw]
@@ -138,7 +138,7 @@ class DepthVideoLoader(VideoLoader):
         rows, cols = self._hw_indices()
         kcolor.launch_p016_frames_pick_depth(y, pitch // 2, H, rows, cols, 6, tb.as_warp(self._table), first,
                                              tb.as_warp(out), tb.wp_device(self.device),
-                                             self._nv.wp_stream)
+                                             tb.warp_stream(self._nv.stream))
 
     def _decode(self, frame):
         plane = frame.planes[0]

@@ -115,14 +115,17 @@ def drop_idle() -> None:
     with _IDLE_LOCK:
         entries = [e for idle in _IDLE.values() for e in idle]
         _IDLE.clear()
-    for decoder, stream, _ in entries:
-        try:
-            decoder.end()
-        except Exception:  # a decoder that fails to end may still use its stream: not handed back
-            continue
+    for decoder, stream in entries:
         with contextlib.suppress(Exception):  # the others are ended all the same
-            stream.synchronize()
-            tb.give_stream(stream)
+            _end_decoder(decoder, stream)
+
+
+def _end_decoder(decoder, stream: "torch.cuda.ExternalStream") -> None:
+    """End a decoder and hand its stream back once the stream's work is done; a decoder that
+    fails to end may still use its stream, which is then not handed back."""
+    decoder.end()
+    stream.synchronize()
+    tb.give_stream(stream)
 
 
 def _idle_keep(key, entry) -> bool:
@@ -137,9 +140,8 @@ def _idle_keep(key, entry) -> bool:
 class NvdecVideo:
     """One video on NVDEC from ``start_frame``: its decoder's native thread decodes up to
     ``BUFFER_FRAMES`` ahead into GPU memory, in ``device``'s primary context, with its copies on
-    ``stream`` (a stream of this video's own; ``wp_stream`` its Warp view, made once with it),
-    where the loader's conversions of its frames run too, so they follow the copies without a
-    wait in any thread.
+    ``stream`` (a stream of this video's own, ``_torch.take_stream``), where the loader's
+    conversions of its frames run too, so they follow the copies without a wait in any thread.
 
     ``take(n)`` gives the next up to ``n`` frames (fewer at the end of the stream, none after
     it; the first frame alone after the decoder's making turn, ``decoders_in_turn``); the frames
@@ -162,7 +164,7 @@ class NvdecVideo:
         taken = None
         try:
             if idle is not None:
-                self._decoder, self.stream, self.wp_stream = idle
+                self._decoder, self.stream = idle
                 try:
                     self._decoder.reconfigure_decoder(path, int(start_frame))
                 except BaseException:
@@ -182,7 +184,6 @@ class NvdecVideo:
                 torch.cuda.current_stream().synchronize()  # torch has made the primary context
                 # a stream no other video or episode shares
                 self.stream = taken = tb.take_stream(self.device, "decoder")
-                self.wp_stream = tb.warp_stream(self.stream)
                 self._decoder = nvc.ThreadedDecoder(path, BUFFER_FRAMES, gpu_id=index,
                                                     cuda_context=tb.primary_context(index),
                                                     cuda_stream=self.stream.cuda_stream, use_device_memory=True,
@@ -236,17 +237,14 @@ class NvdecVideo:
         if self._decoder is not None:
             self.release()
             self.stream.synchronize()  # every copy queued on it (a batch's overlap, stand-ins) is done
-            if ended and self._key is not None and _idle_keep(self._key, (self._decoder, self.stream,
-                                                                           self.wp_stream)):
+            if ended and self._key is not None and _idle_keep(self._key, (self._decoder, self.stream)):
                 self._decoder = None
             else:
                 self._end()
 
     def _end(self) -> None:
         decoder, self._decoder = self._decoder, None
-        decoder.end()  # a decoder that fails to end may still use its stream: not handed back then
-        self.stream.synchronize()
-        tb.give_stream(self.stream)
+        _end_decoder(decoder, self.stream)
 
 
 def frame_planes(frames: Sequence, planes: int, height: int, row_bytes: int, path: str) -> Tuple[List[List[int]], int]:
@@ -308,8 +306,9 @@ class NvdecIteration:
     Corrupt streams (``on_corrupt``): frames the decoder drops (a gap in the time stamps, from
     the stream's start on; a stream that ends short of its frame count) are caught; ``"warn"``
     has the next frame (the last one, at the end) stand in; with ``redo_on_loss`` set they raise
-    ``FramesLost`` instead, for the caller to decode the video on the CPU. NVDEC conceals damage inside a frame
-    and reports nothing a binding passes on: only CPU decoding's detection finds that.
+    ``FramesLost`` instead, for the caller to decode the video on the CPU. NVDEC conceals damage
+    inside a frame and reports nothing a binding passes on: only CPU decoding's detection finds
+    that.
     """
 
     _nv: Optional[NvdecVideo] = None
