@@ -8,7 +8,7 @@ so its frames/s (the summary's: every frame over the run's wall time, the worker
 CUDA contexts and Warp's module loads included) is what a job of that many episodes gets.
 
     python -m warp_obs.bench.cli_workers [--frames 1000] [--episodes 16] [--at-once 1 auto 8]
-        [--decoder cpu mixed nvdec] [--device cuda] [--data DIR [--source-episode ID]]
+        [--decoder cpu mixed nvdec] [--nvdec-processes 1 2] [--device cuda] [--data DIR [--source-episode ID]]
         [--detail 0.3 --preset default] [--no-reference] [--record [PATH]]
 
 ``--detail``/``--preset``: the look of the episode it writes (bench/e2e.py); with
@@ -35,12 +35,13 @@ FIRST = 100
 SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d.]+) frames/s")
 
 
-def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder: str = "cpu") -> dict:
+def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder: str = "cpu",
+            nvdec_processes: int = 1) -> dict:
     """One ``warp-obs pcd`` run; its summary's figures (or ``error``)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "warp_obs.cli", "pcd", "--data", folder, "--task", "0", "--out", out,
            "--episodes", *map(str, episodes), "--device", device, "--episodes-per-gpu", at_once,
-           "--decoder", decoder, "--quiet"]
+           "--decoder", decoder, "--nvdec-processes", str(nvdec_processes), "--quiet"]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -59,6 +60,8 @@ def main(argv=None) -> list:
     p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
                    help="each --at-once value under each decoder (nvdec: a GPU's episodes in one process; "
                         "mixed: and CPU workers beside it)")
+    p.add_argument("--nvdec-processes", nargs="+", type=int, default=[1],
+                   help="--nvdec-processes values, each under nvdec and mixed (a GPU's NVDEC episodes in N processes)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
     p.add_argument("--source-episode", type=int, default=None,
@@ -95,18 +98,20 @@ def main(argv=None) -> list:
         t_ref = time.perf_counter() - t0
         print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
     lines, base = [], None
-    for decoder, k in ((d, k) for d in a.decoder for k in a.at_once):
+    runs = [(d, k, n) for d in a.decoder for k in a.at_once for n in (a.nvdec_processes if d != "cpu" else [1])]
+    for decoder, k, n in runs:
         with EngineLoad() as load:
-            r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder)
+            r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder, n)
         cores = load.cpus_busy
         if "error" in r:
-            line = f"warp-obs pcd --episodes-per-gpu {k}: FAILED ({r['error'][0]})"
+            line = f"warp-obs pcd --episodes-per-gpu {k}, decoder {decoder} ({n} NVDEC): FAILED ({r['error'][0]})"
         else:
             base = base or r["rate"]
             vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
             auto_k = episodes_at_once("auto", dev, decoder=decoder)
             label = f"{k} (= {auto_k})" if k == "auto" else k
-            line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}: {r['rate']:.1f} frames/s "
+            procs = f", {n} NVDEC processes" if decoder != "cpu" and n != 1 else ""
+            line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}{procs}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "
                     f"{r['wall']:.1f} s), {r['rate'] / base:.2f}x the first row{vs_seed}; {cores:.1f} CPUs busy"
                     f"{'; ' + load.text() if dev.type == 'cuda' else ''} | {dev} ({name})")
@@ -116,6 +121,8 @@ def main(argv=None) -> list:
                          else dict(detail=a.detail, preset=a.preset))
                 params = dict(episodes=a.episodes, frames=frames, workers=auto_k if k == "auto" else int(k),
                               decoder=decoder, **style)
+                if decoder != "cpu" and n != 1:
+                    params["nvdec_processes"] = n
                 record("cli workers", params, frames / t_ref if t_ref else None, r["rate"], unit="frames/s",
                        path=record_path(a.record), reference_name="the seed's path, one episode" if t_ref else None,
                        device=dev, extra=dict(cpus_busy=cores, **(load.summary() or {})))

@@ -3,13 +3,18 @@ videos opened by the job's own loaders (``rgbd_vid_to_pcd``'s sizes and batch), 
 job drains them, the frames converted to the loaders' batches on the GPU and then dropped (no
 point clouds, no HDF5). Beside each stack's rate, what the node's engines and CPUs did.
 
-- ``nvdec``: one process (one CUDA context), ``--at-once`` episodes in threads, each episode's
-  six NVDEC decoders stepped in turn (PyNvVideoCodec's threaded decoders, the job's path);
+- ``nvdec``: one process (one CUDA context; ``--processes N``: N, the episodes at once shared
+  out), ``--at-once`` episodes in threads, each episode's six NVDEC decoders stepped in turn
+  (PyNvVideoCodec's threaded decoders, the job's path). Timed after a first round of
+  ``--at-once`` episodes, which leaves their decoders idle for the next, as in a job's process
+  after its first round: the rate is the job's steady state, without the decoders' making;
 - ``cpu``: ``--at-once`` processes, one episode each, CPU decoding (FFmpeg's frame threads),
   as the job's CPU workers.
 
+The engines' and CPUs' load is sampled over the timed part only.
+
     python -m warp_obs.bench.decoders --data DIR [--source-episode 10] [--stacks nvdec cpu]
-        [--at-once 8] [--episodes 16] [--record [PATH]]
+        [--at-once 8] [--processes 1 2] [--episodes 16] [--record [PATH]]
 
 DIR holds the task's episodes (``bench/cli_workers.py --data DIR`` writes them); the episode
 ``--source-episode`` is copied under ``--episodes`` ids first.
@@ -53,16 +58,12 @@ def drain_episode(folder: str, episode: int, device: torch.device, decoder: str)
     return frames * len(loaders)
 
 
-def nvdec_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict:
-    """``at_once`` threads of this process draining ``episodes``: (video frames, seconds)."""
-    from warp_obs import warmup
-
-    warmup(str(device))
-    drain_episode(folder, episodes[0], device, "nvdec")  # the decoders' first opening, untimed
+def _drain_in_threads(folder: str, episodes, at_once: int, device: torch.device) -> int:
+    """``at_once`` threads of this process draining ``episodes``: the video frames drained."""
     todo = queue.Queue()
     for ep in episodes:
         todo.put(ep)
-    done, errors = [0], []
+    done, errors, lock = [0], [], threading.Lock()
 
     def run():
         while True:
@@ -75,18 +76,88 @@ def nvdec_stack(folder: str, episodes, at_once: int, device: torch.device) -> di
             except Exception as exc:  # reported below
                 errors.append(exc)
                 return
-            done[0] += n
+            with lock:
+                done[0] += n
 
     threads = [threading.Thread(target=run) for _ in range(at_once)]
-    t0 = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    seconds = time.perf_counter() - t0
     if errors:
         raise errors[0]
-    return dict(frames=done[0], seconds=seconds)
+    return done[0]
+
+
+def _warm(folder: str, episodes, at_once: int, device: torch.device) -> None:
+    """A first round, untimed: Warp's modules loaded, and ``at_once`` episodes' decoders made and
+    left idle in this process, as a job's NVDEC process holds them after its first round (the
+    driver makes decoders one after another; a job makes them once)."""
+    from warp_obs import warmup
+
+    warmup(str(device))
+    _drain_in_threads(folder, list(episodes[:at_once]), at_once, device)
+
+
+def nvdec_stack(folder: str, episodes, at_once: int, device: torch.device, processes: int = 1) -> dict:
+    """``at_once`` episodes at once in threads of ``processes`` processes (1: this one) draining
+    ``episodes`` after a first round: (video frames, seconds, the engines' load while timed)."""
+    if processes > 1:
+        return _nvdec_processes(folder, episodes, at_once, device, processes)
+    _warm(folder, episodes, at_once, device)
+    with EngineLoad() as load:
+        t0 = time.perf_counter()
+        frames = _drain_in_threads(folder, episodes, at_once, device)
+        seconds = time.perf_counter() - t0
+    return dict(frames=frames, seconds=seconds, load=load)
+
+
+def _nvdec_worker(folder, episodes, at_once, ready, go, results, device) -> None:
+    dev = torch.device(device)
+    try:
+        _warm(folder, episodes, at_once, dev)
+        ready.put(None)
+        go.wait()
+        results.put(_drain_in_threads(folder, episodes, at_once, dev))
+    except Exception as exc:  # the parent raises it
+        ready.put(repr(exc))
+        results.put(repr(exc))
+
+
+def _share(items, k: int, i: int) -> list:
+    """Share ``i`` of ``k`` of ``items``, shared out evenly in order."""
+    n, r = divmod(len(items), k)
+    a = i * n + min(i, r)
+    return list(items[a:a + n + (1 if i < r else 0)])
+
+
+def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, processes: int) -> dict:
+    """``processes`` processes (a CUDA context each), each with its share of ``at_once`` and of
+    ``episodes``, timed together from their common start once every one has had its first round."""
+    ctx = mp.get_context("spawn")
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_nvdec_worker, args=(folder, _share(episodes, processes, i),
+                                                     len(_share(range(at_once), processes, i)), ready, go,
+                                                     results, str(device)))
+             for i in range(processes)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        problem = ready.get(timeout=600)
+        if problem is not None:
+            go.set()
+            raise RuntimeError(f"an NVDEC process failed its first round: {problem}")
+    with EngineLoad() as load:
+        t0 = time.perf_counter()
+        go.set()
+        got = [results.get(timeout=3600) for _ in procs]
+        seconds = time.perf_counter() - t0
+    for p in procs:
+        p.join(timeout=60)
+    bad = [g for g in got if isinstance(g, str)]
+    if bad:
+        raise RuntimeError(f"an NVDEC process failed: {bad[0]}")
+    return dict(frames=sum(got), seconds=seconds, load=load)
 
 
 def _cpu_worker(folder, todo, ready, go, results, device) -> None:
@@ -119,13 +190,14 @@ def cpu_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict
         p.start()
     for _ in procs:
         ready.get(timeout=600)
-    t0 = time.perf_counter()
-    go.set()
-    n = sum(results.get(timeout=3600) for _ in procs)
-    seconds = time.perf_counter() - t0
+    with EngineLoad() as load:
+        t0 = time.perf_counter()
+        go.set()
+        n = sum(results.get(timeout=3600) for _ in procs)
+        seconds = time.perf_counter() - t0
     for p in procs:
         p.join(timeout=60)
-    return dict(frames=n, seconds=seconds)
+    return dict(frames=n, seconds=seconds, load=load)
 
 
 def main(argv=None) -> list:
@@ -135,6 +207,8 @@ def main(argv=None) -> list:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--stacks", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
     p.add_argument("--at-once", nargs="+", type=int, default=[8], help="episodes at once (one run each)")
+    p.add_argument("--processes", nargs="+", type=int, default=[1],
+                   help="nvdec: the episodes at once shared out over N processes (one run each)")
     p.add_argument("--device", default="cuda")
     add_record_arg(p)
     a = p.parse_args(argv)
@@ -149,22 +223,25 @@ def main(argv=None) -> list:
     name = card(dev)
     print(f"{name}, {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames (six videos each)", flush=True)
     lines = []
-    for stack in a.stacks:
-        for k in a.at_once:
-            run = nvdec_stack if stack == "nvdec" else cpu_stack
-            with EngineLoad() as load:
-                r = run(a.data, ids, k, dev)
-            cores = load.cpus_busy
-            rate = r["frames"] / r["seconds"]
-            line = (f"decoders {stack}, {k} episodes at once: {rate:,.0f} video frames/s "
-                    f"({rate / 6:,.0f} episode frames/s; {r['frames']} frames in {r['seconds']:.1f} s), "
-                    f"{cores:.1f} CPUs busy; {load.text()} | {name}")
-            print(line, flush=True)
-            lines.append(line)
-            if a.record is not None:
-                extra = dict(episode_frames_per_s=rate / 6, cpus_busy=cores, **(load.summary() or {}))
-                record("decoders", dict(stack=stack, at_once=k, episodes=a.episodes, frames=frames), None, rate,
-                       unit="frames/s", path=record_path(a.record), extra=extra, device=dev)
+    runs = [(s, k, n) for s in a.stacks for k in a.at_once for n in (a.processes if s == "nvdec" else [1])]
+    for stack, k, n in runs:
+        r = nvdec_stack(a.data, ids, k, dev, n) if stack == "nvdec" else cpu_stack(a.data, ids, k, dev)
+        load = r["load"]
+        cores = load.cpus_busy
+        rate = r["frames"] / r["seconds"]
+        procs = f" in {n} processes" if n > 1 else ""
+        line = (f"decoders {stack}, {k} episodes at once{procs}: {rate:,.0f} video frames/s "
+                f"({rate / 6:,.0f} episode frames/s; {r['frames']} frames in {r['seconds']:.1f} s), "
+                f"{cores:.1f} CPUs busy; {load.text()} | {name}")
+        print(line, flush=True)
+        lines.append(line)
+        if a.record is not None:
+            extra = dict(episode_frames_per_s=rate / 6, cpus_busy=cores, **(load.summary() or {}))
+            params = dict(stack=stack, at_once=k, episodes=a.episodes, frames=frames)
+            if n > 1:
+                params["processes"] = n
+            record("decoders", params, None, rate,
+                   unit="frames/s", path=record_path(a.record), extra=extra, device=dev)
     return lines
 
 

@@ -326,7 +326,8 @@ def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
     from .behavior.offline import result_line
     from .behavior.workers import EpisodeWorkers, Interrupted, raise_interrupted
 
-    pool = EpisodeWorkers(args.data, args.task, workers, gpus=gpus or None, **job)
+    pool = EpisodeWorkers(args.data, args.task, workers, gpus=gpus or None, nvdec_processes=args.nvdec_processes,
+                          **job)
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -491,6 +492,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "auto one every 2 CPUs per GPU, 1 to 8; --decoder nvdec: K in the GPU's NVDEC "
                         "process, auto 8; mixed: K in all, CPU workers for the CPUs the NVDEC process "
                         "leaves; within the GPU's memory")
+    p.add_argument("--nvdec-processes", type=_positive, default=1, metavar="N",
+                   help="--decoder nvdec or mixed: a GPU's NVDEC episodes in N processes (default 1: one CUDA "
+                        "context; 2 shares the decoders' hand-over between two interpreters at a second "
+                        "context and a worker's start; see docs/design/gpu-decoding.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

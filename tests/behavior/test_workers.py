@@ -208,6 +208,10 @@ def test_cli_rejects_a_bad_episodes_per_gpu_in_one_line(data, tmp_path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--episodes-per-gpu" in err[0] and "expected a positive integer or auto" in err[0]
     assert not out.exists()
+    if value != "two":
+        assert main(["pcd", "--data", data, "--task", "0", "--out", str(out), "--nvdec-processes", value]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--nvdec-processes" in err[0] and not out.exists()
 
 
 def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatch):
@@ -238,6 +242,17 @@ def test_process_plan_puts_a_gpus_nvdec_episodes_in_one_process():
     assert process_plan("mixed", 4, gpus=2, cpus=2 * (NVDEC_CPUS + 2)) == [("nvdec", 1, 0), ("cpu", 1, 0),
                                                                            ("nvdec", 1, 1), ("cpu", 1, 1)]
     assert process_plan("mixed", 1, gpus=1) == [("cpu", 1, 0)]  # a lone episode: CPU decoding
+    # nvdec_processes: a GPU's NVDEC share over that many processes, never one without an episode
+    assert process_plan("nvdec", 8, gpus=1, nvdec_processes=2) == [("nvdec", 4, 0), ("nvdec", 4, 0)]
+    assert process_plan("nvdec", 5, gpus=2, nvdec_processes=2) == [("nvdec", 2, 0), ("nvdec", 1, 0),
+                                                                   ("nvdec", 1, 1), ("nvdec", 1, 1)]
+    assert process_plan("nvdec", 3, gpus=1, nvdec_processes=4) == [("nvdec", 1, 0)] * 3
+    assert process_plan("mixed", 10, gpus=1, cpus=NVDEC_CPUS + 4, nvdec_processes=3) == [
+        ("nvdec", 3, 0), ("nvdec", 3, 0), ("nvdec", 2, 0), ("cpu", 1, 0), ("cpu", 1, 0)]
+    assert process_plan("cpu", 2, gpus=1, nvdec_processes=2) == [("cpu", 1, 0)] * 2
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1"):
+            process_plan("nvdec", 8, nvdec_processes=bad)
 
 
 def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
@@ -383,6 +398,31 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
     assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert _leftovers(long_data) == []
     assert not any(os.path.exists(_out(long_data, ep)) for ep in pool.in_flight.values())
+
+
+def test_two_nvdec_processes_of_a_one_gpu_node_are_this_one_and_one_worker(long_data, monkeypatch):
+    # nvdec_processes=2: the first NVDEC process is the job's own threads, the second a worker
+    # process (a CUDA context of its own), both taking episodes off the one queue
+    import warp_obs.behavior.workers as workers
+
+    monkeypatch.setattr(workers, "nvdec_refusal", lambda device=None: None)  # a GPU node with PyNvVideoCodec
+    spawn, started = workers.mp.get_context("spawn"), []
+
+    class Counted:
+        Queue = spawn.Queue
+
+        def Process(self, *a, **k):
+            started.append(k["args"][5]["decoder"])
+            return spawn.Process(*a, **k)
+
+    monkeypatch.setattr(workers.mp, "get_context", lambda method: Counted())
+    with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1, got 0"):
+        EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", nvdec_processes=0)
+    pool = EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", batch_size=16, nvdec_processes=2)
+    s = pool.run(LONG[:4])
+    assert (s.done, s.failed) == (4, 0) and started == ["nvdec"]
+    assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:4])
+    assert _leftovers(long_data) == []
 
 
 def test_a_job_that_cannot_decode_on_nvdec_gives_each_episode_a_process(long_data, capfd):

@@ -215,18 +215,28 @@ def worker_decoder(decoder: str, index: int, workers: int) -> str:
     return "nvdec" if workers > 1 and index % 2 == 0 else "cpu"
 
 
-def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] = None) -> List[Tuple[str, int, int]]:
+def check_nvdec_processes(value) -> int:
+    """``value`` if it is an int >= 1, else ValueError naming the argument."""
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+        return value
+    raise ValueError(f"nvdec_processes: expected an int >= 1, got {value!r}")
+
+
+def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] = None,
+                 nvdec_processes: int = 1) -> List[Tuple[str, int, int]]:
     """The worker processes of a local job converting ``at_once`` episodes at once over ``gpus``
     devices (shared out evenly), each as (decoder, episodes it converts at once, device slot):
 
     - ``"cpu"``: a process an episode;
-    - ``"nvdec"``: one process a GPU converting its share of the episodes in threads, so all
-      their decoders serve one CUDA context (``EpisodeWorkers.run`` runs a one-GPU node's, of
-      several episodes at once, in the job's own process);
-    - ``"mixed"``: that process, and beside it CPU-decoding processes for the CPUs it leaves
+    - ``"nvdec"``: ``nvdec_processes`` processes a GPU converting its share of the episodes in
+      threads (shared out evenly), so a process's decoders serve one CUDA context
+      (``EpisodeWorkers.run`` runs the first of a one-GPU node's, of several episodes at once,
+      in the job's own process);
+    - ``"mixed"``: those, and beside them CPU-decoding processes for the CPUs they leave
       (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
       the CPU, the faster decoder for one episode at a time.
     """
+    check_nvdec_processes(nvdec_processes)
     g = max(1, gpus)
     if decoder == "cpu" or (decoder == "mixed" and at_once == 1):
         return [("cpu", 1, i % g) for i in range(at_once)]  # round robin over the devices
@@ -237,7 +247,8 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
         if not k:
             continue
         c = min(mixed_cpu_workers(per_cpus), k - 1) if decoder == "mixed" else 0
-        plan.append(("nvdec", k - c, slot))
+        n = min(nvdec_processes, k - c)
+        plan += [("nvdec", (k - c) // n + (1 if i < (k - c) % n else 0), slot) for i in range(n)]
         plan += [("cpu", 1, slot)] * c
     return plan
 
@@ -394,15 +405,19 @@ class EpisodeWorkers:
     ``in_flight`` holds the episodes being converted ((worker index, its thread) -> episode):
     after an interrupt it names those whose temporary files and claims the workers removed.
     Workers are laid out by ``process_plan``: with ``decoder="nvdec"`` or ``"mixed"`` a GPU's
-    NVDEC episodes are threads of one process, this one when ``gpus`` is not given. ``summary``
-    is the running job's summary.
+    NVDEC episodes are threads of ``nvdec_processes`` processes (an int >= 1; the first of them
+    this one when ``gpus`` is not given). One process a GPU keeps a single CUDA context and
+    starts at once; two have two interpreters share out the decoders' hand-over, which the
+    decoders alone measured faster, at a second context and a worker's start
+    (docs/design/gpu-decoding.md). ``summary`` is the running job's summary.
     """
 
     def __init__(self, data_folder: str, task_id: int, workers: int, gpus: Optional[Sequence[str]] = None,
-                 **kwargs):
+                 nvdec_processes: int = 1, **kwargs):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
         worker_decoder(kwargs.get("decoder", "cpu"), 0, workers)  # checked before any worker starts
+        self.nvdec_processes = check_nvdec_processes(nvdec_processes)
         claims.check_timeout(kwargs.get("claim_timeout_s", claims.DEFAULT_TIMEOUT_S))
         if gpus is not None and kwargs.get("device") is not None:
             raise ValueError("gpus, device: give one (gpus pins each worker to one of them; device puts them all "
@@ -460,7 +475,7 @@ class EpisodeWorkers:
             # layout, each worker's loaders saying once why they decode on the CPU
             plan = [("nvdec", 1, slot) for _, _, slot in process_plan("cpu", at_once, max(1, len(self.gpus)))]
         else:
-            plan = process_plan(decoder, at_once, max(1, len(self.gpus)))
+            plan = process_plan(decoder, at_once, max(1, len(self.gpus)), nvdec_processes=self.nvdec_processes)
         k = len(plan)
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
@@ -472,9 +487,14 @@ class EpisodeWorkers:
                 todo.put(None)
         threads = max(1, node_cpus() // k)
 
+        # a one-GPU node's first NVDEC process of several episodes at once is this one (its other
+        # NVDEC processes, if any, are workers: one CUDA context a process)
+        here = next((i for i, (dec, threads_k, _) in enumerate(plan) if dec == "nvdec" and threads_k > 1),
+                    None) if not self.gpus else None
+
         def worker(i: int, dec: str, threads_k: int):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
-            if dec == "nvdec" and threads_k > 1 and not self.gpus:
+            if i == here:
                 return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
