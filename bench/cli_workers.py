@@ -36,7 +36,7 @@ SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d
 
 
 def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder: str = "cpu",
-            nvdec_processes: int = 1) -> dict:
+            nvdec_processes: str = "auto") -> dict:
     """One ``warp-obs pcd`` run; its summary's figures (or ``error``)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "warp_obs.cli", "pcd", "--data", folder, "--task", "0", "--out", out,
@@ -60,7 +60,7 @@ def main(argv=None) -> list:
     p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
                    help="each --at-once value under each decoder (nvdec: a GPU's episodes in one process; "
                         "mixed: and CPU workers beside it)")
-    p.add_argument("--nvdec-processes", nargs="+", type=int, default=[1],
+    p.add_argument("--nvdec-processes", nargs="+", default=["auto"],
                    help="--nvdec-processes values, each under nvdec and mixed (a GPU's NVDEC episodes in N processes)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
@@ -72,7 +72,7 @@ def main(argv=None) -> list:
     a = p.parse_args(argv)
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import parquet_rows
-    from warp_obs.behavior.workers import episodes_at_once
+    from warp_obs.behavior.workers import episodes_at_once, nvdec_processes_for
     from warp_obs.demo.synthetic import copy_episode, write_episode
 
     dev = torch.device(a.device) if a.device else best_device()
@@ -98,18 +98,21 @@ def main(argv=None) -> list:
         t_ref = time.perf_counter() - t0
         print(f"seed path, one episode: {frames / t_ref:.1f} frames/s ({t_ref:.1f} s)", flush=True)
     lines, base = [], None
-    runs = [(d, k, n) for d in a.decoder for k in a.at_once for n in (a.nvdec_processes if d != "cpu" else [1])]
+    runs = [(d, k, n) for d in a.decoder for k in a.at_once for n in (a.nvdec_processes if d != "cpu" else ["auto"])]
     for decoder, k, n in runs:
         with EngineLoad() as load:
             r = run_cli(folder, ids, str(dev), k, os.path.join(folder, f"out-{k}"), decoder, n)
         cores = load.cpus_busy
         if "error" in r:
-            line = f"warp-obs pcd --episodes-per-gpu {k}, decoder {decoder} ({n} NVDEC): FAILED ({r['error'][0]})"
+            line = (f"warp-obs pcd --episodes-per-gpu {k}, decoder {decoder}, --nvdec-processes {n}: "
+                    f"FAILED ({r['error'][0]})")
         else:
             base = base or r["rate"]
             vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
             auto_k = episodes_at_once("auto", dev, decoder=decoder)
             label = f"{k} (= {auto_k})" if k == "auto" else k
+            # the CLI's --device puts the job on one GPU
+            n = nvdec_processes_for(int(n) if n != "auto" else n, decoder, auto_k if k == "auto" else int(k))
             procs = f", {n} NVDEC processes" if decoder != "cpu" and n != 1 else ""
             line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}{procs}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "

@@ -40,6 +40,9 @@ BENCHMARKS = {
     "ray job": "The offline job on a local Ray instance against the plain job",
 }
 
+# a HEADLINE parameter that a record must not have
+ABSENT = object()
+
 # README's table, the headline benchmarks on GPUs: (label, benchmark, the parameters a record must have)
 HEADLINE = [
     ("fuse + crop, 500 frames", "fuse+crop", {"frames": 500}),
@@ -49,12 +52,18 @@ HEADLINE = [
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
     # CPU decoding and NVDEC of one run: an older row of another decoder would compare hosts
-    *(("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8, "decoder": d})
-      for d in ("cpu", "nvdec")),
+    *(("`warp-obs pcd`, 96 textured episodes, 8 at once (NVDEC: one process)", "cli workers",
+       {"episodes": 96, "workers": 8, "decoder": d, "nvdec_processes": ABSENT}) for d in ("cpu", "nvdec")),
     ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
 ]
 
 HIGHER_IS_BETTER = ("frames/s",)
+
+# commits whose measured path was retired after (docs/design/): their records stay in
+# docs/results.md and out of README's table, which shows what the kept code measured
+RETIRED = {
+    "981c6ae": "NVDEC plane addresses through the binding's GetPtrToPlane (docs/design/gpu-decoding.md)",
+}
 
 
 def load(path: pathlib.Path) -> list:
@@ -180,7 +189,13 @@ def render_docs(records: list) -> str:
 
 
 def _matches(rec: dict, benchmark: str, params: dict) -> bool:
-    return rec["benchmark"] == benchmark and all(rec["parameters"].get(k, object()) == v for k, v in params.items())
+    got = rec["parameters"]
+    return rec["benchmark"] == benchmark and all(k not in got if v is ABSENT else got.get(k, ABSENT) == v
+                                                 for k, v in params.items())
+
+
+def _kept(rec: dict) -> bool:
+    return (rec.get("commit") or "").split("-")[0] not in RETIRED
 
 
 def _gpu(rec: dict) -> bool:
@@ -188,9 +203,9 @@ def _gpu(rec: dict) -> bool:
 
 
 def render_table(records: list) -> str:
-    """README.md's table: each headline benchmark's (and decoder's) newest record on a GPU, one
-    row each; docs/results.md has every card's."""
-    rows = newest(records)
+    """README.md's table: each headline benchmark's (and decoder's) newest record on a GPU of a
+    commit not ``RETIRED``, one row each; docs/results.md has every card's."""
+    rows = newest([r for r in records if _kept(r)])
     out = ["| benchmark | card | reference | warp-obs | ratio | command |", "|---|---|---|---|---|---|"]
     for label, benchmark, params in HEADLINE:
         latest = {}

@@ -492,10 +492,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "auto one every 2 CPUs per GPU, 1 to 8; --decoder nvdec: K in the GPU's NVDEC "
                         "process, auto 8; mixed: K in all, CPU workers for the CPUs the NVDEC process "
                         "leaves; within the GPU's memory")
-    p.add_argument("--nvdec-processes", type=_positive, default=1, metavar="N",
-                   help="--decoder nvdec or mixed: a GPU's NVDEC episodes in N processes (default 1: one CUDA "
-                        "context; 2 shares the decoders' hand-over between two interpreters at a second "
-                        "context and a worker's start; see docs/design/gpu-decoding.md)")
+    p.add_argument("--nvdec-processes", type=_at_once, default="auto", metavar="N",
+                   help="--decoder nvdec or mixed: a GPU's NVDEC episodes in N processes (a CUDA context each; "
+                        "2 share the decoders' hand-over between two interpreters); default auto: 2 for "
+                        "nvdec on a one-GPU node of 8 or more episodes at once, where it measured faster, "
+                        "else 1 (docs/design/gpu-decoding.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

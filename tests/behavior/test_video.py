@@ -199,7 +199,6 @@ class _FakeView:
 
     def __init__(self, buf, shape=None, strides=True):
         shape = shape or buf.shape
-        self._buf = buf  # its address stays this view's
         self.__cuda_array_interface__ = dict(shape=shape, typestr=f"|u{buf.itemsize}", version=3,
                                              data=(buf.ctypes.data, False),
                                              strides=buf.strides if strides else None)
@@ -211,61 +210,6 @@ class _FakeFrame:
 
     def cuda(self):
         return self.views
-
-
-class _FakeBindingFrame(_FakeFrame):
-    """A frame with the binding's ``GetPtrToPlane`` (``off``: what it adds to each address);
-    ``calls`` counts its array-interface reads."""
-
-    def __init__(self, *views, off=0):
-        super().__init__(*views)
-        self.off, self.calls = off, 0
-
-    def cuda(self):
-        self.calls += 1
-        return self.views
-
-    def GetPtrToPlane(self, k):
-        return self.views[k].__cuda_array_interface__["data"][0] + self.off
-
-
-def test_frame_planes_of_a_video_take_the_bindings_pointers_once_the_first_frame_is_checked():
-    from warp_obs.behavior.video.nvdec import FramePlanes, frame_planes
-
-    H, W, pitch = 7, 10, 32
-
-    def frames(n, off=0, whole=False):
-        out = []
-        for _ in range(n):
-            if whole:
-                out.append(_FakeBindingFrame(_FakeView(np.zeros((H + (H + 1) // 2, pitch), np.uint8)), off=off))
-            else:
-                out.append(_FakeBindingFrame(_FakeView(np.zeros((H, pitch), np.uint8)),
-                                             _FakeView(np.zeros(((H + 1) // 2, pitch), np.uint8)), off=off))
-        return out
-
-    for whole in (False, True):
-        fs = frames(5, whole=whole)
-        want = frame_planes(fs, 2, H, W, "v.mp4")
-        for f in fs:
-            f.calls = 0
-        read = FramePlanes(2, H, W, "v.mp4")
-        assert read(fs[:2]) == ([want[0][0][:2], want[0][1][:2]], pitch)
-        assert read(fs[2:]) == ([want[0][0][2:], want[0][1][2:]], pitch)
-        # the first frame's interface read (and checked); no later frame's
-        assert [f.calls for f in fs] == [2, 0, 0, 0, 0]
-    # pointers that are not the interface's, or none: every frame read off the interface
-    fs = frames(3, off=256)
-    read = FramePlanes(2, H, W, "v.mp4")
-    got = read(fs[:1]), read(fs[1:])
-    assert got[1] == frame_planes(fs[1:], 2, H, W, "v.mp4") and got[1][0][0][0] != fs[1].GetPtrToPlane(0)
-    plain = [_FakeFrame(*f.views) for f in frames(3)]
-    read = FramePlanes(1, H, W, "v.mp4")
-    assert read(plain[:1]) + read(plain[1:]) == (frame_planes(plain[:1], 1, H, W, "v.mp4") +
-                                                  frame_planes(plain[1:], 1, H, W, "v.mp4"))
-    # the first frame is checked as frame_planes checks it
-    with pytest.raises(ValueError, match="v.mp4: NVDEC plane pitch 8 bytes"):
-        FramePlanes(1, H, W, "v.mp4")([_FakeBindingFrame(_FakeView(np.zeros((H, 8), np.uint8)))])
 
 
 def test_frame_planes_reads_addresses_and_pitch_off_the_array_interface(rng):

@@ -250,9 +250,24 @@ def test_process_plan_puts_a_gpus_nvdec_episodes_in_one_process():
     assert process_plan("mixed", 10, gpus=1, cpus=NVDEC_CPUS + 4, nvdec_processes=3) == [
         ("nvdec", 3, 0), ("nvdec", 3, 0), ("nvdec", 2, 0), ("cpu", 1, 0), ("cpu", 1, 0)]
     assert process_plan("cpu", 2, gpus=1, nvdec_processes=2) == [("cpu", 1, 0)] * 2
-    for bad in (0, 1.5, True, "2"):
+    for bad in (0, 1.5, True, "2", "auto"):
         with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1"):
             process_plan("nvdec", 8, nvdec_processes=bad)
+
+
+def test_auto_takes_two_nvdec_processes_for_a_one_gpu_nodes_nvdec_job_of_eight_at_once():
+    from warp_obs.behavior.workers import NVDEC_AT_ONCE, NVDEC_PROCESSES, nvdec_processes_for
+
+    assert NVDEC_PROCESSES == 2
+    assert nvdec_processes_for("auto", "nvdec", NVDEC_AT_ONCE) == 2
+    assert nvdec_processes_for("auto", "nvdec", 12, gpus=1) == 2
+    # fewer at once, several GPUs, mixed: one process a GPU, as measured there
+    assert nvdec_processes_for("auto", "nvdec", NVDEC_AT_ONCE - 1) == 1
+    assert nvdec_processes_for("auto", "nvdec", 16, gpus=2) == 1
+    assert nvdec_processes_for("auto", "mixed", 12) == 1
+    assert nvdec_processes_for(3, "nvdec", 2, gpus=4) == 3  # a number is kept
+    with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1 or 'auto', got 'two'"):
+        nvdec_processes_for("two", "nvdec", 8)
 
 
 def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
@@ -416,7 +431,7 @@ def test_two_nvdec_processes_of_a_one_gpu_node_are_this_one_and_one_worker(long_
             return spawn.Process(*a, **k)
 
     monkeypatch.setattr(workers.mp, "get_context", lambda method: Counted())
-    with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="nvdec_processes: expected an int >= 1 or 'auto', got 0"):
         EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", nvdec_processes=0)
     pool = EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", batch_size=16, nvdec_processes=2)
     s = pool.run(LONG[:4])

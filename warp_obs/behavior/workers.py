@@ -39,6 +39,11 @@ MAX_AT_ONCE = 8
 NVDEC_AT_ONCE = 8
 # CPUs a GPU's NVDEC process keeps busy at NVDEC_AT_ONCE episodes (docs/design/gpu-decoding.md)
 NVDEC_CPUS = 8
+# nvdec_processes="auto" on a one-GPU node decoding NVDEC_AT_ONCE or more episodes at once on
+# NVDEC: two processes share out the decoders' hand-over (each episode's Python steps, under an
+# interpreter lock a process) at a second CUDA context, which measured faster than one there
+# (docs/design/gpu-decoding.md); nodes of several GPUs keep one a GPU, which is what was measured
+NVDEC_PROCESSES = 2
 
 
 def episode_threads(at_once: int) -> int:
@@ -215,11 +220,21 @@ def worker_decoder(decoder: str, index: int, workers: int) -> str:
     return "nvdec" if workers > 1 and index % 2 == 0 else "cpu"
 
 
-def check_nvdec_processes(value) -> int:
-    """``value`` if it is an int >= 1, else ValueError naming the argument."""
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+def check_nvdec_processes(value) -> Union[int, str]:
+    """``value`` if it is ``"auto"`` or an int >= 1, else ValueError naming the argument."""
+    if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
         return value
-    raise ValueError(f"nvdec_processes: expected an int >= 1, got {value!r}")
+    raise ValueError(f"nvdec_processes: expected an int >= 1 or 'auto', got {value!r}")
+
+
+def nvdec_processes_for(value, decoder: str, at_once: int, gpus: int = 1) -> int:
+    """``nvdec_processes`` made concrete for a job of ``decoder`` converting ``at_once``
+    episodes at once over ``gpus`` devices: an int is kept; ``"auto"`` is ``NVDEC_PROCESSES``
+    for a one-GPU ``"nvdec"`` job of ``NVDEC_AT_ONCE`` or more at once, else 1."""
+    check_nvdec_processes(value)
+    if value != "auto":
+        return value
+    return NVDEC_PROCESSES if decoder == "nvdec" and gpus <= 1 and at_once >= NVDEC_AT_ONCE else 1
 
 
 def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] = None,
@@ -236,7 +251,8 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
       (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
       the CPU, the faster decoder for one episode at a time.
     """
-    check_nvdec_processes(nvdec_processes)
+    if check_nvdec_processes(nvdec_processes) == "auto":
+        raise ValueError("nvdec_processes: expected an int >= 1 (nvdec_processes_for makes 'auto' one)")
     g = max(1, gpus)
     if decoder == "cpu" or (decoder == "mixed" and at_once == 1):
         return [("cpu", 1, i % g) for i in range(at_once)]  # round robin over the devices
@@ -405,15 +421,16 @@ class EpisodeWorkers:
     ``in_flight`` holds the episodes being converted ((worker index, its thread) -> episode):
     after an interrupt it names those whose temporary files and claims the workers removed.
     Workers are laid out by ``process_plan``: with ``decoder="nvdec"`` or ``"mixed"`` a GPU's
-    NVDEC episodes are threads of ``nvdec_processes`` processes (an int >= 1; the first of them
-    this one when ``gpus`` is not given). One process a GPU keeps a single CUDA context and
-    starts at once; two have two interpreters share out the decoders' hand-over, which the
-    decoders alone measured faster, at a second context and a worker's start
-    (docs/design/gpu-decoding.md). ``summary`` is the running job's summary.
+    NVDEC episodes are threads of ``nvdec_processes`` processes a GPU (an int >= 1, or
+    ``"auto"``: ``nvdec_processes_for``; the first of them this one when ``gpus`` is not given).
+    One process a GPU keeps one CUDA context and starts no worker; two share out the decoders'
+    hand-over between two interpreters at a second context and a worker's start, and measured
+    faster on a one-GPU node, so ``"auto"`` takes two there (docs/design/gpu-decoding.md).
+    ``summary`` is the running job's summary.
     """
 
     def __init__(self, data_folder: str, task_id: int, workers: int, gpus: Optional[Sequence[str]] = None,
-                 nvdec_processes: int = 1, **kwargs):
+                 nvdec_processes: Union[int, str] = "auto", **kwargs):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
         worker_decoder(kwargs.get("decoder", "cpu"), 0, workers)  # checked before any worker starts
@@ -475,7 +492,9 @@ class EpisodeWorkers:
             # layout, each worker's loaders saying once why they decode on the CPU
             plan = [("nvdec", 1, slot) for _, _, slot in process_plan("cpu", at_once, max(1, len(self.gpus)))]
         else:
-            plan = process_plan(decoder, at_once, max(1, len(self.gpus)), nvdec_processes=self.nvdec_processes)
+            g = max(1, len(self.gpus))
+            plan = process_plan(decoder, at_once, g,
+                                nvdec_processes=nvdec_processes_for(self.nvdec_processes, decoder, at_once, g))
         k = len(plan)
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]

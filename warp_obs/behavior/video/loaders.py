@@ -15,6 +15,7 @@ from ...kernels import color as kcolor
 from ...kernels import depth as kdepth
 from ...segmentation import generate_yuv_palette, palette_to_ids
 from ..layout import video_path
+from . import nvdec
 from .loader import VideoLoader
 from .tables import gray16_table, luma_bits, yuv_rgb_tables
 
@@ -74,7 +75,7 @@ class RGBVideoLoader(VideoLoader):
 
     def _hw_convert(self, frames, first: int, out: torch.Tensor) -> None:
         H, W = self.stream.height, self.stream.width
-        (y, uv), pitch = self._hw_planes(2, H, W)(frames)
+        (y, uv), pitch = nvdec.frame_planes(frames, 2, H, W, self.path)
         rows, cols = self._hw_indices()
         kcolor.launch_nv12_frames_pick_rgb(y, uv, pitch, H, rows, cols, [tb.as_warp(t) for t in self._luts], first,
                                            tb.as_warp(out), tb.wp_device(self.device),
@@ -133,7 +134,7 @@ class DepthVideoLoader(VideoLoader):
 
     def _hw_convert(self, frames, first: int, out: torch.Tensor) -> None:
         H, W = self.stream.height, self.stream.width
-        (y,), pitch = self._hw_planes(1, H, 2 * W)(frames)
+        (y,), pitch = nvdec.frame_planes(frames, 1, H, 2 * W, self.path)
         rows, cols = self._hw_indices()
         kcolor.launch_p016_frames_pick_depth(y, pitch // 2, H, rows, cols, 6, tb.as_warp(self._table), first,
                                              tb.as_warp(out), tb.wp_device(self.device),

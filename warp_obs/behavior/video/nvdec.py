@@ -275,48 +275,6 @@ def frame_planes(frames: Sequence, planes: int, height: int, row_bytes: int, pat
     return addrs, int(pitch or row_bytes)
 
 
-class FramePlanes:
-    """``frame_planes`` for the frames of one video, each launch's in turn. The first frame's
-    planes are read off their CUDA array interface and checked (``frame_planes``); later
-    frames' addresses come from the binding's ``GetPtrToPlane``, one call a plane, where the
-    interface builds a view object and a dict a plane under the interpreter lock that the job's
-    episode threads share. A decoder's surfaces share one layout (rows, pitch), so the first
-    frame's check holds for the others. Where the binding's pointers are not the interface's
-    (or it has none), every frame is read off the interface."""
-
-    def __init__(self, planes: int, height: int, row_bytes: int, path: str):
-        self.planes, self.height, self.row_bytes, self.path = planes, height, row_bytes, path
-        self._pitch = None  # the layout, once the first frame is checked
-        self._direct = 0  # planes read with GetPtrToPlane (0: none); the others follow the luma rows
-
-    def __call__(self, frames: Sequence) -> Tuple[List[List[int]], int]:
-        if self._pitch is None:
-            addrs, pitch = frame_planes(frames[:1], self.planes, self.height, self.row_bytes, self.path)
-            self._pitch, self._direct = pitch, self._direct_planes(frames[0], [a[0] for a in addrs])
-            if len(frames) == 1:
-                return addrs, pitch
-        if not self._direct:
-            return frame_planes(frames, self.planes, self.height, self.row_bytes, self.path)
-        luma = [f.GetPtrToPlane(0) for f in frames]
-        if self.planes == 1:
-            return [luma], self._pitch
-        if self._direct > 1:
-            return [luma, [f.GetPtrToPlane(1) for f in frames]], self._pitch
-        below = self.height * self._pitch  # one view of the whole surface: the chroma rows follow
-        return [luma, [a + below for a in luma]], self._pitch
-
-    def _direct_planes(self, frame, addrs: List[int]) -> int:
-        """Planes of ``frame`` whose ``GetPtrToPlane`` is the address its array interface gave
-        (``addrs``, checked), all of its views' or none."""
-        views = min(len(frame.cuda()), self.planes)
-        try:
-            got = [frame.GetPtrToPlane(k) for k in range(views)]
-        except Exception:  # a binding without it
-            return 0
-        ok = all(isinstance(a, int) and a == b for a, b in zip(got, addrs))
-        return views if ok else 0
-
-
 def frame_pts(frame) -> Optional[int]:
     ts = getattr(frame, "timestamp", None)
     return None if ts is None else int(ts)
@@ -354,7 +312,6 @@ class NvdecIteration:
     """
 
     _nv: Optional[NvdecVideo] = None
-    _hw_reader: Optional[FramePlanes] = None
     # set by a caller that converts the whole video again with CPU decoding when NVDEC loses
     # frames (the offline job): the loss then raises FramesLost, whatever ``on_corrupt`` says
     redo_on_loss = False
@@ -403,13 +360,6 @@ class NvdecIteration:
         self._hw_last = None  # the last converted frame: it stands in for frames lost at the end
         self._hw_buf = self._hw_buffer(self.batch_size or max(1, self._end_frame - self._start_frame))
         self._hw_n = 0  # pending frames
-        self._hw_reader = None  # the video's FramePlanes, made by its first launch
-
-    def _hw_planes(self, planes: int, height: int, row_bytes: int) -> FramePlanes:
-        """The plane addresses of the open video's frames (``FramePlanes``), for ``_hw_convert``."""
-        if self._hw_reader is None:
-            self._hw_reader = FramePlanes(planes, height, row_bytes, self.path)
-        return self._hw_reader
 
     def _hw_complete(self) -> bool:
         return self._hw_finished or bool(self.batch_size and self._hw_n >= self.batch_size)
