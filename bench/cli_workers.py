@@ -52,6 +52,12 @@ def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder:
                 rate=float(m.group(4)), wall=wall)
 
 
+def _processes(spec: str) -> str:
+    if spec == "auto" or (spec.isdigit() and int(spec) >= 1):
+        return spec
+    raise argparse.ArgumentTypeError(f"expected a positive integer or auto, got {spec!r}")
+
+
 def main(argv=None) -> list:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--frames", type=int, default=1000, help="frames of the episode")
@@ -60,7 +66,7 @@ def main(argv=None) -> list:
     p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
                    help="each --at-once value under each decoder (nvdec: a GPU's episodes in one process; "
                         "mixed: and CPU workers beside it)")
-    p.add_argument("--nvdec-processes", nargs="+", default=["auto"],
+    p.add_argument("--nvdec-processes", nargs="+", default=["auto"], type=_processes,
                    help="--nvdec-processes values, each under nvdec and mixed (a GPU's NVDEC episodes in N processes)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
@@ -111,8 +117,9 @@ def main(argv=None) -> list:
             vs_seed = f", {r['rate'] * t_ref / frames:.1f}x the seed path" if t_ref else ""
             auto_k = episodes_at_once("auto", dev, decoder=decoder)
             label = f"{k} (= {auto_k})" if k == "auto" else k
-            # the CLI's --device puts the job on one GPU
-            n = nvdec_processes_for(int(n) if n != "auto" else n, decoder, auto_k if k == "auto" else int(k))
+            # the processes the job ran: the CLI's --device puts it on one GPU, at most one episode each
+            at_once = min(auto_k if k == "auto" else int(k), a.episodes)
+            n = min(nvdec_processes_for(int(n) if n != "auto" else n, decoder, at_once), at_once)
             procs = f", {n} NVDEC processes" if decoder != "cpu" and n != 1 else ""
             line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}{procs}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "

@@ -131,29 +131,55 @@ def _share(items, k: int, i: int) -> list:
     return list(items[a:a + n + (1 if i < r else 0)])
 
 
+def _get(q, procs, timeout: float, what: str):
+    """The next item of ``q``, or RuntimeError naming a process of ``procs`` that died first (a
+    crash in the binding's native threads sends nothing) or the wait that ran out."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            return q.get(timeout=0.5)
+        except queue.Empty:
+            dead = [(i, p.exitcode) for i, p in enumerate(procs) if p.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"NVDEC process {dead[0][0]} exited with code {dead[0][1]} before its "
+                                   f"{what}") from None
+    raise RuntimeError(f"no NVDEC process gave its {what} in {timeout:.0f} s")
+
+
 def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, processes: int) -> dict:
-    """``processes`` processes (a CUDA context each), each with its share of ``at_once`` and of
-    ``episodes``, timed together from their common start once every one has had its first round."""
+    """``processes`` processes (a CUDA context each; no more than ``at_once``), each with its
+    share of ``at_once`` and of ``episodes``, timed together from their common start once every
+    one has had its first round. A process that fails or dies fails the run, and every other is
+    ended."""
+    processes = min(processes, at_once)
     ctx = mp.get_context("spawn")
     ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
     procs = [ctx.Process(target=_nvdec_worker, args=(folder, _share(episodes, processes, i),
                                                      len(_share(range(at_once), processes, i)), ready, go,
                                                      results, str(device)))
              for i in range(processes)]
-    for p in procs:
-        p.start()
-    for _ in procs:
-        problem = ready.get(timeout=600)
-        if problem is not None:
+    finished = False
+    try:
+        for p in procs:
+            p.start()
+        for _ in procs:
+            problem = _get(ready, procs, 600, "first round")
+            if problem is not None:
+                raise RuntimeError(f"an NVDEC process failed its first round: {problem}")
+        with EngineLoad() as load:
+            t0 = time.perf_counter()
             go.set()
-            raise RuntimeError(f"an NVDEC process failed its first round: {problem}")
-    with EngineLoad() as load:
-        t0 = time.perf_counter()
-        go.set()
-        got = [results.get(timeout=3600) for _ in procs]
-        seconds = time.perf_counter() - t0
-    for p in procs:
-        p.join(timeout=60)
+            got = [_get(results, procs, 3600, "frames") for _ in procs]
+            seconds = time.perf_counter() - t0
+        finished = True
+    finally:
+        for p in procs:
+            if not finished and p.is_alive():
+                p.terminate()
+            p.join(timeout=60)
+            if p.is_alive():
+                p.kill()
+                p.join()
     bad = [g for g in got if isinstance(g, str)]
     if bad:
         raise RuntimeError(f"an NVDEC process failed: {bad[0]}")
@@ -208,10 +234,13 @@ def main(argv=None) -> list:
     p.add_argument("--stacks", nargs="+", default=["nvdec", "cpu"], choices=["nvdec", "cpu"])
     p.add_argument("--at-once", nargs="+", type=int, default=[8], help="episodes at once (one run each)")
     p.add_argument("--processes", nargs="+", type=int, default=[1],
-                   help="nvdec: the episodes at once shared out over N processes (one run each)")
+                   help="nvdec: the episodes at once shared out over N processes, no more than --at-once "
+                        "(one run each)")
     p.add_argument("--device", default="cuda")
     add_record_arg(p)
     a = p.parse_args(argv)
+    if min(a.processes) < 1 or min(a.at_once) < 1:
+        p.error("--processes, --at-once: expected ints >= 1")
     from warp_obs.behavior.layout import EpisodePaths
     from warp_obs.behavior.offline import parquet_rows
     from warp_obs.demo.synthetic import copy_episode
@@ -223,7 +252,10 @@ def main(argv=None) -> list:
     name = card(dev)
     print(f"{name}, {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames (six videos each)", flush=True)
     lines = []
-    runs = [(s, k, n) for s in a.stacks for k in a.at_once for n in (a.processes if s == "nvdec" else [1])]
+    runs = []
+    for stack in a.stacks:
+        for k in a.at_once:  # no more NVDEC processes than episodes at once: each has one at least
+            runs += [(stack, k, n) for n in (sorted({min(n, k) for n in a.processes}) if stack == "nvdec" else [1])]
     for stack, k, n in runs:
         r = nvdec_stack(a.data, ids, k, dev, n) if stack == "nvdec" else cpu_stack(a.data, ids, k, dev)
         load = r["load"]

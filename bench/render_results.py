@@ -40,9 +40,6 @@ BENCHMARKS = {
     "ray job": "The offline job on a local Ray instance against the plain job",
 }
 
-# a HEADLINE parameter that a record must not have
-ABSENT = object()
-
 # README's table, the headline benchmarks on GPUs: (label, benchmark, the parameters a record must have)
 HEADLINE = [
     ("fuse + crop, 500 frames", "fuse+crop", {"frames": 500}),
@@ -52,8 +49,8 @@ HEADLINE = [
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
     # CPU decoding and NVDEC of one run: an older row of another decoder would compare hosts
-    *(("`warp-obs pcd`, 96 textured episodes, 8 at once (NVDEC: one process)", "cli workers",
-       {"episodes": 96, "workers": 8, "decoder": d, "nvdec_processes": ABSENT}) for d in ("cpu", "nvdec")),
+    *(("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8, "decoder": d})
+      for d in ("cpu", "nvdec")),
     ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
 ]
 
@@ -189,13 +186,12 @@ def render_docs(records: list) -> str:
 
 
 def _matches(rec: dict, benchmark: str, params: dict) -> bool:
-    got = rec["parameters"]
-    return rec["benchmark"] == benchmark and all(k not in got if v is ABSENT else got.get(k, ABSENT) == v
-                                                 for k, v in params.items())
+    return rec["benchmark"] == benchmark and all(rec["parameters"].get(k, object()) == v for k, v in params.items())
 
 
 def _kept(rec: dict) -> bool:
-    return (rec.get("commit") or "").split("-")[0] not in RETIRED
+    commit = rec.get("commit") or ""
+    return not any(commit.startswith(c) for c in RETIRED)
 
 
 def _gpu(rec: dict) -> bool:
@@ -216,6 +212,8 @@ def render_table(records: list) -> str:
         for rec in sorted(latest.values(), key=_order):
             decoder = rec["parameters"].get("decoder")
             name = f"{label}, decoder {decoder}" if decoder else label
+            if rec["parameters"].get("nvdec_processes", 1) != 1:
+                name += f", {rec['parameters']['nvdec_processes']} NVDEC processes"
             out.append("| " + " | ".join([
                 name, _cell(rec["card"]), _cell(_reference(rec)), _cell(figure(rec["warp_obs"], rec["unit"])),
                 ratio_text(rec.get("ratio")), _code(rec.get("command"))]) + " |")

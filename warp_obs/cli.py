@@ -293,7 +293,7 @@ def _pcd(args) -> int:
         per_gpu = episodes_at_once(args.episodes_per_gpu, dev, batch_size=args.batch_size, decoder=decoder)
         return max(1, min(per_gpu * max(1, len(gpus)), len(episodes)))
 
-    # auto's NVDEC job runs a GPU's episodes at once in one process (a Ray task converts one)
+    # auto's NVDEC job runs a GPU's episodes at once in threads (a Ray task converts one)
     nvdec_at_once = 1
     if args.decoder == "auto" and on_cuda and args.ray is None:
         nvdec_at_once = -(-workers_for("nvdec") // max(1, len(gpus)))
@@ -469,8 +469,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "at least 4)")
     p.add_argument("--decoder", choices=("auto", "cpu", "nvdec", "mixed"), default="auto",
                    help="nvdec: decode on the GPU's video engines (needs warp-obs[nvdec], PyNvVideoCodec): "
-                        "a GPU's episodes in one process, K at once; mixed: that, and CPU-decoding workers "
-                        "beside it for the CPUs it leaves (Ray: every other episode on NVDEC); either one "
+                        "a GPU's episodes in threads of --nvdec-processes processes, K at once; mixed: that, "
+                        "and CPU-decoding workers beside it for the CPUs it leaves (Ray: every other episode "
+                        "on NVDEC); either one "
                         "decodes on the CPU, with a notice, where the device is not CUDA or PyNvVideoCodec "
                         "is missing; default auto: nvdec on CUDA with PyNvVideoCodec, for --on-corrupt warn "
                         "and several episodes at once (the faster job end to end on the GPU nodes measured), "
@@ -489,14 +490,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--episodes-per-gpu", type=_at_once, default="auto", metavar="K",
                    help="convert K episodes at once on each GPU (without --device: on every GPU of the node; "
                         "with --ray: 1/K GPU a task); CPU decoding: each in a process of its own, default "
-                        "auto one every 2 CPUs per GPU, 1 to 8; --decoder nvdec: K in the GPU's NVDEC "
-                        "process, auto 8; mixed: K in all, CPU workers for the CPUs the NVDEC process "
+                        "auto one every 2 CPUs per GPU, 1 to 8; --decoder nvdec: K in threads of the GPU's "
+                        "NVDEC processes, auto 8; mixed: K in all, CPU workers for the CPUs NVDEC "
                         "leaves; within the GPU's memory")
     p.add_argument("--nvdec-processes", type=_at_once, default="auto", metavar="N",
                    help="--decoder nvdec or mixed: a GPU's NVDEC episodes in N processes (a CUDA context each; "
                         "2 share the decoders' hand-over between two interpreters); default auto: 2 for "
-                        "nvdec on a one-GPU node of 8 or more episodes at once, where it measured faster, "
-                        "else 1 (docs/design/gpu-decoding.md)")
+                        "nvdec on one GPU (a one-GPU node, or --device) of 8 or more episodes at once, where "
+                        "it measured faster, else 1 (docs/design/gpu-decoding.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no Warp start-up output")
     p.set_defaults(func=_pcd)
 

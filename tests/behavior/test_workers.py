@@ -214,6 +214,26 @@ def test_cli_rejects_a_bad_episodes_per_gpu_in_one_line(data, tmp_path, capsys, 
         assert len(err) == 1 and "--nvdec-processes" in err[0] and not out.exists()
 
 
+def test_cli_gives_the_workers_its_nvdec_processes(data, tmp_path, monkeypatch):
+    import warp_obs.behavior.workers as workers
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    class Pool:
+        def __init__(self, *a, **k):
+            seen.append(k["nvdec_processes"])
+            raise Stop
+
+    monkeypatch.setattr(workers, "EpisodeWorkers", Pool)
+    for extra, want in (([], "auto"), (["--nvdec-processes", "3"], 3)):
+        with pytest.raises(Stop):
+            main(["pcd", "--data", data, "--task", "0", "--out", str(tmp_path / "o"), *extra])
+        assert seen[-1] == want
+
+
 def test_workers_spread_over_gpus_each_seeing_only_its_own(long_data, monkeypatch):
     # a worker pinned to a GPU gets CUDA_VISIBLE_DEVICES naming only it (there are no GPUs here,
     # so each converts on the CPU: the pinning is what is checked, by what the workers saw)

@@ -171,6 +171,8 @@ def test_decoders_benchmark_counts_every_streams_frames(tmp_path):
     assert "; 90 frames in " in lines[0]
     assert decoders._share(list(range(7)), 3, 0) == [0, 1, 2] and decoders._share(list(range(7)), 3, 2) == [5, 6]
     assert [len(decoders._share(range(8), 3, i)) for i in range(3)] == [3, 3, 2]
+    with pytest.raises(SystemExit):
+        decoders.main(["--data", str(tmp_path), "--stacks", "nvdec", "--processes", "0", "--device", "cpu"])
 
 
 def test_cli_workers_runs_each_decoder(tmp_path):
@@ -259,16 +261,18 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
         _rec("2026-12-22", H100, "cli workers", {"episodes": 96, "workers": 8, "decoder": "mixed"}, None, 779.8,
              unit="frames/s", name=None),
         _rec("2026-12-22", H100, "gpu memory", {"decoder": "cpu"}, 3930, 1036, unit="MiB", ratio=3.793),
-        # newer, but two NVDEC processes (another row's parameters), and of a retired commit's path
-        _rec("2026-12-23", H100, "cli workers", dict(episodes=96, workers=8, decoder="nvdec", nvdec_processes=2),
-             None, 2379.4, unit="frames/s", name=None),
+        # newer: of a retired commit's path (left out of README's table), and newer still, two
+        # NVDEC processes (named in its row)
         _rec("2026-12-23", H100, "cli workers", dict(episodes=96, workers=8, decoder="nvdec", source_episode=10),
-             None, 2030.4, unit="frames/s", name=None, commit=next(iter(render.RETIRED))),
+             None, 2030.4, unit="frames/s", name=None, commit=next(iter(render.RETIRED)) + "0a"),
+        _rec("2026-12-24", H100, "cli workers", dict(episodes=96, workers=8, decoder="nvdec", nvdec_processes=2),
+             None, 2379.4, unit="frames/s", name=None),
     ]
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in recs) + "\n")
     newest = render.newest(render.load(results))
-    assert len(newest) == 8 and {r["date"][:10] for r in newest if r["card"] == H100} == {"2026-12-22", "2026-12-23"}
+    assert len(newest) == 8 and {r["date"][:10] for r in newest if r["card"] == H100} == {
+        "2026-12-22", "2026-12-23", "2026-12-24"}
     docs = render.render_docs(render.load(results))
     assert docs.count("## fuse+crop") == 1 and "0.9 ms" not in docs  # the older H100 record is replaced
     row = next(line for line in docs.splitlines() if line.startswith("| frames=500") and H100 in line)
@@ -283,10 +287,9 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
     # one row a headline: its newest GPU record (the H100's of 2026-12-22, not the H200's of the 21st)
     assert "fuse + crop, 500 frames | NVIDIA H100 80GB HBM3 | 13.3 ms" in table and "CPU (2 cores)" not in table
     assert table.count("fuse + crop, 500 frames") == 1 and "10.669 ms" not in table
-    assert ("96 textured episodes, 8 at once (NVDEC: one process), decoder nvdec | NVIDIA H100 80GB HBM3 | - | "
-            "1,026.8 frames/s | -") in table
-    # newer headline records: of two NVDEC processes (another row's), of a retired commit (docs only)
-    assert "2,379.4" not in table and "2,030.4" not in table and "2,030.4 frames/s" in docs
+    assert ("96 textured episodes, 8 at once, decoder nvdec, 2 NVDEC processes | NVIDIA H100 80GB HBM3 | - | "
+            "2,379.4 frames/s | -") in table
+    assert "2,030.4" not in table and "2,030.4 frames/s" in docs and "1,026.8" not in table
     assert "779.8" not in table  # the job's headline rows: CPU decoding and NVDEC only
     assert "gpu memory" not in table  # not a headline benchmark
 

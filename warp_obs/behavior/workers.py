@@ -9,7 +9,8 @@ Each worker runs ``convert_episode``, the plain job's step (done-check, claim, a
 release), so these workers, other nodes' workers, Ray runs and reruns can share one output
 folder. Workers are spawned (never forked: a CUDA context does not survive a fork), each with
 its own CUDA context, video decoders, HDF5 writer process and a 1/K share of torch's CPU threads;
-a one-GPU node's NVDEC episodes are threads of the job's own process instead (``_InThisProcess``).
+a one-GPU job's first NVDEC process is the job's own instead, its episodes threads of it
+(``_InThisProcess``).
 """
 
 from __future__ import annotations
@@ -32,17 +33,17 @@ from .offline import EpisodeResult, JobSummary, completed, convert_episode
 # at once beat 5 and matched 6, and no more than 8 was measured (docs/design/offline-job.md)
 CPUS_AN_EPISODE = 2
 MAX_AT_ONCE = 8
-# decoders "nvdec" and "mixed": a GPU's NVDEC episodes run in one process (one CUDA context:
-# contexts time-slice the GPU, which held many processes' decoders to a fraction of the
-# engines' rate), this many at once, each episode's six decoders in native threads
+# decoders "nvdec" and "mixed": a GPU's NVDEC episodes run in threads of few processes (few CUDA
+# contexts: contexts time-slice the GPU, which held many processes' decoders to a fraction of
+# the engines' rate), this many at once, each episode's six decoders in native threads
 # (docs/design/gpu-decoding.md)
 NVDEC_AT_ONCE = 8
 # CPUs a GPU's NVDEC process keeps busy at NVDEC_AT_ONCE episodes (docs/design/gpu-decoding.md)
 NVDEC_CPUS = 8
-# nvdec_processes="auto" on a one-GPU node decoding NVDEC_AT_ONCE or more episodes at once on
+# nvdec_processes="auto" for a job on one GPU decoding NVDEC_AT_ONCE or more episodes at once on
 # NVDEC: two processes share out the decoders' hand-over (each episode's Python steps, under an
-# interpreter lock a process) at a second CUDA context, which measured faster than one there
-# (docs/design/gpu-decoding.md); nodes of several GPUs keep one a GPU, which is what was measured
+# interpreter lock a process) at a second CUDA context, which measured faster than one on such
+# a job (docs/design/gpu-decoding.md); a job over several GPUs keeps one a GPU, as measured there
 NVDEC_PROCESSES = 2
 
 
@@ -192,7 +193,7 @@ def worker_kwargs(kwargs: dict, index: int, workers: int) -> dict:
 
 
 def job_decoder(decoder: str, on_corrupt: str = "raise", device=None, at_once: int = 2) -> str:
-    """The CLI's ``--decoder``, ``"auto"`` made concrete: NVDEC (a GPU's episodes in one process)
+    """The CLI's ``--decoder``, ``"auto"`` made concrete: NVDEC (a GPU's episodes in threads)
     where ``device`` is CUDA with PyNvVideoCodec, the job converts corrupt streams
     (``on_corrupt="warn"``) and runs episodes ``at_once`` a GPU (more than one): that job measured
     faster end to end than CPU decoding on the GPU nodes measured. CPU decoding otherwise: on a CPU
@@ -229,8 +230,9 @@ def check_nvdec_processes(value) -> Union[int, str]:
 
 def nvdec_processes_for(value, decoder: str, at_once: int, gpus: int = 1) -> int:
     """``nvdec_processes`` made concrete for a job of ``decoder`` converting ``at_once``
-    episodes at once over ``gpus`` devices: an int is kept; ``"auto"`` is ``NVDEC_PROCESSES``
-    for a one-GPU ``"nvdec"`` job of ``NVDEC_AT_ONCE`` or more at once, else 1."""
+    episodes at once over ``gpus`` devices (1: a job on one GPU, the CLI's ``--device`` too): an
+    int is kept; ``"auto"`` is ``NVDEC_PROCESSES`` for an ``"nvdec"`` job on one GPU of
+    ``NVDEC_AT_ONCE`` or more at once, else 1."""
     check_nvdec_processes(value)
     if value != "auto":
         return value
@@ -243,13 +245,14 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
     devices (shared out evenly), each as (decoder, episodes it converts at once, device slot):
 
     - ``"cpu"``: a process an episode;
-    - ``"nvdec"``: ``nvdec_processes`` processes a GPU converting its share of the episodes in
-      threads (shared out evenly), so a process's decoders serve one CUDA context
-      (``EpisodeWorkers.run`` runs the first of a one-GPU node's, of several episodes at once,
+    - ``"nvdec"``: ``nvdec_processes`` processes a GPU (no more than the GPU's episodes)
+      converting its share of the episodes in threads (shared out evenly), so a process's
+      decoders serve one CUDA context (``EpisodeWorkers.run`` runs the first of a job on one GPU
       in the job's own process);
     - ``"mixed"``: those, and beside them CPU-decoding processes for the CPUs they leave
-      (``mixed_cpu_workers``; at least one episode stays on NVDEC). A lone episode decodes on
-      the CPU, the faster decoder for one episode at a time.
+      (``mixed_cpu_workers``, which counts the CPUs of one NVDEC process a GPU; at least one
+      episode stays on NVDEC). A lone episode decodes on the CPU, the faster decoder for one
+      episode at a time.
     """
     if check_nvdec_processes(nvdec_processes) == "auto":
         raise ValueError("nvdec_processes: expected an int >= 1 (nvdec_processes_for makes 'auto' one)")
@@ -361,7 +364,7 @@ def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, eve
 
 class _InThisProcess:
     """A worker's episode threads run in the job's own process, for ``run``'s loop as a worker
-    process is: the NVDEC worker of a one-GPU node, which then starts converting without a
+    process is: the first NVDEC worker of a job on one GPU, which then starts converting without a
     process start and a second import of torch, Warp and the decoders, in the CUDA context the
     job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
     cannot die apart from the job). A crash of the process ends the job (a worker process's would
@@ -425,7 +428,7 @@ class EpisodeWorkers:
     ``"auto"``: ``nvdec_processes_for``; the first of them this one when ``gpus`` is not given).
     One process a GPU keeps one CUDA context and starts no worker; two share out the decoders'
     hand-over between two interpreters at a second context and a worker's start, and measured
-    faster on a one-GPU node, so ``"auto"`` takes two there (docs/design/gpu-decoding.md).
+    faster for a job on one GPU, so ``"auto"`` takes two there (docs/design/gpu-decoding.md).
     ``summary`` is the running job's summary.
     """
 
@@ -487,7 +490,8 @@ class EpisodeWorkers:
             return summary
         decoder = self.kwargs.get("decoder", "cpu")
         at_once = min(self.workers, len(episodes))
-        if decoder in ("nvdec", "mixed") and nvdec_refusal(self.kwargs.get("device")) is not None:
+        refused = decoder in ("nvdec", "mixed") and nvdec_refusal(self.kwargs.get("device")) is not None
+        if refused:
             # every NVDEC worker would decode on the CPU: a process an episode, as CPU decoding's
             # layout, each worker's loaders saying once why they decode on the CPU
             plan = [("nvdec", 1, slot) for _, _, slot in process_plan("cpu", at_once, max(1, len(self.gpus)))]
@@ -506,14 +510,13 @@ class EpisodeWorkers:
                 todo.put(None)
         threads = max(1, node_cpus() // k)
 
-        # a one-GPU node's first NVDEC process of several episodes at once is this one (its other
-        # NVDEC processes, if any, are workers: one CUDA context a process)
-        here = next((i for i, (dec, threads_k, _) in enumerate(plan) if dec == "nvdec" and threads_k > 1),
-                    None) if not self.gpus else None
+        # a one-GPU job's first NVDEC process is this one (its other NVDEC processes, if any, are
+        # workers: one CUDA context a process)
+        own = None if refused or self.gpus else next((i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
 
         def worker(i: int, dec: str, threads_k: int):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
-            if i == here:
+            if i == own:
                 return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
