@@ -459,6 +459,32 @@ def test_two_nvdec_processes_of_a_one_gpu_node_are_this_one_and_one_worker(long_
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:4])
     assert _leftovers(long_data) == []
 
+    # SIGTERM to the job, as the CLI takes it, once episodes are being written: the threads here
+    # and the worker process both stop and clean up
+    folder, done = os.path.dirname(_out(long_data, LONG[4])), threading.Event()
+
+    def terminate():
+        deadline = time.time() + 240
+        while time.time() < deadline and not done.is_set() and not (
+                os.path.isdir(folder) and any(".tmp-" in f for f in os.listdir(folder))):
+            time.sleep(0.02)
+        if not done.is_set():
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
+    try:
+        pool = EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", batch_size=16, nvdec_processes=2)
+        threading.Thread(target=terminate, daemon=True).start()
+        with pytest.raises(workers.Interrupted):
+            pool.run(LONG[4:])
+    finally:
+        done.set()
+        signal.signal(signal.SIGTERM, old)
+    assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
+    assert not [p for p in workers.mp.active_children() if p.name.startswith("warp-obs-worker")]
+    assert _leftovers(long_data) == []
+    assert not any(os.path.exists(_out(long_data, ep)) for ep in pool.in_flight.values())
+
 
 def test_a_job_that_cannot_decode_on_nvdec_gives_each_episode_a_process(long_data, capfd):
     # decoder nvdec on the CPU device: CPU decoding's layout (a process an episode), each worker
