@@ -387,6 +387,31 @@ def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_d
     assert _leftovers(long_data) == []
 
 
+def _terminated_while_writing(long_data, pool, episodes) -> None:
+    """``pool.run(episodes)`` ended by a real SIGTERM, taken as the CLI takes it, once an episode's
+    temporary file is there: it raises Interrupted."""
+    import warp_obs.behavior.workers as workers
+
+    folder, done = os.path.dirname(_out(long_data, episodes[0])), threading.Event()
+
+    def terminate():
+        deadline = time.time() + 240
+        while time.time() < deadline and not done.is_set() and not (
+                os.path.isdir(folder) and any(".tmp-" in f for f in os.listdir(folder))):
+            time.sleep(0.02)
+        if not done.is_set():
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
+    try:
+        threading.Thread(target=terminate, daemon=True).start()
+        with pytest.raises(workers.Interrupted):
+            pool.run(episodes)
+    finally:
+        done.set()
+        signal.signal(signal.SIGTERM, old)
+
+
 def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, monkeypatch):
     # the NVDEC worker of a one-GPU node is threads of the job's own process (no process start,
     # no second import and CUDA context): every episode converted, none in a spawned worker,
@@ -409,27 +434,8 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:3])
 
     # SIGTERM to the job, as the CLI takes it, once episodes are being written
-    folder = os.path.dirname(_out(long_data, LONG[3]))
-
-    done = threading.Event()
-
-    def terminate():
-        deadline = time.time() + 240
-        while time.time() < deadline and not done.is_set() and not (
-                os.path.isdir(folder) and any(".tmp-" in f for f in os.listdir(folder))):
-            time.sleep(0.02)
-        if not done.is_set():
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
-    try:
-        pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16)
-        threading.Thread(target=terminate, daemon=True).start()
-        with pytest.raises(workers.Interrupted):
-            pool.run(LONG[3:])
-    finally:
-        done.set()
-        signal.signal(signal.SIGTERM, old)
+    pool = EpisodeWorkers(long_data, 0, 2, device="cpu", decoder="nvdec", batch_size=16)
+    _terminated_while_writing(long_data, pool, LONG[3:])
     assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert _leftovers(long_data) == []
     assert not any(os.path.exists(_out(long_data, ep)) for ep in pool.in_flight.values())
@@ -461,25 +467,8 @@ def test_two_nvdec_processes_of_a_one_gpu_node_are_this_one_and_one_worker(long_
 
     # SIGTERM to the job, as the CLI takes it, once episodes are being written: the threads here
     # and the worker process both stop and clean up
-    folder, done = os.path.dirname(_out(long_data, LONG[4])), threading.Event()
-
-    def terminate():
-        deadline = time.time() + 240
-        while time.time() < deadline and not done.is_set() and not (
-                os.path.isdir(folder) and any(".tmp-" in f for f in os.listdir(folder))):
-            time.sleep(0.02)
-        if not done.is_set():
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    old = signal.signal(signal.SIGTERM, workers.raise_interrupted)
-    try:
-        pool = EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", batch_size=16, nvdec_processes=2)
-        threading.Thread(target=terminate, daemon=True).start()
-        with pytest.raises(workers.Interrupted):
-            pool.run(LONG[4:])
-    finally:
-        done.set()
-        signal.signal(signal.SIGTERM, old)
+    pool = EpisodeWorkers(long_data, 0, 4, device="cpu", decoder="nvdec", batch_size=16, nvdec_processes=2)
+    _terminated_while_writing(long_data, pool, LONG[4:])
     assert not [t for t in threading.enumerate() if t.name.startswith("warp-obs-episode")]
     assert not [p for p in workers.mp.active_children() if p.name.startswith("warp-obs-worker")]
     assert _leftovers(long_data) == []
