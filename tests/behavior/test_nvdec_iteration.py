@@ -156,6 +156,17 @@ def test_batches_are_the_seeds_for_every_layout_and_gap(rng):
         assert all(1 <= k <= FRAMES_A_LAUNCH for k in loader.launches)
 
 
+def test_a_batch_the_streams_last_frame_fills_is_followed_by_what_its_stride_keeps():
+    # the seed hands that batch out, then finds the stream's end and hands out the frames its
+    # stride kept of it (end_idx is never reached: it counts kept frames against all of them)
+    for args in ((list(range(39)), 39, 7, 2, 0, None, 3),  # a whole stream, every third frame kept
+                 (list(range(38)), 118, 7, 2, 0, None, 3)):  # a stream that ends short, stood in for
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CorruptVideoWarning)
+            got = _Loader(*args).batches()
+        assert got == _seed(*args) and len(got[-2]) == 7 and len(got[-1]) == 5
+
+
 def test_lost_frames_raise_naming_them_and_warn_once_a_gap():
     with pytest.raises(ValueError, match=r"v\.mp4: corrupt video at frame 0: frames 0\.\.2 lost"):
         _Loader([3, 4, 5], 6, 4, 4, on_corrupt="raise").batches()  # lost at the start

@@ -484,7 +484,10 @@ class NvdecIteration:
             raise StopIteration
         size = min(n, self.batch_size) if self.batch_size else n
         batch = self._hw_buf[:size]
-        if self._hw_finished and n <= size:
+        # the seed hands out a batch its last frame fills before it sees the stream end, then (an
+        # end short of end_idx) what its stride keeps of it; at end_idx it is done
+        full = bool(self.batch_size) and n == self.batch_size and self._current_frame < self._end_frame
+        if self._hw_finished and n <= size and not full:
             self._done = True
         else:  # the seed keeps a batch's frames from `stride` on (none past its end), then the
             # frames that follow it: those converted past the batch
