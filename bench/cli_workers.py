@@ -64,7 +64,8 @@ def main(argv=None) -> list:
     p.add_argument("--episodes", type=int, default=16, help="episodes of the task (copies of one)")
     p.add_argument("--at-once", nargs="+", default=["1", "auto", "8"], help="--episodes-per-gpu values")
     p.add_argument("--decoder", nargs="+", default=["cpu"], choices=["cpu", "nvdec", "mixed"],
-                   help="each --at-once value under each decoder (nvdec: a GPU's episodes in one process; "
+                   help="each --at-once value under each decoder (nvdec: a GPU's episodes in threads of "
+                        "--nvdec-processes processes; "
                         "mixed: and CPU workers beside it)")
     p.add_argument("--nvdec-processes", nargs="+", default=["auto"], type=_processes,
                    help="--nvdec-processes values, each under nvdec and mixed (a GPU's NVDEC episodes in N processes)")
