@@ -25,8 +25,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Union
 
 import torch
+
+from warp_obs.cli import _at_once  # the CLI's own --nvdec-processes check
 
 from . import reference as ref
 from .common import EngineLoad, add_episode_args, add_record_arg, best_device, card, episode_style, record, record_path
@@ -36,7 +39,7 @@ SUMMARY = re.compile(r"summary: (\d+) done.*?; (\d+) frames in ([\d.]+) s \(([\d
 
 
 def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder: str = "cpu",
-            nvdec_processes: str = "auto") -> dict:
+            nvdec_processes: Union[int, str] = "auto") -> dict:
     """One ``warp-obs pcd`` run; its summary's figures (or ``error``)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "warp_obs.cli", "pcd", "--data", folder, "--task", "0", "--out", out,
@@ -52,12 +55,6 @@ def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder:
                 rate=float(m.group(4)), wall=wall)
 
 
-def _processes(spec: str) -> str:
-    if spec == "auto" or (spec.isdigit() and int(spec) >= 1):
-        return spec
-    raise argparse.ArgumentTypeError(f"expected a positive integer or auto, got {spec!r}")
-
-
 def main(argv=None) -> list:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--frames", type=int, default=1000, help="frames of the episode")
@@ -67,7 +64,7 @@ def main(argv=None) -> list:
                    help="each --at-once value under each decoder (nvdec: a GPU's episodes in threads of "
                         "--nvdec-processes processes; "
                         "mixed: and CPU workers beside it)")
-    p.add_argument("--nvdec-processes", nargs="+", default=["auto"], type=_processes,
+    p.add_argument("--nvdec-processes", nargs="+", default=["auto"], type=_at_once,
                    help="--nvdec-processes values, each under nvdec and mixed (a GPU's NVDEC episodes in N processes)")
     p.add_argument("--device", default=None)
     p.add_argument("--data", default=None, help="reuse (or create) the task in this folder")
@@ -120,7 +117,7 @@ def main(argv=None) -> list:
             label = f"{k} (= {auto_k})" if k == "auto" else k
             # the processes the job ran: the CLI's --device puts it on one GPU, at most one episode each
             at_once = min(auto_k if k == "auto" else int(k), a.episodes)
-            n = min(nvdec_processes_for(int(n) if n != "auto" else n, decoder, at_once), at_once)
+            n = min(nvdec_processes_for(n, decoder, at_once), at_once)
             procs = f", {n} NVDEC processes" if decoder != "cpu" and n != 1 else ""
             line = (f"warp-obs pcd --episodes-per-gpu {label}, decoder {decoder}{procs}: {r['rate']:.1f} frames/s "
                     f"({r['done']} episodes, {r['frames']} frames in {r['seconds']:.1f} s; the command "

@@ -75,11 +75,16 @@ def mixed_cpu_workers(cpus_per_device: float) -> int:
     return int(max(0, min(MAX_AT_ONCE, (cpus_per_device - NVDEC_CPUS) // CPUS_AN_EPISODE)))
 
 
-def check_episodes_per_gpu(value) -> Union[int, str]:
-    """``value`` if it is ``"auto"`` or an int >= 1, else ValueError naming the argument."""
+def _int_or_auto(name: str, value) -> Union[int, str]:
+    """``value`` if it is ``"auto"`` or an int >= 1, else ValueError naming the argument ``name``."""
     if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
         return value
-    raise ValueError(f"episodes_per_gpu: expected an int >= 1 or 'auto', got {value!r}")
+    raise ValueError(f"{name}: expected an int >= 1 or 'auto', got {value!r}")
+
+
+def check_episodes_per_gpu(value) -> Union[int, str]:
+    """``value`` if it is ``"auto"`` or an int >= 1, else ValueError naming the argument."""
+    return _int_or_auto("episodes_per_gpu", value)
 
 
 def worker_gpu_bytes(batch_size: int = 500) -> int:
@@ -223,9 +228,7 @@ def worker_decoder(decoder: str, index: int, workers: int) -> str:
 
 def check_nvdec_processes(value) -> Union[int, str]:
     """``value`` if it is ``"auto"`` or an int >= 1, else ValueError naming the argument."""
-    if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-        return value
-    raise ValueError(f"nvdec_processes: expected an int >= 1 or 'auto', got {value!r}")
+    return _int_or_auto("nvdec_processes", value)
 
 
 def nvdec_processes_for(value, decoder: str, at_once: int, gpus: int = 1) -> int:
