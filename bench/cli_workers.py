@@ -48,9 +48,18 @@ def run_cli(folder: str, episodes, device: str, at_once: str, out: str, decoder:
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    m = SUMMARY.search(p.stdout + p.stderr)
+    text = p.stdout + p.stderr
+    m = SUMMARY.search(text)
     if p.returncode or not m:
-        return dict(error=(p.stderr or p.stdout).strip().splitlines()[-1:] or [f"exit {p.returncode}"])
+        # what failed, not the last line (a warning at exit): the exit status (a signal: the
+        # process crashed), the first episode's failure, the summary; the whole output kept
+        log = f"{out.rstrip(os.sep)}-{decoder}-{nvdec_processes}.log"
+        with open(log, "w") as f:
+            f.write(text)
+        status = f"killed by signal {-p.returncode}" if p.returncode < 0 else f"exit {p.returncode}"
+        first = next((line.strip() for line in text.splitlines() if ": FAILED: " in line), None)
+        parts = [status, *([first] if first else []), *([m.group(0)] if m else []), f"output in {log}"]
+        return dict(error=["; ".join(parts)])
     return dict(done=int(m.group(1)), frames=int(m.group(2)), seconds=float(m.group(3)),
                 rate=float(m.group(4)), wall=wall)
 
@@ -95,6 +104,12 @@ def main(argv=None) -> list:
     auto = episodes_at_once("auto", dev)
     print(f"device {dev} ({name}), {os.cpu_count()} CPUs; {a.episodes} episodes of {frames} frames; "
           f"auto = {auto} at once (CPU decoding)", flush=True)
+    if dev.type == "cuda":
+        # Warp's kernels compiled into its on-disk cache here, untimed: the node's first job would
+        # otherwise pay it in the first row alone (every later job loads them from the cache)
+        from warp_obs import warmup
+
+        print(f"kernel modules loaded (compiled where the cache had none) in {warmup(str(dev)):.1f} s", flush=True)
     t_ref = None
     if not a.no_reference:
         t0 = time.perf_counter()

@@ -40,6 +40,9 @@ BENCHMARKS = {
     "ray job": "The offline job on a local Ray instance against the plain job",
 }
 
+# a headline's parameter that its records must not have
+ABSENT = object()
+
 # README's table, the headline benchmarks on GPUs: (label, benchmark, the parameters a record must have)
 HEADLINE = [
     ("fuse + crop, 500 frames", "fuse+crop", {"frames": 500}),
@@ -48,10 +51,13 @@ HEADLINE = [
     ("FPS, 500 fused frames x 61,200 -> 4,096", "fps", {"clouds": 500, "cloud": "fused R1Pro frames"}),
     ("online step, 1 x 172,800 -> 4,096 by FPS", "online step", {"points": 172800}),
     ("one textured episode to HDF5", "e2e", {"detail": 0.3, "decoder": "cpu"}),
-    # CPU decoding and NVDEC of one run: an older row of another decoder would compare hosts
-    *(("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8, "decoder": d})
-      for d in ("cpu", "nvdec")),
-    ("decoders alone, 8 textured episodes at once", "decoders", {"at_once": 8}),
+    # the job as `auto` runs it on a one-GPU node (NVDEC: two processes, workers.NVDEC_PROCESSES)
+    # beside CPU decoding, recorded on one machine: an older row of one of them would compare hosts
+    ("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8,
+                                                                        "decoder": "cpu"}),
+    ("`warp-obs pcd`, 96 textured episodes, 8 at once", "cli workers", {"episodes": 96, "workers": 8,
+                                                                        "decoder": "nvdec", "nvdec_processes": 2}),
+    ("decoders alone, 8 textured episodes at once, one process", "decoders", {"at_once": 8, "processes": ABSENT}),
 ]
 
 HIGHER_IS_BETTER = ("frames/s",)
@@ -186,7 +192,9 @@ def render_docs(records: list) -> str:
 
 
 def _matches(rec: dict, benchmark: str, params: dict) -> bool:
-    return rec["benchmark"] == benchmark and all(rec["parameters"].get(k, object()) == v for k, v in params.items())
+    have = rec["parameters"]
+    return rec["benchmark"] == benchmark and all(k not in have if v is ABSENT else have.get(k, ABSENT) == v
+                                                 for k, v in params.items())
 
 
 def _kept(rec: dict) -> bool:

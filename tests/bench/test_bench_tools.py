@@ -4,6 +4,7 @@ those, and the tools of bench/tools/ (not installed: loaded from the checkout)."
 import importlib
 import importlib.util
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -187,6 +188,25 @@ def test_cli_workers_runs_each_decoder(tmp_path):
         assert "(2 episodes, 6 frames" in line
 
 
+def test_cli_workers_names_what_failed(tmp_path):
+    # a run that fails is reported by its exit status, its first failed episode and its summary
+    # (not its last line, a warning at exit), the whole output kept beside the output folder
+    from warp_obs.behavior.layout import EpisodePaths
+    from warp_obs.bench import cli_workers
+    from warp_obs.demo.synthetic import copy_episode, write_episode
+
+    write_episode(str(tmp_path), frames=3, episode_id=100, device="cpu")
+    copy_episode(str(tmp_path), 100, [101])
+    video = next(iter(EpisodePaths.of(str(tmp_path), 0, 101).videos.values()))
+    os.remove(video)
+    out = str(tmp_path / "out-1")
+    r = cli_workers.run_cli(str(tmp_path), [100, 101], "cpu", "1", out)
+    error = r["error"][0]
+    assert error.startswith("exit 1; episode 00000101: FAILED: ") and os.path.basename(video) in error, error
+    assert "; summary: 1 done, 0 skipped (complete), 0 left to other workers, 1 failed; 3 frames in " in error
+    log = f"{out}-cpu-auto.log"
+    assert error.endswith(f"; output in {log}") and "episode 00000100: 3 frames" in open(log).read()
+
 # ---- results records and their rendering -----------------------------------------------------
 
 def test_record_appends_one_line_a_figure(tmp_path, monkeypatch):
@@ -267,12 +287,19 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
              None, 2030.4, unit="frames/s", name=None, commit=next(iter(render.RETIRED)) + "0a"),
         _rec("2026-12-24", H100, "cli workers", dict(episodes=96, workers=8, decoder="nvdec", nvdec_processes=2),
              None, 2379.4, unit="frames/s", name=None),
+        # newer still, but not how `auto` runs the job: four NVDEC processes; and the decoders
+        # alone in one process, then (newer, left out) in two
+        _rec("2026-12-25", H100, "cli workers", dict(episodes=96, workers=8, decoder="nvdec", nvdec_processes=4),
+             None, 2413.2, unit="frames/s", name=None),
+        _rec("2026-12-24", H100, "decoders", dict(at_once=8, episodes=64), None, 23619.5, unit="frames/s", name=None),
+        _rec("2026-12-25", H100, "decoders", dict(at_once=8, episodes=64, processes=2), None, 26861.1,
+             unit="frames/s", name=None),
     ]
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in recs) + "\n")
     newest = render.newest(render.load(results))
-    assert len(newest) == 8 and {r["date"][:10] for r in newest if r["card"] == H100} == {
-        "2026-12-22", "2026-12-23", "2026-12-24"}
+    assert len(newest) == 11 and {r["date"][:10] for r in newest if r["card"] == H100} == {
+        "2026-12-22", "2026-12-23", "2026-12-24", "2026-12-25"}
     docs = render.render_docs(render.load(results))
     assert docs.count("## fuse+crop") == 1 and "0.9 ms" not in docs  # the older H100 record is replaced
     row = next(line for line in docs.splitlines() if line.startswith("| frames=500") and H100 in line)
@@ -289,6 +316,9 @@ def test_render_takes_the_newest_record_and_replaces_readmes_table(tmp_path):
     assert table.count("fuse + crop, 500 frames") == 1 and "10.669 ms" not in table
     assert ("96 textured episodes, 8 at once, decoder nvdec, 2 NVDEC processes | NVIDIA H100 80GB HBM3 | - | "
             "2,379.4 frames/s | -") in table
+    assert "2,413.2" not in table and "2,413.2 frames/s" in docs
+    assert "decoders alone, 8 textured episodes at once, one process | NVIDIA H100 80GB HBM3 | - | 23,619.5" in table
+    assert "26,861.1" not in table and "26,861.1 frames/s" in docs
     assert "2,030.4" not in table and "2,030.4 frames/s" in docs and "1,026.8" not in table
     assert "779.8" not in table  # the job's headline rows: CPU decoding and NVDEC only
     assert "gpu memory" not in table  # not a headline benchmark
