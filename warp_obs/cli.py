@@ -257,7 +257,9 @@ def _tasks_here(data: str) -> str:
 
 def _pcd(args) -> int:
     from .behavior.layout import task_data_folder
+    from .behavior.workers import stacks_on_crash
 
+    stacks_on_crash()  # the job's own process decodes too (its workers do the same)
     dev = _device(args.device)
     args.data = _dataset_folder(args.data)
     data_dir = task_data_folder(args.data, args.task)
@@ -347,7 +349,7 @@ def _pcd_workers(args, episodes, job, workers: int, gpus) -> int:
 
     old = {s: signal.signal(s, raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        summary = pool.run(episodes, on_result=on_result)
+        summary = pool.run(episodes, on_result=on_result, on_notice=lambda line: _say((line, True)))
     except Interrupted as exc:
         if bar is not None:
             bar.close()

@@ -1,6 +1,6 @@
 """Several episodes at once on one node without Ray (``--episodes-per-gpu K``): the same clouds
 as the plain job, one summary, SIGTERM stopping every worker with nothing left behind, a killed
-worker failing only its episode, and the ``auto`` rule. Workers are real spawned processes."""
+worker's episode converted again once, and the ``auto`` rule. Workers are real spawned processes."""
 
 import json
 import os
@@ -141,21 +141,50 @@ def test_sigterm_stops_every_worker_and_leaves_nothing(long_data, how):
             os.kill(pid, 0)
 
 
-def test_a_killed_worker_fails_its_episode_and_the_others_go_on(long_data):
+def _claim_holder(data, episode):
+    try:
+        with open(_out(data, episode) + ".claim") as fh:
+            return json.load(fh)["pid"]
+    except (OSError, ValueError, KeyError):  # none yet, or being written
+        return None
+
+
+@pytest.mark.parametrize("deaths", [1, 2])
+def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
+    # a worker killed mid-episode: a new worker converts its episode again and the job goes on;
+    # killed again there, the episode fails (once is the rule: a crash it causes must not loop)
     data = long_data
+    folder = os.path.dirname(_out(data, LONG[0]))
     p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
               "--episodes-per-gpu", "2"])
-    claims = _wait_for_temps(p, os.path.dirname(_out(data, LONG[0])), 2)
+    claims = _wait_for_temps(p, folder, 2)
     name, pid = sorted(claims.items())[0]
     victim = int(name.split("_")[1].split(".")[0])
     os.kill(pid, signal.SIGKILL)
+    if deaths == 2:
+        deadline = time.time() + 240
+        again = None
+        while again in (None, pid) and time.time() < deadline and p.poll() is None:
+            time.sleep(0.02)
+            again = _claim_holder(data, victim)
+        assert again not in (None, pid), f"the episode was not taken again: {p.poll()}"
+        os.kill(again, signal.SIGKILL)
     out, err = p.communicate(timeout=600)
-    assert p.returncode == 1, (p.returncode, err[-1500:])
-    assert f"episode {victim:08d}: FAILED: its worker process died (exit code -9); rerun to convert it" in err
+    assert (f"warp-obs: a worker process died (exit code -9) converting episode {victim:08d}; a new worker "
+            f"converts it again") in err, err[-1500:]
     others = [ep for ep in LONG if ep != victim]
     assert all(f"episode {ep:08d}: {LONG_FRAMES} frames" in out for ep in others), out
-    assert f"summary: {len(others)} done" in err and "1 failed" in err
     assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in others)
+    if deaths == 1:
+        assert p.returncode == 0, (p.returncode, err[-1500:])
+        assert f"episode {victim:08d}: {LONG_FRAMES} frames" in out
+        assert f"summary: {len(LONG)} done, 0 skipped (complete), 0 left to other workers, 0 failed" in out
+        assert episode_done(_out(data, victim), victim, LONG_FRAMES, 4096) and _leftovers(data) == []
+        return
+    assert p.returncode == 1, (p.returncode, err[-1500:])
+    assert (f"episode {victim:08d}: FAILED: its worker process died (exit code -9), and so did the new worker "
+            f"that took it over (exit code -9); rerun to convert it") in err
+    assert f"summary: {len(others)} done" in err and "1 failed" in err
     # the dead worker's writer process removed its temp file (its input ended); the claim stays
     # until the next run takes the stale claim over
     assert len(_leftovers(data)) == 1 and _leftovers(data)[0].endswith(".claim")

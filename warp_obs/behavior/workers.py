@@ -16,10 +16,12 @@ a one-GPU job's first NVDEC process is the job's own instead, its episodes threa
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import multiprocessing as mp
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import asdict
@@ -179,6 +181,16 @@ def raise_interrupted(signum, frame):
     raise Interrupted(signum)
 
 
+def stacks_on_crash() -> None:
+    """Have a native crash of this process (a decoder library's abort, a segmentation fault)
+    print every thread's Python stack to stderr before it dies: where it was, for a report.
+    Nothing where stderr has no file descriptor (captured in a notebook or a test)."""
+    try:
+        faulthandler.enable()
+    except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation is an OSError
+        pass
+
+
 def _worker_interrupted(signum, frame):
     # a worker stops once: a second SIGTERM (the batch system's and the parent's, ms apart) must
     # not cut its episodes' cleanup short
@@ -277,19 +289,20 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
 def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
                       parent: Optional[int], stop: threading.Event,
-                      decoding: Optional[threading.Semaphore] = None) -> None:
+                      decoding: Optional[threading.Semaphore] = None, first: Optional[list] = None) -> None:
     """A worker's episodes, one after another, until the queue's end, a stop or the end of the
     ``parent`` process (None: threads of the job's own process); ``slot`` names this thread's
     place among the worker's episode threads, ``decoding`` the slots they decode in
-    (``stop_on``)."""
+    (``stop_on``); ``first``: episodes the worker's threads take (``list.pop``, one at a time
+    under the interpreter lock) before the queue's (a dead worker's, converted again)."""
     from .offline import Stopped, stop_on
 
     seen = os.environ.get("CUDA_VISIBLE_DEVICES")
     with stop_on(stop, decoding):
         while (parent is None or os.getppid() == parent) and not stop.is_set():
             try:
-                episode = todo.get(timeout=0.2)
-            except queue.Empty:
+                episode = first.pop(0) if first else todo.get(timeout=0.2)
+            except (queue.Empty, IndexError):  # IndexError: another thread took the last of `first`
                 continue
             if episode is None:
                 break
@@ -302,11 +315,13 @@ def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, tod
 
 
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
-            parent: int, at_once: int = 1) -> None:
+            parent: int, at_once: int = 1, first: Sequence[int] = ()) -> None:
+    stacks_on_crash()
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
     signal.signal(signal.SIGTERM, _worker_interrupted)
+    first = list(first)
     code = 0
     try:
         import torch
@@ -321,10 +336,10 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
         pool = []
         try:
             if at_once == 1:
-                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop)
+                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, first=first)
             else:
                 _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop, at_once,
-                                       pool)
+                                       pool, first)
                 for t in pool:
                     while t.is_alive():
                         t.join(timeout=0.2)
@@ -346,7 +361,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
 def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
                            parent: Optional[int], stop: threading.Event, at_once: int,
-                           pool: List[threading.Thread]) -> None:
+                           pool: List[threading.Thread], first: Optional[list] = None) -> None:
     """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding, each
     put in ``pool`` before it starts: an interrupt on the way leaves the caller every thread to
     stop and join."""
@@ -361,7 +376,7 @@ def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, eve
     for k in range(episode_threads(at_once)):
         pool.append(threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
                                      args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop,
-                                           decoding)))
+                                           decoding, first)))
         pool[-1].start()
 
 
@@ -370,9 +385,9 @@ class _InThisProcess:
     process is: the first NVDEC worker of a job on one GPU, which then starts converting without a
     process start and a second import of torch, Warp and the decoders, in the CUDA context the
     job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
-    cannot die apart from the job). A crash of the process ends the job (a worker process's would
-    fail only its episodes); the outputs stay atomic and the claims of a dead pid are taken over
-    at once, so a rerun resumes."""
+    cannot die apart from the job). A crash of the process ends the job (a worker process's has its
+    episodes converted again by a new worker); the outputs stay atomic and the claims of a dead pid
+    are taken over at once, so a rerun resumes."""
 
     exitcode = None
 
@@ -453,14 +468,19 @@ class EpisodeWorkers:
         self.summary = JobSummary()  # run's results so far (on_result sees them counted)
 
     def run(self, episodes: Sequence[int], on_result: Optional[Callable[[EpisodeResult], None]] = None,
-            stop_timeout_s: float = 60.0) -> JobSummary:
+            stop_timeout_s: float = 60.0, on_notice: Optional[Callable[[str], None]] = None) -> JobSummary:
         """Convert ``episodes`` and return the job's summary; ``on_result`` gets each episode's
-        result as it arrives. A worker process that dies (SIGKILL, out of memory) fails the
-        episodes it held (their stale claims are taken over by the next run); the others go on; a
-        crash of this process ends the job (``_InThisProcess``). An exception in the caller's
-        thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker (processes with SIGTERM,
-        this process's episode threads with their stop event) and propagates once they have
-        cleaned up."""
+        result as it arrives. A worker process that dies (a crash of a decoder library, SIGKILL,
+        out of memory) has the episodes it held converted again, once, by a new worker of its
+        kind that then goes on with the job's others (its stale claims are taken over at once);
+        an episode whose second worker dies too fails, and the others go on. ``on_notice`` gets
+        the line that says so (default: stderr). A crash of this process ends the job
+        (``_InThisProcess``). An exception in the caller's thread (the CLI's SIGTERM,
+        KeyboardInterrupt) stops every worker (processes with SIGTERM, this process's episode
+        threads with their stop event) and propagates once they have cleaned up."""
+        if on_notice is None:
+            def on_notice(line: str) -> None:
+                print(line, file=sys.stderr, flush=True)
         summary = self.summary = JobSummary()
         self.in_flight = {}
         t0 = time.perf_counter()
@@ -502,7 +522,7 @@ class EpisodeWorkers:
             g = max(1, len(self.gpus))
             plan = process_plan(decoder, at_once, g,
                                 nvdec_processes=nvdec_processes_for(self.nvdec_processes, decoder, at_once, g))
-        k = len(plan)
+        plan = list(plan)  # a dead worker's replacement is added to it
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
         todo, events = ctx.Queue(), ctx.Queue()
@@ -511,19 +531,76 @@ class EpisodeWorkers:
         for _, threads_k, _ in plan:
             for _ in range(episode_threads(threads_k)):  # one end mark an episode thread
                 todo.put(None)
-        threads = max(1, node_cpus() // k)
+        threads = max(1, node_cpus() // len(plan))
 
         # a one-GPU job's first NVDEC process is this one (its other NVDEC processes, if any, are
         # workers: one CUDA context a process)
         own = None if refused or self.gpus else next((i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
 
-        def worker(i: int, dec: str, threads_k: int):
+        def worker(i: int, dec: str, threads_k: int, first: Sequence[int] = ()):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
             if i == own:
                 return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
-                                     threads_k))
+                                     threads_k, list(first)))
+
+        def start(indices: Sequence[int]) -> None:
+            # started with SIGINT ignored, which they inherit through exec (Python then installs no
+            # KeyboardInterrupt handler): a Ctrl-C during their start-up prints no tracebacks
+            main = threading.current_thread() is threading.main_thread()  # signal.signal's rule
+            sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+            visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+            try:
+                for i in indices:
+                    # a worker pinned to one GPU sees only it, as cuda:0 (Ray's way): every path,
+                    # FFmpeg's NVDEC context included, then takes the worker's GPU by default
+                    if slots[i] is not None:
+                        os.environ["CUDA_VISIBLE_DEVICES"] = slots[i]
+                    if not isinstance(procs[i], _InThisProcess):
+                        procs[i].start()
+            finally:
+                if visible is None:
+                    os.environ.pop("CUDA_VISIBLE_DEVICES", None)
+                else:
+                    os.environ["CUDA_VISIBLE_DEVICES"] = visible
+                if main:
+                    signal.signal(signal.SIGINT, sigint)
+
+        died: Dict[int, int] = {}  # episode -> the exit code of the worker that died converting it
+        handed: Dict[int, List[int]] = {}  # a new worker -> the dead one's episodes it converts first
+
+        def replace(i: int) -> None:
+            """Worker ``i`` is dead: its episodes in flight are converted again by a new worker
+            of its kind, or fail where this is their second worker to die."""
+            code = procs[i].exitcode
+            held = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
+            # a new worker's own episodes it died before taking: their second death too
+            held += [ep for ep in handed.pop(i, ()) if ep in left and ep not in held]
+            again = []
+            for ep in held:
+                if ep in died:
+                    report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {died[ep]}), "
+                                                             f"and so did the new worker that took it over (exit code "
+                                                             f"{code}); rerun to convert it"))
+                else:
+                    died[ep] = code
+                    again.append(ep)
+            if not again:
+                return
+            dec, threads_k, slot = plan[i]
+            j = len(procs)
+            plan.append(plan[i])
+            slots.append(slots[i])
+            procs.append(worker(j, dec, threads_k, first=again))
+            handed[j] = again
+            for _ in range(episode_threads(threads_k)):  # its own end marks: the dead one's may be taken
+                todo.put(None)
+            names = ", ".join(f"{ep:08d}" for ep in again)
+            on_notice(f"warp-obs: a worker process died (exit code {code}) converting episode"
+                      f"{'s' if len(again) > 1 else ''} {names}; a new worker converts "
+                      f"{'them' if len(again) > 1 else 'it'} again")
+            start([j])
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
@@ -541,30 +618,11 @@ class EpisodeWorkers:
                 ended.add(i)
 
         try:
-            # started with SIGINT ignored, which they inherit through exec (Python then installs no
-            # KeyboardInterrupt handler): a Ctrl-C during their start-up prints no tracebacks
-            main = threading.current_thread() is threading.main_thread()  # signal.signal's rule
-            sigint = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-            visible = os.environ.get("CUDA_VISIBLE_DEVICES")
-            try:
-                for p, gpu in zip(procs, slots):
-                    # a worker pinned to one GPU sees only it, as cuda:0 (Ray's way): every path,
-                    # FFmpeg's NVDEC context included, then takes the worker's GPU by default
-                    if gpu is not None:
-                        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
-                    if not isinstance(p, _InThisProcess):
-                        p.start()
-            finally:
-                if visible is None:
-                    os.environ.pop("CUDA_VISIBLE_DEVICES", None)
-                else:
-                    os.environ["CUDA_VISIBLE_DEVICES"] = visible
-                if main:
-                    signal.signal(signal.SIGINT, sigint)
+            start(range(len(procs)))
             for p in procs:  # this process's own threads, once Ctrl-C reaches it again (Warp may compile)
                 if isinstance(p, _InThisProcess):
                     p.start()
-            while len(ended) < k:
+            while len(ended) < len(procs):
                 try:
                     handle(*events.get(timeout=0.5))
                     continue
@@ -578,10 +636,7 @@ class EpisodeWorkers:
                     if i in ended:
                         continue
                     ended.add(i)
-                    for key in [key for key in self.in_flight if key[0] == i]:
-                        ep = self.in_flight.pop(key)
-                        report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code "
-                                                                  f"{procs[i].exitcode}); rerun to convert it"))
+                    replace(i)
             for ep in sorted(left):  # every worker ended before these were taken
                 report(EpisodeResult(ep, "failed", error="not converted: every worker process had died"))
         except BaseException:
