@@ -151,8 +151,9 @@ def _claim_holder(data, episode):
 
 @pytest.mark.parametrize("deaths", [1, 2])
 def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
-    # a worker killed mid-episode: a new worker converts its episode again and the job goes on;
-    # killed again there, the episode fails (once is the rule: a crash it causes must not loop)
+    # a worker killed mid-episode: a worker of its own converts its episode again, another takes
+    # the dead one's place, and the job goes on; killed again there, the episode fails (once is
+    # the rule: a crash it causes must not loop)
     data = long_data
     folder = os.path.dirname(_out(data, LONG[0]))
     p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
@@ -170,8 +171,8 @@ def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
         assert again not in (None, pid), f"the episode was not taken again: {p.poll()}"
         os.kill(again, signal.SIGKILL)
     out, err = p.communicate(timeout=600)
-    assert (f"warp-obs: a worker process died (exit code -9) converting episode {victim:08d}; a new worker "
-            f"converts it again") in err, err[-1500:]
+    assert (f"warp-obs: a worker process died (exit code -9); episode {victim:08d} converted again with CPU "
+            f"decoding, in a worker of its own; a new worker in its place") in err, err[-1500:]
     others = [ep for ep in LONG if ep != victim]
     assert all(f"episode {ep:08d}: {LONG_FRAMES} frames" in out for ep in others), out
     assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in others)

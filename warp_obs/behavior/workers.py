@@ -289,17 +289,21 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
 def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
                       parent: Optional[int], stop: threading.Event,
-                      decoding: Optional[threading.Semaphore] = None, first: Optional[list] = None) -> None:
+                      decoding: Optional[threading.Semaphore] = None, first: Optional[list] = None,
+                      first_only: bool = False) -> None:
     """A worker's episodes, one after another, until the queue's end, a stop or the end of the
     ``parent`` process (None: threads of the job's own process); ``slot`` names this thread's
     place among the worker's episode threads, ``decoding`` the slots they decode in
     (``stop_on``); ``first``: episodes the worker's threads take (``list.pop``, one at a time
-    under the interpreter lock) before the queue's (a dead worker's, converted again)."""
+    under the interpreter lock) before the queue's, or instead of them (``first_only``: a dead
+    worker's episode, converted again)."""
     from .offline import Stopped, stop_on
 
     seen = os.environ.get("CUDA_VISIBLE_DEVICES")
     with stop_on(stop, decoding):
         while (parent is None or os.getppid() == parent) and not stop.is_set():
+            if first_only and not first:
+                break
             try:
                 episode = first.pop(0) if first else todo.get(timeout=0.2)
             except (queue.Empty, IndexError):  # IndexError: another thread took the last of `first`
@@ -315,7 +319,7 @@ def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, tod
 
 
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
-            parent: int, at_once: int = 1, first: Sequence[int] = ()) -> None:
+            parent: int, at_once: int = 1, first: Sequence[int] = (), first_only: bool = False) -> None:
     stacks_on_crash()
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
@@ -336,7 +340,8 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
         pool = []
         try:
             if at_once == 1:
-                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, first=first)
+                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, first=first,
+                                  first_only=first_only)
             else:
                 _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop, at_once,
                                        pool, first)
@@ -386,7 +391,7 @@ class _InThisProcess:
     process start and a second import of torch, Warp and the decoders, in the CUDA context the
     job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
     cannot die apart from the job). A crash of the process ends the job (a worker process's has its
-    episodes converted again by a new worker); the outputs stay atomic and the claims of a dead pid
+    episodes converted again); the outputs stay atomic and the claims of a dead pid
     are taken over at once, so a rerun resumes."""
 
     exitcode = None
@@ -471,10 +476,10 @@ class EpisodeWorkers:
             stop_timeout_s: float = 60.0, on_notice: Optional[Callable[[str], None]] = None) -> JobSummary:
         """Convert ``episodes`` and return the job's summary; ``on_result`` gets each episode's
         result as it arrives. A worker process that dies (a crash of a decoder library, SIGKILL,
-        out of memory) has the episodes it held converted again, once, by a new worker of its
-        kind that then goes on with the job's others (its stale claims are taken over at once);
-        an episode whose second worker dies too fails, and the others go on. ``on_notice`` gets
-        the line that says so (default: stderr). A crash of this process ends the job
+        out of memory) has each episode it held converted again, once, with CPU decoding by a
+        worker of its own (its stale claims are taken over at once), and a worker of its kind
+        takes its place for the queue; an episode whose second worker dies fails, and the others
+        go on. ``on_notice`` gets the line that says so (default: stderr). A crash of this process ends the job
         (``_InThisProcess``). An exception in the caller's thread (the CLI's SIGTERM,
         KeyboardInterrupt) stops every worker (processes with SIGTERM, this process's episode
         threads with their stop event) and propagates once they have cleaned up."""
@@ -537,13 +542,13 @@ class EpisodeWorkers:
         # workers: one CUDA context a process)
         own = None if refused or self.gpus else next((i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
 
-        def worker(i: int, dec: str, threads_k: int, first: Sequence[int] = ()):
+        def worker(i: int, dec: str, threads_k: int, first: Sequence[int] = (), first_only: bool = False):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
             if i == own:
                 return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
-                                     threads_k, list(first)))
+                                     threads_k, list(first), first_only))
 
         def start(indices: Sequence[int]) -> None:
             # started with SIGINT ignored, which they inherit through exec (Python then installs no
@@ -568,15 +573,24 @@ class EpisodeWorkers:
                     signal.signal(signal.SIGINT, sigint)
 
         died: Dict[int, int] = {}  # episode -> the exit code of the worker that died converting it
-        handed: Dict[int, List[int]] = {}  # a new worker -> the dead one's episodes it converts first
+        handed: Dict[int, int] = {}  # a worker converting a dead one's episode -> that episode
+        initial, replaced = len(plan), [0]  # workers started in dead ones' places: at most the plan's count
+
+        def add(entry: Tuple[str, int, int], first: Sequence[int] = (), first_only: bool = False) -> int:
+            j = len(procs)
+            plan.append(entry)
+            slots.append(self.gpus[entry[2]] if self.gpus else None)
+            procs.append(worker(j, entry[0], entry[1], first, first_only))
+            return j
 
         def replace(i: int) -> None:
-            """Worker ``i`` is dead: its episodes in flight are converted again by a new worker
-            of its kind, or fail where this is their second worker to die."""
+            """Worker ``i`` is dead. Each episode it held is converted again, with CPU decoding
+            (the decoder that cannot take its process down), by a worker of its own; one it held
+            a second time fails. A worker of its kind takes its place for the queue's episodes."""
             code = procs[i].exitcode
             held = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
-            # a new worker's own episodes it died before taking: their second death too
-            held += [ep for ep in handed.pop(i, ()) if ep in left and ep not in held]
+            if i in handed and handed[i] in left and handed[i] not in held:  # died before it began
+                held.append(handed[i])
             again = []
             for ep in held:
                 if ep in died:
@@ -586,21 +600,24 @@ class EpisodeWorkers:
                 else:
                     died[ep] = code
                     again.append(ep)
-            if not again:
-                return
-            dec, threads_k, slot = plan[i]
-            j = len(procs)
-            plan.append(plan[i])
-            slots.append(slots[i])
-            procs.append(worker(j, dec, threads_k, first=again))
-            handed[j] = again
-            for _ in range(episode_threads(threads_k)):  # its own end marks: the dead one's may be taken
-                todo.put(None)
-            names = ", ".join(f"{ep:08d}" for ep in again)
-            on_notice(f"warp-obs: a worker process died (exit code {code}) converting episode"
-                      f"{'s' if len(again) > 1 else ''} {names}; a new worker converts "
-                      f"{'them' if len(again) > 1 else 'it'} again")
-            start([j])
+            new = []
+            for ep in again:
+                new.append(add(("cpu", 1, plan[i][2]), first=[ep], first_only=True))
+                handed[new[-1]] = ep
+            waiting = left - set(self.in_flight.values()) - set(again)
+            place = i not in handed and bool(waiting) and replaced[0] < initial
+            if place:
+                replaced[0] += 1
+                new.append(add(plan[i]))
+                for _ in range(episode_threads(plan[i][1])):  # its own end marks: the dead one's may be taken
+                    todo.put(None)
+            if again or place:
+                names = ", ".join(f"{ep:08d}" for ep in again)
+                what = ([f"episode{'s' if len(again) > 1 else ''} {names} converted again with CPU decoding, "
+                         f"in a worker of {'their' if len(again) > 1 else 'its'} own"] if again else []) + \
+                       (["a new worker in its place"] if place else [])
+                on_notice(f"warp-obs: a worker process died (exit code {code}); " + "; ".join(what))
+                start(new)
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
