@@ -141,23 +141,14 @@ def _get(q, procs, timeout: float, what: str):
         except queue.Empty:
             dead = [(i, p.exitcode) for i, p in enumerate(procs) if p.exitcode not in (None, 0)]
             if dead:
-                raise RuntimeError(f"NVDEC process {dead[0][0]} exited with code {dead[0][1]} before its "
-                                   f"{what}") from None
-    raise RuntimeError(f"no NVDEC process gave its {what} in {timeout:.0f} s")
+                raise RuntimeError(f"process {dead[0][0]} exited with code {dead[0][1]} before its {what}") from None
+    raise RuntimeError(f"no process gave its {what} in {timeout:.0f} s")
 
 
-def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, processes: int) -> dict:
-    """``processes`` processes (a CUDA context each; no more than ``at_once``), each with its
-    share of ``at_once`` and of ``episodes``, timed together from their common start once every
-    one has had its first round. A process that fails or dies fails the run, and every other is
-    ended."""
-    processes = min(processes, at_once)
-    ctx = mp.get_context("spawn")
-    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=_nvdec_worker, args=(folder, _share(episodes, processes, i),
-                                                     len(_share(range(at_once), processes, i)), ready, go,
-                                                     results, str(device)))
-             for i in range(processes)]
+def _timed(procs, ready, go, results) -> dict:
+    """Start ``procs``, wait for each one's ``ready`` (None, or what failed), then time them from
+    one ``go`` until each has put its frames (or what failed) on ``results``. A process that
+    fails or dies fails the run, and every other is ended."""
     finished = False
     try:
         for p in procs:
@@ -165,7 +156,7 @@ def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, 
         for _ in procs:
             problem = _get(ready, procs, 600, "first round")
             if problem is not None:
-                raise RuntimeError(f"an NVDEC process failed its first round: {problem}")
+                raise RuntimeError(f"a process failed its first round: {problem}")
         with EngineLoad() as load:
             t0 = time.perf_counter()
             go.set()
@@ -182,26 +173,43 @@ def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, 
                 p.join()
     bad = [g for g in got if isinstance(g, str)]
     if bad:
-        raise RuntimeError(f"an NVDEC process failed: {bad[0]}")
+        raise RuntimeError(f"a process failed: {bad[0]}")
     return dict(frames=sum(got), seconds=seconds, load=load)
+
+
+def _nvdec_processes(folder: str, episodes, at_once: int, device: torch.device, processes: int) -> dict:
+    """``processes`` processes (a CUDA context each; no more than ``at_once``), each with its
+    share of ``at_once`` and of ``episodes``, timed together from their common start once every
+    one has had its first round."""
+    processes = min(processes, at_once)
+    ctx = mp.get_context("spawn")
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    return _timed([ctx.Process(target=_nvdec_worker, args=(folder, _share(episodes, processes, i),
+                                                           len(_share(range(at_once), processes, i)), ready, go,
+                                                           results, str(device)))
+                   for i in range(processes)], ready, go, results)
 
 
 def _cpu_worker(folder, todo, ready, go, results, device) -> None:
     from warp_obs import warmup
 
     dev = torch.device(device)
-    warmup(str(dev))
-    torch.set_num_threads(1)
-    ready.put(1)
-    go.wait()
-    n = 0
-    while True:
-        try:
-            ep = todo.get_nowait()
-        except queue.Empty:
-            break
-        n += drain_episode(folder, ep, dev, "cpu")
-    results.put(n)
+    try:
+        warmup(str(dev))
+        torch.set_num_threads(1)
+        ready.put(None)
+        go.wait()
+        n = 0
+        while True:
+            try:
+                ep = todo.get_nowait()
+            except queue.Empty:
+                break
+            n += drain_episode(folder, ep, dev, "cpu")
+        results.put(n)
+    except Exception as exc:  # the parent raises it
+        ready.put(repr(exc))
+        results.put(repr(exc))
 
 
 def cpu_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict:
@@ -210,20 +218,8 @@ def cpu_stack(folder: str, episodes, at_once: int, device: torch.device) -> dict
     todo, ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Queue(), ctx.Event()
     for ep in episodes:
         todo.put(ep)
-    procs = [ctx.Process(target=_cpu_worker, args=(folder, todo, ready, go, results, str(device)))
-             for _ in range(at_once)]
-    for p in procs:
-        p.start()
-    for _ in procs:
-        ready.get(timeout=600)
-    with EngineLoad() as load:
-        t0 = time.perf_counter()
-        go.set()
-        n = sum(results.get(timeout=3600) for _ in procs)
-        seconds = time.perf_counter() - t0
-    for p in procs:
-        p.join(timeout=60)
-    return dict(frames=n, seconds=seconds, load=load)
+    return _timed([ctx.Process(target=_cpu_worker, args=(folder, todo, ready, go, results, str(device)))
+                   for _ in range(at_once)], ready, go, results)
 
 
 def main(argv=None) -> list:

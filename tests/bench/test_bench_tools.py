@@ -4,10 +4,12 @@ those, and the tools of bench/tools/ (not installed: loaded from the checkout)."
 import importlib
 import importlib.util
 import json
+import multiprocessing
 import os
 import pathlib
 import subprocess
 import sys
+import time
 import types
 
 import numpy as np
@@ -174,6 +176,15 @@ def test_decoders_benchmark_counts_every_streams_frames(tmp_path):
     assert [len(decoders._share(range(8), 3, i)) for i in range(3)] == [3, 3, 2]
     with pytest.raises(SystemExit):
         decoders.main(["--data", str(tmp_path), "--stacks", "nvdec", "--processes", "0", "--device", "cpu"])
+    # a process that dies before its first round (a crash sends nothing) fails the run, named,
+    # and the others are ended: no wait for its ten minutes
+    ctx = multiprocessing.get_context("spawn")
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=time.sleep, args=(600,)), ctx.Process(target=os._exit, args=(3,))]
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"^process 1 exited with code 3 before its first round$"):
+        decoders._timed(procs, ready, go, results)
+    assert time.monotonic() - t0 < 60 and not procs[0].is_alive()
 
 
 def test_cli_workers_runs_each_decoder(tmp_path):
