@@ -184,9 +184,10 @@ def raise_interrupted(signum, frame):
 def stacks_on_crash() -> None:
     """Have a native crash of this process (a decoder library's abort, a segmentation fault)
     print every thread's Python stack to stderr before it dies: where it was, for a report.
-    Nothing where stderr has no file descriptor (captured in a notebook or a test)."""
+    The process's own stderr (``sys.__stderr__``), not one a caller swapped in for a while;
+    nothing where it has no file descriptor."""
     try:
-        faulthandler.enable()
+        faulthandler.enable(file=sys.__stderr__)
     except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation is an OSError
         pass
 
@@ -326,6 +327,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
     # reaches the whole process group, and the parent answers it with SIGTERM
     signal.signal(signal.SIGTERM, _worker_interrupted)
     first = list(first)
+    assert at_once == 1 or not first_only, "first_only: a worker of one episode thread"
     code = 0
     try:
         import torch
@@ -476,9 +478,9 @@ class EpisodeWorkers:
             stop_timeout_s: float = 60.0, on_notice: Optional[Callable[[str], None]] = None) -> JobSummary:
         """Convert ``episodes`` and return the job's summary; ``on_result`` gets each episode's
         result as it arrives. A worker process that dies (a crash of a decoder library, SIGKILL,
-        out of memory) has each episode it held converted again, once, with CPU decoding by a
-        worker of its own (its stale claims are taken over at once), and a worker of its kind
-        takes its place for the queue; an episode whose second worker dies fails, and the others
+        out of memory) has the episodes it held converted again, once, one after another with
+        CPU decoding by a worker of their own (their stale claims are taken over at once), and a
+        worker of its kind takes its place for the queue; an episode whose second worker dies fails, and the others
         go on. ``on_notice`` gets the line that says so (default: stderr). A crash of this process ends the job
         (``_InThisProcess``). An exception in the caller's thread (the CLI's SIGTERM,
         KeyboardInterrupt) stops every worker (processes with SIGTERM, this process's episode
@@ -573,7 +575,7 @@ class EpisodeWorkers:
                     signal.signal(signal.SIGINT, sigint)
 
         died: Dict[int, int] = {}  # episode -> the exit code of the worker that died converting it
-        handed: Dict[int, int] = {}  # a worker converting a dead one's episode -> that episode
+        handed: Dict[int, List[int]] = {}  # a worker converting dead ones' episodes -> those episodes
         initial, replaced = len(plan), [0]  # workers started in dead ones' places: at most the plan's count
 
         def add(entry: Tuple[str, int, int], first: Sequence[int] = (), first_only: bool = False) -> int:
@@ -584,13 +586,14 @@ class EpisodeWorkers:
             return j
 
         def replace(i: int) -> None:
-            """Worker ``i`` is dead. Each episode it held is converted again, with CPU decoding
-            (the decoder that cannot take its process down), by a worker of its own; one it held
-            a second time fails. A worker of its kind takes its place for the queue's episodes."""
+            """Worker ``i`` is dead. The episodes it held are converted again, one after another
+            with CPU decoding (the decoder that cannot take its process down), by a worker of
+            their own: no more processes at once than the job had; one held a second time fails.
+            A worker of its kind takes the dead one's place for the queue's episodes."""
             code = procs[i].exitcode
             held = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
-            if i in handed and handed[i] in left and handed[i] not in held:  # died before it began
-                held.append(handed[i])
+            retrying = i in handed  # a worker of dead ones' episodes: none takes its place
+            held += [ep for ep in handed.pop(i, ()) if ep in left and ep not in held]  # not begun
             again = []
             for ep in held:
                 if ep in died:
@@ -601,11 +604,11 @@ class EpisodeWorkers:
                     died[ep] = code
                     again.append(ep)
             new = []
-            for ep in again:
-                new.append(add(("cpu", 1, plan[i][2]), first=[ep], first_only=True))
-                handed[new[-1]] = ep
+            if again:
+                new.append(add(("cpu", 1, plan[i][2]), first=again, first_only=True))
+                handed[new[-1]] = list(again)
             waiting = left - set(self.in_flight.values()) - set(again)
-            place = i not in handed and bool(waiting) and replaced[0] < initial
+            place = not retrying and bool(waiting) and replaced[0] < initial
             if place:
                 replaced[0] += 1
                 new.append(add(plan[i]))
@@ -617,7 +620,15 @@ class EpisodeWorkers:
                          f"in a worker of {'their' if len(again) > 1 else 'its'} own"] if again else []) + \
                        (["a new worker in its place"] if place else [])
                 on_notice(f"warp-obs: a worker process died (exit code {code}); " + "; ".join(what))
-                start(new)
+                try:
+                    start(new)
+                except OSError as exc:  # no process to be had (memory, the process limit)
+                    for j in (j for j in new if procs[j].pid is None):  # those not started
+                        ended.add(j)
+                        for ep in handed.pop(j, ()):
+                            report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {code}) "
+                                                                     f"and no new one could start ({exc}); rerun "
+                                                                     f"to convert it"))
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
@@ -642,9 +653,10 @@ class EpisodeWorkers:
             while len(ended) < len(procs):
                 try:
                     handle(*events.get(timeout=0.5))
-                    continue
                 except queue.Empty:
                     pass
+                # each pass, not only when no event came: a busy job's events would put a death
+                # (and its episodes' second try) off until a lull
                 dead = [i for i, p in enumerate(procs) if i not in ended and p.exitcode is not None]
                 if not dead:
                     continue
@@ -655,7 +667,9 @@ class EpisodeWorkers:
                     ended.add(i)
                     replace(i)
             for ep in sorted(left):  # every worker ended before these were taken
-                report(EpisodeResult(ep, "failed", error="not converted: every worker process had died"))
+                why = ("a worker process died as it took it" if died or len(procs) > initial else
+                       "every worker process had died")
+                report(EpisodeResult(ep, "failed", error=f"not converted: {why}; rerun to convert it"))
         except BaseException:
             # threads of this process are stopped and joined here: a second Ctrl-C or SIGTERM
             # waits for that, as an episode's own cleanup does
@@ -666,7 +680,8 @@ class EpisodeWorkers:
             raise
         finally:
             for p in procs:
-                p.join(timeout=stop_timeout_s)
+                if p.pid is not None:  # a replacement an interrupt stopped before its start has none
+                    p.join(timeout=stop_timeout_s)
             for q in (todo, events):
                 q.cancel_join_thread()
                 q.close()
