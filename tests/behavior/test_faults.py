@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 
+import h5py
 import numpy as np
 import pandas as pd
 import pytest
@@ -338,3 +339,35 @@ def test_python_caller_leaves_no_unreaped_writer(data, tmp_path):
     assert "zombies []" in p.stdout
     assert "ResourceWarning" not in p.stderr and "still running" not in p.stderr, p.stderr[-2000:]
     assert _temps(out) == []
+
+
+def test_an_interrupt_while_the_writer_closes_leaves_it_in_step(tmp_path):
+    # an interrupt between the writer's "close" and the child's reply: the next episode's writer
+    # in this thread must not read that reply as the answer to its "open"
+    from warp_obs.behavior.h5writer import EpisodeWriter
+
+    frames = np.arange(2 * 4 * 6, dtype=np.float32).reshape(2, 4, 6)
+    w = EpisodeWriter(str(tmp_path / "a.hdf5"), "d", (2, 4, 6), (1, 4, 6))
+    w.write(0, frames)
+    conn = w._c.conn
+
+    class Interrupted:  # the reply to "close" never read: the signal came first
+        cut = False
+
+        def __getattr__(self, name):
+            return getattr(conn, name)
+
+        def recv(self):
+            if not self.cut:
+                self.cut = True
+                raise KeyboardInterrupt
+            return conn.recv()
+
+    with pytest.raises(KeyboardInterrupt):
+        with w:
+            w._c.conn = Interrupted()
+    b = str(tmp_path / "b.hdf5")
+    with EpisodeWriter(b, "d", (2, 4, 6), (1, 4, 6)) as w2:
+        w2.write(0, frames)
+    with h5py.File(b, "r") as f:
+        assert np.array_equal(f["d"][:], frames)

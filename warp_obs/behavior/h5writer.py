@@ -216,7 +216,13 @@ class EpisodeWriter:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException:
+                # an interrupt while the child closes the file: its reply would be read as the
+                # answer to the next episode's "open" (a child is a thread's, reused)
+                self.abort()
+                raise
         else:
             self.abort()
         return None

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from ... import _torch as tb
+from ..h5writer import signals_held
 from . import nvdec
 from .nvdec import _frames_text
 from .resize import _as_slice, nearest_exact_index
@@ -61,6 +62,24 @@ class _Handoff(queue.Queue):
                 return super().put(item, timeout=0.05)
             except queue.Full:
                 pass
+
+    # The caller's side takes items with SIGINT and SIGTERM held (``signals_held``), in steps
+    # between which their handlers run: a handler that raises (KeyboardInterrupt, the job's
+    # Interrupted) inside the queue's lock would leave the lock held, and the caller's next
+    # get, or its close's, would wait on it forever.
+    def take(self):
+        """The next item, waiting as long as it takes."""
+        while True:
+            with signals_held():
+                try:
+                    return super().get(timeout=0.05)
+                except queue.Empty:
+                    pass
+
+    def take_nowait(self):
+        """The next item if there is one (else queue.Empty)."""
+        with signals_held():
+            return super().get_nowait()
 
 
 class _Notice:
@@ -467,7 +486,7 @@ class VideoLoader(nvdec.NvdecIteration):
             self._stop.set()
             while True:
                 try:
-                    self._queue.get_nowait()
+                    self._queue.take_nowait()
                 except queue.Empty:
                     if not wait or not self._thread.is_alive():
                         break
@@ -512,10 +531,10 @@ class VideoLoader(nvdec.NvdecIteration):
         self._thread.start()
 
     def _next_raw(self):
-        item = self._queue.get()
+        item = self._queue.take()
         while isinstance(item, _Notice):
             warnings.warn(item.text, CorruptVideoWarning, stacklevel=3)
-            item = self._queue.get()
+            item = self._queue.take()
         if item is _END:
             raise StopIteration
         if isinstance(item, BaseException):
