@@ -5,7 +5,10 @@ the seed's path on one of the same episodes.
 The task is one synthetic episode copied under ``--episodes`` ids (``copy_episode``: writing
 each would take a minute). Each run is the CLI in a fresh process into an empty output folder,
 so its frames/s (the summary's: every frame over the run's wall time, the workers' start-up,
-CUDA contexts and Warp's module loads included) is what a job of that many episodes gets.
+CUDA contexts and Warp's module loads included) is what a job of that many episodes gets. Warp's
+kernels are compiled into its cache first, untimed: a node's first job pays that once, and the
+first row alone would carry it. A failed run names its exit status, first failed episode and
+summary, its output kept in ``<out>-<decoder>-<processes>.log``.
 
     python -m warp_obs.bench.cli_workers [--frames 1000] [--episodes 16] [--at-once 1 auto 8]
         [--decoder cpu mixed nvdec] [--nvdec-processes 1 2] [--device cuda] [--data DIR [--source-episode ID]]
