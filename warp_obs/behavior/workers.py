@@ -632,6 +632,7 @@ class EpisodeWorkers:
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
+        deaths: set = set()  # workers that died (sent no "exit")
 
         def handle(kind: str, i: int, payload) -> None:
             if kind == "start":
@@ -665,10 +666,11 @@ class EpisodeWorkers:
                     if i in ended:
                         continue
                     ended.add(i)
+                    deaths.add(i)
                     replace(i)
             for ep in sorted(left):  # every worker ended before these were taken
-                why = ("a worker process died as it took it" if died or len(procs) > initial else
-                       "every worker process had died")
+                why = ("every worker process had died" if len(deaths) == len(procs) else
+                       "a worker process died as it took it")
                 report(EpisodeResult(ep, "failed", error=f"not converted: {why}; rerun to convert it"))
         except BaseException:
             # threads of this process are stopped and joined here: a second Ctrl-C or SIGTERM
