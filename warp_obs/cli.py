@@ -257,9 +257,7 @@ def _tasks_here(data: str) -> str:
 
 def _pcd(args) -> int:
     from .behavior.layout import task_data_folder
-    from .behavior.workers import stacks_on_crash
 
-    stacks_on_crash()  # the job's own process decodes too (its workers do the same)
     dev = _device(args.device)
     args.data = _dataset_folder(args.data)
     data_dir = task_data_folder(args.data, args.task)
@@ -284,7 +282,9 @@ def _pcd(args) -> int:
     if problem:
         return _fail(problem)
 
-    from .behavior.workers import episodes_at_once, job_decoder, nvdec_refusal, visible_gpus
+    from .behavior.workers import episodes_at_once, job_decoder, nvdec_refusal, stacks_on_crash, visible_gpus
+
+    stacks_on_crash()  # the job's own process decodes too (its workers do the same)
 
     # no --device on a node of several GPUs: the workers spread over all of them
     cuda = _cuda_count()
