@@ -290,25 +290,26 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
 
 def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
                       parent: Optional[int], stop: threading.Event,
-                      decoding: Optional[threading.Semaphore] = None, first: Optional[list] = None,
-                      first_only: bool = False) -> None:
+                      decoding: Optional[threading.Semaphore] = None, only: Optional[list] = None) -> None:
     """A worker's episodes, one after another, until the queue's end, a stop or the end of the
     ``parent`` process (None: threads of the job's own process); ``slot`` names this thread's
     place among the worker's episode threads, ``decoding`` the slots they decode in
-    (``stop_on``); ``first``: episodes the worker's threads take (``list.pop``, one at a time
-    under the interpreter lock) before the queue's, or instead of them (``first_only``: a dead
-    worker's episode, converted again)."""
+    (``stop_on``); ``only``: these episodes instead of the queue's (dead workers' episodes,
+    converted again)."""
     from .offline import Stopped, stop_on
 
     seen = os.environ.get("CUDA_VISIBLE_DEVICES")
     with stop_on(stop, decoding):
         while (parent is None or os.getppid() == parent) and not stop.is_set():
-            if first_only and not first:
-                break
-            try:
-                episode = first.pop(0) if first else todo.get(timeout=0.2)
-            except (queue.Empty, IndexError):  # IndexError: another thread took the last of `first`
-                continue
+            if only is not None:
+                if not only:
+                    break
+                episode = only.pop(0)
+            else:
+                try:
+                    episode = todo.get(timeout=0.2)
+                except queue.Empty:
+                    continue
             if episode is None:
                 break
             events.put(("start", index, (slot, episode, seen)))
@@ -320,14 +321,14 @@ def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, tod
 
 
 def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
-            parent: int, at_once: int = 1, first: Sequence[int] = (), first_only: bool = False) -> None:
+            parent: int, at_once: int = 1, only: Optional[Sequence[int]] = None) -> None:
     stacks_on_crash()
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
     signal.signal(signal.SIGTERM, _worker_interrupted)
-    first = list(first)
-    assert at_once == 1 or not first_only, "first_only: a worker of one episode thread"
+    only = None if only is None else list(only)
+    assert at_once == 1 or only is None, "only: a worker of one episode thread's"
     code = 0
     try:
         import torch
@@ -342,11 +343,10 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
         pool = []
         try:
             if at_once == 1:
-                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, first=first,
-                                  first_only=first_only)
+                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, only=only)
             else:
                 _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop, at_once,
-                                       pool, first)
+                                       pool)
                 for t in pool:
                     while t.is_alive():
                         t.join(timeout=0.2)
@@ -368,7 +368,7 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
 
 def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
                            parent: Optional[int], stop: threading.Event, at_once: int,
-                           pool: List[threading.Thread], first: Optional[list] = None) -> None:
+                           pool: List[threading.Thread]) -> None:
     """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding, each
     put in ``pool`` before it starts: an interrupt on the way leaves the caller every thread to
     stop and join."""
@@ -383,7 +383,7 @@ def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, eve
     for k in range(episode_threads(at_once)):
         pool.append(threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
                                      args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop,
-                                           decoding, first)))
+                                           decoding)))
         pool[-1].start()
 
 
@@ -392,9 +392,9 @@ class _InThisProcess:
     process is: the first NVDEC worker of a job on one GPU, which then starts converting without a
     process start and a second import of torch, Warp and the decoders, in the CUDA context the
     job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
-    cannot die apart from the job). A crash of the process ends the job (a worker process's has its
-    episodes converted again); the outputs stay atomic and the claims of a dead pid
-    are taken over at once, so a rerun resumes."""
+    cannot die apart from the job). A crash of the process ends the job (a worker process's has
+    its episodes converted again); the outputs stay atomic and the claims of a dead pid are taken
+    over at once, so a rerun resumes."""
 
     exitcode = None
 
@@ -480,11 +480,12 @@ class EpisodeWorkers:
         result as it arrives. A worker process that dies (a crash of a decoder library, SIGKILL,
         out of memory) has the episodes it held converted again, once, one after another with
         CPU decoding by a worker of their own (their stale claims are taken over at once), and a
-        worker of its kind takes its place for the queue; an episode whose second worker dies fails, and the others
-        go on. ``on_notice`` gets the line that says so (default: stderr). A crash of this process ends the job
-        (``_InThisProcess``). An exception in the caller's thread (the CLI's SIGTERM,
-        KeyboardInterrupt) stops every worker (processes with SIGTERM, this process's episode
-        threads with their stop event) and propagates once they have cleaned up."""
+        worker of its kind takes its place for the queue; an episode whose second worker dies
+        fails, and the others go on. ``on_notice`` gets the line that says so (default: stderr).
+        A crash of this process ends the job (``_InThisProcess``). An exception in the caller's
+        thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker (processes with
+        SIGTERM, this process's episode threads with their stop event) and propagates once they
+        have cleaned up."""
         if on_notice is None:
             def on_notice(line: str) -> None:
                 print(line, file=sys.stderr, flush=True)
@@ -544,13 +545,13 @@ class EpisodeWorkers:
         # workers: one CUDA context a process)
         own = None if refused or self.gpus else next((i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
 
-        def worker(i: int, dec: str, threads_k: int, first: Sequence[int] = (), first_only: bool = False):
+        def worker(i: int, dec: str, threads_k: int, only: Optional[Sequence[int]] = None):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
             if i == own:
                 return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
-                                     threads_k, list(first), first_only))
+                                     threads_k, only))
 
         def start(indices: Sequence[int]) -> None:
             # started with SIGINT ignored, which they inherit through exec (Python then installs no
@@ -578,11 +579,11 @@ class EpisodeWorkers:
         handed: Dict[int, List[int]] = {}  # a worker converting dead ones' episodes -> those episodes
         initial, replaced = len(plan), [0]  # workers started in dead ones' places: at most the plan's count
 
-        def add(entry: Tuple[str, int, int], first: Sequence[int] = (), first_only: bool = False) -> int:
+        def add(entry: Tuple[str, int, int], only: Optional[Sequence[int]] = None) -> int:
             j = len(procs)
             plan.append(entry)
             slots.append(self.gpus[entry[2]] if self.gpus else None)
-            procs.append(worker(j, entry[0], entry[1], first, first_only))
+            procs.append(worker(j, entry[0], entry[1], only))
             return j
 
         def replace(i: int) -> None:
@@ -605,7 +606,7 @@ class EpisodeWorkers:
                     again.append(ep)
             new = []
             if again:
-                new.append(add(("cpu", 1, plan[i][2]), first=again, first_only=True))
+                new.append(add(("cpu", 1, plan[i][2]), only=again))
                 handed[new[-1]] = list(again)
             waiting = left - set(self.in_flight.values()) - set(again)
             place = not retrying and bool(waiting) and replaced[0] < initial
