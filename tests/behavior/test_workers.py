@@ -64,6 +64,15 @@ def _cli(args, **kw):
                             **kw)
 
 
+def _claim_pid(path):
+    """The pid holding the claim at ``path`` (None: no claim yet, or one being written)."""
+    try:
+        with open(path) as fh:
+            return json.load(fh)["pid"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _wait_for_temps(p, folder, n, timeout_s=240):
     """The claims of ``n`` episodes being converted at once (their holders' pids)."""
     deadline = time.time() + timeout_s
@@ -71,14 +80,8 @@ def _wait_for_temps(p, folder, n, timeout_s=240):
         names = os.listdir(folder) if os.path.isdir(folder) else []
         temps = [f for f in names if ".tmp-" in f]
         if len(temps) >= n:
-            claims = {}
-            for f in names:
-                if f.endswith(".claim"):
-                    try:
-                        with open(os.path.join(folder, f)) as fh:
-                            claims[f] = json.load(fh)["pid"]
-                    except (OSError, ValueError, KeyError):
-                        pass  # being written
+            claims = {f: _claim_pid(os.path.join(folder, f)) for f in names if f.endswith(".claim")}
+            claims = {f: pid for f, pid in claims.items() if pid is not None}
             if len(claims) >= n:
                 return claims
         if p.poll() is not None:
@@ -141,14 +144,6 @@ def test_sigterm_stops_every_worker_and_leaves_nothing(long_data, how):
             os.kill(pid, 0)
 
 
-def _claim_holder(data, episode):
-    try:
-        with open(_out(data, episode) + ".claim") as fh:
-            return json.load(fh)["pid"]
-    except (OSError, ValueError, KeyError):  # none yet, or being written
-        return None
-
-
 @pytest.mark.parametrize("deaths", [1, 2])
 def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
     # a worker killed mid-episode: a worker of its own converts its episode again, another takes
@@ -167,7 +162,7 @@ def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
         again = None
         while again in (None, pid) and time.time() < deadline and p.poll() is None:
             time.sleep(0.02)
-            again = _claim_holder(data, victim)
+            again = _claim_pid(_out(data, victim) + ".claim")
         assert again not in (None, pid), f"the episode was not taken again: {p.poll()}"
         os.kill(again, signal.SIGKILL)
     out, err = p.communicate(timeout=600)
