@@ -91,7 +91,16 @@ def _wait_for_temps(p, folder, n, timeout_s=240):
     raise AssertionError(f"{n} episodes never converted at once")
 
 
-def test_workers_equal_the_plain_job_and_report_every_episode(data, tmp_path, capsys):
+def test_workers_equal_the_plain_job_and_report_every_episode(data, tmp_path, capsys, monkeypatch):
+    import multiprocessing.resource_tracker as tracker
+
+    named, register = [], tracker.register
+
+    def counted(name, rtype):  # a named semaphore (a multiprocessing queue's, lock's) registers
+        named.append((name, rtype))
+        register(name, rtype)
+
+    monkeypatch.setattr(tracker, "register", counted)
     plain = str(tmp_path / "plain")
     for ep in EPISODES:
         assert convert_episode(data, 0, ep, out_dir=plain, seed=0, batch_size=4, device="cpu").status == "done"
@@ -105,6 +114,9 @@ def test_workers_equal_the_plain_job_and_report_every_episode(data, tmp_path, ca
         assert a.shape == (FRAMES[ep], 4096, 6) and np.abs(a).sum() > 0 and np.array_equal(a, b)
     assert "summary: 3 done, 0 skipped (complete), 0 left to other workers, 0 failed; 19 frames" in cap
     assert _leftovers(out) == []
+    # the job talks to its workers through pipes: no named semaphore, which a daemon thread's
+    # cleanup at the interpreter's exit could unlink and leave registered (a leak warning)
+    assert named == []
     # a rerun finds them done; the pool's summary counts them as the plain job does
     s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu").run(EPISODES)
     assert (s.done, s.skipped, s.failed) == (0, 3, 0) and sorted(r.episode for r in s.results) == list(EPISODES)
@@ -186,6 +198,21 @@ def test_a_killed_workers_episode_is_converted_again_once(long_data, deaths):
     assert len(_leftovers(data)) == 1 and _leftovers(data)[0].endswith(".claim")
     assert main(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--episodes-per-gpu", "2"]) == 0
     assert _leftovers(data) == [] and episode_done(_out(data, victim), victim, LONG_FRAMES, 4096)
+
+
+def test_a_worker_stopped_alone_leaves_its_episode_to_the_others(long_data):
+    # SIGTERM to one worker process, not to the job: it removes its episode's temp file and claim
+    # and ends; the episode goes back to the queue, and the other worker converts every episode
+    data = long_data
+    p = _cli(["pcd", "--data", data, "--task", "0", "--device", "cpu", "--quiet", "--batch-size", "1",
+              "--episodes-per-gpu", "2"])
+    claims = _wait_for_temps(p, os.path.dirname(_out(data, LONG[0])), 2)
+    os.kill(sorted(claims.items())[0][1], signal.SIGTERM)
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 0, (p.returncode, err[-1500:])
+    assert f"summary: {len(LONG)} done, 0 skipped (complete), 0 left to other workers, 0 failed" in out, out
+    assert all(episode_done(_out(data, ep), ep, LONG_FRAMES, 4096) for ep in LONG)
+    assert _leftovers(data) == []
 
 
 def test_auto_takes_an_episode_every_two_cpus_a_gpu():
@@ -315,21 +342,38 @@ def test_auto_takes_two_nvdec_processes_for_a_one_gpu_nodes_nvdec_job_of_eight_a
         nvdec_processes_for("two", "nvdec", 8)
 
 
+def _orders(*episodes):
+    """A worker's pipe as the job holds it, these episodes ordered: (the job's end, the worker's link)."""
+    import multiprocessing
+
+    from warp_obs.behavior.workers import _Link
+
+    mine, theirs = multiprocessing.Pipe()
+    for ep in episodes:
+        mine.send(ep)
+    return mine, _Link(theirs)
+
+
+def _messages(conn):
+    out = []
+    while conn.poll(0.05):
+        out.append(conn.recv())
+    return out
+
+
 def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
     # an NVDEC worker's episodes are threads of one process (here in this process, on the CPU
     # device: the threading and its stop are what is checked); set, the stop event ends each
     # thread's episode at its next batch, cleaned up as an interrupted one (no temp file, no claim)
-    import queue
     import threading
 
     from warp_obs.behavior.workers import _convert_episodes
 
-    todo, events, stop = queue.Queue(), queue.Queue(), threading.Event()
-    for ep in LONG[:4]:
-        todo.put(ep)
+    job, link = _orders(*LONG[:4])
+    stop = threading.Event()
     kwargs = dict(device="cpu", decoder="nvdec", batch_size=1)
     threads = [threading.Thread(target=_convert_episodes, daemon=True,
-                                args=(0, k, long_data, 0, todo, events, kwargs, os.getppid(), stop)) for k in range(2)]
+                                args=(0, k, long_data, 0, link, kwargs, stop)) for k in range(2)]
     for t in threads:
         t.start()
     folder = os.path.dirname(_out(long_data, LONG[0]))
@@ -341,23 +385,22 @@ def test_an_nvdec_workers_episode_threads_convert_and_stop_cleanly(long_data):
     for t in threads:
         t.join(timeout=120)
         assert not t.is_alive(), "an episode thread did not stop"
-    starts = [m for m in list(events.queue) if m[0] == "start"]
+    starts = [m for m in _messages(job) if m[0] == "start"]
     assert len(starts) >= 2 and {m[2][0] for m in starts} == {0, 1}  # both threads took episodes
     assert _leftovers(long_data) == []
-    # and without a stop, two threads convert every episode
-    while not todo.empty():
-        todo.get()
-    for ep in [*LONG[:4], None, None]:
-        todo.put(ep)
+    # and without a stop, two threads convert every episode they are sent, a result each, and end
+    # at the job's no-more (None) for each
+    job, link = _orders(*LONG[:4], None, None)
     stop.clear()
     threads = [threading.Thread(target=_convert_episodes,
-                                args=(0, k, long_data, 0, todo, events, dict(kwargs, batch_size=16), os.getppid(),
-                                      stop)) for k in range(2)]
+                                args=(0, k, long_data, 0, link, dict(kwargs, batch_size=16), stop)) for k in range(2)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=240)
     assert all(episode_done(_out(long_data, ep), ep, LONG_FRAMES, 4096) for ep in LONG[:4])
+    results = [m[2][1] for m in _messages(job) if m[0] == "result"]
+    assert sorted(r["episode"] for r in results) == list(LONG[:4]) and {r["status"] for r in results} == {"done"}
     assert _leftovers(long_data) == []
 
 
@@ -365,7 +408,6 @@ def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_d
     # a worker's threads decode as many episodes at once as its slots: an episode holds one from
     # the opening of its videos to its last batch, and its writer's close runs without it, so
     # another thread decodes meanwhile; a thread waiting for a slot stops when told to
-    import queue
     import threading
 
     import warp_obs.behavior.offline as offline
@@ -391,17 +433,16 @@ def test_an_episode_gives_its_decoding_slot_up_before_its_writer_finishes(long_d
     monkeypatch.setattr(offline, "EpisodeWriter", Writer)
     monkeypatch.setattr(offline, "_next_batch", decode)
     monkeypatch.setattr(offline, "_open_loaders", opening)
-    todo, events, stop = queue.Queue(), queue.Queue(), threading.Event()
-    for ep in (LONG[0], None):
-        todo.put(ep)
+    job, link = _orders(LONG[0], None)
+    stop = threading.Event()
     kwargs = dict(device="cpu", decoder="nvdec", batch_size=16)
-    _convert_episodes(0, 0, long_data, 0, todo, events, kwargs, None, stop, decoding)
+    _convert_episodes(0, 0, long_data, 0, link, kwargs, stop, decoding)
     assert seen == [1] and batches == [0] * (LONG_FRAMES // 16) and decoding._value == 1
     assert episode_done(_out(long_data, LONG[0]), LONG[0], LONG_FRAMES, 4096)
     # no slot free: the thread waits for one, and stops at the stop, its episode untouched
-    todo.put(LONG[1])
+    job.send(LONG[1])
     t = threading.Thread(target=_convert_episodes, daemon=True,
-                         args=(0, 0, long_data, 0, todo, events, kwargs, None, stop, threading.Semaphore(0)))
+                         args=(0, 0, long_data, 0, link, kwargs, stop, threading.Semaphore(0)))
     t.start()
     time.sleep(0.5)
     assert t.is_alive()
@@ -447,7 +488,7 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
     spawn = workers.mp.get_context("spawn")
 
     class NoProcesses:
-        Queue = spawn.Queue
+        Pipe = spawn.Pipe
 
         def Process(self, *a, **k):
             raise AssertionError("a worker process was started")
@@ -468,17 +509,17 @@ def test_a_one_gpu_nodes_nvdec_episodes_run_in_the_jobs_own_process(long_data, m
 
 def test_two_nvdec_processes_of_a_one_gpu_node_are_this_one_and_one_worker(long_data, monkeypatch):
     # nvdec_processes=2: the first NVDEC process is the job's own threads, the second a worker
-    # process (a CUDA context of its own), both taking episodes off the one queue
+    # process (a CUDA context of its own), both taking the job's episodes as it orders them
     import warp_obs.behavior.workers as workers
 
     monkeypatch.setattr(workers, "nvdec_refusal", lambda device=None: None)  # a GPU node with PyNvVideoCodec
     spawn, started = workers.mp.get_context("spawn"), []
 
     class Counted:
-        Queue = spawn.Queue
+        Pipe = spawn.Pipe
 
         def Process(self, *a, **k):
-            started.append(k["args"][5]["decoder"])
+            started.append(k["args"][4]["decoder"])
             return spawn.Process(*a, **k)
 
     monkeypatch.setattr(workers.mp, "get_context", lambda method: Counted())

@@ -1,4 +1,4 @@
-"""Several episodes at once on one node without Ray: K worker processes sharing a queue of episodes.
+"""Several episodes at once on one node without Ray: K worker processes taking a queue of episodes.
 
 One episode's ``rgbd_vid_to_pcd`` is bound by its six decoding threads, which decode one frame
 at a time each; the GPU (and a CPU node's other cores) wait. So a node converts several
@@ -15,11 +15,12 @@ a one-GPU job's first NVDEC process is the job's own instead, its episodes threa
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import faulthandler
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
-import queue
 import signal
 import sys
 import threading
@@ -288,47 +289,76 @@ def process_plan(decoder: str, at_once: int, gpus: int = 1, cpus: Optional[int] 
     return plan
 
 
-def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
-                      parent: Optional[int], stop: threading.Event,
-                      decoding: Optional[threading.Semaphore] = None, only: Optional[list] = None) -> None:
-    """A worker's episodes, one after another, until the queue's end, a stop or the end of the
-    ``parent`` process (None: threads of the job's own process); ``slot`` names this thread's
-    place among the worker's episode threads, ``decoding`` the slots they decode in
-    (``stop_on``); ``only``: these episodes instead of the queue's (dead workers' episodes,
-    converted again)."""
+class _Link:
+    """A worker's end of its pipe to the job: its episode threads take the job's orders through
+    it (an episode, or None: no more) and send it their messages, one thread at a time each way.
+
+    A pipe a worker, not one queue for all: a process that dies mid-message (a decoder library's
+    abort) or while holding a shared queue's lock would corrupt or block every other worker's
+    messages and orders, where here it ends its own pipe only; and a pipe holds no named
+    semaphore that must outlive the job's threads to be unlinked at its exit. A message is sent
+    whole: SIGTERM's handler runs after it (``signals_held``), never between its bytes."""
+
+    def __init__(self, conn):
+        self.conn = conn
+        self._sending, self._taking = threading.Lock(), threading.Lock()
+        self.gone = False  # the job's end closed (the job ended or died): nothing more to take or tell
+
+    def send(self, message) -> None:
+        with self._sending:
+            if self.gone:
+                return
+            try:
+                with signals_held():
+                    self.conn.send(message)
+            except OSError:
+                self.gone = True
+
+    def take(self, stop: threading.Event) -> Optional[int]:
+        """The next episode the job orders, waiting for it; None once the job says no more, its
+        end closes or ``stop`` is set."""
+        while not (stop.is_set() or self.gone):
+            if not self._taking.acquire(timeout=0.2):
+                continue
+            try:
+                if self.conn.poll(0.2):
+                    with signals_held():
+                        return self.conn.recv()
+            except (EOFError, OSError):
+                self.gone = True
+            finally:
+                self._taking.release()
+        return None
+
+
+def _convert_episodes(index: int, slot: int, data_folder: str, task_id: int, link: _Link, kwargs: dict,
+                      stop: threading.Event, decoding: Optional[threading.Semaphore] = None) -> None:
+    """A worker's episodes, as the job orders them through ``link``, until it orders no more,
+    its end closes or ``stop`` is set; ``slot`` names this thread's place among the worker's
+    episode threads, ``decoding`` the slots they decode in (``stop_on``)."""
     from .offline import Stopped, stop_on
 
     seen = os.environ.get("CUDA_VISIBLE_DEVICES")
     with stop_on(stop, decoding):
-        while (parent is None or os.getppid() == parent) and not stop.is_set():
-            if only is not None:
-                if not only:
-                    break
-                episode = only.pop(0)
-            else:
-                try:
-                    episode = todo.get(timeout=0.2)
-                except queue.Empty:
-                    continue
+        while True:
+            episode = link.take(stop)
             if episode is None:
                 break
-            events.put(("start", index, (slot, episode, seen)))
+            link.send(("start", index, (slot, episode, seen)))
             try:
                 result = convert_episode(data_folder, task_id, episode, progress=False, **kwargs)
             except Stopped:
                 break
-            events.put(("result", index, (slot, asdict(result))))
+            link.send(("result", index, (slot, asdict(result))))
 
 
-def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, threads: int,
-            parent: int, at_once: int = 1, only: Optional[Sequence[int]] = None) -> None:
+def _worker(index: int, data_folder: str, task_id: int, conn, kwargs: dict, threads: int, at_once: int = 1) -> None:
     stacks_on_crash()
     # SIGTERM (the parent's, or the batch system's) ends the episode in hand the way the plain job
     # does: its temp file and claim removed. SIGINT was ignored from the start (see run): Ctrl-C
     # reaches the whole process group, and the parent answers it with SIGTERM
     signal.signal(signal.SIGTERM, _worker_interrupted)
-    only = None if only is None else list(only)
-    assert at_once == 1 or only is None, "only: a worker of one episode thread's"
+    link = _Link(conn)
     code = 0
     try:
         import torch
@@ -343,10 +373,9 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
         pool = []
         try:
             if at_once == 1:
-                _convert_episodes(index, 0, data_folder, task_id, todo, events, kwargs, parent, stop, only=only)
+                _convert_episodes(index, 0, data_folder, task_id, link, kwargs, stop)
             else:
-                _start_episode_threads(index, data_folder, task_id, todo, events, kwargs, parent, stop, at_once,
-                                       pool)
+                _start_episode_threads(index, data_folder, task_id, link, kwargs, stop, at_once, pool)
                 for t in pool:
                     while t.is_alive():
                         t.join(timeout=0.2)
@@ -360,15 +389,12 @@ def _worker(index: int, data_folder: str, task_id: int, todo, events, kwargs: di
     except Interrupted as exc:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # stop once
         code = 128 + exc.signum
-    events.put(("exit", index, code))
-    events.close()
-    events.join_thread()  # the parent gets every message before it sees this process end
+    link.send(("exit", index, code))  # in the pipe before the process ends: the job reads it after
     os._exit(code)
 
 
-def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, events, kwargs: dict,
-                           parent: Optional[int], stop: threading.Event, at_once: int,
-                           pool: List[threading.Thread]) -> None:
+def _start_episode_threads(index: int, data_folder: str, task_id: int, link: _Link, kwargs: dict,
+                           stop: threading.Event, at_once: int, pool: List[threading.Thread]) -> None:
     """Start a worker's ``episode_threads(at_once)`` threads, ``at_once`` of them decoding, each
     put in ``pool`` before it starts: an interrupt on the way leaves the caller every thread to
     stop and join."""
@@ -382,25 +408,24 @@ def _start_episode_threads(index: int, data_folder: str, task_id: int, todo, eve
     decoding = threading.Semaphore(at_once)
     for k in range(episode_threads(at_once)):
         pool.append(threading.Thread(target=_convert_episodes, name=f"warp-obs-episode-{k}", daemon=True,
-                                     args=(index, k, data_folder, task_id, todo, events, kwargs, parent, stop,
-                                           decoding)))
+                                     args=(index, k, data_folder, task_id, link, kwargs, stop, decoding)))
         pool[-1].start()
 
 
 class _InThisProcess:
     """A worker's episode threads run in the job's own process, for ``run``'s loop as a worker
-    process is: the first NVDEC worker of a job on one GPU, which then starts converting without a
-    process start and a second import of torch, Warp and the decoders, in the CUDA context the
-    job already has. Its end is its ``exit`` message alone (``exitcode`` stays None: its threads
-    cannot die apart from the job). A crash of the process ends the job (a worker process's has
-    its episodes converted again); the outputs stay atomic and the claims of a dead pid are taken
-    over at once, so a rerun resumes."""
+    process is (its pipe's other end in this process too): the first NVDEC worker of a job on one
+    GPU, which then starts converting without a process start and a second import of torch, Warp
+    and the decoders, in the CUDA context the job already has. Its end is its ``exit`` message
+    alone (``exitcode`` stays None: its threads cannot die apart from the job). A crash of the
+    process ends the job (a worker process's has its episodes converted again); the outputs stay
+    atomic and the claims of a dead pid are taken over at once, so a rerun resumes."""
 
     exitcode = None
 
-    def __init__(self, index: int, data_folder: str, task_id: int, todo, events, kwargs: dict, at_once: int):
-        self.args = (index, data_folder, task_id, todo, events, kwargs, None)
-        self.at_once, self.index, self.events = at_once, index, events
+    def __init__(self, index: int, data_folder: str, task_id: int, link: _Link, kwargs: dict, at_once: int):
+        self.args = (index, data_folder, task_id, link, kwargs)
+        self.at_once, self.index, self.link = at_once, index, link
         self.stop = threading.Event()
         self.pid = os.getpid()
         self.pool: List[threading.Thread] = []
@@ -417,7 +442,7 @@ class _InThisProcess:
             try:
                 drop_idle()  # the job's decoders go with it: this process may go on (a notebook)
             finally:
-                self.events.put(("exit", self.index, 0))
+                self.link.send(("exit", self.index, 0))
 
         self._watch = threading.Thread(target=watch, name="warp-obs-episodes", daemon=True)
         self._watch.start()
@@ -482,7 +507,10 @@ class EpisodeWorkers:
         CPU decoding by a worker of their own (their stale claims are taken over at once), and a
         worker of its kind takes its place for the queue; an episode whose second worker dies
         fails, and the others go on. ``on_notice`` gets the line that says so (default: stderr).
-        A crash of this process ends the job (``_InThisProcess``). An exception in the caller's
+        A worker stopped alone (its own SIGTERM) leaves the episodes it held to the others. A
+        crash of this process ends the job (``_InThisProcess``). Each worker has a pipe of its
+        own to this process (``_Link``), which orders it an episode whenever a thread of it is
+        free. An exception in the caller's
         thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker (processes with
         SIGTERM, this process's episode threads with their stop event) and propagates once they
         have cleaned up."""
@@ -533,25 +561,46 @@ class EpisodeWorkers:
         plan = list(plan)  # a dead worker's replacement is added to it
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
-        todo, events = ctx.Queue(), ctx.Queue()
-        for ep in episodes:
-            todo.put(ep)
-        for _, threads_k, _ in plan:
-            for _ in range(episode_threads(threads_k)):  # one end mark an episode thread
-                todo.put(None)
         threads = max(1, node_cpus() // len(plan))
+        waiting = collections.deque(episodes)  # the queue: episodes no worker was ordered to convert
+        conns: List = []  # the job's end of each worker's pipe
+        theirs: Dict[int, object] = {}  # a worker process's end, held here until its start
+        ordered: Dict[int, List[int]] = {}  # worker -> episodes it was sent and has not begun
+        own: Dict[int, collections.deque] = {}  # a worker of dead ones' episodes -> those it has left
+        closed: set = set()  # workers whose pipe reached its end
+        stopping: List[bool] = []  # non-empty once the job is being stopped
 
         # a one-GPU job's first NVDEC process is this one (its other NVDEC processes, if any, are
         # workers: one CUDA context a process)
-        own = None if refused or self.gpus else next((i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
+        first = None if refused or self.gpus else next(
+            (i for i, (dec, _, _) in enumerate(plan) if dec == "nvdec"), None)
 
-        def worker(i: int, dec: str, threads_k: int, only: Optional[Sequence[int]] = None):
+        def worker(i: int, dec: str, threads_k: int):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
-            if i == own:
-                return _InThisProcess(i, self.data_folder, self.task_id, todo, events, kwargs, threads_k)
+            mine, other = ctx.Pipe()
+            conns.append(mine)
+            ordered[i] = []
+            if i == first:
+                return _InThisProcess(i, self.data_folder, self.task_id, _Link(other), kwargs, threads_k)
+            theirs[i] = other
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
-                               args=(i, self.data_folder, self.task_id, todo, events, kwargs, threads, os.getpid(),
-                                     threads_k, only))
+                               args=(i, self.data_folder, self.task_id, other, kwargs, threads, threads_k))
+
+        def order(i: int) -> None:
+            """Send worker ``i`` its next episode (its own list's, else the queue's), or None: no
+            more. A worker gets one an episode thread at its start and one a result: an episode
+            is ordered only when a thread is free for it, so the queue balances the workers."""
+            source = own.get(i, waiting)
+            episode = source.popleft() if source else None
+            with signals_held():  # a message sent whole, and counted
+                try:
+                    conns[i].send(episode)
+                except OSError:  # its process died: its end is handled as such
+                    if episode is not None:
+                        source.appendleft(episode)
+                    return
+                if episode is not None:
+                    ordered[i].append(episode)
 
         def start(indices: Sequence[int]) -> None:
             # started with SIGINT ignored, which they inherit through exec (Python then installs no
@@ -567,6 +616,9 @@ class EpisodeWorkers:
                         os.environ["CUDA_VISIBLE_DEVICES"] = slots[i]
                     if not isinstance(procs[i], _InThisProcess):
                         procs[i].start()
+                        theirs.pop(i).close()  # the worker's alone: its end is this pipe's end
+                    for _ in range(episode_threads(plan[i][1])):  # read once its threads run
+                        order(i)
             finally:
                 if visible is None:
                     os.environ.pop("CUDA_VISIBLE_DEVICES", None)
@@ -576,25 +628,34 @@ class EpisodeWorkers:
                     signal.signal(signal.SIGINT, sigint)
 
         died: Dict[int, int] = {}  # episode -> the exit code of the worker that died converting it
-        handed: Dict[int, List[int]] = {}  # a worker converting dead ones' episodes -> those episodes
         initial, replaced = len(plan), [0]  # workers started in dead ones' places: at most the plan's count
 
         def add(entry: Tuple[str, int, int], only: Optional[Sequence[int]] = None) -> int:
             j = len(procs)
             plan.append(entry)
             slots.append(self.gpus[entry[2]] if self.gpus else None)
-            procs.append(worker(j, entry[0], entry[1], only))
+            procs.append(worker(j, entry[0], entry[1]))
+            if only is not None:
+                own[j] = collections.deque(only)
             return j
 
+        def release(i: int) -> List[int]:
+            """Worker ``i`` ended: the episodes it had begun (each taken out of ``in_flight``);
+            those it was sent and had not begun go back to the queue's front, or to its own list."""
+            begun = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
+            back = [ep for ep in ordered.pop(i, []) if ep in left]
+            own.get(i, waiting).extendleft(reversed(back))
+            return begun
+
         def replace(i: int) -> None:
-            """Worker ``i`` is dead. The episodes it held are converted again, one after another
-            with CPU decoding (the decoder that cannot take its process down), by a worker of
-            their own: no more processes at once than the job had; one held a second time fails.
-            A worker of its kind takes the dead one's place for the queue's episodes."""
+            """Worker ``i`` is dead. The episodes it had begun are converted again, one after another
+            with CPU decoding (the decoder that cannot take its process down), by a worker of their
+            own: no more processes at once than the job had; one begun a second time fails. A worker
+            of its kind takes the dead one's place for the queue's episodes."""
             code = procs[i].exitcode
-            held = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
-            retrying = i in handed  # a worker of dead ones' episodes: none takes its place
-            held += [ep for ep in handed.pop(i, ()) if ep in left and ep not in held]  # not begun
+            held = release(i)
+            retrying = i in own  # a worker of dead ones' episodes: none takes its place
+            held += [ep for ep in own.pop(i, ()) if ep in left and ep not in held]  # theirs, not begun
             again = []
             for ep in held:
                 if ep in died:
@@ -607,29 +668,26 @@ class EpisodeWorkers:
             new = []
             if again:
                 new.append(add(("cpu", 1, plan[i][2]), only=again))
-                handed[new[-1]] = list(again)
-            waiting = left - set(self.in_flight.values()) - set(again)
             place = not retrying and bool(waiting) and replaced[0] < initial
             if place:
                 replaced[0] += 1
                 new.append(add(plan[i]))
-                for _ in range(episode_threads(plan[i][1])):  # its own end marks: the dead one's may be taken
-                    todo.put(None)
-            if again or place:
-                names = ", ".join(f"{ep:08d}" for ep in again)
-                what = ([f"episode{'s' if len(again) > 1 else ''} {names} converted again with CPU decoding, "
-                         f"in a worker of {'their' if len(again) > 1 else 'its'} own"] if again else []) + \
-                       (["a new worker in its place"] if place else [])
-                on_notice(f"warp-obs: a worker process died (exit code {code}); " + "; ".join(what))
-                try:
-                    start(new)
-                except OSError as exc:  # no process to be had (memory, the process limit)
-                    for j in (j for j in new if procs[j].pid is None):  # those not started
-                        ended.add(j)
-                        for ep in handed.pop(j, ()):
-                            report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {code}) "
-                                                                     f"and no new one could start ({exc}); rerun "
-                                                                     f"to convert it"))
+            if not new:
+                return
+            names = ", ".join(f"{ep:08d}" for ep in again)
+            what = ([f"episode{'s' if len(again) > 1 else ''} {names} converted again with CPU decoding, "
+                     f"in a worker of {'their' if len(again) > 1 else 'its'} own"] if again else []) + \
+                   (["a new worker in its place"] if place else [])
+            on_notice(f"warp-obs: a worker process died (exit code {code}); " + "; ".join(what))
+            try:
+                start(new)
+            except OSError as exc:  # no process to be had (memory, the process limit)
+                for j in (j for j in new if procs[j].pid is None):  # those not started
+                    ended.add(j)
+                    for ep in own.pop(j, ()):
+                        report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {code}) "
+                                                                 f"and no new one could start ({exc}); rerun "
+                                                                 f"to convert it"))
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
@@ -638,14 +696,35 @@ class EpisodeWorkers:
         def handle(kind: str, i: int, payload) -> None:
             if kind == "start":
                 slot, episode, seen = payload
+                if episode in ordered.get(i, ()):
+                    ordered[i].remove(episode)
                 self.in_flight[(i, slot)] = episode
                 self.placed[episode] = seen
             elif kind == "result":
                 slot, result = payload
                 self.in_flight.pop((i, slot), None)
                 report(EpisodeResult(**result))
-            else:
+                order(i)  # the thread that sent it is free
+            else:  # "exit": the job ordered no more, or it was stopped
                 ended.add(i)
+                if not stopping:  # stopped alone (its SIGTERM): what it held goes back to the queue
+                    waiting.extendleft(reversed(release(i)))
+
+        def read(i: int) -> bool:
+            """Handle worker ``i``'s next message; False at its pipe's end (a message cut short by
+            its death reads as the end too)."""
+            with signals_held():  # a message read whole, and handled
+                try:
+                    message = conns[i].recv()
+                except Exception:  # EOFError, OSError, or the unpickling of a partial message
+                    closed.add(i)
+                    return False
+                handle(*message)
+            return True
+
+        def drain(i: int) -> None:  # what an ended worker sent before its end
+            while i not in closed and conns[i].poll(0):
+                read(i)
 
         try:
             start(range(len(procs)))
@@ -653,53 +732,43 @@ class EpisodeWorkers:
                 if isinstance(p, _InThisProcess):
                     p.start()
             while len(ended) < len(procs):
-                try:
-                    handle(*events.get(timeout=0.5))
-                except queue.Empty:
-                    pass
-                # each pass, not only when no event came: a busy job's events would put a death
+                live = {conns[i]: i for i in range(len(procs)) if i not in ended and i not in closed}
+                if not live:  # every pipe at its end: their processes' exit codes come next
+                    time.sleep(0.05)
+                for conn in mp_connection.wait(list(live), timeout=0.5) if live else ():
+                    read(live[conn])
+                # each pass, not only when no message came: a busy job's messages would put a death
                 # (and its episodes' second try) off until a lull
-                dead = [i for i, p in enumerate(procs) if i not in ended and p.exitcode is not None]
-                if not dead:
-                    continue
-                self._drain(events, handle)  # what they sent before they ended
-                for i in dead:
-                    if i in ended:
+                for i in [i for i, p in enumerate(procs) if i not in ended and p.exitcode is not None]:
+                    drain(i)
+                    if i in ended:  # it sent "exit" before its end
                         continue
                     ended.add(i)
                     deaths.add(i)
                     replace(i)
-            for ep in sorted(left):  # every worker ended before these were taken
+            for ep in sorted(left):  # no worker was left to take these
                 why = ("every worker process had died" if len(deaths) == len(procs) else
-                       "a worker process died as it took it")
+                       "no worker was left to take it")
                 report(EpisodeResult(ep, "failed", error=f"not converted: {why}; rerun to convert it"))
         except BaseException:
             # threads of this process are stopped and joined here: a second Ctrl-C or SIGTERM
             # waits for that, as an episode's own cleanup does
+            stopping.append(True)  # in_flight keeps the episodes they were stopped in, for the caller
             here = any(isinstance(p, _InThisProcess) for p in procs)
             with signals_held() if here else contextlib.nullcontext():
                 self._stop(procs, stop_timeout_s)
-                self._drain(events, handle)
+                for i in range(len(procs)):
+                    drain(i)
             raise
         finally:
             for p in procs:
                 if p.pid is not None:  # a replacement an interrupt stopped before its start has none
                     p.join(timeout=stop_timeout_s)
-            for q in (todo, events):
-                q.cancel_join_thread()
-                q.close()
+            links = [p.link.conn for p in procs if isinstance(p, _InThisProcess)]
+            for conn in [*conns, *theirs.values(), *links]:
+                conn.close()
         summary.seconds = time.perf_counter() - t0
         return summary
-
-    @staticmethod
-    def _drain(events, handle) -> None:
-        while True:
-            try:
-                handle(*events.get(timeout=0.05))
-            except queue.Empty:
-                return
-            except (EOFError, OSError):
-                return
 
     @staticmethod
     def _stop(procs: List, timeout_s: float) -> None:
