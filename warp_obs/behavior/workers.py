@@ -21,6 +21,7 @@ import faulthandler
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import os
+import pickle
 import signal
 import sys
 import threading
@@ -466,6 +467,11 @@ class _InThisProcess:
         self.stop.set()
 
 
+def _episodes(episodes: Sequence[int]) -> str:
+    """'episode 00000012' or 'episodes 00000012, 00000013'."""
+    return f"episode{'s' if len(episodes) > 1 else ''} " + ", ".join(f"{ep:08d}" for ep in episodes)
+
+
 class EpisodeWorkers:
     """K worker processes converting a task's episodes on one device, or spread over ``gpus``
     (``CUDA_VISIBLE_DEVICES`` names, round robin: each worker sees only its GPU, as cuda:0, and
@@ -523,9 +529,12 @@ class EpisodeWorkers:
         episodes = [int(e) for e in episodes]
         left = set(episodes)
 
-        def report(r: EpisodeResult) -> None:
+        def record(r: EpisodeResult) -> None:
             left.discard(r.episode)
             summary.add(r)
+
+        def report(r: EpisodeResult) -> None:
+            record(r)
             if on_result is not None:
                 on_result(r)
 
@@ -562,11 +571,12 @@ class EpisodeWorkers:
         ctx = mp.get_context("spawn")
         slots = [self.gpus[slot] if self.gpus else None for _, _, slot in plan]
         threads = max(1, node_cpus() // len(plan))
-        waiting = collections.deque(episodes)  # the queue: episodes no worker was ordered to convert
+        waiting = collections.deque(episodes)  # the queue: episodes no worker holds
         conns: List = []  # the job's end of each worker's pipe
         theirs: Dict[int, object] = {}  # a worker process's end, held here until its start
         ordered: Dict[int, List[int]] = {}  # worker -> episodes it was sent and has not begun
         own: Dict[int, collections.deque] = {}  # a worker of dead ones' episodes -> those it has left
+        parked: Dict[int, int] = {}  # worker -> its free threads that wait for an episode to come back
         closed: set = set()  # workers whose pipe reached its end
         stopping: List[bool] = []  # non-empty once the job is being stopped
 
@@ -577,7 +587,7 @@ class EpisodeWorkers:
 
         def worker(i: int, dec: str, threads_k: int):
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
-            mine, other = ctx.Pipe()
+            mine, other = ctx.Pipe()  # first: an OSError here (no file descriptors) records nothing
             conns.append(mine)
             ordered[i] = []
             if i == first:
@@ -586,21 +596,56 @@ class EpisodeWorkers:
             return ctx.Process(target=_worker, name=f"warp-obs-worker-{i}",
                                args=(i, self.data_folder, self.task_id, other, kwargs, threads, threads_k))
 
-        def order(i: int) -> None:
-            """Send worker ``i`` its next episode (its own list's, else the queue's), or None: no
-            more. A worker gets one an episode thread at its start and one a result: an episode
-            is ordered only when a thread is free for it, so the queue balances the workers."""
-            source = own.get(i, waiting)
-            episode = source.popleft() if source else None
+        def may_come_back() -> bool:
+            """Whether an episode may yet come back to the queue: one a worker began or was sent
+            (its worker stopped alone, or dead before it began it), or one a retry worker has."""
+            return bool(self.in_flight) or any(ordered.values()) or any(own.values())
+
+        def send(i: int, episode: Optional[int]) -> bool:
             with signals_held():  # a message sent whole, and counted
                 try:
                     conns[i].send(episode)
                 except OSError:  # its process died: its end is handled as such
-                    if episode is not None:
-                        source.appendleft(episode)
-                    return
+                    return False
                 if episode is not None:
-                    ordered[i].append(episode)
+                    ordered.setdefault(i, []).append(episode)
+            return True
+
+        def order(i: int) -> None:
+            """A thread of worker ``i`` is free: send it the next episode (of the worker's own list,
+            else of the queue), or None (no more). A worker has one an episode thread at its start
+            and one a result, so an episode goes out only when a thread is free for it and the
+            queue balances the workers. With the queue empty while an episode may come back to it,
+            the thread waits (``parked``) rather than end: the episode finds it there."""
+            if stopping:
+                return
+            source = own.get(i, waiting)
+            if source is waiting and not waiting and may_come_back():
+                parked[i] = parked.get(i, 0) + 1
+                return
+            episode = source.popleft() if source else None
+            if not send(i, episode) and episode is not None:
+                source.appendleft(episode)
+
+        def settle() -> None:
+            """Parked threads take the episodes that came back; once none can, their no-more."""
+            if stopping:
+                return
+            for i in list(parked):
+                while parked.get(i) and waiting:
+                    episode = waiting.popleft()
+                    if not send(i, episode):
+                        waiting.appendleft(episode)
+                        del parked[i]
+                        break
+                    parked[i] -= 1
+                if not parked.get(i):
+                    parked.pop(i, None)
+            if parked and not waiting and not may_come_back():
+                for i, n in parked.items():
+                    for _ in range(n):
+                        send(i, None)
+                parked.clear()
 
         def start(indices: Sequence[int]) -> None:
             # started with SIGINT ignored, which they inherit through exec (Python then installs no
@@ -632,30 +677,35 @@ class EpisodeWorkers:
 
         def add(entry: Tuple[str, int, int], only: Optional[Sequence[int]] = None) -> int:
             j = len(procs)
+            proc = worker(j, entry[0], entry[1])
             plan.append(entry)
             slots.append(self.gpus[entry[2]] if self.gpus else None)
-            procs.append(worker(j, entry[0], entry[1]))
+            procs.append(proc)
             if only is not None:
                 own[j] = collections.deque(only)
             return j
 
-        def release(i: int) -> List[int]:
-            """Worker ``i`` ended: the episodes it had begun (each taken out of ``in_flight``);
-            those it was sent and had not begun go back to the queue's front, or to its own list."""
+        def release(i: int) -> Tuple[List[int], List[int]]:
+            """Worker ``i`` ended: the episodes it had begun (taken out of ``in_flight``), and those
+            it was sent and had not begun."""
+            parked.pop(i, None)
             begun = [self.in_flight.pop(key) for key in [key for key in self.in_flight if key[0] == i]]
-            back = [ep for ep in ordered.pop(i, []) if ep in left]
-            own.get(i, waiting).extendleft(reversed(back))
-            return begun
+            return begun, [ep for ep in ordered.pop(i, []) if ep in left]
 
         def replace(i: int) -> None:
             """Worker ``i`` is dead. The episodes it had begun are converted again, one after another
             with CPU decoding (the decoder that cannot take its process down), by a worker of their
-            own: no more processes at once than the job had; one begun a second time fails. A worker
-            of its kind takes the dead one's place for the queue's episodes."""
+            own: no more processes at once than the job had. Those it had not begun go back to the
+            queue, and a worker of its kind takes its place for them and the rest. A dead worker's
+            episodes fail when the worker of their own dies too."""
             code = procs[i].exitcode
-            held = release(i)
+            begun, unbegun = release(i)
             retrying = i in own  # a worker of dead ones' episodes: none takes its place
-            held += [ep for ep in own.pop(i, ()) if ep in left and ep not in held]  # theirs, not begun
+            if retrying:
+                held, unbegun = begun + [ep for ep in [*unbegun, *own.pop(i)] if ep in left and ep not in begun], []
+            else:
+                held = begun
+                waiting.extendleft(reversed(unbegun))
             again = []
             for ep in held:
                 if ep in died:
@@ -665,35 +715,50 @@ class EpisodeWorkers:
                 else:
                     died[ep] = code
                     again.append(ep)
-            new = []
+            new: List[int] = []
+            retry, trouble = None, None  # trouble: why a new worker could not be had (memory, process or file limits)
             if again:
-                new.append(add(("cpu", 1, plan[i][2]), only=again))
+                try:
+                    retry = add(("cpu", 1, plan[i][2]), only=again)
+                    new.append(retry)
+                except OSError as exc:
+                    trouble = exc
+            settle()  # free threads take what came back first
             place = not retrying and bool(waiting) and replaced[0] < initial
             if place:
-                replaced[0] += 1
-                new.append(add(plan[i]))
-            if not new:
-                return
-            names = ", ".join(f"{ep:08d}" for ep in again)
-            what = ([f"episode{'s' if len(again) > 1 else ''} {names} converted again with CPU decoding, "
-                     f"in a worker of {'their' if len(again) > 1 else 'its'} own"] if again else []) + \
-                   (["a new worker in its place"] if place else [])
-            on_notice(f"warp-obs: a worker process died (exit code {code}); " + "; ".join(what))
-            try:
-                start(new)
-            except OSError as exc:  # no process to be had (memory, the process limit)
-                for j in (j for j in new if procs[j].pid is None):  # those not started
-                    ended.add(j)
-                    for ep in own.pop(j, ()):
-                        report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {code}) "
-                                                                 f"and no new one could start ({exc}); rerun "
-                                                                 f"to convert it"))
+                try:
+                    new.append(add(plan[i]))
+                    replaced[0] += 1
+                except OSError as exc:
+                    place, trouble = False, trouble or exc
+            what = []
+            if retry is not None:
+                what.append(f"{_episodes(again)} converted again with CPU decoding, in a worker of "
+                            f"{'their' if len(again) > 1 else 'its'} own")
+            if unbegun:
+                what.append(f"{_episodes(unbegun)} it had not begun back in the queue")
+            if place:
+                what.append("a new worker in its place")
+            on_notice(f"warp-obs: a worker process died (exit code {code})" + "".join(f"; {w}" for w in what))
+            if new:
+                try:
+                    start(new)
+                except OSError as exc:
+                    trouble = exc
+                    ended.update(j for j in new if procs[j].pid is None)  # those not started
+            if trouble is not None:
+                lost = again if retry is None else list(own.pop(retry, ())) if procs[retry].pid is None else []
+                for ep in lost:
+                    report(EpisodeResult(ep, "failed", error=f"its worker process died (exit code {code}) "
+                                                             f"and no new one could start ({trouble}); rerun to "
+                                                             f"convert it"))
 
         procs = [worker(i, dec, threads_k) for i, (dec, threads_k, _) in enumerate(plan)]
         ended: set = set()
         deaths: set = set()  # workers that died (sent no "exit")
 
-        def handle(kind: str, i: int, payload) -> None:
+        def handle(kind: str, i: int, payload, later: List[Callable[[], None]]) -> None:
+            """A worker's message, in this job's books; what to tell the caller goes to ``later``."""
             if kind == "start":
                 slot, episode, seen = payload
                 if episode in ordered.get(i, ()):
@@ -703,24 +768,45 @@ class EpisodeWorkers:
             elif kind == "result":
                 slot, result = payload
                 self.in_flight.pop((i, slot), None)
-                report(EpisodeResult(**result))
+                r = EpisodeResult(**result)
+                record(r)
                 order(i)  # the thread that sent it is free
-            else:  # "exit": the job ordered no more, or it was stopped
+                if on_result is not None:
+                    later.append(lambda: on_result(r))
+            else:  # "exit": the job had no more for it, or it was stopped
                 ended.add(i)
-                if not stopping:  # stopped alone (its SIGTERM): what it held goes back to the queue
-                    waiting.extendleft(reversed(release(i)))
+                if not stopping:  # stopped alone (its own SIGTERM): what it held goes back to the queue
+                    begun, unbegun = release(i)
+                    back = [*begun, *unbegun, *own.pop(i, ())]
+                    waiting.extendleft(reversed(back))
+                    if back:
+                        line = (f"warp-obs: a worker process was stopped (exit code {payload}); "
+                                f"{_episodes(back)} back in the queue")
+                        later.append(lambda: on_notice(line))
 
-        def read(i: int) -> bool:
-            """Handle worker ``i``'s next message; False at its pipe's end (a message cut short by
-            its death reads as the end too)."""
-            with signals_held():  # a message read whole, and handled
+        def read(i: int) -> None:
+            """Handle worker ``i``'s next message; at its pipe's end (a message cut short by its death
+            reads as the end too), ``closed`` has it."""
+            later: List[Callable[[], None]] = []
+            # a message read whole and booked with the signals held; the caller is told after, where
+            # a signal can reach it (a stalled stdout must not make the job unstoppable)
+            with signals_held():
                 try:
-                    message = conns[i].recv()
-                except Exception:  # EOFError, OSError, or the unpickling of a partial message
+                    data = conns[i].recv_bytes()
+                except (EOFError, OSError):  # its end: the process is ending
                     closed.add(i)
-                    return False
-                handle(*message)
-            return True
+                    return
+                try:
+                    message = pickle.loads(data)
+                except Exception:  # bytes that are no message: the worker is ended, and its death handled
+                    closed.add(i)
+                    if isinstance(procs[i], _InThisProcess):
+                        raise
+                    procs[i].kill()
+                    return
+                handle(*message, later)
+            for tell in later:
+                tell()
 
         def drain(i: int) -> None:  # what an ended worker sent before its end
             while i not in closed and conns[i].poll(0):
@@ -746,6 +832,7 @@ class EpisodeWorkers:
                     ended.add(i)
                     deaths.add(i)
                     replace(i)
+                settle()
             for ep in sorted(left):  # no worker was left to take these
                 why = ("every worker process had died" if len(deaths) == len(procs) else
                        "no worker was left to take it")
@@ -764,7 +851,8 @@ class EpisodeWorkers:
             for p in procs:
                 if p.pid is not None:  # a replacement an interrupt stopped before its start has none
                     p.join(timeout=stop_timeout_s)
-            links = [p.link.conn for p in procs if isinstance(p, _InThisProcess)]
+            # an in-process link's end stays open while a thread of it outlived the wait (it may read it)
+            links = [p.link.conn for p in procs if isinstance(p, _InThisProcess) and not p.is_alive()]
             for conn in [*conns, *theirs.values(), *links]:
                 conn.close()
         summary.seconds = time.perf_counter() - t0
