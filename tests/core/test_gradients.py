@@ -99,7 +99,8 @@ def _small_K(rng, H, W):
 
 def _box(points, margin):
     """A crop box that holds every y and z and cuts x in a gap at least ``2 margin`` wide, where
-    the camera with the fewest points on one side has the most. points: (F, N, 3) a camera."""
+    the camera with the fewest points on one side has the most; None where no cut leaves every
+    camera points on both sides. points: (F, N, 3) a camera."""
     flat = [p[..., 0][np.isfinite(p[..., 0])] for p in points]
     x = np.sort(np.concatenate(flat))
     cuts = [0.5 * (a + b) for a, b in zip(x[:-1], x[1:]) if b - a > 2 * margin]
@@ -107,8 +108,9 @@ def _box(points, margin):
     def balance(cut):
         return min(min((v >= cut).mean(), (v < cut).mean()) for v in flat)
 
-    cut = max(cuts, key=balance)
-    assert balance(cut) > 0, "no cut leaves every camera points on both sides"
+    cut = max(cuts, key=balance, default=None)
+    if cut is None or balance(cut) == 0:
+        return None
     p = np.concatenate([q.reshape(-1, 3) for q in points])
     p = p[np.all(np.isfinite(p), -1)]
     return (cut, float(x[-1]) + 1.0, float(p[:, 1].min()) - 1.0, float(p[:, 1].max()) + 1.0,
@@ -117,7 +119,17 @@ def _box(points, margin):
 
 def _fused_obs(rng, device, lead=(2,), sizes=((4, 5), (3, 6)), pointcloud_cam=None, dtype=F64, margin=1e-3):
     """obs, intrinsics and a box for len(sizes) cameras, every tensor a float leaf that requires
-    grad (camera 0's rgb has 4 channels)."""
+    grad (camera 0's rgb has 4 channels). Drawn again (from ``rng``) where no box cuts every
+    camera's points in two: the rotations' spread makes that rare, and such inputs would not
+    check the crop's gradients."""
+    for _ in range(100):
+        drawn = _draw_fused_obs(rng, device, lead, sizes, pointcloud_cam, dtype, margin)
+        if drawn[2] is not None:
+            return drawn
+    raise AssertionError("no draw of 100 left every camera points on both sides of one cut")
+
+
+def _draw_fused_obs(rng, device, lead, sizes, pointcloud_cam, dtype, margin):
     F = math.prod(lead)
     n = len(sizes)
     poses = random_poses(rng, F * n).reshape(F, n, 7)
