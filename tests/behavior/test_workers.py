@@ -2,11 +2,13 @@
 as the plain job, one summary, SIGTERM stopping every worker with nothing left behind, a killed
 worker's episode converted again once, and the ``auto`` rule. Workers are real spawned processes."""
 
+import functools
 import json
 import os
 import re
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -215,16 +217,35 @@ def test_a_worker_stopped_alone_leaves_its_episode_to_the_others(long_data):
     assert _leftovers(data) == []
 
 
-def _worker_dead_mid_message(index, *args):
-    """Worker 1 as a decoder library's abort can leave it: dead mid-message (a length header and
-    part of its message written), its order unread. Any other: a real worker."""
-    import struct
+def _as_worker_1(fake):
+    """A worker target: worker 1 is ``fake(conn, data_folder, task_id, kwargs)``, any other a real
+    worker (module-level, so that a spawned worker finds it by name)."""
 
-    from warp_obs.behavior import workers
+    @functools.wraps(fake)
+    def target(index, data_folder, task_id, conn, kwargs, *args):
+        from warp_obs.behavior import workers
 
-    if index != 1:
-        return workers._worker(index, *args)
-    conn = args[2]
+        if index != 1:
+            return workers._worker(index, data_folder, task_id, conn, kwargs, *args)
+        fake(conn, data_folder, task_id, kwargs)
+
+    return target
+
+
+def _beside(target, data, tmp_path, monkeypatch):
+    """The three episodes on two CPU workers, worker 1 ``target``: (summary, notices, output folder)."""
+    import warp_obs.behavior.workers as workers
+
+    monkeypatch.setattr(workers, "_worker", target)
+    notices, out = [], str(tmp_path / "out")
+    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", batch_size=4).run(EPISODES, on_notice=notices.append)
+    return s, notices, out
+
+
+@_as_worker_1
+def _dead_mid_message(conn, *_):
+    """As a decoder library's abort can leave a worker: dead mid-message (a length header and part
+    of its message written), its order unread."""
     os.write(conn.fileno(), struct.pack("!i", 1000) + b"\x80\x04" * 5)
     os._exit(3)
 
@@ -232,11 +253,7 @@ def _worker_dead_mid_message(index, *args):
 def test_a_worker_dead_mid_message_ends_only_its_own_pipe(data, tmp_path, monkeypatch):
     # its message cut short reads as its pipe's end; the episode it was sent and never began goes
     # back to the queue, a new worker takes its place, and every episode is converted
-    import warp_obs.behavior.workers as workers
-
-    monkeypatch.setattr(workers, "_worker", _worker_dead_mid_message)
-    notices, out = [], str(tmp_path / "out")
-    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", batch_size=4).run(EPISODES, on_notice=notices.append)
+    s, notices, out = _beside(_dead_mid_message, data, tmp_path, monkeypatch)
     assert (s.done, s.failed) == (len(EPISODES), 0), [r.error for r in s.results]
     # the other worker's free thread may take it before a new worker is placed
     assert len(notices) == 1 and re.fullmatch(r"warp-obs: a worker process died \(exit code 3\); episode \d{8} it "
@@ -246,39 +263,26 @@ def test_a_worker_dead_mid_message_ends_only_its_own_pipe(data, tmp_path, monkey
     assert _leftovers(out) == []
 
 
-def _worker_garbling(index, data_folder, task_id, conn, *args):
-    """Worker 1 as memory corruption could leave it: it begins its episode, then sends whole
-    bytes that are no message, and lives on. Any other: a real worker."""
-    import struct
-
-    from warp_obs.behavior import workers
-
-    if index != 1:
-        return workers._worker(index, data_folder, task_id, conn, *args)
-    episode = conn.recv()
-    conn.send(("start", 1, (0, episode, None)))
+@_as_worker_1
+def _garbling(conn, *_):
+    """As memory corruption could leave a worker: it begins its episode, then sends whole bytes
+    that are no message, and lives on."""
+    conn.send(("start", 1, (0, conn.recv(), None)))
     os.write(conn.fileno(), struct.pack("!i", 10) + b"\x80\x04" * 5)  # unpickles as "ran out of input"
     time.sleep(600)
 
 
 def test_a_worker_that_sends_no_message_is_ended_and_its_episode_converted_again(data, tmp_path, monkeypatch):
-    import warp_obs.behavior.workers as workers
-
-    monkeypatch.setattr(workers, "_worker", _worker_garbling)
-    notices, out = [], str(tmp_path / "out")
-    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", batch_size=4).run(EPISODES, on_notice=notices.append)
+    s, notices, out = _beside(_garbling, data, tmp_path, monkeypatch)
     assert (s.done, s.failed) == (len(EPISODES), 0), [r.error for r in s.results]
     assert len(notices) == 1 and re.match(r"warp-obs: a worker process died \(exit code -9\); episode \d{8} "
                                           r"converted again with CPU decoding, in a worker of its own", notices[0])
     assert all(episode_done(_out(data, ep, out), ep, FRAMES[ep], 4096) for ep in EPISODES)
 
 
-def _worker_dead_begun(index, data_folder, task_id, conn, *args):
-    """Worker 1 dies (exit code 3) as soon as it has begun its episode. Any other: a real worker."""
-    from warp_obs.behavior import workers
-
-    if index != 1:
-        return workers._worker(index, data_folder, task_id, conn, *args)
+@_as_worker_1
+def _dead_begun(conn, *_):
+    """Dead (exit code 3) as soon as it has begun its episode."""
     conn.send(("start", 1, (0, conn.recv(), None)))
     os._exit(3)
 
@@ -300,24 +304,19 @@ def test_no_pipe_for_a_dead_workers_retry_fails_its_episode_alone(data, tmp_path
             return spawn.Pipe()
 
     monkeypatch.setattr(workers.mp, "get_context", lambda method: NoThirdPipe())
-    monkeypatch.setattr(workers, "_worker", _worker_dead_begun)
-    out = str(tmp_path / "out")
-    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", batch_size=4).run(EPISODES, on_notice=lambda line: None)
+    s, _, _ = _beside(_dead_begun, data, tmp_path, monkeypatch)
     failed = [r for r in s.results if r.status == "failed"]
     assert (s.done, len(failed)) == (len(EPISODES) - 1, 1), [r.error for r in s.results]
     assert failed[0].error == ("its worker process died (exit code 3) and no new one could start ([Errno 24] Too "
                                "many open files); rerun to convert it")
 
 
-def _worker_stopped_with_the_last(index, data_folder, task_id, conn, kwargs, *args):
-    """Worker 1 as a worker stopped alone leaves the job: it begins its episode, holds it until
-    every other episode is converted, then sends its exit (SIGTERM's code) and ends. Any other:
-    a real worker."""
-    from warp_obs.behavior import workers
+@_as_worker_1
+def _stopped_with_the_last(conn, data_folder, task_id, kwargs):
+    """As a worker stopped alone leaves the job: it begins its episode, holds it until every other
+    episode is converted, then sends its exit (SIGTERM's code) and ends."""
     from warp_obs.behavior.offline import EpisodePaths
 
-    if index != 1:
-        return workers._worker(index, data_folder, task_id, conn, kwargs, *args)
     episode = conn.recv()
     conn.send(("start", 1, (0, episode, None)))
     others = [EpisodePaths.of(data_folder, task_id, ep, out_dir=kwargs["out_dir"]).out for ep in EPISODES
@@ -333,11 +332,7 @@ def _worker_stopped_with_the_last(index, data_folder, task_id, conn, kwargs, *ar
 def test_an_episode_stopped_last_goes_to_a_worker_that_waited_for_it(data, tmp_path, monkeypatch):
     # a free thread finds the queue empty while another worker still holds an episode: it waits
     # rather than end, so the episode, back in the queue when that worker is stopped, is converted
-    import warp_obs.behavior.workers as workers
-
-    monkeypatch.setattr(workers, "_worker", _worker_stopped_with_the_last)
-    notices, out = [], str(tmp_path / "out")
-    s = EpisodeWorkers(data, 0, 2, out_dir=out, device="cpu", batch_size=4).run(EPISODES, on_notice=notices.append)
+    s, notices, out = _beside(_stopped_with_the_last, data, tmp_path, monkeypatch)
     assert (s.done, s.failed) == (len(EPISODES), 0), [r.error for r in s.results]
     assert len(notices) == 1 and re.fullmatch(r"warp-obs: a worker process was stopped \(exit code 143\); "
                                               r"episode \d{8} back in the queue", notices[0]), notices
