@@ -516,10 +516,9 @@ class EpisodeWorkers:
         A worker stopped alone (its own SIGTERM) leaves the episodes it held to the others. A
         crash of this process ends the job (``_InThisProcess``). Each worker has a pipe of its
         own to this process (``_Link``), which orders it an episode whenever a thread of it is
-        free. An exception in the caller's
-        thread (the CLI's SIGTERM, KeyboardInterrupt) stops every worker (processes with
-        SIGTERM, this process's episode threads with their stop event) and propagates once they
-        have cleaned up."""
+        free. An exception in the caller's thread (the CLI's SIGTERM, KeyboardInterrupt) stops
+        every worker (processes with SIGTERM, this process's episode threads with their stop
+        event) and propagates once they have cleaned up."""
         if on_notice is None:
             def on_notice(line: str) -> None:
                 print(line, file=sys.stderr, flush=True)
@@ -589,7 +588,6 @@ class EpisodeWorkers:
             kwargs = dict(self.kwargs, decoder=dec) if "decoder" in self.kwargs else self.kwargs
             mine, other = ctx.Pipe()  # first: an OSError here (no file descriptors) records nothing
             conns.append(mine)
-            ordered[i] = []
             if i == first:
                 return _InThisProcess(i, self.data_folder, self.task_id, _Link(other), kwargs, threads_k)
             theirs[i] = other
@@ -623,9 +621,17 @@ class EpisodeWorkers:
             if source is waiting and not waiting and may_come_back():
                 parked[i] = parked.get(i, 0) + 1
                 return
+            hand(i, source)
+
+        def hand(i: int, source: collections.deque) -> bool:
+            """Send worker ``i`` the next episode of ``source`` (None where it is empty); False where
+            its process died, the episode back in ``source``."""
             episode = source.popleft() if source else None
-            if not send(i, episode) and episode is not None:
+            if send(i, episode):
+                return True
+            if episode is not None:
                 source.appendleft(episode)
+            return False
 
         def settle() -> None:
             """Parked threads take the episodes that came back; once none can, their no-more."""
@@ -633,9 +639,7 @@ class EpisodeWorkers:
                 return
             for i in list(parked):
                 while parked.get(i) and waiting:
-                    episode = waiting.popleft()
-                    if not send(i, episode):
-                        waiting.appendleft(episode)
+                    if not hand(i, waiting):
                         del parked[i]
                         break
                     parked[i] -= 1
